@@ -1,0 +1,289 @@
+"""Load real label maps (NIfTI) into a LabelVolume; save label maps.
+
+Accepted inputs
+- a multi-label NIfTI file (TotalSegmentator v2 `total`, CADS global ids, or any
+  ids a label-map YAML describes);
+- a folder of per-class binary masks (TotalSegmentator's default output:
+  ``<class>.nii.gz``), grouped into nodes by the label map's ``classes``.
+
+Every file is reoriented to RAS+ with nibabel's closest canonical orientation (a pure
+axis permutation / flip of the voxel array with the matching affine, so world
+coordinates stay exact), and the affine is converted from millimetres to metres.
+
+The body (skin) mask, in order of preference:
+1. body labels named by the label map (``body.ids`` in a multi-label file, or a
+   ``body.nii.gz`` class file in a folder, e.g. TotalSegmentator's `body` task);
+2. the CT image, when given: voxels above -500 HU, the largest connected component,
+   holes filled slice by slice (axial) and in 3-D;
+3. otherwise the filled hull of all labelled tissue: every non-zero label (nodes and
+   non-node classes alike, e.g. CADS subcutaneous tissue), closed with a 3-voxel
+   structuring element, holes filled axially and in 3-D.  With maps that label the
+   subcutaneous layer (CADS, the synthetic cohort) this is the skin; with organ-only
+   maps it under-estimates the body and a CT or body mask should be given.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+from scipy import ndimage
+
+from sono_drake.anatomy.label_maps import (
+    LabelMap,
+    detect_label_map,
+    load_label_map,
+)
+from sono_drake.anatomy.label_volume import LabelVolume
+
+NIFTI_SUFFIXES = (".nii", ".nii.gz")
+
+
+class AnatomyInputError(ValueError):
+    """Bad label-map input: the message is meant for the user, one line."""
+
+
+def _is_nifti(path: Path) -> bool:
+    return path.name.lower().endswith(NIFTI_SUFFIXES)
+
+
+def _read_canonical(path: Path):
+    """(array, affine_mm, orientation_on_disk) of a NIfTI file, reoriented to RAS+."""
+    import nibabel as nib
+
+    if not path.exists():
+        raise AnatomyInputError(f"file not found: {path}")
+    if not _is_nifti(path):
+        raise AnatomyInputError(f"not a NIfTI file (.nii / .nii.gz): {path}")
+    try:
+        image = nib.load(str(path))
+        orientation = "".join(nib.aff2axcodes(image.affine))
+        canonical = nib.as_closest_canonical(image)
+        data = np.asanyarray(canonical.dataobj)
+    except Exception as error:  # nibabel raises many types on corrupt files
+        raise AnatomyInputError(f"cannot read NIfTI file {path}: {error}") from None
+    if data.ndim == 4 and data.shape[3] == 1:
+        data = data[..., 0]
+    if data.ndim != 3:
+        raise AnatomyInputError(
+            f"{path}: expected a 3-D volume, got shape {data.shape}"
+        )
+    return data, np.asarray(canonical.affine, dtype=np.float64), orientation
+
+
+def _as_integer_labels(data: np.ndarray, path: Path) -> np.ndarray:
+    if np.issubdtype(data.dtype, np.integer) or data.dtype == bool:
+        return data.astype(np.int32, copy=False)
+    if not np.all(np.isfinite(data)):
+        raise AnatomyInputError(f"{path}: labels contain NaN or inf")
+    rounded = np.rint(data)
+    bad = np.abs(data - rounded) > 1e-6
+    if bad.any():
+        example = float(data[bad].flat[0])
+        raise AnatomyInputError(
+            f"{path}: float labels (e.g. {example:g}); a label map holds integer ids"
+        )
+    return rounded.astype(np.int32)
+
+
+def _fill_axial_and_3d(mask: np.ndarray) -> np.ndarray:
+    filled = mask.copy()
+    for k in range(mask.shape[2]):
+        if filled[:, :, k].any():
+            filled[:, :, k] = ndimage.binary_fill_holes(filled[:, :, k])
+    return ndimage.binary_fill_holes(filled)
+
+
+def body_from_ct(ct_hu: np.ndarray, threshold_hu: float = -500.0) -> np.ndarray:
+    """Body mask from a CT in HU: threshold, largest component, holes filled."""
+    mask = ct_hu > threshold_hu
+    components, count = ndimage.label(mask)
+    if count == 0:
+        return mask
+    sizes = np.bincount(components.reshape(-1))
+    sizes[0] = 0
+    mask = components == int(np.argmax(sizes))
+    return _fill_axial_and_3d(mask)
+
+
+def body_from_labels(any_label: np.ndarray) -> np.ndarray:
+    """Filled hull of all labelled tissue (see module docstring, rule 3)."""
+    if not any_label.any():
+        return any_label.copy()
+    closed = ndimage.binary_closing(
+        any_label, structure=np.ones((3, 3, 3)), iterations=2
+    )
+    return _fill_axial_and_3d(closed | any_label)
+
+
+def _volume(
+    labels: np.ndarray,
+    affine_mm: np.ndarray,
+    label_map: LabelMap,
+    body: np.ndarray,
+    meta: dict,
+) -> LabelVolume:
+    affine = affine_mm.copy()
+    affine[:3, :] *= 1e-3  # mm -> m
+    if not labels.any():
+        raise AnatomyInputError(f"{meta['source']}: no schema node is labelled")
+    return LabelVolume(
+        labels=labels,
+        affine=affine,
+        node_names=label_map.node_names,
+        body=body,
+        meta=meta,
+    )
+
+
+def _load_ct_body(ct: str | Path, shape: tuple, affine_mm: np.ndarray) -> np.ndarray:
+    ct_data, ct_affine, _ = _read_canonical(Path(ct))
+    if ct_data.shape != shape or not np.allclose(ct_affine, affine_mm, atol=1e-3):
+        raise AnatomyInputError(
+            f"CT {ct} does not share the label map's grid "
+            f"(shape {ct_data.shape} vs {shape})"
+        )
+    return body_from_ct(ct_data.astype(np.float32))
+
+
+def load_label_volume(
+    path: str | Path, label_map: str = "auto", ct: str | Path | None = None
+) -> LabelVolume:
+    """Load a label map (file or per-class folder) as a LabelVolume in B (metres).
+
+    Args:
+        path: a multi-label .nii/.nii.gz file, or a folder of <class>.nii.gz masks.
+        label_map: 'auto', 'totalsegmentator', 'cads' or a path to a YAML file.
+        ct: optional CT image (HU) on the same grid, used for the body mask.
+    Raises:
+        AnatomyInputError / LabelMapError with a one-line message on bad input.
+    """
+    path = Path(path)
+    if not path.exists():
+        raise AnatomyInputError(f"file not found: {path}")
+    if path.is_dir():
+        return _load_folder(path, label_map, ct)
+    data, affine_mm, orientation = _read_canonical(path)
+    ids = _as_integer_labels(data, path)
+    if ids.size == 0 or not ids.any():
+        raise AnatomyInputError(f"{path}: empty volume (no labels)")
+    if ids.min() < 0:
+        raise AnatomyInputError(f"{path}: negative label ids")
+    present = np.unique(ids)
+    mapping = (
+        detect_label_map(present) if label_map == "auto" else load_label_map(label_map)
+    )
+    node_ids_present = sorted(set(present.tolist()) & mapping.all_node_ids())
+    if not node_ids_present:
+        raise AnatomyInputError(
+            f"{path}: none of its ids ({_id_summary(present)}) matches a node of the "
+            f"{mapping.name} label map"
+        )
+    table = mapping.lookup_table(int(present.max()))
+    labels = table[ids]
+    if mapping.body_ids and np.isin(ids, mapping.body_ids).any():
+        body = np.isin(ids, mapping.body_ids) | (labels > 0)
+        body_source = "body labels"
+    elif ct is not None:
+        body = _load_ct_body(ct, ids.shape, affine_mm) | (labels > 0)
+        body_source = "ct threshold"
+    else:
+        body = body_from_labels(ids > 0)
+        body_source = "hull of labelled tissue"
+    meta = {
+        "source": str(path),
+        "label_map": mapping.name,
+        "orientation_on_disk": orientation,
+        "body_source": body_source,
+    }
+    return _volume(labels, affine_mm, mapping, body, meta)
+
+
+def _id_summary(present: np.ndarray) -> str:
+    ids = [int(i) for i in present if i > 0]
+    text = ", ".join(str(i) for i in ids[:8])
+    return text + (", ..." if len(ids) > 8 else "")
+
+
+def _load_folder(folder: Path, label_map: str, ct) -> LabelVolume:
+    mapping = load_label_map("totalsegmentator" if label_map == "auto" else label_map)
+    files = {
+        f.name.split(".nii")[0]: f for f in sorted(folder.iterdir()) if _is_nifti(f)
+    }
+    if not files:
+        raise AnatomyInputError(f"{folder}: folder holds no .nii/.nii.gz masks")
+    labels = None
+    any_tissue = None
+    reference_affine = None
+    orientation = None
+    matched = []
+    for n, name in enumerate(mapping.node_names):
+        for cls in mapping.node_classes[name]:
+            if cls not in files:
+                continue
+            data, affine_mm, orientation = _read_canonical(files[cls])
+            mask = _as_integer_labels(data, files[cls]) > 0
+            if labels is None:
+                labels = np.zeros(mask.shape, dtype=np.uint8)
+                any_tissue = np.zeros(mask.shape, dtype=bool)
+                reference_affine = affine_mm
+            elif mask.shape != labels.shape or not np.allclose(
+                affine_mm, reference_affine, atol=1e-3
+            ):
+                raise AnatomyInputError(f"{files[cls]}: grid differs from the others")
+            labels[mask & (labels == 0)] = n + 1
+            any_tissue |= mask
+            matched.append(cls)
+    if labels is None:
+        raise AnatomyInputError(
+            f"{folder}: no mask file matches a class of the {mapping.name} label map "
+            f"(e.g. liver.nii.gz)"
+        )
+    body = None
+    body_source = "hull of labelled tissue"
+    for cls in mapping.body_classes:
+        if cls in files:
+            data, affine_mm, _ = _read_canonical(files[cls])
+            body = _as_integer_labels(data, files[cls]) > 0
+            body_source = f"{cls} mask"
+            break
+    if body is None and ct is not None:
+        body = _load_ct_body(ct, labels.shape, reference_affine)
+        body_source = "ct threshold"
+    if body is None:
+        # Non-node classes in the folder (muscles, ribs, ...) widen the hull.
+        for stem, file in files.items():
+            if stem in matched:
+                continue
+            data, affine_mm, _ = _read_canonical(file)
+            if data.shape == labels.shape:
+                any_tissue |= _as_integer_labels(data, file) > 0
+        body = body_from_labels(any_tissue)
+    meta = {
+        "source": str(folder),
+        "label_map": mapping.name,
+        "orientation_on_disk": orientation,
+        "body_source": body_source,
+    }
+    return _volume(labels, reference_affine, mapping, body | (labels > 0), meta)
+
+
+def save_label_map(
+    path: str | Path, ids: np.ndarray, affine_mm: np.ndarray, dtype=np.uint8
+) -> None:
+    """Write an integer label array with a voxel->RAS (mm) affine as NIfTI.
+
+    Writes to a temporary name first, then renames, so a crash never leaves a
+    half-written file under the final name.
+    """
+    import nibabel as nib
+
+    path = Path(path)
+    image = nib.Nifti1Image(np.asarray(ids, dtype=dtype), np.asarray(affine_mm, float))
+    image.header.set_data_dtype(dtype)
+    image.header.set_xyzt_units("mm")
+    image.set_qform(np.asarray(affine_mm, float), code=1)
+    image.set_sform(np.asarray(affine_mm, float), code=1)
+    tmp = path.with_name(path.name + ".part.nii.gz")
+    nib.save(image, str(tmp))
+    tmp.replace(path)

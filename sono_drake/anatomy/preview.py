@@ -1,0 +1,145 @@
+"""Anatomy preview: axial, sagittal and coronal slices through the target organs plus
+the skin surface, with a colour legend, so a person can judge plausibility at a
+glance.  Works on any LabelVolume (synthetic or real)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from sono_drake.anatomy.label_volume import LabelVolume
+
+# One colour per schema node (fixed, so pictures compare across patients).
+NODE_COLOURS = {
+    "liver": "#8c3b2e",
+    "gallbladder": "#3fae49",
+    "pancreas": "#e8b04a",
+    "kidney": "#b05fc4",
+    "vessel": "#d62839",
+    "spine": "#f2f2e6",
+    "stomach": "#4a90d9",
+}
+BODY_COLOUR = "#3a3a3a"
+OUTSIDE_COLOUR = "#000000"
+
+
+def _rgb(hex_colour: str) -> np.ndarray:
+    return np.array([int(hex_colour[i : i + 2], 16) for i in (1, 3, 5)]) / 255.0
+
+
+def colour_table(node_names) -> np.ndarray:
+    """(N + 2, 3) RGB: index 0 background-in-body, n + 1 node n, last = outside."""
+    table = [_rgb(BODY_COLOUR)]
+    for name in node_names:
+        table.append(_rgb(NODE_COLOURS.get(name, "#999999")))
+    table.append(_rgb(OUTSIDE_COLOUR))
+    return np.array(table)
+
+
+def _slice_rgb(volume: LabelVolume, axis: int, index: int) -> np.ndarray:
+    table = colour_table(volume.node_names)
+    labels = np.take(volume.labels, index, axis=axis)
+    body = np.take(volume.body, index, axis=axis)
+    codes = np.where(body, labels, len(table) - 1)
+    return table[codes]
+
+
+def write_preview(
+    volume: LabelVolume, out_png: str | Path, targets=("gallbladder", "pancreas")
+) -> None:
+    """Write a 2 x 3 panel PNG: slices through each target + skin surface + legend."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.patches import Patch
+
+    spacing_mm = volume.spacing * 1e3
+    lower, upper = volume.bounds_B()
+    lower_mm, upper_mm = lower * 1e3, upper * 1e3
+    centres = {}
+    for name in targets:
+        c = volume.node_centroid_B(name) if name in volume.node_names else None
+        if c is None:
+            c = volume.voxel_to_B((np.array(volume.shape)[None] - 1) / 2.0)[0]
+        centres[name] = np.rint(volume.B_to_voxel(c[None])[0]).astype(int)
+
+    fig, axes = plt.subplots(
+        len(targets) + 1, 3, figsize=(13, 4.2 * (len(targets) + 1))
+    )
+    views = [
+        (2, "axial", (0, 1), "x (mm, patient right ->)", "y (mm, anterior ->)"),
+        (0, "sagittal", (1, 2), "y (mm, anterior ->)", "z (mm, superior ->)"),
+        (1, "coronal", (0, 2), "x (mm, patient right ->)", "z (mm, superior ->)"),
+    ]
+    for row, name in enumerate(targets):
+        ijk = np.clip(centres[name], 0, np.array(volume.shape) - 1)
+        for col, (axis, title, (a, b), xlabel, ylabel) in enumerate(views):
+            rgb = _slice_rgb(volume, axis, int(ijk[axis]))
+            extent = [lower_mm[a], upper_mm[a], lower_mm[b], upper_mm[b]]
+            ax = axes[row, col]
+            ax.imshow(
+                np.transpose(rgb, (1, 0, 2)),
+                origin="lower",
+                extent=extent,
+                interpolation="nearest",
+            )
+            position = volume.voxel_to_B(ijk[None].astype(float))[0][axis] * 1e3
+            ax.set_title(f"{title} through {name} ({'xyz'[axis]} = {position:.0f} mm)")
+            ax.set_xlabel(xlabel)
+            ax.set_ylabel(ylabel)
+            ax.set_aspect("equal")
+    # Skin surface: anterior height map (y of the first body voxel from the front).
+    body = volume.body
+    any_body = body.any(axis=1)
+    first_from_front = body.shape[1] - 1 - np.argmax(body[:, ::-1, :], axis=1)
+    y_mm = volume.affine[1, 3] * 1e3 + first_from_front * spacing_mm[1]
+    y_mm = np.where(any_body, y_mm, np.nan)
+    ax = axes[-1, 0]
+    image = ax.imshow(
+        y_mm.T,
+        origin="lower",
+        cmap="copper",
+        extent=[lower_mm[0], upper_mm[0], lower_mm[2], upper_mm[2]],
+    )
+    fig.colorbar(image, ax=ax, label="anterior skin y (mm)")
+    ax.set_title("skin surface seen from the front (height map)")
+    ax.set_xlabel("x (mm, patient right ->)")
+    ax.set_ylabel("z (mm, superior ->)")
+    # Maximum-intensity style projection of the organs, coronal.
+    ax = axes[-1, 1]
+    table = colour_table(volume.node_names)
+    labels = volume.labels
+    depth_first = np.argmax(labels[:, ::-1, :] > 0, axis=1)
+    hit = labels.any(axis=1)
+    front = np.take_along_axis(labels[:, ::-1, :], depth_first[:, None, :], axis=1)[
+        :, 0, :
+    ]
+    rgb = table[np.where(hit, front, len(table) - 1)]
+    rgb[~any_body & ~hit] = 0
+    ax.imshow(
+        np.transpose(rgb, (1, 0, 2)),
+        origin="lower",
+        extent=[lower_mm[0], upper_mm[0], lower_mm[2], upper_mm[2]],
+    )
+    ax.set_title("organs seen from the front (first organ hit)")
+    ax.set_xlabel("x (mm, patient right ->)")
+    ax.set_ylabel("z (mm, superior ->)")
+    axes[-1, 2].axis("off")
+    handles = [
+        Patch(color=NODE_COLOURS.get(n, "#999999"), label=n) for n in volume.node_names
+    ]
+    handles.append(Patch(color=BODY_COLOUR, label="other tissue (in body)"))
+    axes[-1, 2].legend(handles=handles, loc="center", fontsize=12, title="schema nodes")
+    source = volume.meta.get("source", "")
+    fig.suptitle(
+        f"{source}  shape {volume.shape}  spacing {np.round(spacing_mm, 2).tolist()} mm"
+    )
+    fig.tight_layout()
+    out_png = Path(out_png)
+    out_png.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out_png.with_name(out_png.name + ".part.png")
+    fig.savefig(tmp, dpi=80)
+    plt.close(fig)
+    tmp.replace(out_png)

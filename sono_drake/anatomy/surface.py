@@ -1,0 +1,364 @@
+"""BodySurface: the skin as a smooth watertight mesh in B, with vectorized queries.
+
+Construction (``BodySurface.from_volume``): the body mask is padded with empty
+voxels beyond the blur's reach (so the mesh closes where the scan is cut), blurred
+with a Gaussian of ``smoothing_mm``, and the 0.5 level set extracted with marching cubes
+(scikit-image) every ``step_voxels`` voxels; the mesh is then Taubin-smoothed
+(trimesh), which smooths without shrinking.  The result is watertight with outward
+face normals.
+
+Queries (all vectorized over many points, metres, frame B):
+- ``closest_points(p_B)``: nearest point on the mesh, the outward unit normal there
+  (barycentric blend of vertex normals), and the unsigned distance;
+- ``signed_distance(p_B)``: negative inside the body;
+- ``ray_cast(origins, directions)``: first hit along each ray.
+
+Parameterization of the anterior/lateral abdomen: cylindrical coordinates about the
+body's cranio-caudal axis (the vertical line through the body mask's centroid),
+``theta`` = angle from anterior (+y) toward the patient's right (+x), radians, and
+``height`` = z in B (metres).  ``param_to_point(theta, height)`` casts the ray from
+the axis outward and returns the skin point and normal (pre-tabulated on a grid and
+interpolated bilinearly); ``point_to_param(p_B)`` is the exact inverse for points on
+that surface.  The anterior/lateral abdomen is ``ABDOMEN_THETA`` (-100..+100 deg:
+anterior wall to both flanks) x the height range with at least ``margin`` from the
+scan's ends.
+
+Meshes are cached as .npz under ``cache_dir`` (default ``$SONO_DRAKE_CACHE`` or
+``~/.cache/sono_drake``), keyed by a hash of the mask, the affine and the settings.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from scipy import ndimage
+from scipy.spatial import cKDTree
+
+from sono_drake.anatomy.label_volume import LabelVolume
+
+ABDOMEN_THETA = (np.deg2rad(-100.0), np.deg2rad(100.0))
+
+
+def default_cache_dir() -> Path:
+    """$SONO_DRAKE_CACHE, else ~/.cache/sono_drake (never inside the repository)."""
+    root = os.environ.get("SONO_DRAKE_CACHE")
+    return Path(root) if root else Path.home() / ".cache" / "sono_drake"
+
+
+@dataclass(frozen=True)
+class SurfaceSettings:
+    # Gaussian blur of the mask before marching cubes (mm): smooths voxel steps.
+    smoothing_mm: float = 3.0
+    # Marching-cubes stride (voxels): larger = coarser, faster mesh.
+    step_voxels: int = 2
+    # Taubin smoothing iterations on the mesh.
+    taubin_iterations: int = 10
+    # Parameterization table resolution (deg, mm).
+    theta_step_deg: float = 1.0
+    height_step_mm: float = 2.0
+
+    def __post_init__(self) -> None:
+        if self.smoothing_mm < 0:
+            raise ValueError(f"smoothing_mm must be >= 0, got {self.smoothing_mm}")
+        if self.step_voxels < 1:
+            raise ValueError(f"step_voxels must be >= 1, got {self.step_voxels}")
+
+
+def _point_triangle_closest(p, a, b, c):
+    """Closest points on triangles (a, b, c) to points p, all (n, 3); returns
+    (points, barycentric (n, 3)).  Ericson, Real-Time Collision Detection, 5.1.5."""
+    ab, ac, ap = b - a, c - a, p - a
+    d1 = np.einsum("ij,ij->i", ab, ap)
+    d2 = np.einsum("ij,ij->i", ac, ap)
+    bp = p - b
+    d3 = np.einsum("ij,ij->i", ab, bp)
+    d4 = np.einsum("ij,ij->i", ac, bp)
+    cp = p - c
+    d5 = np.einsum("ij,ij->i", ab, cp)
+    d6 = np.einsum("ij,ij->i", ac, cp)
+    va = d3 * d6 - d5 * d4
+    vb = d5 * d2 - d1 * d6
+    vc = d1 * d4 - d3 * d2
+    n = len(p)
+    bary = np.zeros((n, 3))
+    done = np.zeros(n, dtype=bool)
+
+    def assign(mask, weights):
+        nonlocal done
+        mask = mask & ~done
+        bary[mask] = weights[mask] if weights.ndim == 2 else weights
+        done |= mask
+
+    with np.errstate(divide="ignore", invalid="ignore"):
+        assign((d1 <= 0) & (d2 <= 0), np.array([1.0, 0, 0]))
+        assign((d3 >= 0) & (d4 <= d3), np.array([0, 1.0, 0]))
+        v = d1 / (d1 - d3)
+        assign((vc <= 0) & (d1 >= 0) & (d3 <= 0), np.stack([1 - v, v, 0 * v], 1))
+        assign((d6 >= 0) & (d5 <= d6), np.array([0, 0, 1.0]))
+        w = d2 / (d2 - d6)
+        assign((vb <= 0) & (d2 >= 0) & (d6 <= 0), np.stack([1 - w, 0 * w, w], 1))
+        w = (d4 - d3) / ((d4 - d3) + (d5 - d6))
+        assign(
+            (va <= 0) & ((d4 - d3) >= 0) & ((d5 - d6) >= 0),
+            np.stack([0 * w, 1 - w, w], 1),
+        )
+        denom = 1.0 / (va + vb + vc)
+        v = vb * denom
+        w = vc * denom
+        assign(np.ones(n, dtype=bool), np.stack([1 - v - w, v, w], 1))
+    points = bary[:, :1] * a + bary[:, 1:2] * b + bary[:, 2:] * c
+    return points, bary
+
+
+class BodySurface:
+    """The skin mesh of one volume with closest-point, ray and (theta, height) maps."""
+
+    def __init__(
+        self,
+        vertices: np.ndarray,
+        faces: np.ndarray,
+        axis_xy: np.ndarray,
+        height_range: tuple[float, float],
+        settings: SurfaceSettings = SurfaceSettings(),
+    ):
+        import trimesh
+
+        self.mesh = trimesh.Trimesh(vertices=vertices, faces=faces, process=False)
+        self.settings = settings
+        self.axis_xy = np.asarray(axis_xy, dtype=float)
+        self.height_range = (float(height_range[0]), float(height_range[1]))
+        self._vertex_normals = np.asarray(self.mesh.vertex_normals, dtype=float)
+        self._triangles = np.asarray(self.mesh.triangles, dtype=float)
+        self._centroid_tree = cKDTree(self._triangles.mean(axis=1))
+        self._radius_table = None
+
+    # ---- construction ---------------------------------------------------------
+    @classmethod
+    def from_volume(
+        cls,
+        volume: LabelVolume,
+        settings: SurfaceSettings = SurfaceSettings(),
+        cache_dir: str | Path | None = None,
+        use_cache: bool = True,
+    ) -> BodySurface:
+        """Skin mesh of ``volume.body`` (cached; see module docstring)."""
+        key = hashlib.sha256()
+        key.update(np.packbits(volume.body).tobytes())
+        key.update(np.asarray(volume.shape).tobytes())
+        key.update(volume.affine.tobytes())
+        key.update(repr(settings).encode())
+        cache_path = Path(cache_dir or default_cache_dir()) / "surfaces"
+        cache_file = cache_path / f"{key.hexdigest()[:24]}.npz"
+        if use_cache and cache_file.exists():
+            data = np.load(cache_file)
+            return cls(
+                data["vertices"],
+                data["faces"],
+                data["axis_xy"],
+                tuple(data["height_range"]),
+                settings,
+            )
+        vertices, faces = _skin_mesh(volume, settings)
+        body_ijk = np.argwhere(volume.body)
+        if len(body_ijk) == 0:
+            raise ValueError("the volume's body mask is empty: no skin to mesh")
+        centroid = volume.voxel_to_B(body_ijk.mean(axis=0)[None])[0]
+        z_values = vertices[:, 2]
+        surface = cls(
+            vertices,
+            faces,
+            centroid[:2],
+            (float(z_values.min()), float(z_values.max())),
+            settings,
+        )
+        if use_cache:
+            cache_path.mkdir(parents=True, exist_ok=True)
+            tmp = cache_file.with_name(cache_file.name + ".part.npz")
+            np.savez_compressed(
+                tmp,
+                vertices=vertices,
+                faces=faces,
+                axis_xy=surface.axis_xy,
+                height_range=np.array(surface.height_range),
+            )
+            tmp.replace(cache_file)
+        return surface
+
+    # ---- closest points -------------------------------------------------------
+    def closest_points(self, p_B: np.ndarray, candidates: int = 12):
+        """Closest skin points, outward normals and distances for points (n, 3).
+
+        Exact among the ``candidates`` triangles with the nearest centroids (on this
+        smooth, fine mesh that is the true nearest triangle for points within a few
+        centimetres of the skin).
+        Returns:
+            points_B (n, 3), normals_B (n, 3) unit outward, distances (n,) metres.
+        """
+        p = np.asarray(p_B, dtype=float).reshape(-1, 3)
+        k = min(candidates, len(self._triangles))
+        _, index = self._centroid_tree.query(p, k=k)
+        index = index.reshape(len(p), k)
+        best_points = np.zeros_like(p)
+        best_dist = np.full(len(p), np.inf)
+        best_face = np.zeros(len(p), dtype=int)
+        best_bary = np.zeros((len(p), 3))
+        tri = self._triangles
+        for j in range(k):
+            faces = index[:, j]
+            points, bary = _point_triangle_closest(
+                p, tri[faces, 0], tri[faces, 1], tri[faces, 2]
+            )
+            dist = np.linalg.norm(points - p, axis=1)
+            better = dist < best_dist
+            best_dist[better] = dist[better]
+            best_points[better] = points[better]
+            best_face[better] = faces[better]
+            best_bary[better] = bary[better]
+        corners = self.mesh.faces[best_face]
+        normals = np.einsum("ni,nij->nj", best_bary, self._vertex_normals[corners])
+        normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+        return best_points, normals, best_dist
+
+    def signed_distance(self, p_B: np.ndarray) -> np.ndarray:
+        """Distance to the skin (metres), negative inside the body."""
+        p = np.asarray(p_B, dtype=float).reshape(-1, 3)
+        points, normals, dist = self.closest_points(p)
+        side = np.sign(np.einsum("ij,ij->i", p - points, normals))
+        return np.where(side == 0, 0.0, side * dist)
+
+    # ---- rays -----------------------------------------------------------------
+    def ray_cast(self, origins: np.ndarray, directions: np.ndarray):
+        """First hits of rays (n, 3) with the skin: (points (n, 3), hit (n,) bool).
+
+        Rays that miss give NaN points and hit = False.
+        """
+        origins = np.asarray(origins, float).reshape(-1, 3)
+        directions = np.asarray(directions, float).reshape(-1, 3)
+        directions = directions / np.linalg.norm(directions, axis=1, keepdims=True)
+        locations, ray_index, _ = self.mesh.ray.intersects_location(
+            origins, directions, multiple_hits=True
+        )
+        points = np.full(origins.shape, np.nan)
+        best = np.full(len(origins), np.inf)
+        if len(ray_index):
+            t = np.einsum(
+                "ij,ij->i", locations - origins[ray_index], directions[ray_index]
+            )
+            order = np.argsort(t)
+            for i in order:
+                r = ray_index[i]
+                if t[i] >= 0 and t[i] < best[r]:
+                    best[r] = t[i]
+                    points[r] = locations[i]
+        return points, np.isfinite(best)
+
+    # ---- (theta, height) parameterization -------------------------------------
+    def _radius_grid(self):
+        if self._radius_table is None:
+            s = self.settings
+            thetas = np.deg2rad(np.arange(-180.0, 180.0 + 1e-9, s.theta_step_deg))
+            lo, hi = self.height_range
+            heights = np.arange(lo + 1e-3, hi - 1e-3, s.height_step_mm * 1e-3)
+            radius = np.full((len(thetas), len(heights)), np.nan)
+            directions = np.stack([np.sin(thetas), np.cos(thetas)], -1)  # (T, 2)
+            for j, height in enumerate(heights):
+                radius[:, j] = self._section_radii(height, directions)
+            self._radius_table = (thetas, heights, radius)
+        return self._radius_table
+
+    def _section_radii(self, height: float, directions: np.ndarray) -> np.ndarray:
+        """Outermost crossing radius of rays from the axis in the plane z = height."""
+        import trimesh
+
+        segments = trimesh.intersections.mesh_plane(
+            self.mesh, plane_normal=[0, 0, 1], plane_origin=[0, 0, height]
+        )
+        if len(segments) == 0:
+            return np.full(len(directions), np.nan)
+        a = segments[:, 0, :2] - self.axis_xy  # (S, 2)
+        e = segments[:, 1, :2] - segments[:, 0, :2]
+        # Solve t d = a + s e for every (ray, segment): 2x2 systems by Cramer's rule.
+        d = directions[:, None, :]  # (T, 1, 2)
+        det = e[None, :, 0] * d[..., 1] - e[None, :, 1] * d[..., 0]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t = (e[None, :, 0] * a[None, :, 1] - e[None, :, 1] * a[None, :, 0]) / det
+            s = (d[..., 0] * a[None, :, 1] - d[..., 1] * a[None, :, 0]) / det
+        valid = (np.abs(det) > 1e-15) & (s >= 0) & (s <= 1) & (t > 0)
+        t = np.where(valid, t, -np.inf).max(axis=1)
+        return np.where(np.isfinite(t), t, np.nan)
+
+    def param_to_point(self, theta: np.ndarray, height: np.ndarray):
+        """Skin points and outward normals at (theta (rad), height (m)) arrays."""
+        thetas, heights, radius = self._radius_grid()
+        theta = np.asarray(theta, float)
+        height = np.asarray(height, float)
+        wrapped = (theta + np.pi) % (2 * np.pi) - np.pi
+        ti = np.clip(
+            (wrapped - thetas[0]) / (thetas[1] - thetas[0]), 0, len(thetas) - 1.000001
+        )
+        hi = (height - heights[0]) / (heights[1] - heights[0])
+        if np.any((hi < 0) | (hi > len(heights) - 1)):
+            raise ValueError(
+                "height outside the surface's range "
+                f"{heights[0]:.3f}..{heights[-1]:.3f} m"
+            )
+        hi = np.clip(hi, 0, len(heights) - 1.000001)
+        t0, h0 = np.floor(ti).astype(int), np.floor(hi).astype(int)
+        ft, fh = ti - t0, hi - h0
+        r = (
+            radius[t0, h0] * (1 - ft) * (1 - fh)
+            + radius[t0 + 1, h0] * ft * (1 - fh)
+            + radius[t0, h0 + 1] * (1 - ft) * fh
+            + radius[t0 + 1, h0 + 1] * ft * fh
+        )
+        points = np.stack(
+            [
+                self.axis_xy[0] + r * np.sin(wrapped),
+                self.axis_xy[1] + r * np.cos(wrapped),
+                height,
+            ],
+            -1,
+        )
+        _, normals, _ = self.closest_points(points.reshape(-1, 3))
+        return points, normals.reshape(points.shape)
+
+    def point_to_param(self, p_B: np.ndarray):
+        """(theta (rad), height (m)) of points (..., 3): the exact inverse map."""
+        p = np.asarray(p_B, float)
+        theta = np.arctan2(p[..., 0] - self.axis_xy[0], p[..., 1] - self.axis_xy[1])
+        return theta, p[..., 2].copy()
+
+    def abdomen_region(self, margin: float = 0.03) -> dict:
+        """The anterior/lateral abdomen in (theta, height): rad and metres."""
+        _, heights, _ = self._radius_grid()
+        return {
+            "theta": ABDOMEN_THETA,
+            "height": (float(heights[0] + margin), float(heights[-1] - margin)),
+        }
+
+
+def _skin_mesh(volume: LabelVolume, settings: SurfaceSettings):
+    import trimesh
+    from skimage.measure import marching_cubes
+
+    sigma = settings.smoothing_mm * 1e-3 / volume.spacing
+    # Pad beyond the blur's reach so the level set closes where the scan is cut.
+    pad = int(np.ceil(3 * sigma.max())) + 2
+    body = np.pad(volume.body.astype(np.float32), pad)
+    smooth = ndimage.gaussian_filter(body, sigma) if settings.smoothing_mm > 0 else body
+    verts, faces, _, _ = marching_cubes(
+        smooth, level=0.5, step_size=settings.step_voxels, allow_degenerate=False
+    )
+    verts_B = volume.voxel_to_B(verts - pad)  # undo the padding
+    mesh = trimesh.Trimesh(verts_B, faces, process=True)
+    mesh.remove_unreferenced_vertices()
+    if mesh.volume < 0:  # marching cubes winding depends on the affine's handedness
+        mesh.invert()
+    trimesh.smoothing.filter_taubin(mesh, iterations=settings.taubin_iterations)
+    if not mesh.is_watertight:
+        mesh.fill_holes()
+    return np.asarray(mesh.vertices, float), np.asarray(mesh.faces, np.int64)

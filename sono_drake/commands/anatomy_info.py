@@ -1,0 +1,86 @@
+"""Report the schema nodes of a label map.
+
+Per node: voxel count, volume (ml), centroid in B (mm) and bounding box (mm), plus the
+volume's shape, spacing and orientation on disk.  PATH is a multi-label NIfTI file or
+a folder of per-class masks (TotalSegmentator output).  Absent nodes are listed with
+0 voxels.  Example:
+
+  sono-drake anatomy-info out/cohort/patient_000/labels.nii.gz --json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("path", help="label map (.nii/.nii.gz) or per-class folder")
+    parser.add_argument(
+        "--label-map",
+        default="auto",
+        help="totalsegmentator | cads | <path.yaml> | auto (default)",
+    )
+    parser.add_argument("--ct", default=None, help="CT image (HU) for the body mask")
+    parser.add_argument(
+        "--json", action="store_true", help="print JSON instead of a table"
+    )
+
+
+def anatomy_report(volume) -> dict:
+    """The anatomy-info JSON document of a LabelVolume (mm, B frame)."""
+    per_voxel_ml = volume.voxel_volume * 1e6
+    counts = volume.node_voxel_counts()
+    nodes = {}
+    for name in volume.node_names:
+        entry = {
+            "voxels": counts[name],
+            "volume_ml": round(counts[name] * per_voxel_ml, 3),
+        }
+        if counts[name]:
+            centroid = volume.node_centroid_B(name) * 1e3
+            lo, hi = volume.node_bbox_B(name)
+            entry["centroid_mm"] = [round(float(v), 3) for v in centroid]
+            entry["bbox_mm"] = [
+                [round(float(v), 3) for v in lo * 1e3],
+                [round(float(v), 3) for v in hi * 1e3],
+            ]
+        else:
+            entry["centroid_mm"] = None
+            entry["bbox_mm"] = None
+        nodes[name] = entry
+    return {
+        "source": volume.meta.get("source"),
+        "label_map": volume.meta.get("label_map"),
+        "shape": list(volume.shape),
+        "spacing_mm": [round(float(s) * 1e3, 6) for s in volume.spacing],
+        "orientation": volume.meta.get("orientation_on_disk"),
+        "body_source": volume.meta.get("body_source"),
+        "body_voxels": int(volume.body.sum()),
+        "nodes": nodes,
+    }
+
+
+def main(args: argparse.Namespace) -> int:
+    from sono_drake.anatomy.nifti import load_label_volume
+
+    volume = load_label_volume(args.path, args.label_map, args.ct)
+    report = anatomy_report(volume)
+    if args.json:
+        print(json.dumps(report, indent=1))
+        return 0
+    print(f"{report['source']}  ({report['label_map']} label map)")
+    print(
+        f"shape {report['shape']}  spacing {report['spacing_mm']} mm  "
+        f"orientation on disk {report['orientation']}  body: {report['body_source']}"
+    )
+    print(f"{'node':12s} {'voxels':>9s} {'ml':>9s}   centroid_mm (x, y, z)")
+    for name, entry in report["nodes"].items():
+        centroid = entry["centroid_mm"]
+        text = (
+            "absent"
+            if centroid is None
+            else "(" + ", ".join(f"{v:7.1f}" for v in centroid) + ")"
+        )
+        print(f"{name:12s} {entry['voxels']:9d} {entry['volume_ml']:9.1f}   {text}")
+    return 0

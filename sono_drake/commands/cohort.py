@@ -1,0 +1,56 @@
+"""Write the synthetic cohort: one CADS-style NIfTI label map per patient.
+
+Writes DIR/<patient>/labels.nii.gz (CADS global ids, RAS+, isotropic spacing),
+DIR/<patient>/ground_truth.json (the generator's organ centres and parameters) and,
+last, DIR/cohort.json (ids, seed, spacing, shape, per-organ volumes).  Same seed ->
+identical files.  Example:
+
+  sono-drake cohort --out out/cohort --patients 24 --seed 0
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--out", required=True, help="output directory")
+    parser.add_argument("--patients", type=int, default=24, help="number of patients")
+    parser.add_argument("--seed", type=int, default=0, help="random seed")
+    parser.add_argument("--spacing-mm", type=float, default=1.5, help="voxel size (mm)")
+    parser.add_argument(
+        "--workers",
+        type=int,
+        default=None,
+        help="worker processes (default: all cores)",
+    )
+    parser.add_argument(
+        "--preview",
+        action="store_true",
+        help="also write DIR/<patient>/preview.png for each patient",
+    )
+
+
+def main(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from sono_drake.anatomy.synthetic import write_cohort
+
+    if args.patients < 1:
+        raise ValueError(f"--patients must be >= 1, got {args.patients}")
+    start = time.perf_counter()
+    cohort = write_cohort(
+        args.out, args.patients, args.seed, args.spacing_mm, args.workers
+    )
+    seconds = time.perf_counter() - start
+    print(f"wrote {len(cohort['patients'])} patients to {args.out} in {seconds:.1f} s")
+    if args.preview:
+        from sono_drake.anatomy.nifti import load_label_volume
+        from sono_drake.anatomy.preview import write_preview
+
+        for record in cohort["patients"]:
+            volume = load_label_volume(Path(args.out) / record["labels"], "cads")
+            write_preview(volume, Path(args.out) / record["id"] / "preview.png")
+        print(f"wrote previews to {args.out}/<patient>/preview.png")
+    return 0

@@ -1,0 +1,110 @@
+"""BodySurface against an analytic ellipsoid body and on a synthetic patient."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from sono_drake.anatomy.label_volume import LabelVolume
+from sono_drake.anatomy.surface import BodySurface
+
+SEMI = np.array([0.12, 0.09, 0.10])  # ellipsoid semi-axes (m)
+
+
+@pytest.fixture(scope="module")
+def ellipsoid_surface(tmp_path_factory):
+    spacing = 0.002
+    n = np.ceil(2 * SEMI / spacing).astype(int) + 12
+    ijk = np.indices(n).reshape(3, -1).T
+    affine = np.diag([spacing] * 3 + [1.0])
+    affine[:3, 3] = -(n - 1) / 2 * spacing
+    p = ijk * spacing + affine[:3, 3]
+    inside = (((p / SEMI) ** 2).sum(1) <= 1).reshape(n)
+    volume = LabelVolume(
+        labels=inside.astype(np.uint8),
+        affine=affine,
+        node_names=("liver",) + ("x",) * 6,
+        body=inside,
+    )
+    return BodySurface.from_volume(volume, cache_dir=tmp_path_factory.mktemp("c"))
+
+
+def _ellipsoid_normal(p):
+    g = p / SEMI**2
+    return g / np.linalg.norm(g, axis=1, keepdims=True)
+
+
+def test_mesh_is_watertight_and_encloses_the_ellipsoid_volume(ellipsoid_surface):
+    mesh = ellipsoid_surface.mesh
+    assert mesh.is_watertight
+    expected = 4 / 3 * np.pi * SEMI.prod()
+    assert abs(mesh.volume - expected) / expected < 0.03
+
+
+def test_closest_points_lie_on_mesh_and_match_the_ellipsoid(ellipsoid_surface, rng):
+    directions = rng.normal(size=(300, 3))
+    directions /= np.linalg.norm(directions, axis=1, keepdims=True)
+    on_ellipsoid = directions / np.sqrt(
+        ((directions / SEMI) ** 2).sum(1, keepdims=True)
+    )
+    normals_true = _ellipsoid_normal(on_ellipsoid)
+    queries = on_ellipsoid + 0.01 * normals_true  # 1 cm outside
+    points, normals, distances = ellipsoid_surface.closest_points(queries)
+    # On the mesh: trimesh's own exact proximity query finds them at distance ~0.
+    import trimesh
+
+    _, on_mesh_distance, _ = trimesh.proximity.closest_point(
+        ellipsoid_surface.mesh, points
+    )
+    assert np.max(on_mesh_distance) < 1e-9
+    # Close to the analytic answer (mesh from 2 mm voxels: within ~1.5 mm).
+    assert np.max(np.abs(distances - 0.01)) < 1.5e-3
+    assert np.max(np.linalg.norm(points - on_ellipsoid, axis=1)) < 2.5e-3
+    # Normals point outward, along the analytic normal.
+    assert np.min(np.einsum("ij,ij->i", normals, normals_true)) > 0.98
+
+
+def test_signed_distance_is_negative_inside(ellipsoid_surface):
+    sd = ellipsoid_surface.signed_distance(np.array([[0.0, 0, 0], [0.2, 0, 0]]))
+    assert sd[0] < -0.08 and sd[1] > 0.07
+
+
+def test_parameterization_round_trips_and_lands_on_skin(ellipsoid_surface, rng):
+    region = ellipsoid_surface.abdomen_region(margin=0.02)
+    theta = rng.uniform(*region["theta"], 200)
+    height = rng.uniform(*region["height"], 200)
+    points, normals = ellipsoid_surface.param_to_point(theta, height)
+    theta_back, height_back = ellipsoid_surface.point_to_param(points)
+    assert np.allclose(theta_back, theta, atol=1e-12)
+    assert np.allclose(height_back, height, atol=1e-12)
+    _, _, distance = ellipsoid_surface.closest_points(points)
+    assert distance.max() < 1e-3
+    # theta = 0 is anterior (+y), positive toward the patient's right (+x).
+    p0, n0 = ellipsoid_surface.param_to_point(np.array([0.0, np.pi / 2]), np.zeros(2))
+    assert np.allclose(p0[0], [0, SEMI[1], 0], atol=2e-3)
+    assert np.allclose(p0[1], [SEMI[0], 0, 0], atol=2e-3)
+    assert n0[0, 1] > 0.99 and n0[1, 0] > 0.99
+
+
+def test_ray_cast_hits_the_front_of_the_body(ellipsoid_surface):
+    points, hit = ellipsoid_surface.ray_cast(
+        np.array([[0, 0.5, 0], [0.5, 0.5, 0]]), np.array([[0, -1.0, 0], [0, 1.0, 0]])
+    )
+    assert hit.tolist() == [True, False]
+    assert np.allclose(points[0], [0, SEMI[1], 0], atol=2e-3)
+
+
+def test_synthetic_patient_surface_is_cached_and_outward(
+    synthetic_patient, surface_cache
+):
+    a = BodySurface.from_volume(synthetic_patient.volume, cache_dir=surface_cache)
+    files = list((surface_cache / "surfaces").glob("*.npz"))
+    assert len(files) == 1
+    b = BodySurface.from_volume(synthetic_patient.volume, cache_dir=surface_cache)
+    assert np.array_equal(a.mesh.vertices, b.mesh.vertices)
+    assert a.mesh.is_watertight
+    region = a.abdomen_region()
+    points, normals = a.param_to_point(np.linspace(*region["theta"], 9), np.zeros(9))
+    volume = synthetic_patient.volume
+    assert volume.inside_body(points - 0.005 * normals).all()
+    assert not volume.inside_body(points + 0.005 * normals).any()

@@ -1,0 +1,110 @@
+"""The synthetic cohort: plausible, non-overlapping, deterministic anatomy."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+
+import numpy as np
+import pytest
+
+from sono_drake.anatomy.label_maps import DEFAULT_NODE_NAMES
+from sono_drake.anatomy.nifti import load_label_volume
+from sono_drake.anatomy.synthetic import (
+    ADULT_VOLUME_RANGES_ML,
+    generate_patient,
+    node_volumes_ml,
+    write_cohort,
+)
+
+# Fraction of each organ's shape that must survive painting (no organ carved away).
+MIN_KEPT = 0.75
+
+
+def _check_patient(patient) -> None:
+    volume = patient.volume
+    volumes = node_volumes_ml(volume)
+    for name in DEFAULT_NODE_NAMES:
+        lo, hi = ADULT_VOLUME_RANGES_ML[name]
+        assert lo <= volumes[name] <= hi, (patient.patient_id, name, volumes[name])
+    for organ, kept in patient.ground_truth["kept"].items():
+        assert kept >= MIN_KEPT, (patient.patient_id, organ, kept)
+    # Torso size within FACTS: left-right 30-38 cm, antero-posterior 20-28 cm.
+    body = np.argwhere(volume.body)
+    extent_mm = (body.max(axis=0) - body.min(axis=0) + 1) * volume.spacing * 1e3
+    assert 290 <= extent_mm[0] <= 385 and 195 <= extent_mm[1] <= 285, extent_mm
+    centre = {n: volume.node_centroid_B(n) for n in DEFAULT_NODE_NAMES}
+    assert centre["liver"][0] > centre["stomach"][0]  # liver right of stomach
+    # Aorta posterior to the pancreas: aorta voxels (CADS 7) behind the pancreas.
+    aorta_y = volume.voxel_to_B(np.argwhere(patient.ids == 7).mean(0)[None])[0][1]
+    assert aorta_y < centre["pancreas"][1]
+    # Gallbladder inferior to the liver's dome (highest liver voxel).
+    liver_top_z = volume.node_bbox_B("liver")[1][2]
+    assert centre["gallbladder"][2] < liver_top_z - 0.03
+    # Gallbladder on the right, kidneys on both sides of the spine.
+    assert centre["gallbladder"][0] > 0.02
+    right = np.argwhere(patient.ids == 2)[:, 0].mean()
+    left = np.argwhere(patient.ids == 3)[:, 0].mean()
+    x_right = volume.voxel_to_B(np.array([[right, 0, 0]]))[0][0]
+    x_left = volume.voxel_to_B(np.array([[left, 0, 0]]))[0][0]
+    assert x_right > 0.03 and x_left < -0.03
+    # Every organ lies inside the body.
+    assert not np.any((volume.labels > 0) & ~volume.body)
+
+
+@pytest.mark.parametrize("index", [0, 1, 2])
+def test_patient_is_plausible(index):
+    _check_patient(generate_patient(seed=0, index=index))
+
+
+@pytest.mark.slow
+def test_whole_default_cohort_is_plausible():
+    for index in range(24):
+        _check_patient(generate_patient(seed=0, index=index))
+
+
+def test_no_voxel_belongs_to_two_organs():
+    patient = generate_patient(seed=3, index=0, spacing_mm=3.0)
+    # The painted map is a function of voxel: re-derive node masks and check that
+    # they partition the labelled voxels.
+    masks = [patient.volume.node_mask(n) for n in DEFAULT_NODE_NAMES]
+    assert np.array_equal(
+        np.sum(masks, axis=0), (patient.volume.labels > 0).astype(int)
+    )
+
+
+def _digest(path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def test_same_seed_identical_bytes_other_seed_differs(tmp_path):
+    a = write_cohort(
+        tmp_path / "a", 2, seed=7, spacing_mm=3.0, workers=1, progress=False
+    )
+    write_cohort(tmp_path / "b", 2, seed=7, spacing_mm=3.0, workers=2, progress=False)
+    c = write_cohort(
+        tmp_path / "c", 2, seed=8, spacing_mm=3.0, workers=1, progress=False
+    )
+    for record in a["patients"]:
+        file = record["labels"]
+        assert _digest(tmp_path / "a" / file) == _digest(tmp_path / "b" / file)
+        assert _digest(tmp_path / "a" / file) != _digest(tmp_path / "c" / file)
+    assert (tmp_path / "a" / "cohort.json").read_text() == (
+        tmp_path / "b" / "cohort.json"
+    ).read_text()
+    assert a["patients"][0]["volumes_ml"] != c["patients"][0]["volumes_ml"]
+
+
+def test_cohort_files_load_as_real_label_maps(tmp_path):
+    cohort = write_cohort(
+        tmp_path, 1, seed=0, spacing_mm=3.0, workers=1, progress=False
+    )
+    record = cohort["patients"][0]
+    volume = load_label_volume(tmp_path / record["labels"])  # auto-detects CADS
+    assert volume.meta["label_map"] == "cads"
+    on_disk = json.loads((tmp_path / "cohort.json").read_text())
+    assert on_disk["seed"] == 0 and on_disk["spacing_mm"] == 3.0
+    counts = volume.node_voxel_counts()
+    per_voxel_ml = volume.voxel_volume * 1e6
+    for name, ml in record["volumes_ml"].items():
+        assert np.isclose(counts[name] * per_voxel_ml, ml, atol=1e-3)
