@@ -74,10 +74,17 @@ def main(argv: list[str] | None = None) -> int:
         return 0 if args.command is None else 2
     from sono_drake.anatomy.label_maps import LabelMapError
     from sono_drake.anatomy.nifti import AnatomyInputError
+    from sono_drake.data.build import DatasetError
 
     try:
         return int(args._module.main(args) or 0)
-    except (UserError, AnatomyInputError, LabelMapError, FileNotFoundError) as error:
+    except (
+        UserError,
+        AnatomyInputError,
+        LabelMapError,
+        DatasetError,
+        FileNotFoundError,
+    ) as error:
         print(f"sono-drake {args.command}: error: {error}", file=sys.stderr)
         return 2
     except ValueError as error:

@@ -91,6 +91,11 @@ class LabelVolume:
         """Volume of one voxel in m^3."""
         return float(abs(np.linalg.det(self.affine[:3, :3])))
 
+    @property
+    def X_voxel_B(self) -> np.ndarray:
+        """The 4x4 inverse affine: points in B (metres) -> fractional voxel indices."""
+        return self._B_to_voxel
+
     def voxel_to_B(self, ijk: np.ndarray) -> np.ndarray:
         """Voxel indices (n, 3), possibly fractional -> points in B (n, 3), metres."""
         ijk = np.asarray(ijk, dtype=np.float64)

@@ -1,0 +1,246 @@
+"""The SG-pose dataset: files, samples, split, normalisation, errors, resuming."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+from sono_drake.cli import main
+from sono_drake.data.build import DatasetError, build_dataset
+from sono_drake.data.samples import decode_actions
+from sono_drake.data.store import DatasetSplit, read_manifest
+from sono_drake.data.torch_dataset import SGPoseDataset
+from sono_drake.graph.anatomy_graph import GraphBatch
+from sono_drake.graph.distance import batch_goal_distance
+
+from .conftest import SMALL_CONFIG
+
+
+def test_summary_counts_match_the_arrays(small_dataset):
+    out, summary, _ = small_dataset
+    manifest = read_manifest(out)
+    on_disk = json.loads((out / "summary.json").read_text())
+    assert on_disk["trajectories"] == summary["trajectories"] > 0
+    waypoints = trajectories = samples = 0
+    for split in ("train", "test"):
+        data = DatasetSplit(out, split)
+        waypoints += len(data.poses)
+        trajectories += len(data.trajectories)
+        samples += len(data.samples)
+        assert summary["samples"][split] == len(data.samples)
+        # One sample per waypoint that has a successor: W - T.
+        assert len(data.samples) == len(data.poses) - len(data.trajectories)
+        assert manifest["splits"][split]["waypoints"] == len(data.poses)
+    assert waypoints == summary["waypoints"]
+    assert trajectories == summary["trajectories"]
+    for key in (
+        "patients",
+        "target_views",
+        "trajectories",
+        "waypoints",
+        "samples",
+        "rejected",
+        "seconds",
+    ):
+        assert key in on_disk
+    assert set(on_disk["rejected"]) == {
+        "contact",
+        "feasibility",
+        "continuity",
+        "terminal",
+    }
+    assert (
+        out / "pictures" / f"{on_disk['split']['train'][0]}_trajectories.png"
+    ).exists()
+
+
+def test_actions_compose_back_to_the_poses(small_dataset):
+    out, _, _ = small_dataset
+    dataset = SGPoseDataset(out, "train")
+    batch = dataset.split
+    from sono_drake.data.samples import assemble_samples
+
+    arrays = assemble_samples(batch, np.arange(len(batch)), 10, 10, graphs=False)
+    trajectory, t = arrays["trajectory"], arrays["t"]
+    offsets = np.asarray(batch.trajectories)[trajectory, 0]
+    X_next = np.asarray(batch.poses)[offsets + t + 1]
+    composed = arrays["current_pose"] @ decode_actions(arrays["action"])
+    assert np.max(np.abs(composed - X_next)) < 1e-9
+
+
+def test_samples_have_the_documented_shapes(small_dataset):
+    out, _, _ = small_dataset
+    dataset = SGPoseDataset(out, "train")
+    item = dataset[0]
+    N, P, R = 7, 21, item["history_relations"].shape[-1]
+    H, K, M = 10, 10, 3
+    assert item["history_presence"].shape == (H, N)
+    assert item["history_attributes"].shape == (H, N, 8)
+    assert item["history_pair_features"].shape == (H, P, 4)
+    assert item["history_poses"].shape == (H, 4, 4)
+    assert item["action"].shape == (6,)
+    assert item["goal_presence"].shape == (M, N)
+    assert item["goal_relations"].shape == (M, R)
+    assert item["future_attributes"].shape == (K, N, 8)
+    assert item["future_delta"].shape == (K, 4, 4)
+    # Sample 0 is step 0 of trajectory 0: only the current state is real history.
+    assert item["history_mask"].tolist() == [False] * 9 + [True]
+    assert bool(item["future_mask"].all())
+
+
+def test_trajectory_end_pads_futures_with_a_mask(small_dataset):
+    out, _, _ = small_dataset
+    split = DatasetSplit(out, "train")
+    from sono_drake.data.samples import assemble_samples
+
+    length = int(split.trajectories[0, 1])
+    last = length - 2  # the last sample of trajectory 0
+    arrays = assemble_samples(split, np.array([last]), 10, 10)
+    assert arrays["future_mask"][0].tolist() == [True] + [False] * 9
+    final = np.asarray(split.poses)[int(split.trajectories[0, 0]) + length - 1]
+    assert np.allclose(arrays["future_poses"][0], final)
+
+
+def test_final_graph_matches_the_goal_and_views_show_their_organ(small_dataset):
+    out, summary, _ = small_dataset
+    tau = summary["tau"]["tau"]
+    schema_nodes = read_manifest(out)["schema"]["node_names"]
+    for split in ("train", "test"):
+        data = DatasetSplit(out, split)
+        for row in np.asarray(data.trajectories):
+            offset, length, _, organ, _, _, goal = row
+            final = GraphBatch(
+                *(
+                    np.asarray(getattr(data, k)[offset + length - 1 : offset + length])
+                    for k in ("presence", "attributes", "pair_features", "relations")
+                )
+            )
+            mask = np.asarray(data.goal_mask[goal])
+            goals = GraphBatch(
+                *(
+                    np.asarray(getattr(data, f"goal_{k}")[goal])[mask]
+                    for k in ("presence", "attributes", "pair_features", "relations")
+                )
+            )
+            assert batch_goal_distance(final, goals)[0] <= tau
+            node = schema_nodes.index(SMALL_CONFIG.targets[organ])
+            assert np.all(goals.presence[:, node] == 1)
+
+
+def test_split_is_patient_disjoint_and_normalization_uses_train_only(small_dataset):
+    out, summary, _ = small_dataset
+    manifest = read_manifest(out)
+    train = set(manifest["splits"]["train"]["patients"])
+    test = set(manifest["splits"]["test"]["patients"])
+    assert train and test and not train & test
+    assert len(train | test) == summary["patients"] == 3
+    stats = json.loads((out / "normalization.json").read_text())
+    assert stats["split"] == "train"
+    # Independently: action statistics straight from the training poses.
+    data = DatasetSplit(out, "train")
+    poses = np.asarray(data.poses)
+    actions = []
+    for offset, length, *_ in np.asarray(data.trajectories):
+        X = poses[offset : offset + length]
+        A = np.linalg.inv(X[:-1]) @ X[1:]
+        actions.append(A[:, :3, 3] * 1e3)
+    actions = np.concatenate(actions)
+    assert np.allclose(stats["action"]["mean"][:3], actions.mean(0), atol=1e-6)
+    assert np.allclose(stats["action"]["std"][:3], actions.std(0), atol=1e-6)
+    positions = poses[:, :3, 3] * 1e3
+    assert np.allclose(stats["position_mm"]["mean"], positions.mean(0), atol=1e-6)
+    test_positions = np.asarray(DatasetSplit(out, "test").poses)[:, :3, 3] * 1e3
+    both = np.concatenate([positions, test_positions])
+    assert not np.allclose(stats["position_mm"]["mean"], both.mean(0), atol=1e-3)
+
+
+def test_same_seed_gives_identical_arrays(small_cohort, small_dataset, tmp_path):
+    out, _, cache = small_dataset
+    again = tmp_path / "again"
+    build_dataset(
+        small_cohort,
+        again,
+        SMALL_CONFIG,
+        workers=2,
+        cache_dir=str(cache),
+        progress=False,
+    )
+    for name in ("poses", "attributes", "relations", "trajectories", "samples"):
+        a = np.load(out / "train" / f"{name}.npy")
+        b = np.load(again / "train" / f"{name}.npy")
+        assert np.array_equal(a, b), name
+
+
+def test_interrupted_build_can_be_rerun(small_cohort, small_dataset, tmp_path):
+    out, _, cache = small_dataset
+    copy = tmp_path / "copy"
+    shutil.copytree(out, copy)
+    # An interruption: no markers, one part missing, one half-written.
+    (copy / "manifest.json").unlink()
+    (copy / "summary.json").unlink()
+    parts = sorted((copy / "parts").glob("*.npz"))
+    parts[0].unlink()
+    parts[1].write_bytes(parts[1].read_bytes()[:100])
+    build_dataset(
+        small_cohort,
+        copy,
+        SMALL_CONFIG,
+        workers=1,
+        cache_dir=str(cache),
+        progress=False,
+    )
+    assert (copy / "summary.json").exists()
+    for name in ("poses", "samples"):
+        assert np.array_equal(
+            np.load(out / "train" / f"{name}.npy"),
+            np.load(copy / "train" / f"{name}.npy"),
+        )
+
+
+def test_missing_cohort_gives_a_clear_error(tmp_path, capsys):
+    code = main(
+        ["dataset", "--cohort", str(tmp_path / "nope"), "--out", str(tmp_path / "out")]
+    )
+    err = capsys.readouterr().err
+    assert code == 2 and "cohort directory not found" in err
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    with pytest.raises(DatasetError, match="no cohort.json and no label maps"):
+        build_dataset(empty, tmp_path / "out2")
+
+
+def test_corrupt_cohort_leaves_nothing_that_looks_complete(
+    small_cohort, tmp_path, capsys
+):
+    broken = tmp_path / "broken"
+    shutil.copytree(small_cohort, broken)
+    victim = sorted(broken.glob("patient_*/labels.nii.gz"))[1]
+    victim.write_bytes(b"not a nifti at all")
+    out = tmp_path / "out"
+    code = main(
+        [
+            "dataset",
+            "--cohort",
+            str(broken),
+            "--out",
+            str(out),
+            "--workers",
+            "1",
+            "--test-patients",
+            "1",
+            "--no-pictures",
+        ]
+    )
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2
+    assert "patient_001" in err[-1] and "cannot read NIfTI" in err[-1]
+    assert not (out / "manifest.json").exists()
+    assert not (out / "summary.json").exists()
+    bad_json = tmp_path / "bad_json"
+    bad_json.mkdir()
+    (bad_json / "cohort.json").write_text("{ not json")
+    with pytest.raises(DatasetError, match="not a valid cohort.json"):
+        build_dataset(bad_json, tmp_path / "out3")
