@@ -224,7 +224,7 @@ def build_patient(task: PatientTask) -> dict:
         try:
             with np.load(part_path) as existing:
                 if str(existing["settings"]) == settings:
-                    return json.loads(str(existing["summary"]))
+                    return {**json.loads(str(existing["summary"])), "seconds": 0.0}
         except Exception:  # a damaged part is rebuilt
             pass
     started = time.perf_counter()
@@ -398,11 +398,10 @@ def build_patient(task: PatientTask) -> dict:
         "trajectories": int(len(accepted)),
         "waypoints": int(lengths.sum()),
         "rejected": qc_rejected,
-        "seconds": round(time.perf_counter() - started, 3),
     }
     arrays = {
         "settings": np.array(settings),
-        "summary": np.array(json.dumps(summary)),
+        "summary": np.array(json.dumps(summary)),  # timing stays out: same bytes
         "organs": np.array(organs),
         "poses": poses,
         "q": qs.astype(np.float32),
@@ -423,7 +422,7 @@ def build_patient(task: PatientTask) -> dict:
         arrays[f"goal_{k}"] = goal_arrays[k]
     part_path.parent.mkdir(parents=True, exist_ok=True)
     tmp = part_path.with_name(part_path.name + ".part.npz")
-    np.savez(tmp, **arrays)
+    save_npz_deterministic(tmp, arrays)
     tmp.replace(part_path)
     if config.pictures:
         from sono_drake.data.pictures import write_patient_pictures
@@ -438,7 +437,20 @@ def build_patient(task: PatientTask) -> dict:
             start_X,
             accepted,
         )
-    return summary
+    return {**summary, "seconds": round(time.perf_counter() - started, 3)}
+
+
+def save_npz_deterministic(path: Path, arrays: dict) -> None:
+    """Like np.savez, but with fixed zip timestamps: same arrays -> same bytes."""
+    import zipfile
+
+    with zipfile.ZipFile(path, "w", compression=zipfile.ZIP_STORED) as archive:
+        for name, value in arrays.items():
+            info = zipfile.ZipInfo(f"{name}.npy", date_time=(1980, 1, 1, 0, 0, 0))
+            with archive.open(info, "w", force_zip64=True) as handle:
+                np.lib.format.write_array(
+                    handle, np.asanyarray(value), allow_pickle=False
+                )
 
 
 # ---- stage 2: the whole dataset ----------------------------------------------------

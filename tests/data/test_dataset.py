@@ -168,10 +168,13 @@ def test_same_seed_gives_identical_arrays(small_cohort, small_dataset, tmp_path)
         cache_dir=str(cache),
         progress=False,
     )
-    for name in ("poses", "attributes", "relations", "trajectories", "samples"):
-        a = np.load(out / "train" / f"{name}.npy")
-        b = np.load(again / "train" / f"{name}.npy")
-        assert np.array_equal(a, b), name
+    for split in ("train", "test"):
+        for path in sorted((out / split).glob("*.npy")):
+            assert path.read_bytes() == (again / split / path.name).read_bytes(), path
+    for path in sorted((out / "parts").glob("*.npz")):
+        assert path.read_bytes() == (again / "parts" / path.name).read_bytes(), path
+    for name in ("manifest.json", "normalization.json"):
+        assert (out / name).read_text() == (again / name).read_text()
 
 
 def test_interrupted_build_can_be_rerun(small_cohort, small_dataset, tmp_path):
