@@ -1,0 +1,81 @@
+"""Simulate one Drake scenario and write its outputs.
+
+  sono-drake run --scenario_file diagrams/scan.yaml --scenario_name scan --out DIR
+
+builds the station (iiwa7 + convex probe + hydroelastic phantom of the scenario's
+patient, meshed once and cached under --cache_dir), runs the hybrid force/position
+controller along the scenario's scan path, and writes into DIR:
+
+  summary.json   force statistics (settling, hold and slide phases), tangential
+                 tracking error, real-time factor, safety events, phantom facts
+  traces.png     normal force, tangential tracking error and joint torques vs time
+  scenario.yaml  the resolved scenario (loadable again with --scenario_name)
+
+summary.json is written last; a run that fails leaves none.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from sono_drake.cli import UserError
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--scenario_file", required=True, help="scenario YAML (e.g. diagrams/scan.yaml)"
+    )
+    parser.add_argument(
+        "--scenario_name", required=True, help="name of a scenario in that file"
+    )
+    parser.add_argument("--out", required=True, help="output folder")
+    parser.add_argument(
+        "--duration",
+        type=float,
+        default=None,
+        help="simulated seconds (default: the scenario's simulation_duration)",
+    )
+    parser.add_argument(
+        "--cache_dir",
+        default=None,
+        help="phantom mesh cache (default: $SONO_DRAKE_CACHE or ~/.cache/sono_drake)",
+    )
+
+
+def main(args: argparse.Namespace) -> int:
+    if args.duration is not None and not args.duration > 0:
+        raise UserError(f"--duration must be > 0 s, got {args.duration}")
+    from sono_drake.sim.run import run_scenario
+    from sono_drake.sim.scenario import load_scenario
+
+    scenario = load_scenario(args.scenario_file, args.scenario_name)
+    summary = run_scenario(
+        scenario,
+        args.out,
+        name=args.scenario_name,
+        duration=args.duration,
+        cache_dir=args.cache_dir,
+        progress=True,
+    )
+    force = summary["force"]
+    slide = force["slide_n"]
+    settle = force["settle_time_s"]
+    lines = [
+        f"real time factor {summary['real_time_factor']:.2f}x "
+        f"({summary['simulated_s']:.1f} s simulated in {summary['wall_s']:.1f} s)",
+        "settled to {:.1f} +- 0.5 N at {}".format(
+            force["target_n"], f"{settle:.2f} s" if settle is not None else "never"
+        ),
+    ]
+    if summary["path"]["length_m"] > 0 and slide.get("samples"):
+        lines.append(
+            f"sliding: force {slide['min']:.2f}..{slide['max']:.2f} N "
+            f"(mean {slide['mean']:.2f}), tangential error rms "
+            f"{summary['tracking']['slide_tangential_error_rms_m'] * 1e3:.2f} mm"
+        )
+    latched = summary["safety"]["events_latched"]
+    lines.append("safety events: " + (", ".join(latched) if latched else "none"))
+    lines.append(f"wrote {args.out}/summary.json, traces.png, scenario.yaml")
+    print("\n".join(lines), file=sys.stdout)
+    return 0

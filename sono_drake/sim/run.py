@@ -1,0 +1,345 @@
+"""Run one scenario: build, simulate, summarise, plot, write outputs atomically.
+
+``run_scenario(scenario, out_dir, name)`` is the pipeline behind ``sono-drake run``:
+
+1. build the scan diagram (station, scan path, controller, wrench sensor, loggers);
+2. put the arm at its start configuration (probe hovering above the first skin
+   point) and simulate ``simulation_duration`` seconds, timing the wall clock;
+3. summarise the logged traces (force statistics per phase, tracking error,
+   real-time factor, safety events) and plot them;
+4. write scenario.yaml, traces.png and, last, summary.json into ``out_dir``, each
+   through a temporary file renamed into place, so a run that fails leaves no
+   summary.json (the marker of a complete run).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from pydrake.systems.analysis import ApplySimulatorConfig, Simulator
+
+from sono_drake.control.hybrid_force_position import (
+    STATUS_INDEX,
+    Mode,
+    SafetyEvent,
+)
+from sono_drake.sim.diagram import ScanDiagram, build_scan_diagram
+from sono_drake.sim.scenario import Scenario, dump_scenario
+
+# Force band (N) around the target counted as "settled".
+SETTLE_BAND = 0.5
+
+
+@dataclass
+class Traces:
+    """Logged signals of one run, sampled every scenario.log_period."""
+
+    times: np.ndarray  # (N,) s
+    status: np.ndarray  # (N, len(STATUS_FIELDS))
+    torque: np.ndarray  # (N, 7) N m
+    wrench: np.ndarray  # (N, 6) [torque N m; force N] on the probe, about P, in W
+    state: np.ndarray  # (N, 14) q rad, v rad/s
+    simulated_s: float
+    wall_s: float
+
+    def column(self, name: str) -> np.ndarray:
+        return self.status[:, STATUS_INDEX[name]]
+
+    @property
+    def real_time_factor(self) -> float:
+        return self.simulated_s / max(self.wall_s, 1e-9)
+
+
+def simulate(
+    scan: ScanDiagram,
+    scenario: Scenario,
+    duration: float | None = None,
+    progress: bool = False,
+) -> Traces:
+    """Simulate a built scan diagram from its start configuration.
+
+    Args:
+        scan: from build_scan_diagram.
+        scenario: the scenario it was built from (simulator settings, duration).
+        duration: simulated seconds (default: scenario.simulation_duration, or the
+            scan path's own length when that is 0).
+        progress: print the simulated time to stderr while running.
+    """
+    if duration is None:
+        duration = scenario.simulation_duration or scan.path.duration
+    if not (duration > 0 and np.isfinite(duration)):
+        raise ValueError(f"duration must be > 0 s, got {duration}")
+    simulator = Simulator(scan.diagram)
+    ApplySimulatorConfig(scenario.simulator_config, simulator)
+    context = simulator.get_mutable_context()
+    scan.set_initial_conditions(context)
+    simulator.Initialize()
+    # Advance in 1 s chunks only to report progress; the result is the same.  On a
+    # terminal the line is rewritten; otherwise a line per 5 simulated seconds.
+    tty = progress and sys.stderr.isatty()
+    start = time.perf_counter()
+    t = 0.0
+    while t < duration - 1e-12:
+        t = min(duration, t + 1.0)
+        simulator.AdvanceTo(t)
+        if tty:
+            print(f"\r  simulated {t:6.2f} / {duration:.2f} s", end="", file=sys.stderr)
+        elif progress and (t % 5.0 < 1e-9 or t >= duration):
+            print(f"  simulated {t:6.2f} / {duration:.2f} s", file=sys.stderr)
+    wall = time.perf_counter() - start
+    if tty:
+        print(file=sys.stderr)
+    logs = {name: logger.FindLog(context) for name, logger in scan.loggers.items()}
+    return Traces(
+        times=logs["status"].sample_times().copy(),
+        status=logs["status"].data().T.copy(),
+        torque=logs["torque"].data().T.copy(),
+        wrench=logs["wrench"].data().T.copy(),
+        state=logs["state"].data().T.copy(),
+        simulated_s=float(duration),
+        wall_s=float(wall),
+    )
+
+
+# ---- summary ----------------------------------------------------------------------
+def _stats(values: np.ndarray) -> dict:
+    if len(values) == 0:
+        return {"samples": 0}
+    return {
+        "samples": int(len(values)),
+        "mean": float(values.mean()),
+        "std": float(values.std()),
+        "min": float(values.min()),
+        "max": float(values.max()),
+    }
+
+
+def settle_time(
+    times: np.ndarray, force: np.ndarray, target: float, until: float
+) -> float | None:
+    """First time after which |force - target| <= SETTLE_BAND holds up to ``until``
+    (None if it never does)."""
+    window = times <= until + 1e-9
+    t, f = times[window], force[window]
+    if len(t) == 0 or abs(f[-1] - target) > SETTLE_BAND:
+        return None
+    outside = np.flatnonzero(np.abs(f - target) > SETTLE_BAND)
+    return float(t[0] if len(outside) == 0 else t[min(outside[-1] + 1, len(t) - 1)])
+
+
+def safety_events(traces: Traces) -> list[dict]:
+    """Safety events in time order: the first time each SafetyEvent bit latched,
+    plus every later FORCE_LIMIT / CONTACT_LOST (from their counters), so events
+    shorter than the log period are never missed."""
+    t = traces.times
+    if len(t) == 0:
+        return []
+    latched = traces.column("safety_events").astype(np.int64)
+    events = []
+    for event in SafetyEvent:
+        on = np.flatnonzero((latched & int(event)) != 0)
+        if len(on):
+            events.append({"time_s": float(t[on[0]]), "event": event.name})
+    for name, event in (
+        ("force_limit_count", SafetyEvent.FORCE_LIMIT),
+        ("contact_loss_count", SafetyEvent.CONTACT_LOST),
+    ):
+        count = traces.column(name)
+        repeats = np.flatnonzero(np.diff(count) > 0)[1:] + 1  # the first is above
+        events += [{"time_s": float(t[i]), "event": event.name} for i in repeats]
+    return sorted(events, key=lambda e: e["time_s"])
+
+
+def summarize(traces: Traces, scan: ScanDiagram, scenario: Scenario) -> dict:
+    """The run's summary.json content (see module docstring)."""
+    t = traces.times
+    mode = traces.column("mode").astype(int)
+    force = traces.column("normal_force_measured")
+    tangential = traces.column("tangential_error")
+    orientation = traces.column("orientation_error")
+    path = scan.path
+    target = scenario.controller.force_target
+    in_contact = mode == Mode.CONTACT
+    contact_times = t[in_contact]
+    first_contact = float(contact_times[0]) if len(contact_times) else None
+    # Settling is judged while the target is constant and the probe still.
+    hold_end = min(path.motion_start, path.constant_force_until(target))
+    settled = settle_time(t, force, target, until=hold_end)
+    slide = (t >= path.motion_start) & (t <= path.motion_end) & (path.length > 0)
+    hold = (t >= (settled if settled is not None else hold_end)) & (t < hold_end)
+    events = safety_events(traces)
+    latched = int(traces.column("safety_events")[-1]) if len(t) else 0
+    mesh_meta = scan.station.phantom_mesh.meta
+    slide_force = force[slide]
+    summary = {
+        "simulated_s": traces.simulated_s,
+        "wall_s": traces.wall_s,
+        "real_time_factor": traces.real_time_factor,
+        "force": {
+            "target_n": target,
+            "first_contact_s": first_contact,
+            "settle_time_s": settled,
+            "settle_band_n": SETTLE_BAND,
+            "hold_n": _stats(force[hold]),
+            "slide_n": _stats(slide_force),
+            "slide_within_2n_fraction": (
+                float(np.mean(np.abs(slide_force - target) <= 2.0))
+                if len(slide_force)
+                else None
+            ),
+            "in_contact_n": _stats(force[in_contact]),
+            "max_n": float(force.max()) if len(force) else None,
+            # Depth of P beyond the undeformed skin point while holding (m).
+            "hold_indentation_m": _stats(traces.column("indentation")[hold]),
+        },
+        "tracking": {
+            "slide_tangential_error_rms_m": (
+                float(np.sqrt(np.mean(tangential[slide] ** 2))) if slide.any() else None
+            ),
+            "slide_tangential_error_max_m": (
+                float(tangential[slide].max()) if slide.any() else None
+            ),
+            "slide_orientation_error_max_rad": (
+                float(orientation[slide].max()) if slide.any() else None
+            ),
+        },
+        "path": {
+            "length_m": path.length,
+            "motion_start_s": path.motion_start,
+            "motion_end_s": path.motion_end,
+            "speed_m_per_s": scenario.scan_path.speed,
+        },
+        "safety": {
+            "events": events[:200],
+            "events_latched": [e.name for e in SafetyEvent if latched & int(e)],
+            "force_limit_count": int(traces.column("force_limit_count")[-1]),
+            "contact_loss_count": int(traces.column("contact_loss_count")[-1]),
+            "final_mode": Mode(int(mode[-1])).name if len(mode) else None,
+        },
+        "torque": {
+            "max_abs_nm": np.abs(traces.torque).max(axis=0).round(4).tolist(),
+        },
+        "phantom": {
+            "num_tetrahedra": mesh_meta["num_tetrahedra"],
+            "num_vertices": mesh_meta["num_vertices"],
+            "voxel_size_m": scenario.phantom.mesh.voxel_size,
+            "hydroelastic_modulus_pa": scenario.phantom.hydroelastic_modulus,
+            "cache_key": mesh_meta["cache_key"],
+            "X_WB": scan.station.X_WB.GetAsMatrix4().round(9).tolist(),
+        },
+        "q_initial_rad": np.round(scan.q_initial, 6).tolist(),
+    }
+    return summary
+
+
+# ---- plot -----------------------------------------------------------------------
+def plot_traces(traces: Traces, scan: ScanDiagram, scenario: Scenario, path: Path):
+    """traces.png: normal force, tangential tracking error, joint torques vs time."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    t = traces.times
+    target = scenario.controller.force_target
+    fig, axes = plt.subplots(3, 1, figsize=(9, 8), sharex=True, constrained_layout=True)
+    ax = axes[0]
+    ax.plot(t, traces.column("normal_force_measured"), lw=1, label="measured")
+    ax.plot(
+        t, traces.column("normal_force_reference"), lw=1, ls="--", label="reference"
+    )
+    ax.axhspan(
+        target - 2, target + 2, color="tab:green", alpha=0.08, label="target ±2 N"
+    )
+    ax.axhline(scenario.controller.safety.force_limit, color="tab:red", lw=0.8, ls=":")
+    for event in safety_events(traces):
+        if event["event"] in ("FORCE_LIMIT", "CONTACT_LOST", "APPROACH_FAILED"):
+            ax.axvline(event["time_s"], color="tab:red", lw=0.8)
+    ax.set_ylabel("normal force (N)")
+    ax.legend(loc="upper right", fontsize=8)
+    ax = axes[1]
+    ax.plot(t, 1e3 * traces.column("tangential_error"), lw=1)
+    ax.set_ylabel("tangential error (mm)")
+    ax = axes[2]
+    for j in range(traces.torque.shape[1]):
+        ax.plot(t, traces.torque[:, j], lw=0.8, label=f"joint {j + 1}")
+    ax.set_ylabel("joint torque (N m)")
+    ax.set_xlabel("time (s)")
+    ax.legend(loc="upper right", fontsize=7, ncol=4)
+    for ax in axes:
+        ax.axvspan(
+            scan.path.motion_start, scan.path.motion_end, color="0.5", alpha=0.07
+        )
+        ax.grid(alpha=0.3)
+    fig.suptitle(
+        f"{traces.simulated_s:.1f} s simulated at {traces.real_time_factor:.2f}x real "
+        "time (shaded: probe moving)",
+        fontsize=10,
+    )
+    _atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=110, format="png"))
+    plt.close(fig)
+
+
+# ---- pipeline -------------------------------------------------------------------
+def _atomic_write(path: Path, write) -> None:
+    """Call ``write(tmp_path)`` and rename the temporary file to ``path``."""
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
+    os.close(fd)
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
+def _write_text(path: Path, text: str) -> None:
+    def write(tmp):
+        with open(tmp, "w") as f:
+            f.write(text)
+
+    _atomic_write(path, write)
+
+
+def run_scenario(
+    scenario: Scenario,
+    out_dir: str | Path,
+    name: str = "scenario",
+    duration: float | None = None,
+    cache_dir: str | Path | None = None,
+    progress: bool = False,
+) -> dict:
+    """Build, simulate and write summary.json, traces.png, scenario.yaml.
+
+    Returns:
+        The summary dict (also in ``out_dir/summary.json``).
+    """
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    # A stale summary from an earlier run must not pass for this one's.
+    (out_dir / "summary.json").unlink(missing_ok=True)
+
+    def say(message: str) -> None:
+        if progress:
+            print(message, file=sys.stderr)
+
+    say("building the station (the phantom mesh is cached after the first run)...")
+    scan = build_scan_diagram(scenario, cache_dir=cache_dir)
+    say(
+        f"phantom: {scan.station.phantom_mesh.meta['num_tetrahedra']} tets; "
+        f"simulating..."
+    )
+    traces = simulate(scan, scenario, duration=duration, progress=progress)
+    summary = summarize(traces, scan, scenario)
+    summary = {"scenario_name": name, **summary}
+    _write_text(out_dir / "scenario.yaml", dump_scenario(scenario, name))
+    plot_traces(traces, scan, scenario, out_dir / "traces.png")
+    _write_text(out_dir / "summary.json", json.dumps(summary, indent=2) + "\n")
+    return summary

@@ -1,0 +1,366 @@
+"""Scenarios: typed dataclasses loaded from named entries of diagrams/*.yaml.
+
+(No ``from __future__ import annotations`` here, nor in the config modules this
+nests: yaml_load_typed reads the dataclass field types at run time.)
+
+A scenario file maps names to scenarios::
+
+    scan:
+      simulation_duration: 9.0
+      plant_config: {time_step: 0.001, discrete_contact_approximation: tamsi}
+      scan_path: {waypoints: [[0.0, -0.025], [0.0, 0.025]], speed: 0.01}
+
+Every field has a default, so an entry only lists what differs.  Drake's own config
+structs are nested as they are (``MultibodyPlantConfig``, ``SimulatorConfig``), and
+the controller's gains are the control law's own ``HybridForcePositionConfig``.
+
+``load_scenario(file, name)`` parses with pydrake's ``yaml_load_typed``, then checks
+every field: unknown keys and bad values raise ValueError naming the scenario and the
+field path (``scan.controller.force_target must lie in [2, 15] N, got 30``).
+"""
+
+import dataclasses
+import math
+import os
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from pydrake.common.yaml import yaml_dump_typed, yaml_load, yaml_load_typed
+from pydrake.multibody.plant import MultibodyPlantConfig
+from pydrake.systems.analysis import SimulatorConfig
+
+from sono_drake.control.hybrid_force_position import HybridForcePositionConfig
+from sono_drake.sim.phantom_mesh import PhantomMeshConfig
+
+# The folders holding the shipped scenario files and models: the repository's
+# top-level diagrams/ and models/ (the package is installed editable from its
+# checkout, as the README says); SONO_DRAKE_MODELS / SONO_DRAKE_DIAGRAMS point
+# elsewhere, e.g. for a copy of those folders next to a wheel install.
+REPO_ROOT = Path(__file__).resolve().parents[2]
+DIAGRAMS_DIR = Path(os.environ.get("SONO_DRAKE_DIAGRAMS", REPO_ROOT / "diagrams"))
+MODELS_DIR = Path(os.environ.get("SONO_DRAKE_MODELS", REPO_ROOT / "models"))
+
+
+@dataclass
+class PatientConfig:
+    """Which label map the phantom is made from."""
+
+    # A NIfTI label map (file or per-class folder); empty = the synthetic patient
+    # below.  Relative paths are taken from the scenario file's folder.
+    label_file: str = ""
+    # Label-map name for label_file's ids ('auto', 'cads', 'totalsegmentator', or a
+    # YAML path).
+    label_map: str = "auto"
+    # Synthetic cohort patient: cohort seed, patient index, voxel size (mm).
+    seed: int = 0
+    index: int = 0
+    spacing_mm: float = 1.5
+
+    def __post_init__(self) -> None:
+        if self.index < 0:
+            raise ValueError(f"index must be >= 0, got {self.index}")
+        if not (0.75 <= self.spacing_mm <= 5.0):
+            raise ValueError(f"spacing_mm must lie in [0.75, 5], got {self.spacing_mm}")
+
+
+@dataclass
+class PhantomConfig:
+    """The soft phantom: tet mesh, hydroelastic material, placement in W."""
+
+    # Tet mesh from the body mask (voxel size, smoothing; see sim/phantom_mesh.py).
+    mesh: PhantomMeshConfig = field(default_factory=PhantomMeshConfig)
+    # Hydroelastic modulus (Pa).  Drake's pressure is modulus * (depth / deepest
+    # depth of the mesh), so for a torso (deepest point ~11 cm) 4e5 Pa gives about
+    # 5 mm indentation at 6 N under the probe tip (12 mm mesh, 10 mm tip hint).
+    hydroelastic_modulus: float = 4.0e5
+    # Hunt-Crossley dissipation (s/m), used by the tamsi/lagged contact solvers.
+    hunt_crossley_dissipation: float = 5.0
+    # Linear relaxation time (s), used by the SAP solver instead.
+    relaxation_time: float = 0.05
+    # Coulomb friction between probe and skin (gel): static = dynamic.
+    friction: float = 0.2
+    # World (x, y) of the centre of the body's extent in x_B (left-right) and z_B
+    # (cranio-caudal) (m).  The patient lies supine: anterior (+y_B) up (+z_W),
+    # superior (+z_B) along +y_W, patient right (+x_B) toward the robot (-x_W).
+    body_center_xy: list[float] = field(default_factory=lambda: [0.55, 0.0])
+    # Height of the table top in W (m); the body's posterior-most point rests on it.
+    table_top_z: float = -0.02
+
+    def __post_init__(self) -> None:
+        for name in ("hydroelastic_modulus", "relaxation_time"):
+            _check_positive(self, name)
+        _check_range(self, "hunt_crossley_dissipation", 0.0, 100.0)
+        _check_range(self, "friction", 0.0, 2.0)
+        _check_list(self, "body_center_xy", 2)
+        _check_range(self, "table_top_z", -2.0, 2.0)
+        if not isinstance(self.mesh, PhantomMeshConfig):
+            raise ValueError("mesh must be a PhantomMeshConfig")
+
+
+@dataclass
+class ProbeConfig:
+    """The probe tool (models/probe/convex_probe.sdf)."""
+
+    # Resolution hint (m) of the rigid hydroelastic tip mesh: finer is more exact and
+    # slower (contact cost grows with the number of contact polygons).
+    resolution_hint: float = 0.010
+
+    def __post_init__(self) -> None:
+        _check_range(self, "resolution_hint", 0.001, 0.05)
+
+
+@dataclass
+class RobotConfig:
+    """The arm: initial-posture seed for the inverse kinematics of the start pose."""
+
+    # Joint angles (rad) the start-pose IK begins from (elbow up, wrist down).
+    posture_seed: list[float] = field(
+        default_factory=lambda: [0.0, 0.5, 0.0, -1.5, 0.0, 1.1, 0.0]
+    )
+
+    def __post_init__(self) -> None:
+        _check_list(self, "posture_seed", 7)
+
+
+@dataclass
+class ScanPathConfig:
+    """The desired probe path over the anterior skin."""
+
+    # Waypoints (x_B, z_B) in metres, as offsets from the centre of the body's
+    # extent (patient right, superior); each is projected onto the anterior skin
+    # along -y_B.  One waypoint = stay in place.
+    waypoints: list[list[float]] = field(
+        default_factory=lambda: [[0.0, -0.025], [0.0, 0.025]]
+    )
+    # Speed along the path (m/s) and the time (s) to reach it (smooth ramp).
+    speed: float = 0.01
+    accel_time: float = 0.5
+    # Time (s) at the first waypoint before moving (approach and settling) and
+    # at the last one after arriving.
+    start_dwell: float = 2.0
+    end_dwell: float = 1.0
+    # The probe starts this far (m) above the first skin point, along its normal.
+    hover_height: float = 0.01
+    # x_P (array axis) reference direction in B, projected onto the skin's tangent
+    # plane: [1, 0, 0] = transverse view (array across the body).
+    array_direction: list[float] = field(default_factory=lambda: [1.0, 0.0, 0.0])
+    # Radius (m) of the disc over which skin normals are averaged (probe footprint).
+    normal_smoothing_radius: float = 0.015
+    # Desired normal force over time as [[t (s), force (N)], ...], linearly
+    # interpolated; empty = controller.force_target throughout.  Values above
+    # controller.safety.force_limit make the safety retraction trip.
+    force_profile: list[list[float]] = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        if not self.waypoints:
+            raise ValueError("waypoints must hold at least one [x_B, z_B] pair")
+        for i, point in enumerate(self.waypoints):
+            if len(point) != 2 or not all(_finite(v) for v in point):
+                raise ValueError(f"waypoints[{i}] must be [x_B, z_B], got {point!r}")
+        _check_positive(self, "speed", "accel_time")
+        _check_range(self, "speed", 1e-4, 0.1)
+        _check_range(self, "start_dwell", 0.0, 600.0)
+        _check_range(self, "end_dwell", 0.0, 600.0)
+        _check_range(self, "hover_height", 0.0, 0.1)
+        _check_list(self, "array_direction", 3)
+        _check_range(self, "normal_smoothing_radius", 0.0, 0.05)
+        last_t = -math.inf
+        for i, entry in enumerate(self.force_profile):
+            if len(entry) != 2 or not all(_finite(v) for v in entry):
+                raise ValueError(
+                    f"force_profile[{i}] must be [t, force], got {entry!r}"
+                )
+            t, force = entry
+            if t < last_t:
+                raise ValueError(f"force_profile times must increase, at [{i}]: {t}")
+            if not (0.0 <= force <= 50.0):
+                raise ValueError(
+                    f"force_profile[{i}] force must lie in [0, 50] N, got {force}"
+                )
+            last_t = t
+
+
+@dataclass
+class Scenario:
+    """One simulated scan: station, phantom, controller, path, run settings."""
+
+    # Seed for anything random in a run.  The scan scenarios are deterministic (no
+    # noise sources), so it changes nothing yet; observers with noise will use it.
+    random_seed: int = 0
+    # Simulated time (s); 0 = the scan path's own length (dwell + path + dwell).
+    simulation_duration: float = 0.0
+    # Period (s) of the logged traces (status, torques, wrench, state); logging
+    # every 1 ms step costs ~7 % of the real-time rate.
+    log_period: float = 0.005
+    plant_config: MultibodyPlantConfig = field(
+        default_factory=lambda: MultibodyPlantConfig(
+            time_step=0.001, discrete_contact_approximation="tamsi"
+        )
+    )
+    simulator_config: SimulatorConfig = field(
+        default_factory=lambda: SimulatorConfig(
+            target_realtime_rate=0.0, publish_every_time_step=False
+        )
+    )
+    patient: PatientConfig = field(default_factory=PatientConfig)
+    phantom: PhantomConfig = field(default_factory=PhantomConfig)
+    probe: ProbeConfig = field(default_factory=ProbeConfig)
+    robot: RobotConfig = field(default_factory=RobotConfig)
+    controller: HybridForcePositionConfig = field(
+        default_factory=HybridForcePositionConfig
+    )
+    scan_path: ScanPathConfig = field(default_factory=ScanPathConfig)
+
+    def __post_init__(self) -> None:
+        _check_range(self, "simulation_duration", 0.0, 3600.0)
+        _check_range(self, "log_period", 1e-4, 1.0)
+        plant = self.plant_config
+        if not (0.0 < plant.time_step <= 0.01):
+            raise ValueError(
+                "plant_config.time_step must lie in (0, 0.01] s (a discrete plant), "
+                f"got {plant.time_step}"
+            )
+        if plant.contact_model not in ("hydroelastic", "hydroelastic_with_fallback"):
+            # Point contact would collide with the phantom mesh's convex hull.
+            raise ValueError(
+                "plant_config.contact_model must be 'hydroelastic' or "
+                f"'hydroelastic_with_fallback', got {plant.contact_model!r}"
+            )
+        approximations = ("tamsi", "sap", "lagged", "similar")
+        if plant.discrete_contact_approximation not in approximations:
+            raise ValueError(
+                "plant_config.discrete_contact_approximation must be one of "
+                f"{approximations}, got {plant.discrete_contact_approximation!r}"
+            )
+        if self.controller.control_period < plant.time_step - 1e-12:
+            raise ValueError(
+                f"controller.control_period ({self.controller.control_period} s) must "
+                f"be >= plant_config.time_step ({plant.time_step} s)"
+            )
+
+
+# ---- loading ----------------------------------------------------------------------
+def scenario_names(filename: str | Path) -> list[str]:
+    """The named scenarios in a scenario file."""
+    data = _load_raw(Path(filename))
+    return list(data)
+
+
+def load_scenario(filename: str | Path, name: str) -> Scenario:
+    """Load and validate scenario ``name`` from ``filename``.
+
+    Raises:
+        FileNotFoundError: no such file.
+        ValueError: unknown scenario, unknown field, or a bad value (the message
+            names the scenario and the field path).
+    """
+    filename = Path(filename)
+    data = _load_raw(filename)
+    if name not in data:
+        names = ", ".join(data) or "none"
+        raise ValueError(f"{filename}: no scenario named {name!r}; it has {names}")
+    entry = data[name]
+    if entry is None:
+        entry = {}
+    if not isinstance(entry, dict):
+        raise ValueError(f"{filename}: scenario {name!r} must be a mapping")
+    _check_known_fields(entry, Scenario, name)
+    try:
+        scenario = yaml_load_typed(
+            schema=Scenario, filename=str(filename), child_name=name
+        )
+    except Exception as error:  # yaml_load_typed raises several types
+        detail = str(error) or type(error).__name__
+        raise ValueError(f"{filename}: scenario {name!r}: {detail}") from None
+    validate(scenario, name)
+    label_file = scenario.patient.label_file
+    if label_file and not Path(label_file).is_absolute():
+        scenario.patient.label_file = str((filename.parent / label_file).resolve())
+    return scenario
+
+
+def validate(scenario: Scenario, name: str = "scenario") -> None:
+    """Re-run every nested dataclass's checks (yaml_load_typed sets fields after
+    construction, so ``__post_init__`` alone never sees the loaded values)."""
+    _validate_tree(scenario, name)
+
+
+def dump_scenario(scenario: Scenario, name: str) -> str:
+    """The resolved scenario as YAML (``{name: {...}}``), loadable again."""
+    return yaml_dump_typed({name: scenario}, schema=dict[str, Scenario])
+
+
+def _load_raw(filename: Path) -> dict:
+    if not filename.is_file():
+        raise FileNotFoundError(f"scenario file not found: {filename}")
+    try:
+        data = yaml_load(filename=str(filename))
+    except Exception as error:  # the YAML parser's own error types
+        raise ValueError(f"{filename}: not valid YAML: {error}") from None
+    if data is None:
+        return {}
+    if not isinstance(data, dict):
+        raise ValueError(f"{filename}: must map scenario names to scenarios")
+    return data
+
+
+def _validate_tree(obj, path: str) -> None:
+    for f in dataclasses.fields(obj):
+        value = getattr(obj, f.name)
+        if dataclasses.is_dataclass(value):
+            _validate_tree(value, f"{path}.{f.name}")
+    try:
+        post_init = getattr(obj, "__post_init__", None)
+        if post_init is not None:
+            post_init()
+    except (TypeError, ValueError) as error:
+        raise ValueError(f"{path}: {error}") from None
+
+
+def _check_known_fields(data: dict, schema, path: str) -> None:
+    if dataclasses.is_dataclass(schema):
+        hints = typing.get_type_hints(schema)
+        known = {f.name: hints[f.name] for f in dataclasses.fields(schema)}
+    elif hasattr(schema, "__fields__"):  # Drake config structs bound in pybind11
+        known = {f.name: f.type for f in schema.__fields__}
+    else:
+        return
+    for key, value in data.items():
+        if key not in known:
+            raise ValueError(
+                f"{path}: unknown field {key!r}; known fields: {', '.join(known)}"
+            )
+        sub = known[key]
+        if isinstance(value, dict) and (
+            dataclasses.is_dataclass(sub) or hasattr(sub, "__fields__")
+        ):
+            _check_known_fields(value, sub, f"{path}.{key}")
+
+
+# ---- value checks (ValueError naming the field) ----------------------------------
+def _finite(value) -> bool:
+    return (
+        isinstance(value, int | float)
+        and not isinstance(value, bool)
+        and (math.isfinite(value))
+    )
+
+
+def _check_positive(obj, *names: str) -> None:
+    for name in names:
+        value = getattr(obj, name)
+        if not _finite(value) or value <= 0:
+            raise ValueError(f"{name} must be > 0, got {value!r}")
+
+
+def _check_range(obj, name: str, lower: float, upper: float) -> None:
+    value = getattr(obj, name)
+    if not _finite(value) or not (lower <= value <= upper):
+        raise ValueError(f"{name} must lie in [{lower}, {upper}], got {value!r}")
+
+
+def _check_list(obj, name: str, size: int) -> None:
+    value = getattr(obj, name)
+    if len(value) != size or not all(_finite(v) for v in value):
+        raise ValueError(f"{name} must be {size} finite numbers, got {value!r}")

@@ -1,0 +1,110 @@
+"""ProbeWrenchSensor: the contact wrench on the probe, from ContactResults."""
+
+from __future__ import annotations
+
+import numpy as np
+from pydrake.common.value import AbstractValue
+from pydrake.math import RigidTransform
+from pydrake.multibody.plant import ContactResults, MultibodyPlant
+from pydrake.multibody.tree import Body, Frame
+from pydrake.systems.framework import BasicVector, LeafSystem
+
+
+class ProbeWrenchSensor(LeafSystem):
+    """The spatial force the environment exerts on the probe, about P, in W.
+
+    Input ports:
+      contact_results   abstract ContactResults (the plant's contact_results port;
+                        with sampled output ports it holds the last step's result)
+      body_poses        abstract vector of RigidTransform X_WB by BodyIndex (the
+                        plant's body_poses port)
+    Output ports:
+      probe_wrench_measured  [6]  [torque (N m, about P's origin); force (N)],
+                                  expressed in W
+
+    Every hydroelastic contact whose surface touches a probe collision geometry
+    contributes its F_Ac_W (Drake reports it acting on the body of the surface's
+    id_M at the surface centroid Ac; negated when the probe is id_N), shifted to P;
+    point contacts add contact_force() at the contact point (acting on bodyB).
+    """
+
+    def __init__(self, plant: MultibodyPlant, probe_body: Body, probe_frame: Frame):
+        super().__init__()
+        self._probe_body_index = probe_body.index()
+        self._probe_geometries = set(plant.GetCollisionGeometriesForBody(probe_body))
+        # P's pose in the probe body frame (fixed: P is a frame on that body).
+        self._p_BodyP = probe_frame.GetFixedPoseInBodyFrame().translation().copy()
+        self._contact_port = self.DeclareAbstractInputPort(
+            "contact_results", AbstractValue.Make(ContactResults())
+        )
+        self._poses_port = self.DeclareAbstractInputPort(
+            "body_poses", AbstractValue.Make([RigidTransform()])
+        )
+        self.DeclareVectorOutputPort(
+            "probe_wrench_measured",
+            BasicVector(6),
+            self._calc_probe_wrench_measured,
+            prerequisites_of_calc={
+                self._contact_port.ticket(),
+                self._poses_port.ticket(),
+            },
+        )
+
+    def _calc_probe_wrench_measured(self, context, output) -> None:
+        results: ContactResults = self._contact_port.Eval(context)
+        tx = ty = tz = fx = fy = fz = 0.0
+        n_hydro = results.num_hydroelastic_contacts()
+        n_point = results.num_point_pair_contacts()
+        if n_hydro or n_point:
+            X_WBody = self._poses_port.Eval(context)[self._probe_body_index]
+            M = X_WBody.GetAsMatrix34()
+            px, py, pz = (M[:, :3] @ self._p_BodyP + M[:, 3]).tolist()
+            for i in range(n_hydro):
+                info = results.hydroelastic_contact_info(i)
+                surface = info.contact_surface()
+                if surface.id_M() in self._probe_geometries:
+                    sign = 1.0
+                elif surface.id_N() in self._probe_geometries:
+                    sign = -1.0
+                else:
+                    continue
+                F = info.F_Ac_W()
+                m_x, m_y, m_z = (sign * F.rotational()).tolist()
+                f_x, f_y, f_z = (sign * F.translational()).tolist()
+                cx, cy, cz = surface.centroid().tolist()
+                tx, ty, tz, fx, fy, fz = _accumulate(
+                    (tx, ty, tz, fx, fy, fz),
+                    (m_x, m_y, m_z, f_x, f_y, f_z),
+                    (cx - px, cy - py, cz - pz),
+                )
+            for i in range(n_point):
+                info = results.point_pair_contact_info(i)
+                if info.bodyB_index() == self._probe_body_index:
+                    sign = 1.0
+                elif info.bodyA_index() == self._probe_body_index:
+                    sign = -1.0
+                else:
+                    continue
+                f_x, f_y, f_z = (sign * info.contact_force()).tolist()
+                cx, cy, cz = info.contact_point().tolist()
+                tx, ty, tz, fx, fy, fz = _accumulate(
+                    (tx, ty, tz, fx, fy, fz),
+                    (0.0, 0.0, 0.0, f_x, f_y, f_z),
+                    (cx - px, cy - py, cz - pz),
+                )
+        output.SetFromVector(np.array([tx, ty, tz, fx, fy, fz]))
+
+
+def _accumulate(total, wrench, r):
+    """total + wrench shifted to P, where r = (point of application) - P."""
+    tx, ty, tz, fx, fy, fz = total
+    m_x, m_y, m_z, f_x, f_y, f_z = wrench
+    rx, ry, rz = r
+    return (
+        tx + m_x + ry * f_z - rz * f_y,
+        ty + m_y + rz * f_x - rx * f_z,
+        tz + m_z + rx * f_y - ry * f_x,
+        fx + f_x,
+        fy + f_y,
+        fz + f_z,
+    )

@@ -1,0 +1,280 @@
+"""The hybrid force/position law alone (numpy), against hand-derived answers."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from sono_drake.control.hybrid_force_position import (
+    STATUS_FIELDS,
+    STATUS_INDEX,
+    HybridForcePositionConfig,
+    HybridForcePositionLaw,
+    Mode,
+    RobotLimits,
+    SafetyConfig,
+    SafetyEvent,
+    StateLayout,
+    rotation_exp,
+    rotation_log,
+)
+
+L = StateLayout
+TORQUE_LIMITS = np.array([176.0, 176.0, 110.0, 110.0, 110.0, 40.0, 40.0])
+LIMITS = RobotLimits(
+    position_lower=-np.radians([170, 120, 170, 120, 170, 120, 175]),
+    position_upper=np.radians([170, 120, 170, 120, 170, 120, 175]),
+    velocity=np.radians([98, 98, 100, 130, 140, 180, 180]),
+    torque=TORQUE_LIMITS,
+)
+
+
+def _rx(angle: float) -> np.ndarray:
+    c, s = math.cos(angle), math.sin(angle)
+    return np.array([[1, 0, 0], [0, c, -s], [0, s, c]])
+
+
+class Setup:
+    """A fixed arm state with synthetic kinematics (any full-rank J will do)."""
+
+    def __init__(self, config: HybridForcePositionConfig | None = None, seed: int = 7):
+        rng = np.random.default_rng(seed)
+        self.config = config or HybridForcePositionConfig()
+        self.law = HybridForcePositionLaw(self.config, LIMITS)
+        self.q = np.array([0.1, 0.5, -0.2, -1.4, 0.3, 1.0, 0.2])
+        self.v = np.zeros(7)
+        self.J = rng.normal(size=(6, 7))
+        self.tau_g = rng.normal(size=7) * 5
+        # Probe pointing down (z_P = -z_W), x_P = +x_W.
+        self.R = np.array([[1.0, 0, 0], [0, -1.0, 0], [0, 0, -1.0]])
+        self.p = np.array([0.55, 0.0, 0.2])
+        self.n = self.R[:, 2]
+        self.x = self.law.initial_state(self.q, self.p, self.R, self.tau_g)
+
+    def wrench(self, f_meas: float) -> np.ndarray:
+        # The environment pushes the probe back along -n with f_meas.
+        return np.concatenate([np.zeros(3), -f_meas * self.n])
+
+    def step(self, f_meas=0.0, p_d=None, R_d=None, force=6.0, x=None, **kw):
+        return self.law.step(
+            self.x if x is None else x,
+            kw.get("q", self.q),
+            kw.get("v", self.v),
+            kw.get("p", self.p),
+            self.R,
+            self.J,
+            self.tau_g,
+            self.wrench(f_meas),
+            self.p if p_d is None else p_d,
+            self.R if R_d is None else R_d,
+            force,
+        )
+
+
+def _status(x, name):
+    return x[L.status.start + STATUS_INDEX[name]]
+
+
+def test_contact_torque_is_JT_of_the_hybrid_wrench_minus_gravity():
+    s = Setup()
+    cfg = s.config
+    # In contact at 6 N; the reference sits 2 mm to the side (plus 3 mm along the
+    # axis, which force control must ignore) and 0.01 rad about x_P.
+    offset = 0.002 * s.R[:, 0] + 0.003 * s.n
+    R_ref = s.R @ _rx(0.01)
+    s.x[L.mode] = Mode.CONTACT
+    s.x[L.f_ref] = 6.0
+    s.x[L.p_ref] = s.p + offset
+    s.x[L.R_ref] = R_ref.reshape(-1)
+    x = s.step(f_meas=5.0, p_d=s.p + offset, R_d=R_ref)
+    # Hand-derived wrench: force error 1 N through P and I (one period), the
+    # tangential spring, the rotational spring about x_P (in W: R x).
+    f_int = cfg.force_ki * 1.0 * cfg.control_period
+    f_n = 6.0 + cfg.force_kp * 1.0 + f_int
+    force = cfg.tangential_stiffness * 0.002 * s.R[:, 0] + f_n * s.n
+    moment = cfg.rotational_stiffness * 0.01 * s.R[:, 0]
+    expected = s.J.T @ np.concatenate([moment, force]) - s.tau_g
+    np.testing.assert_allclose(x[L.torque], expected, rtol=1e-9, atol=1e-9)
+    assert Mode(int(x[L.mode])) == Mode.CONTACT
+    assert x[L.f_int] == pytest.approx(f_int)
+
+
+def test_posture_torque_exerts_no_task_wrench():
+    s = Setup()
+    s.x[L.mode] = Mode.CONTACT
+    s.x[L.f_ref] = 6.0
+    s.x[L.q_posture] = s.q + 0.2  # posture pulls every joint
+    x = s.step(f_meas=6.0)
+    task = s.J.T @ np.concatenate([np.zeros(3), 6.0 * s.n]) - s.tau_g
+    remainder = x[L.torque] - task
+    assert np.linalg.norm(remainder) > 0.5
+    # The wrench at P whose J^T best explains the remainder is ~0.
+    wrench = np.linalg.lstsq(s.J.T, remainder, rcond=None)[0]
+    assert np.linalg.norm(s.J.T @ wrench) < 1e-3 * np.linalg.norm(remainder)
+
+
+def test_approach_moves_into_the_body_until_contact():
+    s = Setup()
+    cfg = s.config
+    x = s.step(f_meas=0.0)
+    # At rest: the normal wrench is the approach damper D_n (v_approach - 0).
+    force = cfg.normal_damping * cfg.approach_speed * s.n
+    expected = s.J.T @ np.concatenate([np.zeros(3), force]) - s.tau_g
+    np.testing.assert_allclose(x[L.torque], expected, atol=1e-9)
+    assert Mode(int(x[L.mode])) == Mode.APPROACH
+    x = s.step(f_meas=1.5, x=x)
+    assert Mode(int(x[L.mode])) == Mode.CONTACT
+    # The force reference restarts at the measured force, then ramps (no step).
+    assert x[L.f_ref] == pytest.approx(1.5 + cfg.force_rate * cfg.control_period)
+
+
+def test_force_above_the_limit_retracts_then_holds():
+    s = Setup()
+    safety = s.config.safety
+    s.x[L.mode] = Mode.CONTACT
+    s.x[L.f_ref] = 6.0
+    x = s.step(f_meas=safety.force_limit + 1.0)
+    assert Mode(int(x[L.mode])) == Mode.RETRACT
+    assert int(x[L.events]) & SafetyEvent.FORCE_LIMIT
+    assert _status(x, "force_limit_count") == 1
+    # Retracting at rest: D_n (-v_retract) along n, i.e. pulling back out.
+    force = -s.config.normal_damping * safety.retract_speed * s.n
+    expected = s.J.T @ np.concatenate([np.zeros(3), force]) - s.tau_g
+    np.testing.assert_allclose(x[L.torque], expected, atol=1e-9)
+    # Still retracting short of the distance; holding once past it.
+    x = s.step(f_meas=0.0, x=x, p=s.p - 0.5 * safety.retract_distance * s.n)
+    assert Mode(int(x[L.mode])) == Mode.RETRACT
+    x = s.step(f_meas=0.0, x=x, p=s.p - 1.01 * safety.retract_distance * s.n)
+    assert Mode(int(x[L.mode])) == Mode.HOLD
+    x = s.step(f_meas=8.0, x=x)  # holding is final
+    assert Mode(int(x[L.mode])) == Mode.HOLD
+
+
+def test_contact_loss_is_detected_after_its_time_and_reapproaches():
+    s = Setup()
+    safety = s.config.safety
+    s.x[L.mode] = Mode.CONTACT
+    s.x[L.f_ref] = 6.0
+    x = s.x
+    periods = round(safety.contact_loss_time / s.config.control_period)
+    for _ in range(periods - 1):
+        x = s.step(f_meas=0.0, x=x)
+        assert Mode(int(x[L.mode])) == Mode.CONTACT
+    x = s.step(f_meas=0.0, x=x)
+    assert Mode(int(x[L.mode])) == Mode.APPROACH
+    assert int(x[L.events]) & SafetyEvent.CONTACT_LOST
+    assert _status(x, "contact_loss_count") == 1
+
+
+def test_reference_ramps_at_bounded_speed():
+    s = Setup()
+    cfg = s.config
+    target = s.p + np.array([0.1, 0.0, 0.0])
+    R_target = s.R @ _rx(1.0)
+    x = s.x
+    for _ in range(10):
+        x = s.step(p_d=target, R_d=R_target, x=x)
+    moved = np.linalg.norm(x[L.p_ref] - s.p)
+    assert moved == pytest.approx(10 * cfg.max_reference_speed * cfg.control_period)
+    turned = np.linalg.norm(rotation_log(x[L.R_ref].reshape(3, 3) @ s.R.T))
+    assert turned == pytest.approx(
+        10 * cfg.max_reference_angular_speed * cfg.control_period
+    )
+
+
+def test_torques_are_clipped_at_the_actuator_limits():
+    s = Setup(HybridForcePositionConfig(tangential_stiffness=1e7))
+    x = s.step(p_d=s.p + np.array([0.0, 0.05, 0.0]), x=s.x)
+    x = s.step(p_d=s.p + np.array([0.0, 0.05, 0.0]), x=x)
+    assert np.all(np.abs(x[L.torque]) <= TORQUE_LIMITS + 1e-12)
+    assert np.any(np.isclose(np.abs(x[L.torque]), TORQUE_LIMITS))
+    assert int(_status(x, "safety_flags")) & SafetyEvent.TORQUE_SATURATION
+
+
+def test_joint_in_the_soft_limit_zone_is_pushed_out():
+    free = Setup()
+    x_free = free.step()
+    guarded = Setup()
+    depth = 0.03
+    guarded.q = free.q.copy()
+    guarded.q[3] = LIMITS.position_lower[3] + free.config.safety.joint_limit_margin
+    guarded.q[3] -= depth
+    # Same kinematics and a posture equal to q: only the guard differs.
+    guarded.x = guarded.law.initial_state(guarded.q, guarded.p, guarded.R, free.tau_g)
+    x = guarded.step()
+    assert int(_status(x, "safety_flags")) & SafetyEvent.JOINT_LIMIT
+    assert not int(_status(x_free, "safety_flags")) & SafetyEvent.JOINT_LIMIT
+    expected = np.zeros(7)
+    expected[3] = free.config.safety.joint_limit_stiffness * depth
+    np.testing.assert_allclose(x[L.torque] - x_free[L.torque], expected, atol=1e-9)
+
+
+def test_joint_speed_above_its_limit_holds():
+    s = Setup()
+    v = np.zeros(7)
+    v[5] = LIMITS.velocity[5]
+    x = s.step(v=v)
+    assert Mode(int(x[L.mode])) == Mode.HOLD
+    assert int(x[L.events]) & SafetyEvent.VELOCITY_LIMIT
+
+
+def test_desired_position_outside_the_workspace_is_clamped():
+    s = Setup()
+    safety = s.config.safety
+    outside = np.array([5.0, 0.0, 0.2])
+    x = s.x
+    for _ in range(3):
+        x = s.step(p_d=outside, x=x)
+    assert int(_status(x, "safety_flags")) & SafetyEvent.WORKSPACE
+    direction = x[L.p_ref] - s.p
+    assert direction[0] > 0 and abs(direction[1]) < 1e-12
+    # The ramp heads for the clamped point, never beyond the box.
+    assert x[L.p_ref][0] <= safety.workspace_max[0]
+
+
+def test_approach_without_contact_past_the_overshoot_fails_safe():
+    s = Setup()
+    deep = s.p + (s.config.safety.approach_overshoot + 0.001) * s.n
+    x = s.step(p=deep)
+    assert Mode(int(x[L.mode])) == Mode.HOLD
+    assert int(x[L.events]) & SafetyEvent.APPROACH_FAILED
+
+
+def test_uninitialized_state_starts_from_the_measured_pose():
+    s = Setup()
+    x = s.step(x=np.zeros(L.size))
+    assert x[L.initialized] == 1.0
+    np.testing.assert_allclose(x[L.p_ref], s.p)
+    np.testing.assert_allclose(x[L.q_posture], s.q)
+
+
+def test_status_reports_errors_against_the_desired_pose():
+    s = Setup()
+    p_d = s.p + np.array([0.003, 0.004, 0.002])  # z_W is along the probe axis
+    x = s.step(p_d=p_d, R_d=s.R @ _rx(0.2))
+    assert len(x[L.status]) == len(STATUS_FIELDS)
+    assert _status(x, "tangential_error") == pytest.approx(0.005)
+    assert _status(x, "indentation") == pytest.approx(0.002)
+    assert _status(x, "orientation_error") == pytest.approx(0.2)
+
+
+@pytest.mark.parametrize("angle", [0.0, 1e-8, 0.3, 2.0, math.pi - 1e-6])
+def test_rotation_log_inverts_exp(angle):
+    axis = np.array([0.3, -0.5, 0.8])
+    w = angle * axis / np.linalg.norm(axis)
+    R = rotation_exp(*w)
+    np.testing.assert_allclose(R.T @ R, np.eye(3), atol=1e-12)
+    np.testing.assert_allclose(rotation_log(R), w, atol=1e-6)
+
+
+def test_config_errors_name_the_field():
+    with pytest.raises(ValueError, match="force_target"):
+        HybridForcePositionConfig(force_target=1.0)
+    with pytest.raises(ValueError, match="posture_stiffness"):
+        HybridForcePositionConfig(posture_stiffness=[1.0, 2.0])
+    with pytest.raises(ValueError, match="workspace_min"):
+        SafetyConfig(workspace_min=[1.0, 0.0, 0.0], workspace_max=[0.5, 1.0, 1.0])
+    with pytest.raises(ValueError, match="force_limit"):
+        SafetyConfig(force_limit=0.0)

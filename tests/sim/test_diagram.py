@@ -1,0 +1,91 @@
+"""The scan diagram: documented port names/sizes; every named scenario builds."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from pydrake.systems.analysis import Simulator
+
+from sono_drake.control.hybrid_force_position import STATUS_FIELDS, Mode
+from sono_drake.sim.diagram import build_scan_diagram
+from sono_drake.sim.scenario import ScanPathConfig, Scenario, load_scenario
+
+from .test_scenario import NAMED
+
+
+@pytest.fixture(scope="module")
+def small_scan(elliptic_volume, phantom_cache):
+    scenario = Scenario(scan_path=ScanPathConfig(waypoints=[[0.0, 0.0]]))
+    return build_scan_diagram(scenario, cache_dir=phantom_cache, volume=elliptic_volume)
+
+
+def _ports(system, kind: str) -> dict:
+    count = getattr(system, f"num_{kind}_ports")()
+    get = getattr(system, f"get_{kind}_port")
+    return {get(i).get_name(): get(i) for i in range(count)}
+
+
+def test_station_exports_the_documented_ports(small_scan):
+    station = small_scan.station.diagram
+    inputs = _ports(station, "input")
+    outputs = _ports(station, "output")
+    assert {name: port.size() for name, port in inputs.items()} == {
+        "iiwa_torque_commanded": 7
+    }
+    assert outputs["iiwa_state_measured"].size() == 14
+    assert {"contact_results", "body_poses", "query_object"} <= set(outputs)
+
+
+def test_systems_are_named_and_wired(small_scan):
+    diagram = small_scan.diagram
+    names = {system.get_name() for system in diagram.GetSystems()}
+    assert {"station", "scan_path", "controller", "probe_wrench"} <= names
+    assert (
+        _ports(small_scan.probe_wrench, "output")["probe_wrench_measured"].size() == 6
+    )
+    source = _ports(small_scan.scan_path, "output")
+    assert set(source) == {"probe_pose_desired", "probe_force_desired"}
+    assert source["probe_force_desired"].size() == 1
+    controller = _ports(small_scan.controller, "output")
+    assert controller["controller_status"].size() == len(STATUS_FIELDS)
+    # Every controller input is connected: nothing is left for the user to fix.
+    for port in _ports(small_scan.controller, "input").values():
+        assert diagram.AreConnected(_source_of(diagram, port), port), port.get_name()
+
+
+def _source_of(diagram, input_port):
+    for (system, index), (source, source_index) in diagram.connection_map().items():
+        if system is input_port.get_system() and index == input_port.get_index():
+            return source.get_output_port(source_index)
+    raise AssertionError(f"{input_port.get_name()} is not connected")
+
+
+def test_start_configuration_puts_the_probe_above_the_skin(small_scan):
+    simulator = Simulator(small_scan.diagram)
+    context = simulator.get_mutable_context()
+    small_scan.set_initial_conditions(context)
+    plant = small_scan.station.plant
+    X_WP = plant.CalcRelativeTransform(
+        plant.GetMyContextFromRoot(context),
+        plant.world_frame(),
+        small_scan.station.probe_frame,
+    )
+    p_start, R_start = small_scan.path.start_pose()
+    np.testing.assert_allclose(X_WP.translation(), p_start, atol=1e-4)
+    np.testing.assert_allclose(X_WP.rotation().matrix(), R_start, atol=1e-3)
+
+
+@pytest.mark.parametrize("path,name", NAMED, ids=[n for _, n in NAMED])
+def test_named_scenario_builds_and_steps(path, name, default_volume, phantom_cache):
+    scenario = load_scenario(path, name)
+    scan = build_scan_diagram(scenario, cache_dir=phantom_cache, volume=default_volume)
+    simulator = Simulator(scan.diagram)
+    context = simulator.get_mutable_context()
+    scan.set_initial_conditions(context)
+    simulator.Initialize()
+    simulator.AdvanceTo(0.02)
+    status = scan.controller.GetOutputPort("controller_status").Eval(
+        scan.controller.GetMyContextFromRoot(context)
+    )
+    assert Mode(int(status[0])) == Mode.APPROACH
+    assert np.all(np.isfinite(status))

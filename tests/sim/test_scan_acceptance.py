@@ -1,0 +1,127 @@
+"""Acceptance of the station on the default synthetic phantom (cohort seed 0,
+patient 0): approach and settle, slide, safety retraction.
+
+Forces are recomputed here from the logged probe wrench and the logged joint angles
+(forward kinematics of an independently assembled plant), not read from the
+controller's own status.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from sono_drake.control.hybrid_force_position import Mode
+from sono_drake.sim.diagram import build_scan_diagram
+from sono_drake.sim.run import simulate
+from sono_drake.sim.scenario import DIAGRAMS_DIR, load_scenario
+
+from .conftest import reference_arm_plant
+
+SCENARIOS = DIAGRAMS_DIR / "scan.yaml"
+
+
+def _normal_force(traces) -> np.ndarray:
+    """-(f_probe . z_P) per sample, z_P from forward kinematics of logged q."""
+    plant = reference_arm_plant()
+    context = plant.CreateDefaultContext()
+    frame_P = plant.GetFrameByName("probe_face")
+    forces = np.empty(len(traces.times))
+    for i, (state, wrench) in enumerate(zip(traces.state, traces.wrench, strict=True)):
+        plant.SetPositions(context, state[:7])
+        z_P = (
+            plant.CalcRelativeTransform(context, plant.world_frame(), frame_P)
+            .rotation()
+            .matrix()[:, 2]
+        )
+        forces[i] = -wrench[3:] @ z_P
+    return forces
+
+
+@pytest.fixture(scope="module")
+def scan_run(default_volume, phantom_cache):
+    scenario = load_scenario(SCENARIOS, "scan")
+    scan = build_scan_diagram(scenario, cache_dir=phantom_cache, volume=default_volume)
+    traces = simulate(scan, scenario)
+    return scenario, scan, traces, _normal_force(traces)
+
+
+@pytest.fixture(scope="module")
+def push_run(default_volume, phantom_cache):
+    scenario = load_scenario(SCENARIOS, "push_limit")
+    scan = build_scan_diagram(scenario, cache_dir=phantom_cache, volume=default_volume)
+    traces = simulate(scan, scenario)
+    return scenario, scan, traces, _normal_force(traces)
+
+
+def test_scan_slides_five_centimetres_at_one_centimetre_per_second(scan_run):
+    scenario, scan, _, _ = scan_run
+    assert scan.path.length == pytest.approx(0.05, abs=0.002)
+    assert scenario.scan_path.speed == 0.01
+
+
+def test_probe_reaches_contact_and_settles_within_1_5_s(scan_run):
+    scenario, scan, traces, force = scan_run
+    target = scenario.controller.force_target
+    assert target == 6.0
+    t = traces.times
+    # The probe starts in free space, 1 cm above the skin.
+    assert force[0] == pytest.approx(0.0, abs=1e-9)
+    assert scenario.scan_path.hover_height == 0.01
+    # From 1.5 s until the probe starts to slide, the force stays in 6 +- 0.5 N.
+    window = (t >= 1.5) & (t < scan.path.motion_start)
+    assert window.sum() > 50
+    assert np.all(np.abs(force[window] - target) <= 0.5), force[window].min()
+
+
+def test_sliding_keeps_the_force_in_band_and_never_loses_contact(scan_run):
+    scenario, scan, traces, force = scan_run
+    t = traces.times
+    slide = (t >= scan.path.motion_start) & (t <= scan.path.motion_end)
+    assert slide.sum() > 500
+    assert np.all(np.abs(force[slide] - 6.0) <= 2.0), (
+        force[slide].min(),
+        force[slide].max(),
+    )
+    assert np.all(traces.column("mode")[slide] == Mode.CONTACT)
+    assert traces.column("contact_loss_count")[-1] == 0
+    assert traces.column("safety_events")[-1] == 0
+
+
+def test_probe_actually_moves_along_the_skin(scan_run):
+    _, scan, traces, _ = scan_run
+    plant = reference_arm_plant()
+    context = plant.CreateDefaultContext()
+    frame_P = plant.GetFrameByName("probe_face")
+
+    def probe_position(index):
+        plant.SetPositions(context, traces.state[index, :7])
+        return plant.CalcRelativeTransform(
+            context, plant.world_frame(), frame_P
+        ).translation()
+
+    t = traces.times
+    start = probe_position(np.searchsorted(t, scan.path.motion_start))
+    end = probe_position(np.searchsorted(t, scan.path.motion_end))
+    travelled = np.linalg.norm(end - start)
+    assert travelled == pytest.approx(scan.path.length, abs=0.005)
+
+
+def test_push_beyond_the_limit_triggers_the_retraction(push_run):
+    scenario, _, traces, force = push_run
+    limit = scenario.controller.safety.force_limit
+    t = traces.times
+    mode = traces.column("mode")
+    assert traces.column("force_limit_count")[-1] == 1
+    trip = t[np.flatnonzero(mode == Mode.RETRACT)[0]]
+    # The commanded force crosses the limit ramping 6 -> 30 N over 2..4 s.
+    assert 3.0 < trip < 4.0
+    assert force[t < trip].max() == pytest.approx(limit, abs=1.0)
+    # Off the skin shortly after the trip, and holding clear at the end.
+    after = t > trip + 0.3
+    assert np.all(np.abs(force[after]) < 0.05)
+    assert mode[-1] == Mode.HOLD
+    depth = traces.column("indentation")
+    assert depth[-1] <= depth[np.searchsorted(t, trip)] - (
+        scenario.controller.safety.retract_distance - 0.002
+    )
