@@ -120,7 +120,8 @@ class LabelVolume:
     # ---- lookups --------------------------------------------------------------
     def _nearest_flat_index(self, p_B: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         p_B = np.asarray(p_B, dtype=np.float64).reshape(-1, 3)
-        ijk = np.rint(self.B_to_voxel(p_B)).astype(np.int64)
+        # Nearest voxel, ties rounding up (floor(x + 0.5)), as the slicing kernel.
+        ijk = np.floor(self.B_to_voxel(p_B) + 0.5).astype(np.int64)
         shape = np.array(self.shape)
         inside = np.all((ijk >= 0) & (ijk < shape), axis=1)
         ijk = np.where(inside[:, None], ijk, 0)
