@@ -653,24 +653,26 @@ def write_cohort(
 
     if patients < 1:
         raise ValueError(f"patients must be >= 1, got {patients}")
+    if not 0.75 <= spacing_mm <= 5.0:
+        raise ValueError(f"spacing_mm must lie in 0.75..5, got {spacing_mm}")
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / "cohort.json").unlink(missing_ok=True)
     tasks = [(str(out_dir), seed, i, spacing_mm) for i in range(patients)]
     workers = min(workers or os.cpu_count() or 1, patients)
-    bar = tqdm(total=patients, desc="cohort", unit="patient", disable=not progress)
-    if workers <= 1:
-        records = []
-        for task in tasks:
-            records.append(_write_one(task))
-            bar.update()
-    else:
-        with ProcessPoolExecutor(max_workers=workers) as pool:
-            records = []
-            for record in pool.map(_write_one, tasks):
-                records.append(record)
+    records = []
+    with tqdm(
+        total=patients, desc="cohort", unit="patient", disable=not progress
+    ) as bar:
+        if workers <= 1:
+            for task in tasks:
+                records.append(_write_one(task))
                 bar.update()
-    bar.close()
+        else:
+            with ProcessPoolExecutor(max_workers=workers) as pool:
+                for record in pool.map(_write_one, tasks):
+                    records.append(record)
+                    bar.update()
     cohort = {
         "format": "sono_drake.cohort/1",
         "label_map": "cads",
