@@ -247,3 +247,36 @@ def test_corrupt_cohort_leaves_nothing_that_looks_complete(
     (bad_json / "cohort.json").write_text("{ not json")
     with pytest.raises(DatasetError, match="not a valid cohort.json"):
         build_dataset(bad_json, tmp_path / "out3")
+
+
+def test_dataset_command_writes_a_complete_dataset(small_cohort, tmp_path, capsys):
+    out = tmp_path / "cli"
+    code = main(
+        [
+            "dataset",
+            "--cohort",
+            str(small_cohort),
+            "--out",
+            str(out),
+            "--workers",
+            "1",
+            "--test-patients",
+            "1",
+            "--starts-per-patient",
+            "2",
+            "--no-pictures",
+            "--cache-dir",
+            str(tmp_path / "cache"),
+        ]
+    )
+    assert code == 0
+    printed = capsys.readouterr().out
+    summary = json.loads((out / "summary.json").read_text())
+    assert f"{summary['trajectories']} trajectories" in printed
+    # 3 patients x 2 targets x 3 views x 2 starts, minus the QC rejections.
+    assert summary["target_views"] == 3 * 2 * 3
+    assert summary["start_poses"] == 3 * 2
+    planned = 3 * 2 * 3 * 2
+    assert summary["trajectories"] == planned - sum(summary["rejected"].values())
+    assert read_manifest(out)["splits"]["test"]["patients"] == summary["split"]["test"]
+    assert not (out / "pictures").exists()
