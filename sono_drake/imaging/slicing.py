@@ -3,8 +3,9 @@
 Each pixel centre of the probe grid (``ConvexProbe.grid_points_P``, in the x-z plane
 of P) is carried to B by X_BP and looked up in the label volume with the nearest
 voxel, exactly as ``LabelVolume.lookup`` (ties between two voxels round up).
-Pixels outside the sector, and points outside the volume array, read 0 (background); a pose partly or wholly outside
-the volume therefore gives a partial or empty image, never an exception.
+Pixels outside the sector, and points outside the volume array, read 0
+(background); a pose partly or wholly outside the volume therefore gives a partial
+or empty image, never an exception.
 
 Speed (why a numba kernel): the voxel coordinate of a pixel is an affine function of
 its (row, col), so per pose we fold inv(affine) @ X_BP into a 3x4 matrix once and the
