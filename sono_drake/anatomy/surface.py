@@ -244,16 +244,17 @@ class BodySurface:
         )
         points = np.full(origins.shape, np.nan)
         best = np.full(len(origins), np.inf)
-        if len(ray_index):
-            t = np.einsum(
-                "ij,ij->i", locations - origins[ray_index], directions[ray_index]
-            )
-            order = np.argsort(t)
-            for i in order:
-                r = ray_index[i]
-                if t[i] >= 0 and t[i] < best[r]:
-                    best[r] = t[i]
-                    points[r] = locations[i]
+        locations = np.asarray(locations, float).reshape(-1, 3)
+        ray_index = np.asarray(ray_index, np.int64)
+        t = np.einsum("ij,ij->i", locations - origins[ray_index], directions[ray_index])
+        ahead = t >= 0
+        t, rays, locations = t[ahead], ray_index[ahead], locations[ahead]
+        if len(t):
+            # Nearest hit per ray: sort by (ray, t) and keep each ray's first.
+            order = np.lexsort((t, rays))
+            first = order[np.r_[True, rays[order][1:] != rays[order][:-1]]]
+            best[rays[first]] = t[first]
+            points[rays[first]] = locations[first]
         return points, np.isfinite(best)
 
     # ---- (theta, height) parameterization -------------------------------------

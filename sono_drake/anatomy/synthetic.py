@@ -35,8 +35,6 @@ in which process.
 from __future__ import annotations
 
 import json
-import os
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -44,6 +42,7 @@ import numpy as np
 
 from sono_drake.anatomy.label_maps import load_label_map
 from sono_drake.anatomy.label_volume import LabelVolume
+from sono_drake.parallel import map_with_progress
 
 # CADS global ids used by the generator (FACTS.md).
 CADS_IDS = {
@@ -649,8 +648,6 @@ def write_cohort(
     cohort.json is the completion marker: it is written atomically after every
     patient file exists, so a directory without it is an unfinished cohort.
     """
-    from tqdm import tqdm
-
     if patients < 1:
         raise ValueError(f"patients must be >= 1, got {patients}")
     if not 0.75 <= spacing_mm <= 5.0:
@@ -659,20 +656,9 @@ def write_cohort(
     out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / "cohort.json").unlink(missing_ok=True)
     tasks = [(str(out_dir), seed, i, spacing_mm) for i in range(patients)]
-    workers = min(workers or os.cpu_count() or 1, patients)
-    records = []
-    with tqdm(
-        total=patients, desc="cohort", unit="patient", disable=not progress
-    ) as bar:
-        if workers <= 1:
-            for task in tasks:
-                records.append(_write_one(task))
-                bar.update()
-        else:
-            with ProcessPoolExecutor(max_workers=workers) as pool:
-                for record in pool.map(_write_one, tasks):
-                    records.append(record)
-                    bar.update()
+    records = map_with_progress(
+        _write_one, tasks, workers, desc="cohort", unit="patient", progress=progress
+    )
     cohort = {
         "format": "sono_drake.cohort/1",
         "label_map": "cads",

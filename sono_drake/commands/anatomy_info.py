@@ -13,15 +13,11 @@ from __future__ import annotations
 import argparse
 import json
 
+from sono_drake.commands import add_label_map_arguments
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("path", help="label map (.nii/.nii.gz) or per-class folder")
-    parser.add_argument(
-        "--label-map",
-        default="auto",
-        help="totalsegmentator | cads | <path.yaml> | auto (default)",
-    )
-    parser.add_argument("--ct", default=None, help="CT image (HU) for the body mask")
+    add_label_map_arguments(parser)
     parser.add_argument(
         "--json", action="store_true", help="print JSON instead of a table"
     )

@@ -9,16 +9,12 @@ from __future__ import annotations
 
 import argparse
 
+from sono_drake.commands import add_label_map_arguments
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("path", help="label map (.nii/.nii.gz) or per-class folder")
+    add_label_map_arguments(parser)
     parser.add_argument("--out", required=True, help="output PNG")
-    parser.add_argument(
-        "--label-map",
-        default="auto",
-        help="totalsegmentator | cads | <path.yaml> | auto (default)",
-    )
-    parser.add_argument("--ct", default=None, help="CT image (HU) for the body mask")
     parser.add_argument(
         "--targets",
         nargs="+",

@@ -27,18 +27,18 @@ import hashlib
 import json
 import os
 import time
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+from sono_drake.graph.anatomy_graph import TENSOR_KEYS as GRAPH_KEYS
 from sono_drake.graph.anatomy_graph import GraphBatch
+from sono_drake.parallel import map_with_progress
 from sono_drake.trajectories.paths import QC_CHECKS, PathConfig
 from sono_drake.trajectories.views import ViewCriteria
 
 PART_FORMAT = "sono_drake.dataset_part/1"
-GRAPH_KEYS = ("presence", "attributes", "pair_features", "relations")
 
 
 class DatasetError(ValueError):
@@ -176,10 +176,6 @@ def _check_header(patient_id: str, path: str) -> None:
 
 
 # ---- stage 1: one patient ----------------------------------------------------------
-def _empty_batch(schema) -> GraphBatch:
-    return GraphBatch.empty(0, schema)
-
-
 def _perturb_q(
     q: np.ndarray,
     count: int,
@@ -294,7 +290,7 @@ def build_patient(task: PatientTask) -> dict:
     graphs = (
         extractor.extract_at_poses(volume, poses)
         if len(poses)
-        else _empty_batch(schema)
+        else GraphBatch.empty(0, schema)
     )
     offsets = np.concatenate([[0], np.cumsum(lengths)[:-1]]).astype(np.int64)
     trajectories = (
@@ -313,10 +309,10 @@ def build_patient(task: PatientTask) -> dict:
     )
 
     # Goal sets (padded to M) and d_goal values for tau and the terminal check.
+    empty_goals = GraphBatch.empty(len(organs) * M, schema)
     goal_arrays = {
-        k: np.zeros(
-            (len(organs), M) + getattr(GraphBatch.empty(1, schema), k).shape[1:],
-            np.float32,
+        k: getattr(empty_goals, k).reshape(
+            (len(organs), M) + getattr(empty_goals, k).shape[1:]
         )
         for k in GRAPH_KEYS
     }
@@ -477,8 +473,6 @@ def build_dataset(
     progress: bool = True,
 ) -> dict:
     """Build the whole dataset (module docstring); returns summary.json's content."""
-    from tqdm import tqdm
-
     from sono_drake.data.store import write_dataset
 
     started = time.perf_counter()
@@ -493,20 +487,9 @@ def build_dataset(
         PatientTask(pid, i, path, lm, str(out_dir), config, cache_dir)
         for i, (pid, path, lm) in enumerate(entries)
     ]
-    workers = max(1, min(workers or os.cpu_count() or 1, len(tasks)))
-    summaries = []
-    with tqdm(
-        total=len(tasks), desc="dataset", unit="patient", disable=not progress
-    ) as bar:
-        if workers == 1:
-            for task in tasks:
-                summaries.append(build_patient(task))
-                bar.update()
-        else:
-            with ProcessPoolExecutor(max_workers=workers) as pool:
-                for summary in pool.map(build_patient, tasks):
-                    summaries.append(summary)
-                    bar.update()
+    summaries = map_with_progress(
+        build_patient, tasks, workers, desc="dataset", unit="patient", progress=progress
+    )
     parts = {pid: dict(np.load(out_dir / "parts" / f"{pid}.npz")) for pid in ids}
 
     # tau from training patients only.

@@ -18,13 +18,12 @@ from __future__ import annotations
 
 import numpy as np
 
+from sono_drake.graph.anatomy_graph import TENSOR_KEYS as GRAPH_KEYS
 from sono_drake.imaging.poses import (
     invert_pose,
     rotation_matrix_from_vector,
     rotation_vector_from_matrix,
 )
-
-GRAPH_KEYS = ("presence", "attributes", "pair_features", "relations")
 
 
 def encode_actions(A: np.ndarray) -> np.ndarray:

@@ -39,8 +39,10 @@ from pathlib import Path
 
 import numpy as np
 
+from sono_drake.graph.anatomy_graph import TENSOR_KEYS as GRAPH_KEYS
+
 FORMAT = "sono_drake.sg_pose_dataset/1"
-GRAPH_KEYS = ("presence", "attributes", "pair_features", "relations")
+
 # Stored dtype per graph key (presence / relations are 0/1).
 GRAPH_DTYPES = {
     "presence": np.uint8,

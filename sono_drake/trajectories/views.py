@@ -162,15 +162,10 @@ def find_target_views(
         batches.append(graphs)
         clipped.append((images[:, border] == label).any(axis=1))
     if batches:
-        graphs = GraphBatch(
-            *(np.concatenate([getattr(b, k) for b in batches]) for k in _KEYS),
-            schema=schema,
-        )
+        graphs = GraphBatch.concatenate(batches)
         clipped = np.concatenate(clipped)
     else:
-        graphs = GraphBatch(
-            *(np.zeros((0,) + s) for s in _shapes(schema)), schema=schema
-        )
+        graphs = GraphBatch.empty(0, schema)
         clipped = np.zeros(0, bool)
     attributes = graphs.attributes[:, node]
     present = graphs.presence[:, node] > 0.5
@@ -198,18 +193,6 @@ def find_target_views(
         graphs=graphs[chosen_index],
         scores=score[chosen_index],
         qualifying=int(qualifies.sum()),
-    )
-
-
-_KEYS = ("presence", "attributes", "pair_features", "relations")
-
-
-def _shapes(schema):
-    return (
-        (schema.num_nodes,),
-        (schema.num_nodes, schema.num_attributes),
-        (schema.num_pairs, schema.num_pair_features),
-        (schema.num_relations,),
     )
 
 

@@ -59,6 +59,13 @@ def default_volume(synthetic_patient) -> LabelVolume:
 def reference_arm_plant() -> MultibodyPlant:
     """Arm + probe assembled here from the model files, not by sim/station.py."""
     plant = MultibodyPlant(0.0)
+    add_reference_arm(plant)
+    plant.Finalize()
+    return plant
+
+
+def add_reference_arm(plant: MultibodyPlant):
+    """Add the iiwa7 and the probe welded to its flange; returns (iiwa, probe)."""
     parser = Parser(plant)
     parser.package_map().AddPackageXml(str(MODELS_DIR / "package.xml"))
     (iiwa,) = parser.AddModels(url="package://sono_drake/iiwa7/iiwa7.sdf")
@@ -67,5 +74,4 @@ def reference_arm_plant() -> MultibodyPlant:
     plant.WeldFrames(
         plant.GetFrameByName("iiwa_flange", iiwa), plant.GetFrameByName("probe", probe)
     )
-    plant.Finalize()
-    return plant
+    return iiwa, probe

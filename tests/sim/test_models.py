@@ -5,25 +5,17 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from pydrake.geometry import Capsule
-from pydrake.multibody.parsing import Parser
 from pydrake.multibody.plant import AddMultibodyPlantSceneGraph
 from pydrake.systems.framework import DiagramBuilder
 
-from sono_drake.sim.scenario import MODELS_DIR
+from .conftest import add_reference_arm
 
 
 @pytest.fixture(scope="module")
 def models():
     builder = DiagramBuilder()
     plant, scene_graph = AddMultibodyPlantSceneGraph(builder, 0.001)
-    parser = Parser(plant)
-    parser.package_map().AddPackageXml(str(MODELS_DIR / "package.xml"))
-    (iiwa,) = parser.AddModels(url="package://sono_drake/iiwa7/iiwa7.sdf")
-    (probe,) = parser.AddModels(url="package://sono_drake/probe/convex_probe.sdf")
-    plant.WeldFrames(plant.world_frame(), plant.GetFrameByName("iiwa_link_0", iiwa))
-    plant.WeldFrames(
-        plant.GetFrameByName("iiwa_flange", iiwa), plant.GetFrameByName("probe", probe)
-    )
+    iiwa, probe = add_reference_arm(plant)
     plant.Finalize()
     return plant, scene_graph, iiwa, probe
 
