@@ -19,6 +19,8 @@ import argparse
 import importlib
 import sys
 
+from sono_drake.errors import SonoDrakeError
+
 # subcommand -> (module under sono_drake.commands, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
     "cohort": ("cohort", "write the synthetic cohort (NIfTI label maps)"),
@@ -29,9 +31,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "run": ("run", "simulate one Drake scenario"),
 }
 
-
-class UserError(Exception):
-    """A problem the user can fix; printed as one line, exit code 2."""
+# Kept as the name commands already raise; the whole project shares one base class.
+UserError = SonoDrakeError
 
 
 def _load(module_name: str):
@@ -72,23 +73,11 @@ def main(argv: list[str] | None = None) -> int:
     if not getattr(args, "_module", None):
         parser.print_help()
         return 0 if args.command is None else 2
-    from sono_drake.anatomy.label_maps import LabelMapError
-    from sono_drake.anatomy.nifti import AnatomyInputError
-    from sono_drake.data.build import DatasetError
-
     try:
         return int(args._module.main(args) or 0)
-    except (
-        UserError,
-        AnatomyInputError,
-        LabelMapError,
-        DatasetError,
-        FileNotFoundError,
-    ) as error:
-        print(f"sono-drake {args.command}: error: {error}", file=sys.stderr)
-        return 2
-    except ValueError as error:
-        print(f"sono-drake {args.command}: error: {error}", file=sys.stderr)
+    except SonoDrakeError as error:
+        message = " ".join(str(error).split())  # always one line
+        print(f"sono-drake {args.command}: error: {message}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print(f"sono-drake {args.command}: interrupted", file=sys.stderr)

@@ -23,6 +23,8 @@ from pathlib import Path
 import numpy as np
 import yaml
 
+from sono_drake.errors import SonoDrakeError
+
 # The default schema: fixed node identities, in label order (label n + 1).
 DEFAULT_NODE_NAMES: tuple[str, ...] = (
     "liver",
@@ -41,7 +43,7 @@ SHIPPED_LABEL_MAPS = {
 }
 
 
-class LabelMapError(ValueError):
+class LabelMapError(SonoDrakeError, ValueError):
     """A label map (YAML) or its use on a volume is wrong."""
 
 

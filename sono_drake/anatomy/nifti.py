@@ -35,11 +35,12 @@ from sono_drake.anatomy.label_maps import (
     load_label_map,
 )
 from sono_drake.anatomy.label_volume import LabelVolume
+from sono_drake.errors import SonoDrakeError
 
 NIFTI_SUFFIXES = (".nii", ".nii.gz")
 
 
-class AnatomyInputError(ValueError):
+class AnatomyInputError(SonoDrakeError, ValueError):
     """Bad label-map input: the message is meant for the user, one line."""
 
 

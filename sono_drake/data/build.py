@@ -32,6 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
+from sono_drake.errors import SonoDrakeError
 from sono_drake.graph.anatomy_graph import TENSOR_KEYS as GRAPH_KEYS
 from sono_drake.graph.anatomy_graph import GraphBatch
 from sono_drake.parallel import map_with_progress
@@ -41,7 +42,7 @@ from sono_drake.trajectories.views import ViewCriteria
 PART_FORMAT = "sono_drake.dataset_part/1"
 
 
-class DatasetError(ValueError):
+class DatasetError(SonoDrakeError, ValueError):
     """A cohort or dataset problem the user can fix (one line)."""
 
 

@@ -1,0 +1,77 @@
+"""Atomic file writes: write to a temporary name beside the target, then rename.
+
+A crash or an interrupt never leaves a half-written file under the final name, and
+a reader never sees one: ``os.replace`` is atomic on one file system.  The temporary
+name starts with a dot and carries the process id, so two processes writing the same
+target never share a temporary file.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Callable
+from pathlib import Path
+
+from sono_drake.errors import OutputPathError
+
+
+def atomic_write(path: str | Path, write: Callable[[Path], None]) -> Path:
+    """Call ``write(tmp_path)``, then rename the temporary file to ``path``.
+
+    ``write`` must create the file at the path it is given (any writer that takes a
+    file name: ``np.save`` with an explicit file handle, ``fig.savefig``,
+    ``nib.save``...).  The temporary name keeps the target's suffixes, so writers
+    that infer the format from the name still do.  Returns ``path``.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    suffix = "".join(path.suffixes)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp{suffix}")
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+    return path
+
+
+def atomic_write_text(path: str | Path, text: str) -> Path:
+    """Write ``text`` (UTF-8) to ``path`` atomically."""
+    return atomic_write(path, lambda tmp: tmp.write_text(text, encoding="utf-8"))
+
+
+def atomic_write_json(path: str | Path, data, indent: int | None = 1) -> Path:
+    """Write ``data`` as JSON to ``path`` atomically (keys in insertion order)."""
+    return atomic_write_text(path, json.dumps(data, indent=indent) + "\n")
+
+
+def atomic_write_bytes(path: str | Path, data: bytes) -> Path:
+    """Write ``data`` to ``path`` atomically."""
+    return atomic_write(path, lambda tmp: tmp.write_bytes(data))
+
+
+def prepare_output_dir(path: str | Path, what: str = "output folder") -> Path:
+    """Create ``path`` as a folder (parents too) or raise one clear OutputPathError.
+
+    Refuses an existing file, a path under a file, and a folder this process cannot
+    write into, before any work starts.
+    """
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise OutputPathError(f"{what} {path} is an existing file, not a folder")
+    for parent in path.parents:
+        if parent.exists():
+            if not parent.is_dir():
+                raise OutputPathError(f"{what} {path} lies under the file {parent}")
+            break
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as error:
+        raise OutputPathError(
+            f"cannot create {what} {path}: {error.strerror}"
+        ) from None
+    if not os.access(path, os.W_OK | os.X_OK):
+        raise OutputPathError(f"{what} {path} is not writable")
+    return path

@@ -1,0 +1,18 @@
+"""One error base class for problems a user can fix.
+
+Every module raises a subclass of ``SonoDrakeError`` (or the class itself) for bad
+input, a bad configuration or an unusable output path; the CLI catches exactly this
+class and prints ``sono-drake <command>: error: <message>`` on one line with exit
+code 2.  Programming errors (a plain ValueError, TypeError, ...) are NOT caught, so
+they keep their traceback.
+"""
+
+from __future__ import annotations
+
+
+class SonoDrakeError(Exception):
+    """A problem the user can fix; the CLI prints it as one line, exit code 2."""
+
+
+class OutputPathError(SonoDrakeError):
+    """An output folder that cannot be used (a file, under a file, not writable)."""
