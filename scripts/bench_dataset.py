@@ -4,7 +4,9 @@ Writes a 24-patient cohort (1.5 mm; not timed as part of the figure), then times
 `build_dataset` end to end (target views + trajectories + SGs + samples) with a cold
 skin-mesh cache.  Prints e.g.
   `dataset: 24 patients, 1872 trajectories, 170000 waypoints, 168000 samples in 95.0 s`
-Goal: >= 1,800 trajectories and >= 60,000 waypoints in <= 600 s on 2 cores.
+Goal: >= 1,800 trajectories and >= 50,000 waypoints in <= 600 s on 2 cores; also
+prints the waypoint and step statistics (goal: 25-45 waypoints per trajectory on
+average, a K = 10 future spanning >= 35 mm) and the peak memory per patient.
 Usage: python scripts/bench_dataset.py [--patients 24] [--workers 2] [--keep DIR]
 """
 
@@ -49,7 +51,22 @@ def main() -> None:
     print(
         f"dataset: {summary['patients']} patients, {summary['trajectories']} "
         f"trajectories, {summary['waypoints']} waypoints, {samples} samples "
-        f"in {seconds:.1f} s (goal: >= 1800 / >= 60000 in <= 600 s)"
+        f"in {seconds:.1f} s (goal: >= 1800 / >= 50000 in <= 600 s)"
+    )
+    w = summary["waypoints_per_trajectory"]
+    print(
+        f"waypoints per trajectory: mean {w['mean']:.1f}, median {w['median']:.0f}, "
+        f"max {w['max']} (goal: mean 25-45); K={summary['future_travel_mm']['k']} "
+        f"future travel {summary['future_travel_mm']['mean']:.1f} mm (goal >= 35)"
+    )
+    print(
+        f"steps: {summary['step_mm']['mean']:.2f} mm (p95 "
+        f"{summary['step_mm']['p95']:.2f}), {summary['step_deg']['mean']:.2f} deg "
+        f"(p95 {summary['step_deg']['p95']:.2f}); rejected {summary['rejected']}; "
+        f"relation slots {summary['relation_slots']['pruned']} of "
+        f"{summary['relation_slots']['layout_size']}; tau "
+        f"{summary['tau']['tau']:.3f}; peak RSS per patient "
+        f"{summary['peak_rss_mb']:.0f} MB"
     )
 
 

@@ -12,9 +12,11 @@ coordinates stay exact), and the affine is converted from millimetres to metres.
 
 The body (skin) mask, in order of preference:
 1. body labels named by the label map (``body.ids`` in a multi-label file, or a
-   ``body.nii.gz`` class file in a folder, e.g. TotalSegmentator's `body` task);
-2. the CT image, when given: voxels above -500 HU, the largest connected component,
-   holes filled slice by slice (axial) and in 3-D;
+   ``body.nii.gz`` class file in a folder, e.g. TotalSegmentator's `body` task), or
+   a body-mask file given explicitly (``body=``);
+2. the CT image, when given (on the label map's grid, or on a larger grid with the
+   same axes and spacing that holds it, e.g. more slices): voxels above -500 HU,
+   the largest connected component, holes filled slice by slice (axial) and in 3-D;
 3. otherwise the filled hull of all labelled tissue: every non-zero label (nodes and
    non-node classes alike, e.g. CADS subcutaneous tissue), closed with a 3-voxel
    structuring element, holes filled axially and in 3-D.  With maps that label the
@@ -137,25 +139,70 @@ def _volume(
     )
 
 
+def _on_label_grid(
+    data: np.ndarray, affine_mm: np.ndarray, shape: tuple, label_affine_mm: np.ndarray
+) -> np.ndarray | None:
+    """``data`` resampled to the label grid when it is the same grid or a larger one
+    (same axes and spacing, the label grid's voxels at integer offsets inside it);
+    None otherwise."""
+    if not np.allclose(affine_mm[:3, :3], label_affine_mm[:3, :3], atol=1e-4):
+        return None
+    offset = np.linalg.solve(
+        affine_mm[:3, :3], label_affine_mm[:3, 3] - affine_mm[:3, 3]
+    )
+    start = np.rint(offset)
+    if not np.allclose(offset, start, atol=1e-3):
+        return None
+    start = start.astype(int)
+    stop = start + np.asarray(shape)
+    if np.any(start < 0) or np.any(stop > np.asarray(data.shape)):
+        return None
+    return data[tuple(slice(a, b) for a, b in zip(start, stop, strict=True))]
+
+
 def _load_ct_body(ct: str | Path, shape: tuple, affine_mm: np.ndarray) -> np.ndarray:
+    """Body mask from a CT on the label map's grid, or on a larger grid that holds
+    it (e.g. a CT with more slices than its segmentation)."""
     ct_data, ct_affine, _ = _read_canonical(Path(ct))
-    if ct_data.shape != shape or not np.allclose(ct_affine, affine_mm, atol=1e-3):
+    ct_data = _on_label_grid(ct_data, ct_affine, shape, affine_mm)
+    if ct_data is None:
         raise AnatomyInputError(
-            f"CT {ct} does not share the label map's grid "
-            f"(shape {ct_data.shape} vs {shape})"
+            f"CT {ct} does not share the label map's grid (nor contain it at an "
+            f"integer voxel offset with the same spacing); label shape {shape}"
         )
     return body_from_ct(ct_data.astype(np.float32))
 
 
+def _load_body_mask(
+    body: str | Path, shape: tuple, affine_mm: np.ndarray
+) -> np.ndarray:
+    """A body (skin) mask file on the label grid (or a larger one holding it)."""
+    data, body_affine, _ = _read_canonical(Path(body))
+    mask = _on_label_grid(
+        _as_integer_labels(data, Path(body)) > 0, body_affine, shape, affine_mm
+    )
+    if mask is None:
+        raise AnatomyInputError(f"body mask {body} does not share the label map's grid")
+    if not mask.any():
+        raise AnatomyInputError(f"body mask {body} is empty")
+    return mask
+
+
 def load_label_volume(
-    path: str | Path, label_map: str = "auto", ct: str | Path | None = None
+    path: str | Path,
+    label_map: str = "auto",
+    ct: str | Path | None = None,
+    body: str | Path | None = None,
 ) -> LabelVolume:
     """Load a label map (file or per-class folder) as a LabelVolume in B (metres).
 
     Args:
         path: a multi-label .nii/.nii.gz file, or a folder of <class>.nii.gz masks.
         label_map: 'auto', 'totalsegmentator', 'cads' or a path to a YAML file.
-        ct: optional CT image (HU) on the same grid, used for the body mask.
+        ct: optional CT image (HU) on the same grid (or a larger grid holding it,
+            e.g. more slices), used for the body mask (rule 2).
+        body: optional body-mask file (e.g. TotalSegmentator's `body` task) on the
+            same grid; it takes precedence over the CT (rule 1).
     Raises:
         AnatomyInputError / LabelMapError with a one-line message on bad input.
     """
@@ -163,7 +210,7 @@ def load_label_volume(
     if not path.exists():
         raise AnatomyInputError(f"file not found: {path}")
     if path.is_dir():
-        return _load_folder(path, label_map, ct)
+        return _load_folder(path, label_map, ct, body)
     data, affine_mm, orientation = _read_canonical(path)
     ids = _as_integer_labels(data, path)
     if ids.size == 0 or not ids.any():
@@ -185,6 +232,9 @@ def load_label_volume(
     if mapping.body_ids and np.isin(ids, mapping.body_ids).any():
         body = np.isin(ids, mapping.body_ids) | (labels > 0)
         body_source = "body labels"
+    elif body is not None:
+        body = _load_body_mask(body, ids.shape, affine_mm) | (labels > 0)
+        body_source = "body mask file"
     elif ct is not None:
         body = _load_ct_body(ct, ids.shape, affine_mm) | (labels > 0)
         body_source = "ct threshold"
@@ -206,7 +256,7 @@ def _id_summary(present: np.ndarray) -> str:
     return text + (", ..." if len(ids) > 8 else "")
 
 
-def _load_folder(folder: Path, label_map: str, ct) -> LabelVolume:
+def _load_folder(folder: Path, label_map: str, ct, body_file=None) -> LabelVolume:
     mapping = load_label_map("totalsegmentator" if label_map == "auto" else label_map)
     files = {
         f.name.split(".nii")[0]: f for f in sorted(folder.iterdir()) if _is_nifti(f)
@@ -242,7 +292,10 @@ def _load_folder(folder: Path, label_map: str, ct) -> LabelVolume:
         )
     body = None
     body_source = "hull of labelled tissue"
-    for cls in mapping.body_classes:
+    if body_file is not None:
+        body = _load_body_mask(body_file, labels.shape, reference_affine)
+        body_source = "body mask file"
+    for cls in mapping.body_classes if body is None else ():
         if cls in files:
             data, affine_mm, _ = _read_canonical(files[cls])
             body = _as_integer_labels(data, files[cls]) > 0

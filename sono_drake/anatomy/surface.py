@@ -23,6 +23,18 @@ that surface.  The anterior/lateral abdomen is ``ABDOMEN_THETA`` (-100..+100 deg
 anterior wall to both flanks) x the height range with at least ``margin`` from the
 scan's ends.
 
+Cut faces are not skin.  A real CT is cut at its top and bottom (and often at the
+sides, by the field of view or the table); where the body mask touches a face of the
+volume, the mesh closes along that face only because of the padding, and those caps
+(and the skin distorted by the blur next to them) are not skin a probe can touch.  The
+rule: every face of the voxel grid that a body voxel touches is a *cut plane* (in B,
+at the outer boundary of the border voxels); a point is on real skin only if it lies
+at least ``SurfaceSettings.cut_margin_mm`` inside every cut plane
+(``on_real_skin``).  The margin covers the blur (2 sigma) and the marching-cubes
+stride.  The (theta, height) map records which table cells are real skin, and
+``abdomen_region`` spans only heights that have real skin; its ``margin`` applies to
+ends of the mesh that are NOT cut (a scan that really ends at the body's end).
+
 Meshes are cached as .npz under ``cache_dir`` (default ``$SONO_DRAKE_CACHE`` or
 ``~/.cache/sono_drake``), keyed by a hash of the mask, the affine and the settings.
 """
@@ -60,12 +72,17 @@ class SurfaceSettings:
     # Parameterization table resolution (deg, mm).
     theta_step_deg: float = 1.0
     height_step_mm: float = 2.0
+    # Skin closer than this (mm) to a cut face of the volume is not real skin (see
+    # module docstring): 2 sigma of the 3 mm blur plus a 6 mm marching-cubes stride.
+    cut_margin_mm: float = 12.0
 
     def __post_init__(self) -> None:
         if self.smoothing_mm < 0:
             raise ValueError(f"smoothing_mm must be >= 0, got {self.smoothing_mm}")
         if self.step_voxels < 1:
             raise ValueError(f"step_voxels must be >= 1, got {self.step_voxels}")
+        if self.cut_margin_mm < 0:
+            raise ValueError(f"cut_margin_mm must be >= 0, got {self.cut_margin_mm}")
 
 
 def _point_triangle_closest(p, a, b, c):
@@ -124,6 +141,7 @@ class BodySurface:
         axis_xy: np.ndarray,
         height_range: tuple[float, float],
         settings: SurfaceSettings = SurfaceSettings(),
+        cut_planes: np.ndarray | None = None,
     ):
         import trimesh
 
@@ -135,6 +153,10 @@ class BodySurface:
         self._triangles = np.asarray(self.mesh.triangles, dtype=float)
         self._centroid_tree = cKDTree(self._triangles.mean(axis=1))
         self._radius_table = None
+        # (F, 4) cut planes [n_B, c]: n . p + c = depth inside the volume (metres).
+        self.cut_planes = (
+            np.zeros((0, 4)) if cut_planes is None else np.asarray(cut_planes, float)
+        )
 
     # ---- construction ---------------------------------------------------------
     @classmethod
@@ -161,6 +183,7 @@ class BodySurface:
                 data["axis_xy"],
                 tuple(data["height_range"]),
                 settings,
+                data["cut_planes"],
             )
         vertices, faces = _skin_mesh(volume, settings)
         body_ijk = np.argwhere(volume.body)
@@ -174,6 +197,7 @@ class BodySurface:
             centroid[:2],
             (float(z_values.min()), float(z_values.max())),
             settings,
+            cut_planes_of(volume),
         )
         if use_cache:
             cache_path.mkdir(parents=True, exist_ok=True)
@@ -184,9 +208,24 @@ class BodySurface:
                 faces=faces,
                 axis_xy=surface.axis_xy,
                 height_range=np.array(surface.height_range),
+                cut_planes=surface.cut_planes,
             )
             tmp.replace(cache_file)
         return surface
+
+    # ---- real skin --------------------------------------------------------------
+    def cut_depth(self, p_B: np.ndarray) -> np.ndarray:
+        """Distance (m) of points (..., 3) inside the nearest cut plane (inf: none)."""
+        p = np.asarray(p_B, float)
+        if len(self.cut_planes) == 0:
+            return np.full(p.shape[:-1], np.inf)
+        depth = p @ self.cut_planes[:, :3].T + self.cut_planes[:, 3]
+        return depth.min(axis=-1)
+
+    def on_real_skin(self, p_B: np.ndarray) -> np.ndarray:
+        """True where points (..., 3) are at least the cut margin inside every cut
+        plane of the volume (module docstring): skin a probe may touch."""
+        return self.cut_depth(p_B) >= self.settings.cut_margin_mm * 1e-3
 
     # ---- closest points -------------------------------------------------------
     def closest_points(self, p_B: np.ndarray, candidates: int = 12):
@@ -268,7 +307,17 @@ class BodySurface:
             directions = np.stack([np.sin(thetas), np.cos(thetas)], -1)  # (T, 2)
             for j, height in enumerate(heights):
                 radius[:, j] = self._section_radii(height, directions)
-            self._radius_table = (thetas, heights, radius)
+            T, H = np.meshgrid(thetas, heights, indexing="ij")
+            points = np.stack(
+                [
+                    self.axis_xy[0] + radius * np.sin(T),
+                    self.axis_xy[1] + radius * np.cos(T),
+                    H,
+                ],
+                -1,
+            )
+            real = np.isfinite(radius) & self.on_real_skin(points)
+            self._radius_table = (thetas, heights, radius, real)
         return self._radius_table
 
     def _section_radii(self, height: float, directions: np.ndarray) -> np.ndarray:
@@ -292,15 +341,22 @@ class BodySurface:
         t = np.where(valid, t, -np.inf).max(axis=1)
         return np.where(np.isfinite(t), t, np.nan)
 
-    def param_to_point(self, theta: np.ndarray, height: np.ndarray):
-        """Skin points and outward normals at (theta (rad), height (m)) arrays."""
-        thetas, heights, radius = self._radius_grid()
+    def param_to_point(self, theta: np.ndarray, height: np.ndarray, clip: bool = False):
+        """Skin points and outward normals at (theta (rad), height (m)) arrays.
+
+        Heights outside the tabulated range raise ValueError, or with ``clip`` are
+        clamped to it (the point then lies at the mesh's end, which is never real
+        skin where the scan is cut: callers' real-skin checks reject it).
+        """
+        thetas, heights, radius, _ = self._radius_grid()
         theta = np.asarray(theta, float)
         height = np.asarray(height, float)
         wrapped = (theta + np.pi) % (2 * np.pi) - np.pi
         ti = np.clip(
             (wrapped - thetas[0]) / (thetas[1] - thetas[0]), 0, len(thetas) - 1.000001
         )
+        if clip:
+            height = np.clip(height, heights[0], heights[-1])
         hi = (height - heights[0]) / (heights[1] - heights[0])
         if np.any((hi < 0) | (hi > len(heights) - 1)):
             raise ValueError(
@@ -334,12 +390,81 @@ class BodySurface:
         return theta, p[..., 2].copy()
 
     def abdomen_region(self, margin: float = 0.03) -> dict:
-        """The anterior/lateral abdomen in (theta, height): rad and metres."""
-        _, heights, _ = self._radius_grid()
-        return {
-            "theta": ABDOMEN_THETA,
-            "height": (float(heights[0] + margin), float(heights[-1] - margin)),
-        }
+        """The anterior/lateral abdomen in (theta, height): rad and metres.
+
+        Heights span the real skin of the abdomen window (cut faces excluded, see the
+        module docstring); ``margin`` (m) is kept from mesh ends that are not cut.
+        Raises SurfaceError when no real skin is left (a slab thinner than twice the
+        cut margin).
+        """
+        thetas, heights, _, real = self._radius_grid()
+        window = (thetas >= ABDOMEN_THETA[0]) & (thetas <= ABDOMEN_THETA[1])
+        rows = real[window].any(axis=0)
+        if not rows.any():
+            raise SurfaceError(
+                "no real skin in the abdomen window: the scan's cut faces leave "
+                f"nothing (height range {1e3 * (heights[-1] - heights[0]):.0f} mm, "
+                f"cut margin {self.settings.cut_margin_mm:g} mm)"
+            )
+        lo, hi = float(heights[rows][0]), float(heights[rows][-1])
+        bottom_cut, top_cut = self._cut_ends()
+        if not bottom_cut:
+            lo = max(lo, float(heights[0] + margin))
+        if not top_cut:
+            hi = min(hi, float(heights[-1] - margin))
+        if hi <= lo:
+            raise SurfaceError(
+                f"the real skin band is {1e3 * max(hi - lo, 0):.0f} mm tall, too thin "
+                f"to scan (cut margin {self.settings.cut_margin_mm:g} mm at each cut "
+                "end of the scan)"
+            )
+        return {"theta": ABDOMEN_THETA, "height": (lo, hi)}
+
+    def _cut_ends(self) -> tuple[bool, bool]:
+        """Whether the mesh's lower / upper end (in z_B) lies on a cut plane."""
+        if len(self.cut_planes) == 0:
+            return False, False
+        normals_z = self.cut_planes[:, 2]
+        return bool((normals_z > 0.5).any()), bool((normals_z < -0.5).any())
+
+    def real_skin_fraction(self) -> float:
+        """Fraction of the abdomen window's table cells that are real skin."""
+        thetas, _, radius, real = self._radius_grid()
+        window = (thetas >= ABDOMEN_THETA[0]) & (thetas <= ABDOMEN_THETA[1])
+        finite = np.isfinite(radius[window])
+        return float(real[window].sum() / max(finite.sum(), 1))
+
+
+class SurfaceError(ValueError):
+    """A volume whose skin cannot serve as a scanning surface."""
+
+
+def cut_planes_of(volume: LabelVolume) -> np.ndarray:
+    """Cut planes of a volume: one per grid face that a body voxel touches.
+
+    Returns (F, 4) rows [n_B, c] with n the unit normal pointing into the volume, so
+    that n . p_B + c is the depth (m) of p_B inside that face; the plane lies on the
+    outer boundary of the border voxels (index -0.5 or n - 0.5).
+    """
+    body = volume.body
+    affine = np.asarray(volume.affine, float)
+    rows = []
+    for axis in range(3):
+        size = body.shape[axis]
+        for side, index, boundary in ((+1, 0, -0.5), (-1, size - 1, size - 0.5)):
+            if not body.take(index, axis=axis).any():
+                continue
+            # Plane normal in B: the gradient of the voxel coordinate along ``axis``
+            # (a row of the inverse affine), pointing into the volume.
+            gradient = np.linalg.inv(affine[:3, :3])[axis]
+            norm = np.linalg.norm(gradient)
+            n = side * gradient / norm
+            # A point on the plane: any voxel centre with that coordinate at boundary.
+            ijk = np.zeros(3)
+            ijk[axis] = boundary
+            p = affine[:3, :3] @ ijk + affine[:3, 3]
+            rows.append(np.concatenate([n, [-float(n @ p)]]))
+    return np.array(rows, float).reshape(-1, 4)
 
 
 def _skin_mesh(volume: LabelVolume, settings: SurfaceSettings):

@@ -3,9 +3,16 @@ trajectories, scene graphs at every waypoint, and samples (H history pairs, the
 current action, the goal set, K futures), split patient-disjoint.
 
 The cohort is a `sono-drake cohort` directory (cohort.json) or a directory of label
-maps (*.nii.gz files, or sub-folders holding labels.nii.gz).  Writes DIR/train/,
-DIR/test/ (arrays), DIR/manifest.json, DIR/normalization.json, DIR/pictures/ and,
-last, DIR/summary.json.  Rerunning an interrupted build resumes it.  Example:
+maps (*.nii.gz files, or sub-folders holding labels.nii.gz).  Real CT label maps
+(TotalSegmentator `total`, CADS) work as they come: any orientation, cut at the
+scan's ends (cut faces are not skin), organs missing.  A CT (`<patient>/ct.nii.gz`
+or --ct-pattern) or a body mask (`<patient>/body.nii.gz`) beside the labels gives
+the body mask, exactly as `anatomy-info --ct` does.  A patient that yields nothing
+is reported with its reason and the build goes on.
+
+Writes DIR/train/, DIR/test/ (arrays), DIR/manifest.json, DIR/normalization.json,
+DIR/pictures/ and, last, DIR/summary.json.  Rerunning an interrupted build resumes
+it; a patient whose inputs or settings changed is rebuilt.  Example:
 
   sono-drake dataset --cohort out/cohort --out out/dataset --workers 2 --seed 0
 """
@@ -49,6 +56,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="start poses per patient (default 14)",
     )
     parser.add_argument(
+        "--ct-pattern",
+        default=None,
+        help="CT file of each patient, relative to the cohort folder, with "
+        "{patient} for the patient id (e.g. 'ct/{patient}.nii.gz'); default: "
+        "<patient>/ct.nii.gz when present",
+    )
+    parser.add_argument(
         "--no-pictures", action="store_true", help="skip the per-patient PNGs"
     )
     parser.add_argument(
@@ -61,16 +75,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def main(args: argparse.Namespace) -> int:
     from dataclasses import replace
 
-    from sono_drake.data.build import DatasetConfig, build_dataset
+    from sono_drake.data.build import DatasetConfig, DatasetError, build_dataset
     from sono_drake.trajectories.paths import PathConfig
 
-    config = DatasetConfig(
-        targets=tuple(args.targets),
-        test_patients=args.test_patients,
-        seed=args.seed,
-        paths=replace(PathConfig(), starts_per_patient=args.starts_per_patient),
-        pictures=not args.no_pictures,
-    )
+    if args.workers is not None and args.workers < 1:
+        raise DatasetError(f"--workers must be >= 1, got {args.workers}")
+    try:
+        config = DatasetConfig(
+            targets=tuple(args.targets),
+            test_patients=args.test_patients,
+            seed=args.seed,
+            paths=replace(PathConfig(), starts_per_patient=args.starts_per_patient),
+            pictures=not args.no_pictures,
+        )
+    except ValueError as error:  # the values came from the command line
+        raise DatasetError(str(error)) from None
     summary = build_dataset(
         args.cohort,
         args.out,
@@ -78,6 +97,7 @@ def main(args: argparse.Namespace) -> int:
         workers=args.workers,
         label_map=args.label_map,
         cache_dir=args.cache_dir,
+        ct_pattern=args.ct_pattern,
     )
     samples = summary["samples"]
     print(
@@ -86,6 +106,16 @@ def main(args: argparse.Namespace) -> int:
         f"samples train {samples.get('train', 0)} / test {samples.get('test', 0)}; "
         f"tau {summary['tau']['tau']:.4f}; {summary['seconds']:.0f} s -> {args.out}"
     )
+    per_trajectory = summary["waypoints_per_trajectory"]
+    print(
+        f"waypoints per trajectory mean {per_trajectory['mean']:.1f} / median "
+        f"{per_trajectory['median']:.0f} / max {per_trajectory['max']}; steps "
+        f"{summary['step_mm']['mean']:.2f} mm, {summary['step_deg']['mean']:.2f} deg "
+        f"on average; relation slots {summary['relation_slots']['pruned']} of "
+        f"{summary['relation_slots']['layout_size']}"
+    )
+    for entry in summary["failed_patients"]:
+        print(f"warning: {entry['patient']} skipped: {entry['reason']}")
     rejected = {k: v for k, v in summary["rejected"].items() if v}
     if rejected:
         print("rejected by QC: " + ", ".join(f"{k} {v}" for k, v in rejected.items()))

@@ -3,22 +3,39 @@
 Two stages:
 
 1. ``build_patient(task)`` — a plain function of one patient (runs in a process
-   pool here; unchanged on a distributed engine such as Ray): load the label map,
-   build the skin surface, find the target views of every target organ, sample
-   start poses, plan and quality-control every start x view trajectory, extract the
-   SG at every waypoint, and compute the d_goal values that calibrate tau.  It writes
-   one part file ``DIR/parts/<patient>.npz`` atomically, so an interrupted run is
-   resumed by running the same command again (parts made with the same settings are
-   reused; their settings hash is stored inside).
-2. ``build_dataset(...)`` — split patients (patient-disjoint, seeded), calibrate tau
-   on the training patients' d_goal values, apply the terminal QC check, merge the
-   parts into per-split arrays (``data.store``), compute normalisation statistics on
-   the training split, and write manifest.json and summary.json last (the markers of
-   a complete dataset; both are removed when a build starts).
+   pool here; unchanged on a distributed engine such as Ray): load the label map
+   (and its CT or body mask), build the skin surface (cut faces of the scan are not
+   skin), find the target views of every target organ, sample start poses, plan,
+   re-time and quality-control every start x view trajectory, extract the SG at
+   every waypoint, and compute the d_goal values that calibrate tau and drive the
+   terminal check.  It writes one part file ``DIR/parts/<patient>.npz`` atomically.
+   The part records the hash of everything it depends on (``part_key``: the
+   settings, the sensing config and the CONTENT of the label map / CT / body mask
+   files), so a rerun reuses a part only when nothing it depends on changed, and
+   rebuilds it otherwise (another cohort in the same folder, an edited file).  A
+   part whose pictures are missing is rebuilt as well (same bytes), so an interrupt
+   never loses them.
+2. ``build_dataset(...)`` — report the patients that yielded nothing (one reason
+   each; the build fails only if none yields data), split the others
+   patient-disjoint (seeded), calibrate tau on the training patients' d_goal
+   values, apply the terminal QC check, prune the relation slots on the training
+   patients, merge the parts into per-split arrays (``data.store``), compute
+   normalisation statistics on the training split, and write manifest.json and
+   summary.json last (the markers of a complete dataset; both are removed when a
+   build starts).
+
+Poses are stored in the canonical patient frame C (``anatomy.canonical``), never in
+the label map's frame B, whose origin is arbitrary; X_CB is kept per patient.
 
 Determinism: every random choice of patient i draws from
 ``numpy.random.default_rng((seed, i))``, so the result does not depend on the number
 of workers or their order.
+
+Memory: one patient's build holds its label volume, skin mesh and waypoint graphs
+(a few hundred MB at 1.5 mm); every loop is bounded (``PathConfig.max_waypoints``,
+the views' search grid, the starts' candidate grid).  summary.json reports the
+peak resident memory of the process that built each patient (``peak_rss_mb``; with
+several workers a process builds several patients, so it is an upper bound).
 """
 
 from __future__ import annotations
@@ -35,15 +52,20 @@ import numpy as np
 from sono_drake.errors import SonoDrakeError
 from sono_drake.graph.anatomy_graph import TENSOR_KEYS as GRAPH_KEYS
 from sono_drake.graph.anatomy_graph import GraphBatch
-from sono_drake.parallel import map_with_progress
+from sono_drake.graph.sensing import SensingConfig
+from sono_drake.parallel import TaskFailure, map_with_progress
 from sono_drake.trajectories.paths import QC_CHECKS, PathConfig
 from sono_drake.trajectories.views import ViewCriteria
 
-PART_FORMAT = "sono_drake.dataset_part/1"
+PART_FORMAT = "sono_drake.dataset_part/2"
 
 
 class DatasetError(SonoDrakeError, ValueError):
     """A cohort or dataset problem the user can fix (one line)."""
+
+
+class PatientYieldsNothing(DatasetError):
+    """A patient that gives no trajectory (reported per patient, the build goes on)."""
 
 
 @dataclass(frozen=True)
@@ -58,6 +80,8 @@ class DatasetConfig:
     # Number of test patients (the rest train), chosen by the seed.
     test_patients: int = 4
     seed: int = 0
+    # Probe, graph schema and extraction thresholds: how every SG is sensed.
+    sensing: SensingConfig = field(default_factory=SensingConfig)
     views: ViewCriteria = field(default_factory=ViewCriteria)
     paths: PathConfig = field(default_factory=PathConfig)
     # tau rule: percentile of positives, allowed false-match rate of negatives.
@@ -70,36 +94,59 @@ class DatasetConfig:
     # Random far poses per patient and organ (negatives for tau), >= this from views.
     far_per_target: int = 40
     far_min_distance_mm: float = 40.0
+    # Relation-slot pruning (training patients only): a slot is kept when its
+    # relation holds in at least this fraction of the training waypoints where both
+    # of its nodes are present, over at least relation_min_copresent such waypoints.
+    relation_min_frequency: float = 0.01
+    relation_min_copresent: int = 20
+    # Canonical frame: spine voxels within this height of the targets' level.
+    canonical_band_mm: float = 30.0
     pictures: bool = True
 
     def __post_init__(self) -> None:
         if self.history < 1 or self.future < 1:
             raise ValueError("history and future must be >= 1")
-        if self.test_patients < 0:
-            raise ValueError(f"test_patients must be >= 0, got {self.test_patients}")
+        if self.test_patients < 1:
+            raise ValueError(
+                f"test_patients must be >= 1 (a held-out split), got "
+                f"{self.test_patients}"
+            )
         if not self.targets:
             raise ValueError("at least one target organ is needed")
+        unknown = [t for t in self.targets if t not in self.sensing.schema.node_names]
+        if unknown:
+            raise ValueError(
+                f"unknown target organ {unknown[0]!r}; the schema's nodes are "
+                f"{', '.join(self.sensing.schema.node_names)}"
+            )
+        if not 0 <= self.relation_min_frequency < 1:
+            raise ValueError(
+                "relation_min_frequency must lie in [0, 1), got "
+                f"{self.relation_min_frequency}"
+            )
 
     def to_dict(self) -> dict:
         data = asdict(self)
         data["targets"] = list(self.targets)
+        data["sensing"] = self.sensing.to_dict()
         return data
 
     def settings_hash(self) -> str:
-        """Hash of what a part file depends on (not the split or tau rule)."""
+        """Hash of the settings a part file depends on (not split, tau or pruning)."""
         data = self.to_dict()
         for key in (
             "test_patients",
             "tau_positive_percentile",
             "tau_max_false_match_rate",
+            "relation_min_frequency",
+            "relation_min_copresent",
             "history",
             "future",
             "pictures",
         ):
             data.pop(key)
-        return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()[
-            :16
-        ]
+        text = json.dumps(data, sort_keys=True) + PART_FORMAT
+        return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
 @dataclass(frozen=True)
@@ -113,15 +160,36 @@ class PatientTask:
     out_dir: str
     config: DatasetConfig
     cache_dir: str | None = None
+    # Optional CT (HU) or body mask beside the labels (see discover_cohort).
+    ct_path: str | None = None
+    body_path: str | None = None
+
+
+@dataclass(frozen=True)
+class CohortEntry:
+    """A patient found in a cohort folder."""
+
+    patient_id: str
+    labels_path: str
+    label_map: str
+    ct_path: str | None = None
+    body_path: str | None = None
 
 
 # ---- cohort discovery ------------------------------------------------------------
-def discover_cohort(cohort_dir: str | Path, label_map: str = "auto") -> list[tuple]:
-    """[(patient_id, labels_path, label_map)] of a cohort directory.
+def discover_cohort(
+    cohort_dir: str | Path, label_map: str = "auto", ct_pattern: str | None = None
+) -> list[CohortEntry]:
+    """The patients of a cohort directory.
 
     A cohort is either a directory with cohort.json (``sono-drake cohort``), or a
     directory of label maps: ``*.nii.gz`` files or sub-folders holding
-    ``labels.nii.gz`` (patient id = file stem / folder name).
+    ``labels.nii.gz`` (patient id = file stem / folder name).  A patient's CT is
+    ``<patient>/ct.nii.gz`` beside the labels, or the file named by ``ct_pattern``
+    (relative to the cohort folder, ``{patient}`` replaced by the patient id, e.g.
+    ``ct/{patient}.nii.gz``); a body mask ``<patient>/body.nii.gz`` beside the labels
+    is used in preference to the CT.  Unreadable files are reported per patient by
+    the build, not here.
     """
     cohort_dir = Path(cohort_dir)
     if not cohort_dir.is_dir():
@@ -131,10 +199,10 @@ def discover_cohort(cohort_dir: str | Path, label_map: str = "auto") -> list[tup
         try:
             cohort = json.loads(manifest.read_text())
             records = cohort["patients"]
-            entries = [
+            raw = [
                 (
                     r["id"],
-                    str(cohort_dir / r["labels"]),
+                    cohort_dir / r["labels"],
                     cohort.get("label_map", label_map),
                 )
                 for r in records
@@ -144,36 +212,82 @@ def discover_cohort(cohort_dir: str | Path, label_map: str = "auto") -> list[tup
                 f"{manifest}: not a valid cohort.json ({error})"
             ) from None
     else:
-        entries = []
+        raw = []
         for path in sorted(cohort_dir.iterdir()):
             if path.is_file() and path.name.endswith((".nii.gz", ".nii")):
-                entries.append((path.name.split(".nii")[0], str(path), label_map))
+                raw.append((path.name.split(".nii")[0], path, label_map))
             elif path.is_dir() and (path / "labels.nii.gz").exists():
-                entries.append((path.name, str(path / "labels.nii.gz"), label_map))
-    if not entries:
+                raw.append((path.name, path / "labels.nii.gz", label_map))
+    if not raw:
         raise DatasetError(
             f"{cohort_dir}: no cohort.json and no label maps (*.nii.gz) inside"
         )
-    missing = [p for _, p, _ in entries if not Path(p).exists()]
+    missing = [p for _, p, _ in raw if not Path(p).exists()]
     if missing:
         raise DatasetError(f"cohort is incomplete: {missing[0]} does not exist")
-    for patient_id, path, _ in entries:  # headers only: cheap, fails early
-        _check_header(patient_id, path)
+    entries = []
+    for patient_id, path, mapping in raw:
+        ct = body = None
+        beside = Path(path).parent
+        if Path(path).name == "labels.nii.gz":
+            if (beside / "ct.nii.gz").exists():
+                ct = beside / "ct.nii.gz"
+            if (beside / "body.nii.gz").exists():
+                body = beside / "body.nii.gz"
+        if ct_pattern:
+            candidate = cohort_dir / ct_pattern.replace("{patient}", patient_id)
+            if not candidate.exists():
+                raise DatasetError(
+                    f"patient {patient_id}: --ct-pattern gives {candidate}, which "
+                    "does not exist"
+                )
+            ct = candidate
+        entries.append(
+            CohortEntry(
+                patient_id,
+                str(path),
+                mapping,
+                str(ct) if ct else None,
+                str(body) if body else None,
+            )
+        )
+    ids = [e.patient_id for e in entries]
+    if len(set(ids)) != len(ids):
+        raise DatasetError(f"{cohort_dir}: two patients share an id")
     return entries
 
 
-def _check_header(patient_id: str, path: str) -> None:
-    import nibabel as nib
+def file_digest(path: str | Path | None) -> str:
+    """sha256 of a file's bytes (hex, 16 chars); "-" for no file."""
+    if path is None:
+        return "-"
+    digest = hashlib.sha256()
+    with open(path, "rb") as handle:
+        for block in iter(lambda: handle.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()[:16]
 
-    try:
-        image = nib.load(path)
-        shape = image.shape
-    except Exception as error:
-        raise DatasetError(
-            f"patient {patient_id}: cannot read NIfTI file {path}: {error}"
-        ) from None
-    if len(shape) < 3:
-        raise DatasetError(f"patient {patient_id}: {path} is not a 3-D volume")
+
+def part_key(task: PatientTask) -> str:
+    """What a part depends on: settings, label-map name and the input files' bytes."""
+    from sono_drake.anatomy.label_maps import load_label_map
+
+    mapping = task.label_map
+    if mapping != "auto":
+        try:  # the resolved map (a YAML's content matters, not its name)
+            mapping = repr(load_label_map(mapping))
+        except SonoDrakeError:
+            pass  # reported when the patient is built
+    text = "|".join(
+        [
+            task.config.settings_hash(),
+            mapping,
+            file_digest(task.labels_path),
+            file_digest(task.ct_path),
+            file_digest(task.body_path),
+        ]
+    )
+    return hashlib.sha256(text.encode()).hexdigest()[:24]
 
 
 # ---- stage 1: one patient ----------------------------------------------------------
@@ -196,15 +310,74 @@ def _perturb_q(
     return base
 
 
+def _peak_rss_mb() -> float:
+    import resource
+
+    return round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, 1)
+
+
+def _pictures_complete(out_dir: str, patient_id: str, summary: dict) -> bool:
+    folder = Path(out_dir) / "pictures"
+    return all((folder / name).exists() for name in summary.get("pictures", []))
+
+
 def build_patient(task: PatientTask) -> dict:
-    """Stage 1 for one patient; writes DIR/parts/<patient>.npz, returns its summary."""
+    """Stage 1 for one patient; writes DIR/parts/<patient>.npz, returns its summary.
+
+    Raises PatientYieldsNothing (with the reason) for a patient that gives no
+    trajectory, DatasetError for unusable input.
+    """
     os.environ.setdefault("NUMBA_NUM_THREADS", "1")
+    config = task.config
+    part_path = Path(task.out_dir) / "parts" / f"{task.patient_id}.npz"
+    key = part_key(task)
+    if part_path.exists():
+        try:
+            with np.load(part_path) as existing:
+                if str(existing["key"]) == key:
+                    summary = json.loads(str(existing["summary"]))
+                    if not config.pictures or _pictures_complete(
+                        task.out_dir, task.patient_id, summary
+                    ):
+                        return {**summary, "seconds": 0.0, "peak_rss_mb": None}
+        except Exception:  # a damaged or older part is rebuilt
+            pass
+    started = time.perf_counter()
+    arrays, summary, picture_inputs = _patient_arrays(task, key)
+    part_path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = part_path.with_name(f".{part_path.name}.{os.getpid()}.tmp.npz")
+    try:
+        save_npz_deterministic(tmp, arrays)
+        tmp.replace(part_path)
+    finally:
+        tmp.unlink(missing_ok=True)
+    if config.pictures:
+        from sono_drake.data.pictures import write_patient_pictures
+
+        write_patient_pictures(Path(task.out_dir) / "pictures", *picture_inputs)
+    return {
+        **summary,
+        "seconds": round(time.perf_counter() - started, 3),
+        "peak_rss_mb": _peak_rss_mb(),
+    }
+
+
+def _load_patient_volume(task: PatientTask):
     from sono_drake.anatomy.nifti import load_label_volume
-    from sono_drake.anatomy.surface import BodySurface
+
+    try:
+        return load_label_volume(
+            task.labels_path, task.label_map, ct=task.ct_path, body=task.body_path
+        )
+    except SonoDrakeError as error:
+        raise DatasetError(f"patient {task.patient_id}: {error}") from None
+
+
+def _patient_arrays(task: PatientTask, key: str):
+    """The part's arrays, its summary and the pictures' inputs (see build_patient)."""
+    from sono_drake.anatomy.canonical import canonical_frame
+    from sono_drake.anatomy.surface import BodySurface, SurfaceError
     from sono_drake.graph.distance import batch_goal_distance
-    from sono_drake.graph.extract import GraphExtractor
-    from sono_drake.graph.schema import DEFAULT_SCHEMA
-    from sono_drake.imaging.probe import ConvexProbe
     from sono_drake.trajectories.paths import (
         feasibility_ok,
         plan_trajectory,
@@ -215,54 +388,80 @@ def build_patient(task: PatientTask) -> dict:
     from sono_drake.trajectories.views import find_target_views
 
     config = task.config
-    part_path = Path(task.out_dir) / "parts" / f"{task.patient_id}.npz"
-    settings = config.settings_hash()
-    if part_path.exists():
-        try:
-            with np.load(part_path) as existing:
-                if str(existing["settings"]) == settings:
-                    return {**json.loads(str(existing["summary"])), "seconds": 0.0}
-        except Exception:  # a damaged part is rebuilt
-            pass
-    started = time.perf_counter()
+    pid = task.patient_id
     rng = np.random.default_rng((config.seed, task.index))
-    try:
-        volume = load_label_volume(task.labels_path, task.label_map)
-    except ValueError as error:
-        raise DatasetError(f"patient {task.patient_id}: {error}") from None
-    surface = BodySurface.from_volume(volume, cache_dir=task.cache_dir)
-    probe = ConvexProbe()
-    extractor = GraphExtractor(DEFAULT_SCHEMA, probe)
-    schema = extractor.schema
+    volume = _load_patient_volume(task)
+    extractor = config.sensing.extractor()
+    probe, schema = extractor.probe, extractor.schema
     M = config.views.views_per_target
     organs = list(config.targets)
-    for organ in organs:
-        if organ not in schema.node_names:
-            raise DatasetError(f"unknown target organ {organ!r}")
+    absent = [o for o in organs if volume.node_centroid_B(o) is None]
+    if len(absent) == len(organs):
+        raise PatientYieldsNothing(
+            f"patient {pid}: no target organ in the label map's field of view "
+            f"({', '.join(organs)} absent)"
+        )
+    surface = BodySurface.from_volume(volume, cache_dir=task.cache_dir)
+    try:
+        region = surface.abdomen_region(margin=0.02)
+    except SurfaceError as error:
+        raise PatientYieldsNothing(f"patient {pid}: {error}") from None
+    band_mm = 1e3 * (region["height"][1] - region["height"][0])
+    if band_mm < 1e3 * probe.face_elevation_m + 2 * config.paths.max_step_mm:
+        raise PatientYieldsNothing(
+            f"patient {pid}: the real skin band is {band_mm:.0f} mm tall, too thin "
+            f"for the probe's {1e3 * probe.face_elevation_m:.0f} mm footprint"
+        )
+    X_CB, canonical_source = canonical_frame(
+        volume, tuple(organs), config.canonical_band_mm
+    )
 
-    # Target views per organ.
+    # Target views per organ (none for an organ outside the field of view).
     def contact_filter(q, X):
         return feasibility_ok(surface, q, X, probe, config.paths)
 
-    views = [
-        find_target_views(
-            volume,
-            surface,
-            extractor,
-            organ,
-            config.views,
-            contact_filter=contact_filter,
+    views = []
+    for organ in organs:
+        if organ in absent:
+            from sono_drake.trajectories.views import TargetViews
+
+            views.append(
+                TargetViews(
+                    organ,
+                    np.zeros((0, 4, 4)),
+                    np.zeros((0, 5)),
+                    GraphBatch.empty(0, schema),
+                    np.zeros(0),
+                    0,
+                )
+            )
+            continue
+        views.append(
+            find_target_views(
+                volume,
+                surface,
+                extractor,
+                organ,
+                config.views,
+                contact_filter=contact_filter,
+            )
         )
-        for organ in organs
-    ]
-    all_view_X = (
-        np.concatenate([v.poses for v in views]) if views else np.zeros((0, 4, 4))
-    )
+    all_view_X = np.concatenate([v.poses for v in views])
+    if len(all_view_X) == 0:
+        raise PatientYieldsNothing(
+            f"patient {pid}: no target view qualifies "
+            f"({', '.join(f'{v.organ} {v.qualifying} candidates' for v in views)})"
+        )
 
     # Start poses.
     start_q, start_X, start_rejected = sample_start_poses(
         surface, all_view_X, probe, config.paths, rng
     )
+    if len(start_q) == 0:
+        raise PatientYieldsNothing(
+            f"patient {pid}: no feasible start pose on the real skin "
+            f"({start_rejected} candidates rejected)"
+        )
 
     # Trajectories: every start x every view of every organ.
     qc_rejected = dict.fromkeys(QC_CHECKS, 0)
@@ -279,37 +478,31 @@ def build_patient(task: PatientTask) -> dict:
                     qc_rejected[name] += 1
                 if not failed:
                     accepted.append((o, v, s, trajectory))
+    if not accepted:
+        raise PatientYieldsNothing(
+            f"patient {pid}: no trajectory passed quality control "
+            f"({', '.join(f'{k} {n}' for k, n in qc_rejected.items() if n)})"
+        )
 
     # SGs at every waypoint (one batched call).
     lengths = np.array([len(t.X_BP) for *_, t in accepted], dtype=np.int64)
-    poses = (
-        np.concatenate([t.X_BP for *_, t in accepted])
-        if accepted
-        else np.zeros((0, 4, 4))
-    )
-    qs = np.concatenate([t.q for *_, t in accepted]) if accepted else np.zeros((0, 5))
-    graphs = (
-        extractor.extract_at_poses(volume, poses)
-        if len(poses)
-        else GraphBatch.empty(0, schema)
-    )
+    poses_B = np.concatenate([t.X_BP for *_, t in accepted])
+    qs = np.concatenate([t.q for *_, t in accepted])
+    graphs = extractor.extract_at_poses(volume, poses_B)
     offsets = np.concatenate([[0], np.cumsum(lengths)[:-1]]).astype(np.int64)
-    trajectories = (
-        np.stack(
-            [
-                offsets,
-                lengths,
-                np.array([a[0] for a in accepted], np.int64),
-                np.array([a[1] for a in accepted], np.int64),
-                np.array([a[2] for a in accepted], np.int64),
-            ],
-            1,
-        )
-        if accepted
-        else np.zeros((0, 5), np.int64)
+    trajectories = np.stack(
+        [
+            offsets,
+            lengths,
+            np.array([a[0] for a in accepted], np.int64),
+            np.array([a[1] for a in accepted], np.int64),
+            np.array([a[2] for a in accepted], np.int64),
+        ],
+        1,
     )
+    waypoint_organ = np.repeat(trajectories[:, 2], lengths)
 
-    # Goal sets (padded to M) and d_goal values for tau and the terminal check.
+    # Goal sets (padded to M), d_goal of every waypoint, and the tau samples.
     empty_goals = GraphBatch.empty(len(organs) * M, schema)
     goal_arrays = {
         k: getattr(empty_goals, k).reshape(
@@ -318,32 +511,25 @@ def build_patient(task: PatientTask) -> dict:
         for k in GRAPH_KEYS
     }
     goal_mask = np.zeros((len(organs), M), bool)
-    goal_poses = np.tile(np.eye(4), (len(organs), M, 1, 1))
-    final_distance = np.zeros(len(accepted))
-    start_distance = np.zeros(len(accepted))
+    goal_poses_B = np.tile(np.eye(4), (len(organs), M, 1, 1))
+    goal_distance = np.zeros(len(poses_B))
     positives, negatives = [], []
-    region = surface.abdomen_region(margin=0.02)
-    radius = (
-        float(np.median(np.linalg.norm(all_view_X[:, :2, 3] - surface.axis_xy, axis=1)))
-        if len(all_view_X)
-        else 0.14
+    radius = float(
+        np.median(np.linalg.norm(all_view_X[:, :2, 3] - surface.axis_xy, axis=1))
     )
     for o, view in enumerate(views):
         count = len(view.poses)
         goal_mask[o, :count] = True
-        goal_poses[o, :count] = view.poses
+        goal_poses_B[o, :count] = view.poses
         for k in GRAPH_KEYS:
             goal_arrays[k][o, :count] = getattr(view.graphs, k)
         if count == 0:
-            positives.append(np.zeros(0))
-            negatives.append(np.zeros(0))
             continue
-        mine = trajectories[:, 2] == o if len(trajectories) else np.zeros(0, bool)
+        mine = waypoint_organ == o
         if mine.any():
-            last = trajectories[mine, 0] + trajectories[mine, 1] - 1
-            first = trajectories[mine, 0]
-            final_distance[mine] = batch_goal_distance(graphs[last], view.graphs)
-            start_distance[mine] = batch_goal_distance(graphs[first], view.graphs)
+            goal_distance[mine] = batch_goal_distance(
+                graphs[np.flatnonzero(mine)], view.graphs
+            )
         near_q = _perturb_q(
             view.q,
             config.near_per_view,
@@ -373,68 +559,61 @@ def build_patient(task: PatientTask) -> dict:
         far_ok = (gap >= config.far_min_distance_mm * 1e-3) & feasibility_ok(
             surface, far_q, far_X, probe, config.paths
         )
-        far_X = far_X[far_ok][: config.far_per_target]
-        far_X = np.concatenate([far_X, start_X]) if len(start_X) else far_X
+        far_X = np.concatenate([far_X[far_ok][: config.far_per_target], start_X])
         negatives.append(
             batch_goal_distance(extractor.extract_at_poses(volume, far_X), view.graphs)
-            if len(far_X)
-            else np.zeros(0)
         )
 
+    pictures = (
+        [f"{pid}_trajectories.png", f"{pid}_strip.png"] if config.pictures else []
+    )
     summary = {
-        "patient": task.patient_id,
+        "patient": pid,
         "target_views": {
             organ: len(v.poses) for organ, v in zip(organs, views, strict=True)
         },
         "qualifying_views": {
             organ: v.qualifying for organ, v in zip(organs, views, strict=True)
         },
+        "organs_absent": absent,
         "starts": int(len(start_q)),
         "starts_rejected": int(start_rejected),
-        "trajectories_planned": int(sum(len(v.poses) for v in views) * len(start_q)),
+        "trajectories_planned": int(len(all_view_X) * len(start_q)),
         "trajectories": int(len(accepted)),
         "waypoints": int(lengths.sum()),
         "rejected": qc_rejected,
+        "real_skin_band_mm": round(band_mm, 1),
+        "canonical_origin": canonical_source,
+        "body_source": volume.meta.get("body_source", ""),
+        "pictures": pictures,
     }
+
+    def to_C(X_B):
+        return X_CB @ X_B
+
+    q_C = qs.copy()
+    q_C[:, 1] += X_CB[2, 3]  # height is z: expressed in C
     arrays = {
-        "settings": np.array(settings),
+        "key": np.array(key),
         "summary": np.array(json.dumps(summary)),  # timing stays out: same bytes
         "organs": np.array(organs),
-        "poses": poses,
-        "q": qs.astype(np.float32),
+        "X_CB": X_CB,
+        "poses": to_C(poses_B),
+        "q": q_C.astype(np.float32),
         "trajectories": trajectories,
-        "final_goal_distance": final_distance,
-        "start_goal_distance": start_distance,
+        "goal_distance": goal_distance.astype(np.float32),
         "goal_mask": goal_mask,
-        "goal_poses": goal_poses,
-        "start_poses": start_X,
+        "goal_poses": to_C(goal_poses_B),
+        "start_poses": to_C(start_X),
         "tau_positives": np.concatenate(positives) if positives else np.zeros(0),
         "tau_negatives": np.concatenate(negatives) if negatives else np.zeros(0),
-        "view_scores": np.concatenate([v.scores for v in views])
-        if views
-        else np.zeros(0),
+        "view_scores": np.concatenate([v.scores for v in views]),
     }
     for k in GRAPH_KEYS:
         arrays[k] = getattr(graphs, k)
         arrays[f"goal_{k}"] = goal_arrays[k]
-    part_path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = part_path.with_name(part_path.name + ".part.npz")
-    save_npz_deterministic(tmp, arrays)
-    tmp.replace(part_path)
-    if config.pictures:
-        from sono_drake.data.pictures import write_patient_pictures
-
-        write_patient_pictures(
-            Path(task.out_dir) / "pictures",
-            task.patient_id,
-            volume,
-            surface,
-            extractor,
-            views,
-            start_X,
-            accepted,
-        )
-    return {**summary, "seconds": round(time.perf_counter() - started, 3)}
+    picture_inputs = (pid, volume, surface, extractor, views, start_X, accepted)
+    return arrays, summary, picture_inputs
 
 
 def save_npz_deterministic(path: Path, arrays: dict) -> None:
@@ -456,12 +635,20 @@ def split_patients(patient_ids: list[str], test_patients: int, seed: int):
     if test_patients >= len(patient_ids):
         raise DatasetError(
             f"--test-patients {test_patients} leaves no training patient "
-            f"(cohort has {len(patient_ids)})"
+            f"({len(patient_ids)} patients yield data)"
         )
     order = np.random.default_rng(seed).permutation(len(patient_ids))
     test = sorted(patient_ids[i] for i in order[:test_patients])
     train = [p for p in patient_ids if p not in test]
     return train, test
+
+
+def _safe_build_patient(task: PatientTask):
+    """build_patient, with a patient's own failure returned instead of raised."""
+    try:
+        return build_patient(task)
+    except PatientYieldsNothing as error:
+        return {"patient": task.patient_id, "failed": " ".join(str(error).split())}
 
 
 def build_dataset(
@@ -472,25 +659,72 @@ def build_dataset(
     label_map: str = "auto",
     cache_dir: str | None = None,
     progress: bool = True,
+    ct_pattern: str | None = None,
 ) -> dict:
-    """Build the whole dataset (module docstring); returns summary.json's content."""
+    """Build the whole dataset (module docstring); returns summary.json's content.
+
+    Raises DatasetError (one line) for an unusable cohort or output folder, or when
+    no patient yields data; per-patient failures are listed in summary.json
+    (``failed_patients``) and the build goes on without them.
+    """
+    from sono_drake.atomic import atomic_write_json, prepare_output_dir
     from sono_drake.data.store import write_dataset
 
     started = time.perf_counter()
-    entries = discover_cohort(cohort_dir, label_map)
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    entries = discover_cohort(cohort_dir, label_map, ct_pattern)
+    if config.test_patients >= len(entries):
+        raise DatasetError(
+            f"--test-patients {config.test_patients} leaves no training patient "
+            f"(the cohort has {len(entries)})"
+        )
+    out_dir = prepare_output_dir(out_dir, "dataset folder")
     for marker in ("manifest.json", "summary.json"):
         (out_dir / marker).unlink(missing_ok=True)
-    ids = [e[0] for e in entries]
-    train_ids, test_ids = split_patients(ids, config.test_patients, config.seed)
     tasks = [
-        PatientTask(pid, i, path, lm, str(out_dir), config, cache_dir)
-        for i, (pid, path, lm) in enumerate(entries)
+        PatientTask(
+            e.patient_id,
+            i,
+            e.labels_path,
+            e.label_map,
+            str(out_dir),
+            config,
+            cache_dir,
+            e.ct_path,
+            e.body_path,
+        )
+        for i, e in enumerate(entries)
     ]
-    summaries = map_with_progress(
-        build_patient, tasks, workers, desc="dataset", unit="patient", progress=progress
+    results = map_with_progress(
+        _safe_build_patient,
+        tasks,
+        workers,
+        desc="dataset",
+        unit="patient",
+        progress=progress,
+        collect_failures=True,
     )
+    summaries, failed = [], []
+    for task, result in zip(tasks, results, strict=True):
+        if isinstance(result, TaskFailure):
+            reason = result.reason
+            if "worker process died" in reason:
+                reason = "its worker process died (killed for memory?)"
+            failed.append({"patient": task.patient_id, "reason": reason})
+        elif "failed" in result:
+            failed.append({"patient": task.patient_id, "reason": result["failed"]})
+        else:
+            summaries.append(result)
+    ids = [s["patient"] for s in summaries]
+    if not ids:
+        first = failed[0]["reason"] if failed else "no patient"
+        raise DatasetError(f"no patient yields data ({len(failed)} failed; {first})")
+    if config.test_patients >= len(ids):
+        raise DatasetError(
+            f"only {len(ids)} of {len(entries)} patients yield data: too few for "
+            f"{config.test_patients} test patient(s) plus training "
+            f"(first failure: {failed[0]['patient']}: {failed[0]['reason']})"
+        )
+    train_ids, test_ids = split_patients(ids, config.test_patients, config.seed)
     parts = {pid: dict(np.load(out_dir / "parts" / f"{pid}.npz")) for pid in ids}
 
     # tau from training patients only.
@@ -506,14 +740,27 @@ def build_dataset(
         config.tau_positive_percentile,
         config.tau_max_false_match_rate,
     )
-    # Terminal consistency, now that tau is known.
+    # Terminal check, now that tau is known.
+    schema = config.sensing.schema
     terminal_rejected = 0
     for pid in ids:
-        keep = parts[pid]["final_goal_distance"] <= tau.tau
+        keep = _terminal_keep(parts[pid], tau.tau, config, schema)
         terminal_rejected += int((~keep).sum())
         parts[pid] = _drop_trajectories(parts[pid], keep)
+    empty = [p for p in ids if len(parts[p]["trajectories"]) == 0]
+    if empty:
+        raise DatasetError(
+            f"patient {empty[0]}: every trajectory failed the terminal check "
+            f"(tau {tau.tau:.3f})"
+        )
+    pruning = prune_relation_slots(
+        [parts[p] for p in train_ids],
+        schema,
+        config.relation_min_frequency,
+        config.relation_min_copresent,
+    )
     counts = write_dataset(
-        out_dir, parts, {"train": train_ids, "test": test_ids}, config, tau
+        out_dir, parts, {"train": train_ids, "test": test_ids}, config, tau, pruning
     )
     rejected = dict.fromkeys(QC_CHECKS, 0)
     for s in summaries:
@@ -526,8 +773,11 @@ def build_dataset(
         for organ, n in s["target_views"].items()
         if n < config.views.views_per_target
     ]
+    rss = [s["peak_rss_mb"] for s in summaries if s.get("peak_rss_mb")]
     summary = {
-        "patients": len(ids),
+        "patients": len(entries),
+        "patients_with_data": len(ids),
+        "failed_patients": failed,
         "split": {"train": train_ids, "test": test_ids},
         "target_views": int(sum(sum(s["target_views"].values()) for s in summaries)),
         "targets_with_fewer_views": short,
@@ -535,15 +785,106 @@ def build_dataset(
         "trajectories": counts["trajectories"],
         "waypoints": counts["waypoints"],
         "samples": counts["samples"],
+        **trajectory_statistics(parts, config),
         "rejected": rejected,
+        "relation_slots": {
+            "layout_size": pruning["layout_size"],
+            "pruned": len(pruning["pruned"]),
+        },
         "tau": tau.to_dict(),
+        "peak_rss_mb": max(rss) if rss else None,
         "seconds": round(time.perf_counter() - started, 2),
         "per_patient": summaries,
     }
-    tmp = out_dir / "summary.json.part"
-    tmp.write_text(json.dumps(summary, indent=1))
-    tmp.replace(out_dir / "summary.json")
+    atomic_write_json(out_dir / "summary.json", summary)
     return summary
+
+
+def _terminal_keep(part: dict, tau: float, config: DatasetConfig, schema) -> np.ndarray:
+    """(T,) bool: trajectories passing the terminal check (paths.terminal_ok)."""
+    from sono_drake.trajectories.paths import terminal_ok
+
+    organs = [str(o) for o in part["organs"]]
+    node_of_organ = [schema.node_index(o) for o in organs]
+    keep = np.zeros(len(part["trajectories"]), bool)
+    for j, (offset, length, organ, *_) in enumerate(part["trajectories"]):
+        rows = slice(offset, offset + length)
+        present = part["presence"][rows, node_of_organ[organ]] > 0
+        keep[j] = terminal_ok(part["goal_distance"][rows], present, tau, config.paths)
+    return keep
+
+
+def prune_relation_slots(
+    train_parts: list[dict],
+    schema,
+    min_frequency: float,
+    min_copresent: int,
+) -> dict:
+    """Relation slots kept for the model (rule in DatasetConfig), training data only.
+
+    Returns {"layout_size", "pruned" (slot indices into the full layout), "rule",
+    "frequency" (per slot, of the co-present waypoints)}.
+    """
+    triplets = np.array(schema.triplet_indices, dtype=np.int64).reshape(-1, 3)
+    on = np.zeros(len(triplets))
+    copresent = np.zeros(len(triplets))
+    for part in train_parts:
+        presence = part["presence"] > 0
+        both = presence[:, triplets[:, 0]] & presence[:, triplets[:, 2]]
+        copresent += both.sum(axis=0)
+        on += ((part["relations"] > 0) & both).sum(axis=0)
+    frequency = on / np.maximum(copresent, 1)
+    keep = (copresent >= min_copresent) & (frequency >= min_frequency)
+    return {
+        "layout_size": int(len(triplets)),
+        "pruned": np.flatnonzero(keep).tolist(),
+        "rule": (
+            f"slots whose relation holds in >= {100 * min_frequency:g}% of the "
+            f"training waypoints where both nodes are present (over >= "
+            f"{min_copresent} such waypoints)"
+        ),
+        "frequency": [round(float(f), 5) for f in frequency],
+    }
+
+
+def trajectory_statistics(parts: dict, config: DatasetConfig) -> dict:
+    """Waypoints per trajectory, step sizes, and the travel a K-step future covers."""
+    from sono_drake.trajectories.paths import step_sizes
+
+    lengths, translations, rotations, travel = [], [], [], []
+    K = config.future
+    for part in parts.values():
+        poses = part["poses"]
+        for offset, length, *_ in part["trajectories"]:
+            X = poses[offset : offset + length]
+            lengths.append(length)
+            dp, dr = step_sizes(X)
+            translations.append(dp * 1e3)
+            rotations.append(np.rad2deg(dr))
+            if length > K:  # travel over every full K-step window
+                cumulative = np.concatenate([[0.0], np.cumsum(dp * 1e3)])
+                travel.append(cumulative[K:] - cumulative[:-K])
+    lengths = np.asarray(lengths)
+    translations = np.concatenate(translations)
+    rotations = np.concatenate(rotations)
+    travel = np.concatenate(travel) if travel else np.zeros(1)
+
+    def stats(values):
+        return {
+            "mean": round(float(np.mean(values)), 3),
+            "p95": round(float(np.percentile(values, 95)), 3),
+        }
+
+    return {
+        "waypoints_per_trajectory": {
+            "mean": round(float(lengths.mean()), 2),
+            "median": float(np.median(lengths)),
+            "max": int(lengths.max()),
+        },
+        "step_mm": stats(translations),
+        "step_deg": stats(rotations),
+        "future_travel_mm": {"mean": round(float(travel.mean()), 2), "k": K},
+    }
 
 
 def _drop_trajectories(part: dict, keep: np.ndarray) -> dict:
@@ -554,12 +895,10 @@ def _drop_trajectories(part: dict, keep: np.ndarray) -> dict:
     rows = [np.arange(o, o + n) for o, n, *_ in trajectories[keep]]
     index = np.concatenate(rows) if rows else np.zeros(0, np.int64)
     new = dict(part)
-    for key in ("poses", "q", *GRAPH_KEYS):
+    for key in ("poses", "q", "goal_distance", *GRAPH_KEYS):
         new[key] = part[key][index]
     lengths = trajectories[keep, 1]
     kept = trajectories[keep].copy()
     kept[:, 0] = np.concatenate([[0], np.cumsum(lengths)[:-1]]) if len(lengths) else []
     new["trajectories"] = kept
-    new["final_goal_distance"] = part["final_goal_distance"][keep]
-    new["start_goal_distance"] = part["start_goal_distance"][keep]
     return new

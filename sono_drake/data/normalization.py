@@ -5,7 +5,8 @@ normalization.json holds per-component mean and std (std floored at 1e-6) of
   every training sample;
 - ``future_translation_mm``: the relative translations of Delta X_{t->t+k}
   (k = 1..K, valid futures only), mm;
-- ``position_mm``: the waypoint positions p_BP in B, mm.
+- ``position_mm``: the waypoint positions p_CP in each patient's canonical frame
+  C (``anatomy.canonical``; never B, whose origin is arbitrary), mm.
 The world model normalises its inputs with these; execution stays in physical units.
 """
 

@@ -11,7 +11,8 @@ Sample (trajectory j, step t) of a trajectory with waypoints w_0..w_{L-1}:
 - futures: w_{t+1} .. w_{t+K}; past the trajectory's end the last waypoint is
   repeated and ``future_mask`` is False; ``future_delta`` = X_t^-1 X_{t+k}.
 t runs over 0 .. L - 2, so every sample has a real action and at least one real
-future.
+future.  Poses (history, current, futures) are X_CP in the patient's canonical frame
+C, as stored; actions and deltas are relative, so they do not depend on any frame.
 """
 
 from __future__ import annotations

@@ -2,8 +2,10 @@
 
 A dataset directory holds::
 
-    manifest.json        format, schema, probe, extraction and dataset settings,
-                         tau, and per split its patients and array files
+    manifest.json        format, sensing config (probe + schema + extraction, as
+                         used), dataset settings, tau, the relation-slot pruning,
+                         the frame convention, and per split its patients and
+                         array files
     normalization.json   statistics of the training split (data.normalization)
     summary.json         counts, QC rejections, timing (written last)
     parts/<patient>.npz  per-patient stage-1 results (kept for resuming)
@@ -12,9 +14,15 @@ A dataset directory holds::
                          (np.load(..., mmap_mode="r") maps them without reading):
 
         waypoints (W):   presence (W, N) uint8, attributes (W, N, 8) float32,
-                         pair_features (W, P, 4) float32, relations (W, R) uint8,
-                         poses (W, 4, 4) float64 X_BP (metres), q (W, 5) float32
-                         skin parameters (trajectories.skin_poses)
+                         pair_features (W, P, 4) float32, relations (W, R) uint8
+                         (the FULL relation layout; manifest "relation_slots"
+                         lists the pruned slots a model uses), poses (W, 4, 4)
+                         float64 X_CP in the patient's canonical frame C (metres;
+                         anatomy.canonical), q (W, 5) float32 skin parameters
+                         (trajectories.skin_poses; height in C), goal_distance
+                         (W,) float32 d_goal against the trajectory's goal set
+        patients (P):    patient_X_CB (P, 4, 4): B -> C of each patient of the
+                         split (X_BP = X_CB^-1 X_CP)
         trajectories (T, 7) int64: first waypoint, length, patient (index into the
                          split's patient list), target organ index, view index,
                          start index, goal-set index
@@ -22,7 +30,7 @@ A dataset directory holds::
                          goal_attributes (G, M, N, 8), goal_pair_features
                          (G, M, P, 4), goal_relations (G, M, R) uint8, goal_mask
                          (G, M) bool (False where a target had fewer than M views),
-                         goal_poses (G, M, 4, 4)
+                         goal_poses (G, M, 4, 4) in C
         samples (S, 2) int64: (trajectory, t) for t = 0 .. length - 2 (one sample
                          per waypoint that has a next one)
 
@@ -39,9 +47,11 @@ from pathlib import Path
 
 import numpy as np
 
+from sono_drake.atomic import atomic_write, atomic_write_json
+from sono_drake.errors import SonoDrakeError
 from sono_drake.graph.anatomy_graph import TENSOR_KEYS as GRAPH_KEYS
 
-FORMAT = "sono_drake.sg_pose_dataset/1"
+FORMAT = "sono_drake.sg_pose_dataset/2"
 
 # Stored dtype per graph key (presence / relations are 0/1).
 GRAPH_DTYPES = {
@@ -54,21 +64,27 @@ TRAJECTORY_COLUMNS = ("offset", "length", "patient", "organ", "view", "start", "
 
 
 def _save(path: Path, array: np.ndarray) -> dict:
-    tmp = path.with_name(path.name + ".part.npy")
-    np.save(tmp, array)
-    tmp.replace(path)
+    def write(tmp: Path) -> None:
+        with open(tmp, "wb") as handle:
+            np.save(handle, array)
+
+    atomic_write(path, write)
     return {"shape": list(array.shape), "dtype": str(array.dtype)}
 
 
-def write_dataset(out_dir, parts: dict, splits: dict, config, tau) -> dict:
+FRAMES = (
+    "poses are X_CP in each patient's canonical frame C (origin at the spine "
+    "centroid at the targets' level, axes of the label map's RAS+ frame B; "
+    "sono_drake.anatomy.canonical); patient_X_CB maps B to C"
+)
+
+
+def write_dataset(out_dir, parts: dict, splits: dict, config, tau, pruning) -> dict:
     """Merge per-patient parts into split folders; writes normalization + manifest.
 
     Returns totals {"trajectories", "waypoints", "samples": {split: n}}.
     """
     from sono_drake.data.normalization import compute_normalization
-    from sono_drake.graph.extract import ExtractionConfig
-    from sono_drake.graph.schema import DEFAULT_SCHEMA
-    from sono_drake.imaging.probe import ConvexProbe
 
     out_dir = Path(out_dir)
     n_organs = len(config.targets)
@@ -77,7 +93,9 @@ def write_dataset(out_dir, parts: dict, splits: dict, config, tau) -> dict:
     for split, patients in splits.items():
         folder = out_dir / split
         folder.mkdir(parents=True, exist_ok=True)
-        arrays: dict[str, list] = {k: [] for k in (*GRAPH_KEYS, "poses", "q")}
+        arrays: dict[str, list] = {
+            k: [] for k in (*GRAPH_KEYS, "poses", "q", "goal_distance")
+        }
         goal: dict[str, list] = {f"goal_{k}": [] for k in GRAPH_KEYS}
         goal["goal_mask"], goal["goal_poses"] = [], []
         trajectories = []
@@ -122,6 +140,8 @@ def write_dataset(out_dir, parts: dict, splits: dict, config, tau) -> dict:
             else np.zeros((0, len(TRAJECTORY_COLUMNS)), np.int64)
         ).astype(np.int64)
         files["trajectories"] = _save(folder / "trajectories.npy", table)
+        X_CB = np.stack([parts[pid]["X_CB"] for pid in patients]).reshape(-1, 4, 4)
+        files["patient_X_CB"] = _save(folder / "patient_X_CB.npy", X_CB)
         samples = sample_index(table)
         files["samples"] = _save(folder / "samples.npy", samples)
         manifest_splits[split] = {
@@ -141,14 +161,12 @@ def write_dataset(out_dir, parts: dict, splits: dict, config, tau) -> dict:
         else None
     )
     if normalization is not None:
-        tmp = out_dir / "normalization.json.part"
-        tmp.write_text(json.dumps(normalization, indent=1))
-        tmp.replace(out_dir / "normalization.json")
+        atomic_write_json(out_dir / "normalization.json", normalization)
     manifest = {
         "format": FORMAT,
-        "schema": DEFAULT_SCHEMA.to_dict(),
-        "probe": ConvexProbe().to_dict(),
-        "extraction": ExtractionConfig().to_dict(),
+        "sensing": config.sensing.to_dict(),
+        "relation_slots": pruning,
+        "frames": FRAMES,
         "config": config.to_dict(),
         "targets": list(config.targets),
         "history": config.history,
@@ -159,9 +177,7 @@ def write_dataset(out_dir, parts: dict, splits: dict, config, tau) -> dict:
         "trajectory_columns": list(TRAJECTORY_COLUMNS),
         "splits": manifest_splits,
     }
-    tmp = out_dir / "manifest.json.part"
-    tmp.write_text(json.dumps(manifest, indent=1))
-    tmp.replace(out_dir / "manifest.json")
+    atomic_write_json(out_dir / "manifest.json", manifest)
     return totals
 
 
@@ -175,17 +191,51 @@ def sample_index(trajectories: np.ndarray) -> np.ndarray:
     return np.stack([traj, t], 1).astype(np.int64)
 
 
-def read_manifest(root) -> dict:
+class DatasetFormatError(SonoDrakeError):
+    """Not a (complete, current-format) dataset folder."""
+
+
+def read_manifest(root, sensing=None) -> dict:
+    """manifest.json of a dataset folder, checked.
+
+    Args:
+        sensing: if given (a SensingConfig), the dataset must have been sensed with
+            exactly it; otherwise SensingMismatchError (one line).
+    Raises:
+        DatasetFormatError for a missing manifest or another format version.
+    """
     root = Path(root)
     path = root / "manifest.json"
     if not path.exists():
-        raise FileNotFoundError(
+        raise DatasetFormatError(
             f"{root}: no manifest.json (not a dataset, or its build did not finish)"
         )
-    manifest = json.loads(path.read_text())
+    try:
+        manifest = json.loads(path.read_text())
+    except json.JSONDecodeError as error:
+        raise DatasetFormatError(f"{path}: not valid JSON ({error})") from None
     if manifest.get("format") != FORMAT:
-        raise ValueError(f"{path}: unknown format {manifest.get('format')!r}")
+        raise DatasetFormatError(
+            f"{path}: dataset format {manifest.get('format')!r}, this version reads "
+            f"{FORMAT!r}; rebuild the dataset with `sono-drake dataset`"
+        )
+    if sensing is not None:
+        from sono_drake.graph.sensing import SensingConfig, check_same_sensing
+
+        check_same_sensing(
+            sensing,
+            SensingConfig.from_dict(manifest["sensing"]),
+            f"dataset {root}",
+            "the expected sensing config",
+        )
     return manifest
+
+
+def dataset_sensing(manifest: dict):
+    """The SensingConfig a dataset was built with."""
+    from sono_drake.graph.sensing import SensingConfig
+
+    return SensingConfig.from_dict(manifest["sensing"])
 
 
 @dataclass
@@ -199,9 +249,9 @@ class DatasetSplit:
         self.root = Path(self.root)
         folder = self.root / self.split
         if not folder.is_dir():
-            raise FileNotFoundError(f"{folder}: no such split")
+            raise DatasetFormatError(f"{folder}: no such split")
         for path in sorted(folder.glob("*.npy")):
-            if path.name.endswith(".part.npy"):
+            if path.name.startswith("."):  # a temporary file of an atomic write
                 continue
             setattr(self, path.stem, np.load(path, mmap_mode="r"))
 

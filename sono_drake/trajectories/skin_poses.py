@@ -58,10 +58,13 @@ def probe_rotation_in_skin_frame(psi, tilt_a, tilt_b) -> np.ndarray:
 def poses_from_q(surface: BodySurface, q: np.ndarray):
     """Probe poses X_BP (n, 4, 4) for skin parameters q (n, 5).
 
+    Heights beyond the surface's tabulated range are clamped to it; such poses sit
+    at the mesh's end and fail the trajectories' feasibility checks (the range
+    check on q, and the real-skin check where the scan is cut).
     Returns (X_BP, normals_B (n, 3), tilt (n,) radians).
     """
     q = np.asarray(q, float).reshape(-1, 5)
-    points, normals = surface.param_to_point(q[:, 0], q[:, 1])
+    points, normals = surface.param_to_point(q[:, 0], q[:, 1], clip=True)
     R_BS = skin_frames(normals)
     R_SP = probe_rotation_in_skin_frame(q[:, 2], q[:, 3], q[:, 4])
     X = np.zeros((len(q), 4, 4))

@@ -44,8 +44,21 @@ def test_summary_counts_match_the_arrays(small_dataset):
         "samples",
         "rejected",
         "seconds",
+        "failed_patients",
+        "peak_rss_mb",
+        "relation_slots",
     ):
         assert key in on_disk
+    # Waypoint statistics, independently from the trajectory table.
+    lengths = np.concatenate(
+        [np.asarray(DatasetSplit(out, s).trajectories)[:, 1] for s in ("train", "test")]
+    )
+    stats = on_disk["waypoints_per_trajectory"]
+    assert stats["mean"] == pytest.approx(lengths.mean(), abs=0.01)
+    assert stats["median"] == np.median(lengths) and stats["max"] == lengths.max()
+    assert 0 < on_disk["step_mm"]["mean"] <= on_disk["step_mm"]["p95"] <= 5.0 + 1e-9
+    assert 0 < on_disk["step_deg"]["mean"] <= on_disk["step_deg"]["p95"]
+    assert all(p["peak_rss_mb"] > 0 for p in on_disk["per_patient"])
     assert set(on_disk["rejected"]) == {
         "contact",
         "feasibility",
@@ -107,7 +120,7 @@ def test_trajectory_end_pads_futures_with_a_mask(small_dataset):
 def test_final_graph_matches_the_goal_and_views_show_their_organ(small_dataset):
     out, summary, _ = small_dataset
     tau = summary["tau"]["tau"]
-    schema_nodes = read_manifest(out)["schema"]["node_names"]
+    schema_nodes = read_manifest(out)["sensing"]["schema"]["node_names"]
     for split in ("train", "test"):
         data = DatasetSplit(out, split)
         for row in np.asarray(data.trajectories):
@@ -215,13 +228,31 @@ def test_missing_cohort_gives_a_clear_error(tmp_path, capsys):
         build_dataset(empty, tmp_path / "out2")
 
 
-def test_corrupt_cohort_leaves_nothing_that_looks_complete(
-    small_cohort, tmp_path, capsys
-):
+def test_a_corrupt_patient_is_skipped_and_reported(small_cohort, tmp_path, capsys):
     broken = tmp_path / "broken"
     shutil.copytree(small_cohort, broken)
     victim = sorted(broken.glob("patient_*/labels.nii.gz"))[1]
     victim.write_bytes(b"not a nifti at all")
+    out = tmp_path / "out"
+    args = ["--workers", "1", "--test-patients", "1", "--no-pictures"]
+    code = main(["dataset", "--cohort", str(broken), "--out", str(out), *args])
+    printed = capsys.readouterr().out
+    assert code == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert [f["patient"] for f in summary["failed_patients"]] == ["patient_001"]
+    assert "cannot read NIfTI" in summary["failed_patients"][0]["reason"]
+    assert "warning: patient_001 skipped" in printed
+    assert summary["patients"] == 3 and summary["patients_with_data"] == 2
+    assert "patient_001" not in summary["split"]["train"] + summary["split"]["test"]
+
+
+def test_a_cohort_where_no_patient_yields_data_fails_in_one_line(
+    small_cohort, tmp_path, capsys
+):
+    broken = tmp_path / "broken"
+    shutil.copytree(small_cohort, broken)
+    for victim in broken.glob("patient_*/labels.nii.gz"):
+        victim.write_bytes(b"junk")
     out = tmp_path / "out"
     code = main(
         [
@@ -237,9 +268,13 @@ def test_corrupt_cohort_leaves_nothing_that_looks_complete(
             "--no-pictures",
         ]
     )
-    err = capsys.readouterr().err.strip().splitlines()
-    assert code == 2
-    assert "patient_001" in err[-1] and "cannot read NIfTI" in err[-1]
+    # The progress bar also writes to stderr: the error itself is one line.
+    err = [
+        line
+        for line in capsys.readouterr().err.strip().splitlines()
+        if not line.startswith("dataset:")
+    ]
+    assert code == 2 and len(err) == 1 and "no patient yields data" in err[0]
     assert not (out / "manifest.json").exists()
     assert not (out / "summary.json").exists()
     bad_json = tmp_path / "bad_json"

@@ -17,7 +17,8 @@ from sono_drake.trajectories.paths import (
     plan_trajectory,
     quality_control,
     sample_start_poses,
-    smooth_profile,
+    step_metric,
+    terminal_ok,
 )
 from sono_drake.trajectories.views import ViewCriteria, find_target_views
 
@@ -116,8 +117,8 @@ def test_steps_within_bounds_and_paths_end_at_the_view(scene):
         angle = np.degrees(
             np.arccos(np.clip((np.trace(R, axis1=1, axis2=2) - 1) / 2, -1, 1))
         )
-        assert translation.max() <= 5e-3 + 1e-12
-        assert angle.max() <= 3.0 + 1e-9
+        assert translation.max() <= CONFIG.max_step_mm * 1e-3 + 1e-12
+        assert angle.max() <= CONFIG.max_step_deg + 1e-9
     checks = [quality_control(surface, t, probe, CONFIG) for t in trajectories]
     assert all(c["contact"] and c["continuity"] for c in checks)
     # Feasibility (face ends on the skin) rejects a few paths over convex regions.
@@ -130,12 +131,48 @@ def test_steps_within_bounds_and_paths_end_at_the_view(scene):
     )
 
 
-def test_speed_profile_is_smooth_and_monotone():
-    s = np.linspace(0, 1, 2001)
-    p = smooth_profile(s)
-    assert p[0] == 0 and abs(p[-1] - 1) < 1e-12
-    speed = np.diff(p) / np.diff(s)
-    assert speed.min() >= 0
-    # Cruise speed 1 / (1 - ramp) = 1 / 0.85; continuous speed (no jumps).
-    assert abs(speed.max() - 1 / 0.85) < 1e-3
-    assert np.abs(np.diff(speed)).max() < 0.01
+def test_retimed_steps_are_even_in_the_combined_metric(scene):
+    _, _, _, _, _, trajectories = scene
+    for trajectory in trajectories:
+        assert trajectory.retimed
+        # The combined metric from the poses, independently of step_metric.
+        X = trajectory.X_BP
+        translation = np.linalg.norm(np.diff(X[:, :3, 3], axis=0), axis=1)
+        R = np.swapaxes(X[:-1, :3, :3], 1, 2) @ X[1:, :3, :3]
+        angle = np.arccos(np.clip((np.trace(R, axis1=1, axis2=2) - 1) / 2, -1, 1))
+        metric = np.maximum(
+            translation / (CONFIG.max_step_mm * 1e-3),
+            angle / np.deg2rad(CONFIG.max_step_deg),
+        )
+        assert np.allclose(metric, step_metric(X, CONFIG), atol=1e-6)
+        assert metric.max() <= 1.0 + 1e-9
+        # No eased ramps: every step but the last is at least the documented minimum.
+        assert metric[:-1].min() >= CONFIG.min_step_metric, metric.min()
+
+
+def test_a_path_that_needs_too_many_waypoints_is_rejected_not_grown(scene):
+    _, surface, probe, views, start_X, _ = scene
+    tight = PathConfig(max_waypoints=6)
+    q0 = views["pancreas"].q[0]
+    qT = views["gallbladder"].q[0]
+    trajectory = plan_trajectory(surface, q0, qT, tight, np.random.default_rng(0))
+    assert not trajectory.retimed
+    assert len(trajectory.X_BP) <= tight.max_waypoints
+    assert quality_control(surface, trajectory, probe, tight)["continuity"] is False
+
+
+def test_terminal_check_requires_a_late_first_match_and_a_visible_target():
+    config = PathConfig(terminal_fraction=0.2, terminal_present_steps=3)
+    tau = 0.3
+    # 11 waypoints: the last 20 % starts at index floor(0.8 * 10) = 8.
+    late = np.array([0.9] * 8 + [0.2, 0.1, 0.0])
+    seen = np.ones(11, bool)
+    assert terminal_ok(late, seen, tau, config)
+    early = late.copy()
+    early[3] = 0.25  # a goal match at 30 % of the way
+    assert not terminal_ok(early, seen, tau, config)
+    never = np.full(11, 0.9)
+    assert not terminal_ok(never, seen, tau, config)
+    lost = seen.copy()
+    lost[-2] = False  # target vanishes one step before the end
+    assert not terminal_ok(late, lost, tau, config)

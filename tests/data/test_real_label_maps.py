@@ -1,0 +1,302 @@
+"""The dataset command on CT-like label maps, resuming safely, and pose invariance.
+
+The fixtures look like real TotalSegmentator segmentations: synthetic patients cut
+to thin slabs at their top and bottom (and at the flanks), 3 mm voxels, stored LAS,
+TotalSegmentator `total` ids (no skin label), a CT with more slices than the labels.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+from sono_drake.anatomy.ct_like import ct_like_patient, write_ct_like_patient
+from sono_drake.anatomy.nifti import load_label_volume, save_label_map
+from sono_drake.anatomy.surface import BodySurface
+from sono_drake.cli import main
+from sono_drake.data.build import DatasetConfig, PatientTask, build_patient
+from sono_drake.data.store import DatasetSplit, read_manifest
+from sono_drake.graph.sensing import (
+    SensingConfig,
+    SensingMismatchError,
+    check_same_sensing,
+)
+from sono_drake.imaging.probe import ConvexProbe
+
+
+def _error_lines(err: str) -> list[str]:
+    return [
+        line for line in err.strip().splitlines() if not line.startswith("dataset:")
+    ]
+
+
+@pytest.fixture(scope="module")
+def ct_cohort(tmp_path_factory):
+    """Four CT-like patients: with a CT on a larger grid, with a body mask, with a
+    lateral field-of-view cut, and one slab too thin to scan."""
+    root = tmp_path_factory.mktemp("ct_cohort")
+    write_ct_like_patient(
+        root / "case_a", ct_like_patient(3, 0, slab_mm=90, ct_extra_slices=5)
+    )
+    write_ct_like_patient(
+        root / "case_b",
+        ct_like_patient(3, 1, slab_mm=100),
+        with_ct=False,
+        with_body=True,
+    )
+    write_ct_like_patient(
+        root / "case_c", ct_like_patient(3, 2, slab_mm=90, lateral_fov_mm=300)
+    )
+    write_ct_like_patient(root / "case_thin", ct_like_patient(3, 3, slab_mm=24))
+    return root
+
+
+@pytest.fixture(scope="module")
+def ct_dataset(ct_cohort, tmp_path_factory):
+    out = tmp_path_factory.mktemp("ct_dataset")
+    cache = tmp_path_factory.mktemp("ct_cache")
+    code = main(
+        [
+            "dataset",
+            "--cohort",
+            str(ct_cohort),
+            "--out",
+            str(out),
+            "--workers",
+            "2",
+            "--test-patients",
+            "1",
+            "--cache-dir",
+            str(cache),
+        ]
+    )
+    assert code == 0
+    return out, json.loads((out / "summary.json").read_text()), cache
+
+
+def test_fixtures_look_like_real_scans(ct_cohort):
+    import nibabel as nib
+
+    image = nib.load(str(ct_cohort / "case_a" / "labels.nii.gz"))
+    assert "".join(nib.aff2axcodes(image.affine)) == "LAS"
+    assert np.allclose(image.header.get_zooms(), 3.0)
+    ids = np.unique(np.asarray(image.dataobj))
+    assert {5, 4, 7, 52}.issubset(set(ids.tolist()))  # TotalSegmentator v2 ids
+    assert not {158, 159} & set(ids.tolist())  # no skin / fat label
+    ct = nib.load(str(ct_cohort / "case_a" / "ct.nii.gz"))
+    assert ct.shape[2] == image.shape[2] + 5
+    volume = load_label_volume(
+        ct_cohort / "case_a" / "labels.nii.gz", ct=ct_cohort / "case_a" / "ct.nii.gz"
+    )
+    assert volume.meta["body_source"] == "ct threshold"
+    # The body reaches the top and bottom faces: the scan is cut there.
+    assert volume.body[:, :, 0].any() and volume.body[:, :, -1].any()
+
+
+def test_every_patient_is_built_or_reported_with_its_reason(ct_dataset):
+    _, summary, _ = ct_dataset
+    failed = {f["patient"]: f["reason"] for f in summary["failed_patients"]}
+    assert set(failed) == {"case_thin"}
+    assert "too thin" in failed["case_thin"] or "no real skin" in failed["case_thin"]
+    assert summary["patients_with_data"] == 3
+    sources = {p["patient"]: p["body_source"] for p in summary["per_patient"]}
+    assert sources == {
+        "case_a": "ct threshold",
+        "case_b": "body mask file",
+        "case_c": "ct threshold",
+    }
+    assert summary["trajectories"] > 0
+    assert summary["waypoints_per_trajectory"]["max"] <= 160
+
+
+def test_paths_lie_on_real_skin_only(ct_cohort, ct_dataset):
+    out, _, cache = ct_dataset
+    for split in ("train", "test"):
+        data = DatasetSplit(out, split)
+        patients = read_manifest(out)["splits"][split]["patients"]
+        for p, patient in enumerate(patients):
+            folder = ct_cohort / patient
+            ct = folder / "ct.nii.gz"
+            body = folder / "body.nii.gz"
+            volume = load_label_volume(
+                folder / "labels.nii.gz",
+                ct=ct if ct.exists() else None,
+                body=body if body.exists() else None,
+            )
+            rows = np.asarray(data.trajectories)
+            mine = rows[rows[:, 2] == p]
+            X_BC = np.linalg.inv(np.asarray(data.patient_X_CB)[p])
+            poses = np.asarray(data.poses)
+            centres = np.concatenate(
+                [(X_BC @ poses[o : o + n])[:, :3, 3] for o, n, *_ in mine]
+            )
+            # Independently of BodySurface: distance to the volume's cut faces from
+            # the voxel grid (top and bottom slices are cut in every fixture).
+            ijk = (
+                np.linalg.inv(volume.affine) @ np.c_[centres, np.ones(len(centres))].T
+            )[:3].T
+            spacing = volume.spacing
+            depth_bottom = (ijk[:, 2] + 0.5) * spacing[2]
+            depth_top = (volume.shape[2] - 0.5 - ijk[:, 2]) * spacing[2]
+            margin = 12e-3
+            assert depth_bottom.min() >= margin - 1e-9
+            assert depth_top.min() >= margin - 1e-9
+            surface = BodySurface.from_volume(volume, cache_dir=str(cache))
+            assert surface.on_real_skin(centres).all()
+
+
+def test_a_second_cohort_in_the_same_folder_is_rebuilt_not_reused(
+    ct_cohort, ct_dataset, tmp_path
+):
+    out, _, cache = ct_dataset
+    reused = tmp_path / "reused"
+    shutil.copytree(out, reused)
+    other = tmp_path / "other"
+    for name in ("case_a", "case_b", "case_c"):  # same ids, different anatomy
+        write_ct_like_patient(
+            other / name, ct_like_patient(9, ("case_a", "case_b", "case_c").index(name))
+        )
+    args = ["--workers", "1", "--test-patients", "1", "--no-pictures"]
+    args += ["--cache-dir", str(cache)]
+    assert main(["dataset", "--cohort", str(other), "--out", str(reused), *args]) == 0
+    fresh = tmp_path / "fresh"
+    assert main(["dataset", "--cohort", str(other), "--out", str(fresh), *args]) == 0
+    for split in ("train", "test"):
+        a = np.load(reused / split / "poses.npy")
+        assert np.array_equal(a, np.load(fresh / split / "poses.npy"))
+        assert not np.array_equal(a, np.load(out / split / "poses.npy"))
+
+
+def test_resume_redraws_missing_pictures(ct_cohort, ct_dataset, tmp_path):
+    out, _, cache = ct_dataset
+    copy = tmp_path / "copy"
+    shutil.copytree(out, copy)
+    lost = copy / "pictures" / "case_a_trajectories.png"
+    assert lost.exists()
+    part_bytes = (copy / "parts" / "case_a.npz").read_bytes()
+    lost.unlink()
+    (copy / "summary.json").unlink()
+    args = ["--workers", "1", "--test-patients", "1", "--cache-dir", str(cache)]
+    assert main(["dataset", "--cohort", str(ct_cohort), "--out", str(copy), *args]) == 0
+    assert lost.exists()
+    assert (copy / "parts" / "case_a.npz").read_bytes() == part_bytes
+
+
+@pytest.mark.parametrize("value", ["0", "-1", "4"])
+def test_bad_test_patient_counts_fail_up_front(ct_cohort, tmp_path, capsys, value):
+    out = tmp_path / "out"
+    code = main(
+        [
+            "dataset",
+            "--cohort",
+            str(ct_cohort),
+            "--out",
+            str(out),
+            "--test-patients",
+            value,
+        ]
+    )
+    err = _error_lines(capsys.readouterr().err)
+    assert code == 2 and len(err) == 1 and "test" in err[0]
+    assert not out.exists()  # nothing written
+
+
+def test_an_output_path_that_is_a_file_fails_in_one_line(ct_cohort, tmp_path, capsys):
+    target = tmp_path / "file"
+    target.write_text("x")
+    for out in (target, target / "below"):
+        code = main(
+            [
+                "dataset",
+                "--cohort",
+                str(ct_cohort),
+                "--out",
+                str(out),
+                "--test-patients",
+                "1",
+            ]
+        )
+        err = _error_lines(capsys.readouterr().err)
+        assert code == 2 and len(err) == 1 and str(target) in err[0]
+
+
+def test_translating_the_affine_changes_no_stored_feature(tmp_path):
+    case = ct_like_patient(3, 0, slab_mm=90, orientation="RAS")
+    shifted = case.affine_mm.copy()
+    shifted[:3, 3] += [100.0, -100.0, 100.0]  # 10 cm along each axis
+    config = DatasetConfig(pictures=False)
+    parts = {}
+    for name, affine in (("original", case.affine_mm), ("shifted", shifted)):
+        folder = tmp_path / name
+        folder.mkdir()
+        save_label_map(folder / "labels.nii.gz", case.ids, affine)
+        save_label_map(folder / "body.nii.gz", case.body, affine)
+        task = PatientTask(
+            "p",
+            0,
+            str(folder / "labels.nii.gz"),
+            "auto",
+            str(folder / "out"),
+            config,
+            str(tmp_path / "cache"),
+            None,
+            str(folder / "body.nii.gz"),
+        )
+        build_patient(task)
+        parts[name] = dict(np.load(folder / "out" / "parts" / "p.npz"))
+    a, b = parts["original"], parts["shifted"]
+    assert np.allclose(
+        np.linalg.inv(b["X_CB"]) @ a["X_CB"], _translation([100e-3, -100e-3, 100e-3])
+    )
+    for key in a:
+        if key in ("key", "X_CB", "summary"):
+            continue
+        if a[key].dtype.kind in "fc":
+            assert np.allclose(a[key], b[key], atol=1e-6), key
+        else:
+            assert np.array_equal(a[key], b[key]), key
+
+
+def _translation(p):
+    X = np.eye(4)
+    X[:3, 3] = p
+    return X
+
+
+def test_sensing_config_round_trip_and_mismatch(ct_dataset):
+    out, _, _ = ct_dataset
+    config = SensingConfig()
+    assert SensingConfig.from_dict(json.loads(json.dumps(config.to_dict()))) == config
+    manifest = read_manifest(out, sensing=config)
+    assert manifest["sensing"] == config.to_dict()
+    deeper = SensingConfig(probe=ConvexProbe(depth_m=0.12))
+    with pytest.raises(SensingMismatchError, match="probe.depth_m: 0.12 vs 0.16"):
+        read_manifest(out, sensing=deeper)
+    with pytest.raises(SensingMismatchError) as error:
+        check_same_sensing(config, deeper, "a checkpoint", "the dataset")
+    assert "\n" not in str(error.value)
+
+
+def test_relation_pruning_is_stored_and_computed_on_training_patients(ct_dataset):
+    out, summary, _ = ct_dataset
+    manifest = read_manifest(out)
+    pruning = manifest["relation_slots"]
+    layout = pruning["layout_size"]
+    assert layout == len(SensingConfig().schema.triplets)
+    kept = pruning["pruned"]
+    assert 0 < len(kept) < layout and kept == sorted(kept)
+    assert summary["relation_slots"] == {"layout_size": layout, "pruned": len(kept)}
+    # Independently from the training arrays: frequency among co-present waypoints.
+    train = DatasetSplit(out, "train")
+    presence = np.asarray(train.presence) > 0
+    relations = np.asarray(train.relations) > 0
+    triplets = np.array(SensingConfig().schema.triplet_indices)
+    both = presence[:, triplets[:, 0]] & presence[:, triplets[:, 2]]
+    frequency = (relations & both).sum(0) / np.maximum(both.sum(0), 1)
+    expected = np.flatnonzero((both.sum(0) >= 20) & (frequency >= 0.01))
+    # The training split holds only trajectories that passed every check, as the
+    # pruning did: the two computations see the same waypoints.
+    assert kept == expected.tolist()

@@ -1,0 +1,49 @@
+"""The process-pool runner: order, per-task failures, and a worker that dies."""
+
+from __future__ import annotations
+
+import os
+
+import pytest
+
+from sono_drake.parallel import TaskFailure, WorkerDied, map_with_progress
+
+
+def _square_or_fail(task: int) -> int:
+    if task == 3:
+        raise ValueError("three is bad")
+    if task == 5:
+        os._exit(9)  # the worker process dies, as when killed for memory
+    return task * task
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_results_come_back_in_task_order(workers):
+    tasks = [0, 1, 2, 4, 6, 7]
+    assert map_with_progress(_square_or_fail, tasks, workers, progress=False) == [
+        t * t for t in tasks
+    ]
+
+
+def test_a_raising_task_is_reported_in_its_slot():
+    results = map_with_progress(
+        _square_or_fail, [1, 3, 4], 1, progress=False, collect_failures=True
+    )
+    assert results[0] == 1 and results[2] == 16
+    assert results[1] == TaskFailure(1, "ValueError: three is bad")
+
+
+def test_a_dead_worker_is_named_and_the_others_complete():
+    tasks = [1, 2, 5, 6, 7, 8]
+    results = map_with_progress(
+        _square_or_fail, tasks, 2, progress=False, collect_failures=True
+    )
+    assert [r for r in results if not isinstance(r, TaskFailure)] == [1, 4, 36, 49, 64]
+    failure = results[2]
+    assert isinstance(failure, TaskFailure) and failure.index == 2
+    assert "worker process died" in failure.reason
+
+
+def test_without_collecting_a_dead_worker_raises_a_named_error():
+    with pytest.raises(WorkerDied, match="task 1"):
+        map_with_progress(_square_or_fail, [2, 5], 2, progress=False)
