@@ -200,17 +200,19 @@ class BodySurface:
             cut_planes_of(volume),
         )
         if use_cache:
-            cache_path.mkdir(parents=True, exist_ok=True)
-            tmp = cache_file.with_name(cache_file.name + ".part.npz")
-            np.savez_compressed(
-                tmp,
-                vertices=vertices,
-                faces=faces,
-                axis_xy=surface.axis_xy,
-                height_range=np.array(surface.height_range),
-                cut_planes=surface.cut_planes,
+            from sono_drake.atomic import atomic_write
+
+            atomic_write(
+                cache_file,
+                lambda tmp: np.savez_compressed(
+                    tmp,
+                    vertices=vertices,
+                    faces=faces,
+                    axis_xy=surface.axis_xy,
+                    height_range=np.array(surface.height_range),
+                    cut_planes=surface.cut_planes,
+                ),
             )
-            tmp.replace(cache_file)
         return surface
 
     # ---- real skin --------------------------------------------------------------

@@ -344,13 +344,9 @@ def build_patient(task: PatientTask) -> dict:
             pass
     started = time.perf_counter()
     arrays, summary, picture_inputs = _patient_arrays(task, key)
-    part_path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = part_path.with_name(f".{part_path.name}.{os.getpid()}.tmp.npz")
-    try:
-        save_npz_deterministic(tmp, arrays)
-        tmp.replace(part_path)
-    finally:
-        tmp.unlink(missing_ok=True)
+    from sono_drake.atomic import atomic_write
+
+    atomic_write(part_path, lambda tmp: save_npz_deterministic(tmp, arrays))
     if config.pictures:
         from sono_drake.data.pictures import write_patient_pictures
 
@@ -759,8 +755,25 @@ def build_dataset(
         config.relation_min_frequency,
         config.relation_min_copresent,
     )
+    # Where each patient's inputs are, so evaluation can re-sense at any pose.
+    sources = {
+        e.patient_id: {
+            "labels": str(Path(e.labels_path).resolve()),
+            "label_map": e.label_map,
+            "ct": str(Path(e.ct_path).resolve()) if e.ct_path else None,
+            "body": str(Path(e.body_path).resolve()) if e.body_path else None,
+        }
+        for e in entries
+        if e.patient_id in parts
+    }
     counts = write_dataset(
-        out_dir, parts, {"train": train_ids, "test": test_ids}, config, tau, pruning
+        out_dir,
+        parts,
+        {"train": train_ids, "test": test_ids},
+        config,
+        tau,
+        pruning,
+        sources,
     )
     rejected = dict.fromkeys(QC_CHECKS, 0)
     for s in summaries:

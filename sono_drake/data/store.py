@@ -4,8 +4,8 @@ A dataset directory holds::
 
     manifest.json        format, sensing config (probe + schema + extraction, as
                          used), dataset settings, tau, the relation-slot pruning,
-                         the frame convention, and per split its patients and
-                         array files
+                         the frame convention, each patient's input files, and
+                         per split its patients and array files
     normalization.json   statistics of the training split (data.normalization)
     summary.json         counts, QC rejections, timing (written last)
     parts/<patient>.npz  per-patient stage-1 results (kept for resuming)
@@ -79,7 +79,9 @@ FRAMES = (
 )
 
 
-def write_dataset(out_dir, parts: dict, splits: dict, config, tau, pruning) -> dict:
+def write_dataset(
+    out_dir, parts: dict, splits: dict, config, tau, pruning, sources=None
+) -> dict:
     """Merge per-patient parts into split folders; writes normalization + manifest.
 
     Returns totals {"trajectories", "waypoints", "samples": {split: n}}.
@@ -175,6 +177,8 @@ def write_dataset(out_dir, parts: dict, splits: dict, config, tau, pruning) -> d
         "tau": tau.to_dict(),
         "normalization": "normalization.json" if normalization else None,
         "trajectory_columns": list(TRAJECTORY_COLUMNS),
+        # patient -> {labels, label_map, ct, body}: the inputs, to re-sense later.
+        "patients": sources or {},
         "splits": manifest_splits,
     }
     atomic_write_json(out_dir / "manifest.json", manifest)

@@ -91,3 +91,69 @@ def aim_tilts(surface_normals: np.ndarray, p_B: np.ndarray, target_B: np.ndarray
 def wrap_angle(a):
     """Angles wrapped into (-pi, pi]."""
     return -((-np.asarray(a, float) + np.pi) % (2 * np.pi) - np.pi)
+
+
+def q_from_poses(surface: BodySurface, X_BP: np.ndarray) -> np.ndarray:
+    """Skin parameters q (n, 5) of probe poses (n, 4, 4): the inverse of
+    ``poses_from_q`` for poses on the skin, a projection for the others.
+
+    The face centre goes to its closest skin point (theta, height); the beam and
+    array direction are expressed in that point's skin frame (tilt_a, tilt_b and
+    psi as defined in the module docstring).  A beam pointing out of the body
+    (z_S component <= 0) is replaced by the inward normal.
+    """
+    X_BP = np.asarray(X_BP, float).reshape(-1, 4, 4)
+    closest, _, _ = surface.closest_points(X_BP[:, :3, 3])
+    theta, height = surface.point_to_param(closest)
+    lo, hi = surface.height_range
+    height = np.clip(height, lo + 1e-3, hi - 1e-3)
+    _, normals = surface.param_to_point(theta, height, clip=True)
+    R_SP = np.swapaxes(skin_frames(normals), 1, 2) @ X_BP[:, :3, :3]
+    beam, lateral = R_SP[:, :, 2], R_SP[:, :, 0]
+    outward = beam[:, 2] <= 1e-6
+    beam = np.where(outward[:, None], [0.0, 0.0, 1.0], beam)
+    tilt_a = np.arctan2(beam[:, 0], beam[:, 2])
+    tilt_b = np.arctan2(beam[:, 1], beam[:, 2])
+    # The in-plane direction (cos psi, sin psi, 0) whose part normal to the beam is
+    # the lateral axis: lateral - (l_z / b_z) beam has no z component.
+    v = lateral - (lateral[:, 2] / beam[:, 2])[:, None] * beam
+    psi = np.arctan2(v[:, 1], v[:, 0])
+    return np.stack([theta, height, psi, tilt_a, tilt_b], axis=1)
+
+
+def clamp_q(q: np.ndarray, region: dict, max_tilt_rad: float) -> np.ndarray:
+    """q (n, 5) moved into the (theta, height) region and the tilt limit.
+
+    The tilt is clamped along its own direction (the beam keeps the side it leans
+    to); psi is left as it is.
+    """
+    q = np.asarray(q, float).reshape(-1, 5).copy()
+    q[:, 0] = np.clip(wrap_angle(q[:, 0]), *region["theta"])
+    q[:, 1] = np.clip(q[:, 1], *region["height"])
+    beam = np.stack([np.tan(q[:, 3]), np.tan(q[:, 4]), np.ones(len(q))], 1)
+    beam /= np.linalg.norm(beam, axis=1, keepdims=True)
+    tilt = np.arccos(np.clip(beam[:, 2], -1.0, 1.0))
+    over = tilt > max_tilt_rad
+    if over.any():
+        phi = np.arctan2(beam[over, 1], beam[over, 0])
+        z = np.cos(max_tilt_rad)
+        x = np.sin(max_tilt_rad) * np.cos(phi)
+        y = np.sin(max_tilt_rad) * np.sin(phi)
+        q[over, 3] = np.arctan2(x, z)
+        q[over, 4] = np.arctan2(y, z)
+    return q
+
+
+def project_to_skin(
+    surface: BodySurface,
+    X_BP: np.ndarray,
+    max_tilt_rad: float,
+    region: dict | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Probe poses moved onto the skin constraint: face centre on the skin (within
+    ``region``, default the abdomen window), beam within ``max_tilt_rad`` of the
+    inward normal.  Returns (X_BP (n, 4, 4), q (n, 5))."""
+    region = surface.abdomen_region(margin=0.02) if region is None else region
+    q = clamp_q(q_from_poses(surface, X_BP), region, max_tilt_rad)
+    X, _, _ = poses_from_q(surface, q)
+    return X, q

@@ -315,3 +315,38 @@ def test_dataset_command_writes_a_complete_dataset(small_cohort, tmp_path, capsy
     assert summary["trajectories"] == planned - sum(summary["rejected"].values())
     assert read_manifest(out)["splits"]["test"]["patients"] == summary["split"]["test"]
     assert not (out / "pictures").exists()
+
+
+def test_trajectory_statistics_of_hand_built_paths():
+    from sono_drake.data.build import trajectory_statistics
+
+    def line(n, step_mm, turn_deg=0.0):
+        X = np.tile(np.eye(4), (n, 1, 1))
+        X[:, 0, 3] = np.arange(n) * step_mm * 1e-3
+        angle = np.deg2rad(turn_deg) * np.arange(n)
+        X[:, 0, 0], X[:, 0, 1] = np.cos(angle), -np.sin(angle)
+        X[:, 1, 0], X[:, 1, 1] = np.sin(angle), np.cos(angle)
+        return X
+
+    # Three paths: 12 waypoints of 4 mm, 21 of 2 mm turning 1 deg, 5 of 5 mm.
+    paths = [line(12, 4.0), line(21, 2.0, 1.0), line(5, 5.0)]
+    poses = np.concatenate(paths)
+    lengths = [len(p) for p in paths]
+    offsets = np.concatenate([[0], np.cumsum(lengths)[:-1]])
+    table = np.array([[o, n, 0, 0, 0] for o, n in zip(offsets, lengths, strict=True)])
+    stats = trajectory_statistics(
+        {"p": {"poses": poses, "trajectories": table}}, SMALL_CONFIG
+    )
+    assert stats["waypoints_per_trajectory"] == {
+        "mean": round(38 / 3, 2),
+        "median": 12.0,
+        "max": 21,
+    }
+    steps_mm = [4.0] * 11 + [2.0] * 20 + [5.0] * 4
+    assert stats["step_mm"]["mean"] == pytest.approx(np.mean(steps_mm), abs=1e-3)
+    steps_deg = [0.0] * 11 + [1.0] * 20 + [0.0] * 4
+    assert stats["step_deg"]["mean"] == pytest.approx(np.mean(steps_deg), abs=1e-3)
+    # K = 10 travel: the 12-point path has 2 full windows of 40 mm, the 21-point
+    # path 11 windows of 20 mm, the 5-point path none.
+    expected = (2 * 40.0 + 11 * 20.0) / 13
+    assert stats["future_travel_mm"]["mean"] == pytest.approx(expected, abs=0.01)

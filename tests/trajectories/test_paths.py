@@ -176,3 +176,63 @@ def test_terminal_check_requires_a_late_first_match_and_a_visible_target():
     lost = seen.copy()
     lost[-2] = False  # target vanishes one step before the end
     assert not terminal_ok(late, lost, tau, config)
+
+
+def test_skin_parameters_round_trip_through_poses(scene):
+    from sono_drake.trajectories.skin_poses import poses_from_q, q_from_poses
+
+    _, surface, _, _, _, _ = scene
+    region = surface.abdomen_region(margin=0.03)
+    rng = np.random.default_rng(1)
+    n = 200
+    q = np.stack(
+        [
+            rng.uniform(-1.2, 1.2, n),
+            rng.uniform(*region["height"], n),
+            rng.uniform(-np.pi, np.pi, n),
+            rng.uniform(-0.3, 0.3, n),
+            rng.uniform(-0.3, 0.3, n),
+        ],
+        1,
+    )
+    X, _, _ = poses_from_q(surface, q)
+    back = q_from_poses(surface, X)
+    assert np.allclose(back[:, [0, 3, 4]], q[:, [0, 3, 4]], atol=2e-3)
+    assert np.allclose(back[:, 1], q[:, 1], atol=1e-3)
+    dpsi = (back[:, 2] - q[:, 2] + np.pi) % (2 * np.pi) - np.pi
+    assert np.abs(dpsi).max() < 2e-3
+
+
+def test_projection_keeps_any_pose_on_the_skin_within_the_tilt_limit(scene):
+    from sono_drake.trajectories.skin_poses import project_to_skin
+
+    _, surface, _, _, start_X, _ = scene
+    rng = np.random.default_rng(2)
+    # Start poses pushed 3 cm off the skin, rotated up to 90 deg, some flipped.
+    X = np.repeat(start_X, 10, axis=0)
+    X[:, :3, 3] += rng.normal(scale=0.03, size=(len(X), 3))
+    axes = rng.normal(size=(len(X), 3))
+    axes /= np.linalg.norm(axes, axis=1, keepdims=True)
+    angles = rng.uniform(0, np.pi / 2, len(X))
+    from scipy.spatial.transform import Rotation
+
+    X[:, :3, :3] = (
+        Rotation.from_rotvec(axes * angles[:, None]).as_matrix() @ X[:, :3, :3]
+    )
+    X[::7, :3, :3] = X[::7, :3, :3] @ np.diag([1.0, -1.0, -1.0])  # beam outward
+    limit = np.deg2rad(CONFIG.max_tilt_deg)
+    projected, _ = project_to_skin(surface, X, limit)
+    closest, distance, face = trimesh.proximity.closest_point(
+        surface.mesh, projected[:, :3, 3]
+    )
+    assert distance.max() <= 2e-3
+    _, normals, _ = surface.closest_points(projected[:, :3, 3])
+    tilt = np.arccos(
+        np.clip(np.einsum("ij,ij->i", projected[:, :3, 2], -normals), -1, 1)
+    )
+    assert tilt.max() <= limit + 1e-6
+    assert np.allclose(
+        projected[:, :3, :3] @ np.swapaxes(projected[:, :3, :3], 1, 2),
+        np.eye(3),
+        atol=1e-9,
+    )
