@@ -35,6 +35,7 @@ from sono_drake.anatomy.label_maps import (
     load_label_map,
 )
 from sono_drake.anatomy.label_volume import LabelVolume
+from sono_drake.atomic import atomic_write
 from sono_drake.errors import SonoDrakeError
 
 NIFTI_SUFFIXES = (".nii", ".nii.gz")
@@ -128,16 +129,21 @@ def _volume(
     affine[:3, :] *= 1e-3  # mm -> m
     if not labels.any():
         raise AnatomyInputError(f"{meta['source']}: no schema node is labelled")
-    return LabelVolume(
-        labels=labels,
-        affine=affine,
-        node_names=label_map.node_names,
-        body=body,
-        meta=meta,
-    )
+    try:
+        return LabelVolume(
+            labels=labels,
+            affine=affine,
+            node_names=label_map.node_names,
+            body=body,
+            meta=meta,
+        )
+    except ValueError as error:  # e.g. a singular or non-finite affine on disk
+        raise AnatomyInputError(f"{meta['source']}: {error}") from None
 
 
 def _load_ct_body(ct: str | Path, shape: tuple, affine_mm: np.ndarray) -> np.ndarray:
+    if not Path(ct).exists():
+        raise AnatomyInputError(f"CT file not found: {ct}")
     ct_data, ct_affine, _ = _read_canonical(Path(ct))
     if ct_data.shape != shape or not np.allclose(ct_affine, affine_mm, atol=1e-3):
         raise AnatomyInputError(
@@ -274,17 +280,14 @@ def save_label_map(
 ) -> None:
     """Write an integer label array with a voxel->RAS (mm) affine as NIfTI.
 
-    Writes to a temporary name first, then renames, so a crash never leaves a
-    half-written file under the final name.
+    Written atomically (``sono_drake.atomic``): a crash never leaves a half-written
+    file under the final name.
     """
     import nibabel as nib
 
-    path = Path(path)
     image = nib.Nifti1Image(np.asarray(ids, dtype=dtype), np.asarray(affine_mm, float))
     image.header.set_data_dtype(dtype)
     image.header.set_xyzt_units("mm")
     image.set_qform(np.asarray(affine_mm, float), code=1)
     image.set_sform(np.asarray(affine_mm, float), code=1)
-    tmp = path.with_name(path.name + ".part.nii.gz")
-    nib.save(image, str(tmp))
-    tmp.replace(path)
+    atomic_write(path, lambda tmp: nib.save(image, str(tmp)))

@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from sono_drake.anatomy.label_volume import LabelVolume
+from sono_drake.atomic import atomic_write
 
 # One colour per schema node (fixed, so pictures compare across patients).
 NODE_COLOURS = {
@@ -48,7 +49,9 @@ def _slice_rgb(volume: LabelVolume, axis: int, index: int) -> np.ndarray:
 def write_preview(
     volume: LabelVolume, out_png: str | Path, targets=("gallbladder", "pancreas")
 ) -> None:
-    """Write a 2 x 3 panel PNG: slices through each target + skin surface + legend."""
+    """Write a PNG: one row of slices per target, then the skin surface, a frontal
+    projection of the organs and the legend.  Written atomically (sono_drake.atomic).
+    """
     import matplotlib
 
     matplotlib.use("Agg")
@@ -137,9 +140,7 @@ def write_preview(
         f"{source}  shape {volume.shape}  spacing {np.round(spacing_mm, 2).tolist()} mm"
     )
     fig.tight_layout()
-    out_png = Path(out_png)
-    out_png.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out_png.with_name(out_png.name + ".part.png")
-    fig.savefig(tmp, dpi=80)
-    plt.close(fig)
-    tmp.replace(out_png)
+    try:
+        atomic_write(out_png, lambda tmp: fig.savefig(tmp, dpi=80))
+    finally:
+        plt.close(fig)

@@ -20,11 +20,12 @@ default), so everything downstream reads it exactly like a user's CADS file:
 
 Every organ is an implicit shape (ellipsoids, tubes along curves) warped by a smooth
 random displacement field (a few low-frequency sinusoids, 2-5 mm), so no two
-patients look alike.  Sizes and positions are drawn within the adult ranges of
-FACTS.md.  Organs are painted in a priority order (vessels, spine, kidneys, pancreas,
-gallbladder, ...) into free voxels only, so no voxel has two organs; the fraction of
-each organ's shape that survived painting is kept in the ground truth (``kept``) and
-tested, so an organ is never silently carved away.
+patients look alike.  Sizes and positions are drawn within typical adult ranges
+(listed in docs/architecture.md, "Synthetic cohort").  Organs are painted in a
+priority order (vessels, spine, kidneys, pancreas, gallbladder, ...) into free voxels
+only, so no voxel has two organs; the fraction of each organ's shape that survived
+painting is kept in the ground truth (``kept``) and tested, so an organ is never
+silently carved away.
 
 Coordinates: B (RAS+, metres), z = 0 at the L1/L2 disc, x = 0 on the midline, y = 0
 on the torso's widest coronal line.  Randomness: ``numpy.random.default_rng((seed,
@@ -42,9 +43,10 @@ import numpy as np
 
 from sono_drake.anatomy.label_maps import load_label_map
 from sono_drake.anatomy.label_volume import LabelVolume
+from sono_drake.atomic import atomic_write_text
 from sono_drake.parallel import map_with_progress
 
-# CADS global ids used by the generator (FACTS.md).
+# CADS global ids used by the generator (docs/architecture.md, "Label maps").
 CADS_IDS = {
     "spleen": 1,
     "kidney_right": 2,
@@ -60,6 +62,11 @@ CADS_IDS = {
     "subcutaneous_tissue": 158,
     "muscle": 159,
 }
+# Voxel sizes the generator supports (mm): finer is slow, coarser loses the
+# gallbladder wall and the discs.
+MIN_SPACING_MM = 0.75
+MAX_SPACING_MM = 5.0
+
 # Vertebrae L5..T10 (CADS 18..25), bottom to top.
 VERTEBRA_IDS = {
     "L5": 18,
@@ -72,9 +79,10 @@ VERTEBRA_IDS = {
     "T10": 25,
 }
 
-# Adult volume ranges (ml) per schema node, derived from FACTS.md's dimensions with
-# the ellipsoid volume pi/6 * L * W * D (and cylinder pi r^2 L for vessels over the
-# imaged length); the cohort test asserts every patient lies inside them.
+# Adult volume ranges (ml) per schema node, derived from the typical adult dimensions
+# of docs/architecture.md ("Synthetic cohort") with the ellipsoid volume
+# pi/6 * L * W * D (and cylinder pi r^2 L for vessels over the imaged length); the
+# cohort test asserts every patient lies inside them.
 ADULT_VOLUME_RANGES_ML = {
     "liver": (900.0, 2400.0),  # 15-20 x 13-17 x 10-13 cm
     "gallbladder": (15.0, 90.0),  # 7-10 cm long, 2.5-4 cm wide
@@ -223,7 +231,7 @@ def _ellipsoid_box(centre, semi, pad=0.01):
 
 # ---- the anatomy -----------------------------------------------------------------
 def _sample_parameters(rng: np.random.Generator) -> dict:
-    """All per-patient shape parameters (metres), within FACTS.md's adult ranges."""
+    """All per-patient shape parameters (metres), within typical adult ranges."""
     u = rng.uniform
     p: dict = {}
     # Torso: LR 30-37 cm, AP 20-27 cm, fat 1.2-3.5 cm, wall muscle ~1 cm.
@@ -565,8 +573,11 @@ def generate_patient(
         SyntheticPatient with CADS ids, the RAS affine (mm), the LabelVolume and
         ground truth (node centroids in B, fraction of each organ kept, parameters).
     """
-    if not 0.75 <= spacing_mm <= 5.0:
-        raise ValueError(f"spacing_mm must lie in 0.75..5, got {spacing_mm}")
+    if not MIN_SPACING_MM <= spacing_mm <= MAX_SPACING_MM:
+        raise ValueError(
+            f"spacing_mm must lie in {MIN_SPACING_MM:g}..{MAX_SPACING_MM:g}, "
+            f"got {spacing_mm}"
+        )
     rng = np.random.default_rng((int(seed), int(index)))
     params = _sample_parameters(rng)
     grid, truth = _render(rng, params, spacing_mm * 1e-3)
@@ -623,8 +634,10 @@ def _write_one(task: tuple[str, int, int, float]) -> dict:
     folder = Path(out_dir) / patient.patient_id
     folder.mkdir(parents=True, exist_ok=True)
     save_label_map(folder / "labels.nii.gz", patient.ids, patient.affine_mm)
-    truth_path = folder / "ground_truth.json"
-    truth_path.write_text(json.dumps(patient.ground_truth, indent=1, sort_keys=True))
+    atomic_write_text(
+        folder / "ground_truth.json",
+        json.dumps(patient.ground_truth, indent=1, sort_keys=True),
+    )
     return {
         "id": patient.patient_id,
         "labels": f"{patient.patient_id}/labels.nii.gz",
@@ -650,8 +663,11 @@ def write_cohort(
     """
     if patients < 1:
         raise ValueError(f"patients must be >= 1, got {patients}")
-    if not 0.75 <= spacing_mm <= 5.0:
-        raise ValueError(f"spacing_mm must lie in 0.75..5, got {spacing_mm}")
+    if not MIN_SPACING_MM <= spacing_mm <= MAX_SPACING_MM:
+        raise ValueError(
+            f"spacing_mm must lie in {MIN_SPACING_MM:g}..{MAX_SPACING_MM:g}, "
+            f"got {spacing_mm}"
+        )
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / "cohort.json").unlink(missing_ok=True)
@@ -666,7 +682,5 @@ def write_cohort(
         "spacing_mm": spacing_mm,
         "patients": records,
     }
-    tmp = out_dir / "cohort.json.part"
-    tmp.write_text(json.dumps(cohort, indent=1))
-    tmp.replace(out_dir / "cohort.json")
+    atomic_write_text(out_dir / "cohort.json", json.dumps(cohort, indent=1))
     return cohort

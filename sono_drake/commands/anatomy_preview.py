@@ -1,6 +1,7 @@
 """Axial, sagittal and coronal slices through the target organs, with a colour
 legend, and the skin surface seen from the front, as one PNG.  Works on synthetic
-and real label maps.  Example:
+and real label maps.  --out must name a .png file; it is written last, atomically.
+Example:
 
   sono-drake anatomy-preview out/cohort/patient_000/labels.nii.gz --out preview.png
 """
@@ -10,6 +11,8 @@ from __future__ import annotations
 import argparse
 
 from sono_drake.commands import add_label_map_arguments
+from sono_drake.commands.outputs import check_output_file
+from sono_drake.errors import SonoDrakeError as UserError
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -24,13 +27,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
+    from sono_drake.anatomy.label_maps import DEFAULT_NODE_NAMES
     from sono_drake.anatomy.nifti import load_label_volume
     from sono_drake.anatomy.preview import write_preview
 
-    volume = load_label_volume(args.path, args.label_map, args.ct)
-    unknown = [t for t in args.targets if t not in volume.node_names]
+    check_output_file(args.out, "--out", suffix=".png")
+    unknown = [t for t in args.targets if t not in DEFAULT_NODE_NAMES]
     if unknown:
-        raise ValueError(f"unknown target node(s): {', '.join(unknown)}")
+        raise UserError(
+            f"unknown target node(s) {', '.join(unknown)}; "
+            f"nodes are {', '.join(DEFAULT_NODE_NAMES)}"
+        )
+    volume = load_label_volume(args.path, args.label_map, args.ct)
     write_preview(volume, args.out, tuple(args.targets))
     print(f"wrote {args.out}")
     return 0

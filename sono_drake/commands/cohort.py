@@ -13,12 +13,17 @@ from __future__ import annotations
 import argparse
 import time
 
+from sono_drake.atomic import prepare_output_dir
+from sono_drake.errors import SonoDrakeError as UserError
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", required=True, help="output directory")
     parser.add_argument("--patients", type=int, default=24, help="number of patients")
     parser.add_argument("--seed", type=int, default=0, help="random seed")
-    parser.add_argument("--spacing-mm", type=float, default=1.5, help="voxel size (mm)")
+    parser.add_argument(
+        "--spacing-mm", type=float, default=1.5, help="voxel size (mm, 0.75..5)"
+    )
     parser.add_argument(
         "--workers",
         type=int,
@@ -35,10 +40,22 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def main(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from sono_drake.anatomy.synthetic import write_cohort
+    from sono_drake.anatomy.synthetic import (
+        MAX_SPACING_MM,
+        MIN_SPACING_MM,
+        write_cohort,
+    )
 
     if args.patients < 1:
-        raise ValueError(f"--patients must be >= 1, got {args.patients}")
+        raise UserError(f"--patients must be >= 1, got {args.patients}")
+    if not MIN_SPACING_MM <= args.spacing_mm <= MAX_SPACING_MM:
+        raise UserError(
+            f"--spacing-mm must lie in {MIN_SPACING_MM:g}..{MAX_SPACING_MM:g}, "
+            f"got {args.spacing_mm:g}"
+        )
+    if args.workers is not None and args.workers < 1:
+        raise UserError(f"--workers must be >= 1, got {args.workers}")
+    prepare_output_dir(args.out, "--out folder")
     start = time.perf_counter()
     cohort = write_cohort(
         args.out, args.patients, args.seed, args.spacing_mm, args.workers

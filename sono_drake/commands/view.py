@@ -11,21 +11,42 @@ The pose X_BP places the probe frame P in the label map's RAS+ frame B:
                           the usual anterior-abdomen view with x_P along +x_B.
   --pose-json FILE        {"X_BP": 4x4 (metres)} or {"xyz_mm": [..], "rpy_deg": [..]}
 
+Pose check (before anything is written).  Let s be the distance from the face centre
+(the origin of P) to the nearest body voxel of the label map (negative inside the
+body; the body mask as `sono-drake anatomy-info` reports it):
+  s > --max-outside-mm (default 50 mm)   refused: one error line, exit 2 (catches
+                                         poses in the wrong unit or frame);
+  |s| > 5 mm                             warning on stderr: the probe does not
+                                         touch the skin;
+  beam more than 90 deg from the inward skin normal
+                                         warning on stderr: the probe faces away
+                                         from the skin.
+A warning does not stop the command: the scene graph of such a pose is still drawn.
+
 Example:
-  sono-drake view --volume labels.nii.gz --pose 40 120 950 90 0 0 --out view.png \\
-      --json sg.json --bmode
+  sono-drake view --volume out/cohort/patient_000/labels.nii.gz \\
+      --pose 40 106 0 90 0 0 --out view.png --json sg.json --bmode
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import os
+import sys
 from pathlib import Path
 
 import numpy as np
 
 from sono_drake.cli import UserError
+from sono_drake.commands.outputs import check_output_file
+
+# Pose check (module docstring): the face centre may lie at most this far outside
+# the body (default of --max-outside-mm), and within this distance of the skin
+# counts as touching it.
+MAX_OUTSIDE_BODY_MM = 50.0
+CONTACT_TOLERANCE_MM = 5.0
+# The beam may make at most this angle with the inward skin normal.
+MAX_BEAM_ANGLE_DEG = 90.0
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -57,6 +78,27 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--radius-mm", type=float, default=46.0, help="probe radius of curvature"
     )
+    parser.add_argument(
+        "--max-outside-mm",
+        type=float,
+        default=MAX_OUTSIDE_BODY_MM,
+        help="refuse poses whose face centre lies farther than this outside the "
+        f"body (default {MAX_OUTSIDE_BODY_MM:g} mm)",
+    )
+
+
+def _numbers(value, shape: tuple[int, ...], what: str) -> np.ndarray:
+    """A finite float array of ``shape`` from JSON, or one UserError line."""
+    try:
+        array = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        array = None
+    if array is None or array.shape != shape:
+        size = " x ".join(str(n) for n in shape)
+        raise UserError(f"{what} must be {size} numbers")
+    if not np.all(np.isfinite(array)):
+        raise UserError(f"{what} values must be finite numbers")
+    return array
 
 
 def _read_pose(args) -> np.ndarray:
@@ -72,13 +114,18 @@ def _read_pose(args) -> np.ndarray:
         if not path.is_file():
             raise UserError(f"pose file not found: {path}")
         try:
-            data = json.loads(path.read_text())
-        except json.JSONDecodeError as error:
+            data = json.loads(path.read_text(encoding="utf-8"))
+        except OSError as error:
+            raise UserError(f"cannot read pose file {path}: {error.strerror}") from None
+        except (UnicodeDecodeError, json.JSONDecodeError) as error:
             raise UserError(f"{path}: not valid JSON ({error})") from None
         if isinstance(data, dict) and "X_BP" in data:
-            X_BP = np.asarray(data["X_BP"], dtype=float)
+            X_BP = _numbers(data["X_BP"], (4, 4), f"{path}: X_BP")
         elif isinstance(data, dict) and "xyz_mm" in data and "rpy_deg" in data:
-            X_BP = pose_from_xyz_mm_rpy_deg(data["xyz_mm"], data["rpy_deg"])
+            X_BP = pose_from_xyz_mm_rpy_deg(
+                _numbers(data["xyz_mm"], (3,), f"{path}: xyz_mm"),
+                _numbers(data["rpy_deg"], (3,), f"{path}: rpy_deg"),
+            )
         else:
             raise UserError(f"{path}: expected {{'X_BP': 4x4}} or xyz_mm + rpy_deg")
     try:
@@ -87,26 +134,75 @@ def _read_pose(args) -> np.ndarray:
         raise UserError(f"bad pose: {error}") from None
 
 
-def _write_text(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.part")
-    tmp.write_text(text)
-    tmp.replace(path)
+def _check_arguments(args) -> None:
+    """Refuse bad numbers before anything is loaded (flag names in the message)."""
+    for flag, value in (("--depth-mm", args.depth_mm), ("--radius-mm", args.radius_mm)):
+        if not (np.isfinite(value) and value > 0):
+            raise UserError(f"{flag} must be a positive number of mm, got {value:g}")
+    if not 0 < args.sector_angle_deg < 180:
+        raise UserError(
+            f"--sector-angle-deg must lie in (0, 180), got {args.sector_angle_deg:g}"
+        )
+    if not (np.isfinite(args.max_outside_mm) and args.max_outside_mm >= 0):
+        raise UserError(f"--max-outside-mm must be >= 0, got {args.max_outside_mm:g}")
+    if args.seed < 0:
+        raise UserError(f"--seed must be >= 0, got {args.seed}")
+
+
+def check_pose(volume, X_BP: np.ndarray, max_outside_mm: float) -> str | None:
+    """Apply the pose check of the module docstring to X_BP (4 x 4, metres).
+
+    Returns:
+        The warning line, None when the probe touches the skin and faces into it.
+    Raises:
+        UserError: the face centre lies more than ``max_outside_mm`` outside the body.
+    """
+    from sono_drake.imaging.skin_contact import skin_contact
+
+    contact = skin_contact(volume, X_BP, search_radius_m=max_outside_mm * 1e-3)
+    distance_mm = contact.signed_distance_m * 1e3
+    if distance_mm > max_outside_mm:
+        xyz = X_BP[:3, 3] * 1e3
+        lower, upper = (b * 1e3 for b in volume.bounds_B())
+        raise UserError(
+            f"the probe face at ({xyz[0]:.4g}, {xyz[1]:.4g}, {xyz[2]:.4g}) mm lies "
+            f"more than {max_outside_mm:g} mm outside the body (the label map spans "
+            f"x {lower[0]:.0f}..{upper[0]:.0f}, y {lower[1]:.0f}..{upper[1]:.0f}, "
+            f"z {lower[2]:.0f}..{upper[2]:.0f} mm in B; --pose takes mm and degrees)"
+        )
+    problems = []
+    if abs(distance_mm) > CONTACT_TOLERANCE_MM:
+        side = "outside" if distance_mm > 0 else "inside"
+        amount = "more than " if np.isinf(distance_mm) else ""
+        size = max_outside_mm if np.isinf(distance_mm) else abs(distance_mm)
+        problems.append(
+            f"the probe does not touch the skin (face centre {amount}{size:.0f} mm "
+            f"{side} the body)"
+        )
+    angle = contact.beam_angle_deg
+    if angle is not None and angle > MAX_BEAM_ANGLE_DEG:
+        problems.append(
+            f"the probe faces away from the skin (beam {angle:.0f} deg from the "
+            "inward skin normal)"
+        )
+    return "; ".join(problems) or None
 
 
 def main(args: argparse.Namespace) -> int:
     from sono_drake.anatomy.nifti import load_label_volume
+    from sono_drake.atomic import atomic_write_text
     from sono_drake.graph.extract import GraphExtractor
     from sono_drake.graph.schema import GraphSchema
     from sono_drake.imaging.probe import ConvexProbe
     from sono_drake.imaging.render import bmode_like, render_view
     from sono_drake.imaging.slicing import slice_body_mask
 
-    out = Path(args.out)
-    if out.suffix.lower() != ".png":
-        raise UserError(f"--out must be a .png file, got {out}")
-    for target in [out] + ([Path(args.json)] if args.json else []):
-        if not target.parent.is_dir():
-            raise UserError(f"output folder does not exist: {target.parent}")
+    _check_arguments(args)
+    out = check_output_file(args.out, "--out", suffix=".png")
+    if args.json:
+        sg_path = check_output_file(args.json, "--json")
+        if sg_path.resolve() == out.resolve():
+            raise UserError("--json and --out name the same file")
     X_BP = _read_pose(args)
     probe = ConvexProbe(
         radius_m=args.radius_mm * 1e-3,
@@ -114,6 +210,9 @@ def main(args: argparse.Namespace) -> int:
         depth_m=args.depth_mm * 1e-3,
     )
     volume = load_label_volume(args.volume, label_map=args.label_map)
+    warning = check_pose(volume, X_BP, args.max_outside_mm)
+    if warning:
+        print(f"sono-drake view: warning: {warning}", file=sys.stderr)
     extractor = GraphExtractor(GraphSchema(node_names=volume.node_names), probe)
     graphs, images = extractor.extract_at_poses(volume, X_BP, return_images=True)
     graph, image = graphs.graph(0), images[0]
@@ -129,7 +228,7 @@ def main(args: argparse.Namespace) -> int:
         payload["X_BP"] = X_BP.tolist()
         payload["probe"] = probe.to_dict()
         payload["extraction"] = extractor.config.to_dict()
-        _write_text(Path(args.json), json.dumps(payload, indent=2))
+        atomic_write_text(args.json, json.dumps(payload, indent=2))
     render_view(out, image, graph, probe, bmode=bmode, title=title, body_mask=body)
     present = ", ".join(graph.present_nodes()) or "none"
     print(f"present: {present}; {len(graph.relation_triplets())} relations")

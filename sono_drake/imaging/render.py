@@ -8,11 +8,11 @@ along every scan line beyond the first bone (spine) pixel, with a bright bone su
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import numpy as np
 
+from sono_drake.atomic import atomic_write
 from sono_drake.imaging.probe import ConvexProbe
 
 # Colours (RGB 0..1) of the default nodes; other names cycle through tab10.
@@ -132,7 +132,7 @@ def render_view(
         image: (rows, cols) schema labels; graph: its AnatomyGraph.
         bmode: optional (rows, cols) picture from :func:`bmode_like`.
         body_mask: optional (rows, cols) bool, shades the sector outside the body.
-    Written to a temporary name and renamed, so a failure leaves no PNG behind.
+    Written atomically (sono_drake.atomic), so a failure leaves no PNG behind.
     """
     import matplotlib
 
@@ -197,12 +197,7 @@ def render_view(
     if len(triplets) > 40:
         lines.append(f"  ... {len(triplets) - 40} more")
     text_ax.text(0, 1, "\n".join(lines), va="top", family="monospace", fontsize=8)
-    path = Path(path)
-    tmp = path.with_name(f".{path.stem}.{os.getpid()}.part.png")
     try:
-        fig.savefig(tmp, dpi=110, bbox_inches="tight")
-        tmp.replace(path)
+        atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=110, bbox_inches="tight"))
     finally:
         plt.close(fig)
-        if tmp.exists():
-            tmp.unlink()
