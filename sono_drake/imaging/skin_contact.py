@@ -90,7 +90,7 @@ def skin_contact(
         return SkinContact(-np.inf if inside else np.inf, None, None)
     signed = -nearest if inside else nearest
     radius = min(nearest + normal_radius_m, search_radius_m)
-    ball = distance2 <= radius**2
+    ball = distance2 <= (radius * (1 + 1e-9)) ** 2  # round-off: keep the ball symmetric
     centroids = []
     for part in (ball & body, ball & ~body):
         count = part.sum()

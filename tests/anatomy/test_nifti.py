@@ -121,7 +121,7 @@ def test_bad_input_gives_one_clear_line(tmp_path, capsys, case):
     code = main(["anatomy-info", *arguments])
     captured = capsys.readouterr()
     assert code == 2
-    lines = [line for line in captured.err.splitlines() if line.strip()]
+    lines = captured.err.splitlines()
     assert len(lines) == 1, captured.err
     assert expected in lines[0]
     assert "Traceback" not in captured.err

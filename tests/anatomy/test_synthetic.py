@@ -8,10 +8,12 @@ import json
 import numpy as np
 import pytest
 
+from sono_drake.anatomy import synthetic
 from sono_drake.anatomy.label_maps import DEFAULT_NODE_NAMES
 from sono_drake.anatomy.nifti import load_label_volume
 from sono_drake.anatomy.synthetic import (
     ADULT_VOLUME_RANGES_ML,
+    CADS_IDS,
     generate_patient,
     node_volumes_ml,
     write_cohort,
@@ -29,7 +31,8 @@ def _check_patient(patient) -> None:
         assert lo <= volumes[name] <= hi, (patient.patient_id, name, volumes[name])
     for organ, kept in patient.ground_truth["kept"].items():
         assert kept >= MIN_KEPT, (patient.patient_id, organ, kept)
-    # Torso size within FACTS: left-right 30-38 cm, antero-posterior 20-28 cm.
+    # Torso size of a typical adult (docs/architecture.md, "Synthetic cohort"):
+    # left-right 30-38 cm, antero-posterior 20-28 cm.
     body = np.argwhere(volume.body)
     extent_mm = (body.max(axis=0) - body.min(axis=0) + 1) * volume.spacing * 1e3
     assert 290 <= extent_mm[0] <= 385 and 195 <= extent_mm[1] <= 285, extent_mm
@@ -63,14 +66,61 @@ def test_whole_default_cohort_is_plausible():
         _check_patient(generate_patient(seed=0, index=index))
 
 
-def test_no_voxel_belongs_to_two_organs():
+def test_painting_never_overwrites_an_organ(monkeypatch):
+    """Organs are painted into free cavity voxels only, so no voxel has two organs.
+
+    Independent record: every call of the painter is observed (the ids before and
+    after it), and the final map is checked against that record."""
+    calls = []
+    original_paint = synthetic._Grid.paint
+
+    def recording_paint(grid, slices, inside, label):
+        before = grid.ids.copy()
+        cavity = grid.cavity.copy()
+        result = original_paint(grid, slices, inside, label)
+        changed = np.flatnonzero(before != grid.ids)
+        calls.append((label, changed, before.reshape(-1)[changed], cavity))
+        return result
+
+    monkeypatch.setattr(synthetic._Grid, "paint", recording_paint)
     patient = generate_patient(seed=3, index=0, spacing_mm=3.0)
-    # The painted map is a function of voxel: re-derive node masks and check that
-    # they partition the labelled voxels.
-    masks = [patient.volume.node_mask(n) for n in DEFAULT_NODE_NAMES]
-    assert np.array_equal(
-        np.sum(masks, axis=0), (patient.volume.labels > 0).astype(int)
-    )
+    final = patient.ids.reshape(-1)
+    assert len(calls) >= 10  # every organ went through the painter
+    wall_ids = (CADS_IDS["subcutaneous_tissue"], CADS_IDS["muscle"])
+    written = np.zeros(final.size, dtype=int)
+    for label, changed, before, cavity in calls:
+        # Each call only filled free voxels, inside the abdominal cavity ...
+        assert np.all(before == 0), label
+        assert np.all(cavity.reshape(-1)[changed]), label
+        # ... and no later step changed what it wrote.
+        assert np.all(final[changed] == label), label
+        written[changed] += 1
+    assert written.max() == 1  # no voxel written twice
+    # Every organ voxel of the final map came from exactly one painter call: only
+    # the wall layers (painted directly, before the organs) are set otherwise.
+    organ = (final != 0) & ~np.isin(final, wall_ids)
+    assert np.all(written[organ] == 1)
+
+
+def test_node_masks_follow_the_cads_ids():
+    # The CADS id table by hand (CADS global ids; spine = vertebrae L5..T10).
+    node_ids = {
+        "liver": [5],
+        "gallbladder": [4],
+        "pancreas": [10],
+        "kidney": [2, 3],
+        "vessel": [7, 8, 9],
+        "spine": list(range(18, 26)),
+        "stomach": [6],
+    }
+    patient = generate_patient(seed=3, index=0, spacing_mm=3.0)
+    for name, ids in node_ids.items():
+        expected = np.isin(patient.ids, ids)
+        assert expected.any(), name
+        assert np.array_equal(patient.volume.node_mask(name), expected), name
+    # Spleen, duodenum and the wall are no nodes: background in the LabelVolume.
+    others = np.isin(patient.ids, [1, 56, 158, 159])
+    assert others.any() and not patient.volume.labels[others].any()
 
 
 def _digest(path) -> str:

@@ -1,0 +1,32 @@
+"""One spelling for command-line flags: lower case words joined by dashes."""
+
+from __future__ import annotations
+
+import re
+
+import pytest
+
+from sono_drake.cli import build_parser
+
+DASHED = re.compile(r"^--[a-z0-9]+(-[a-z0-9]+)*$")
+
+
+def _subparser(command: str):
+    parser = build_parser([command])
+    action = next(a for a in parser._actions if a.dest == "command")
+    return action.choices[command]
+
+
+@pytest.mark.parametrize(
+    "command", ["cohort", "anatomy-info", "anatomy-preview", "view"]
+)
+def test_every_flag_uses_dashes(command):
+    flags = [
+        option
+        for action in _subparser(command)._actions
+        for option in action.option_strings
+        if option not in ("-h", "--help")
+    ]
+    assert flags  # the subcommand was built with its own arguments
+    bad = [flag for flag in flags if not DASHED.match(flag)]
+    assert bad == [], bad
