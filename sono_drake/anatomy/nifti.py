@@ -142,8 +142,6 @@ def _volume(
 
 
 def _load_ct_body(ct: str | Path, shape: tuple, affine_mm: np.ndarray) -> np.ndarray:
-    if not Path(ct).exists():
-        raise AnatomyInputError(f"CT file not found: {ct}")
     ct_data, ct_affine, _ = _read_canonical(Path(ct))
     if ct_data.shape != shape or not np.allclose(ct_affine, affine_mm, atol=1e-3):
         raise AnatomyInputError(

@@ -1,9 +1,9 @@
 """ConvexProbe: curved-array geometry, the image sector and its sampling grid.
 
-Probe frame P (ARCHITECTURE.md): origin at the centre of the transducer face (the skin
-contact point), +z along the central beam into the body, +x lateral along the array
-(image left -> right), +y = z x x (elevation, normal to the image plane).  The image
-plane is the x-z plane of P.
+Probe frame P (docs/architecture.md, "Frames and units"): origin at the centre of
+the transducer face (the skin contact point), +z along the central beam into the
+body, +x lateral along the array (image left -> right), +y = z x x (elevation,
+normal to the image plane).  The image plane is the x-z plane of P.
 
 Geometry of a convex (curved) array of radius of curvature r, sector angle 2h and
 imaging depth D: the face is the arc of radius r about the virtual apex
@@ -36,7 +36,8 @@ import numpy as np
 class ConvexProbe:
     """A curved-array probe and its image sector grid (see module docstring)."""
 
-    # Radius of curvature of the face (metres).  46 mm: the stand-in in FACTS.md.
+    # Radius of curvature of the face (metres).  46 mm: a stand-in for the paper's
+    # curved array, whose own figures are not public (docs/architecture.md, "Probe").
     radius_m: float = 0.046
     # Full opening angle of the image sector (degrees).
     sector_angle_deg: float = 70.0

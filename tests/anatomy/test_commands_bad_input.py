@@ -102,7 +102,7 @@ def test_cohort_bad_numbers(capsys, tmp_path, flags, expected):
 def test_info_missing_ct(capsys, label_file, tmp_path):
     ct = tmp_path / "ct.nii.gz"
     line = _one_error_line(capsys, ["anatomy-info", str(label_file), "--ct", str(ct)])
-    assert f"CT file not found: {ct}" in line
+    assert f"file not found: {ct}" in line
 
 
 def test_info_ct_on_another_grid(capsys, label_file, tmp_path):
