@@ -20,7 +20,7 @@ from sono_drake.errors import SonoDrakeError as UserError
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", required=True, help="output directory")
     parser.add_argument("--patients", type=int, default=24, help="number of patients")
-    parser.add_argument("--seed", type=int, default=0, help="random seed")
+    parser.add_argument("--seed", type=int, default=0, help="random seed (>= 0)")
     parser.add_argument(
         "--spacing-mm", type=float, default=1.5, help="voxel size (mm, 0.75..5)"
     )
@@ -53,6 +53,8 @@ def main(args: argparse.Namespace) -> int:
             f"--spacing-mm must lie in {MIN_SPACING_MM:g}..{MAX_SPACING_MM:g}, "
             f"got {args.spacing_mm:g}"
         )
+    if args.seed < 0:
+        raise UserError(f"--seed must be >= 0, got {args.seed}")
     if args.workers is not None and args.workers < 1:
         raise UserError(f"--workers must be >= 1, got {args.workers}")
     prepare_output_dir(args.out, "--out folder")

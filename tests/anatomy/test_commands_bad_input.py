@@ -89,6 +89,7 @@ def test_cohort_out_not_writable_is_refused_before_work(capsys, tmp_path, monkey
         (["--spacing-mm", "0.1"], "--spacing-mm must lie in 0.75..5, got 0.1"),
         (["--spacing-mm", "nan"], "--spacing-mm must lie in 0.75..5, got nan"),
         (["--workers", "0"], "--workers must be >= 1, got 0"),
+        (["--seed", "-1"], "--seed must be >= 0, got -1"),
     ],
 )
 def test_cohort_bad_numbers(capsys, tmp_path, flags, expected):
