@@ -273,3 +273,30 @@ def test_bad_pose_file_is_one_line(label_file, tmp_path, capsys, content, expect
     line = _one_error_line(capsys, argv + ["--out", str(tmp_path / "v.png")])
     assert expected in line
     assert not (tmp_path / "v.png").exists()
+
+
+def test_deep_inside_only_warns_about_contact():
+    # A 140 mm thick half-space body (y < 0, 2 mm voxels centred at odd mm): a face
+    # 40 mm deep with the beam pointing out (+y) is 41 mm from the nearest voxel
+    # outside (y = +1 mm, x and z offsets of 1 mm: sqrt(41^2 + 2) = 41.02 mm).  Deep
+    # inside, the beam direction is not judged.
+    from sono_drake.anatomy.label_volume import LabelVolume
+    from sono_drake.commands.view import check_pose
+    from sono_drake.imaging.poses import pose_from_xyz_mm_rpy_deg
+
+    shape = (60, 100, 60)
+    affine = np.diag([0.002, 0.002, 0.002, 1.0])
+    affine[:3, 3] = [-0.059, -0.139, -0.059]
+    y = -0.139 + 0.002 * np.arange(100)
+    body = np.broadcast_to((y < 0)[None, :, None], shape).copy()
+    labels = np.zeros(shape, np.uint8)
+    labels[28:32, 10:14, 28:32] = 1
+    volume = LabelVolume(labels, affine, ("liver",), body)
+    deep = pose_from_xyz_mm_rpy_deg([0, -40, 0], [-90, 0, 0])
+    assert check_pose(volume, deep, 50.0) == (
+        "the probe does not touch the skin (face centre 41 mm inside the body)"
+    )
+    on_skin = pose_from_xyz_mm_rpy_deg([0, 0, 0], [-90, 0, 0])
+    assert check_pose(volume, on_skin, 50.0) == (
+        "the probe faces away from the skin (beam 180 deg from the inward skin normal)"
+    )

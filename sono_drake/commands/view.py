@@ -18,7 +18,7 @@ body; the body mask as `sono-drake anatomy-info` reports it):
                                          poses in the wrong unit or frame);
   |s| > 5 mm                             warning on stderr: the probe does not
                                          touch the skin;
-  beam more than 90 deg from the inward skin normal
+  beam more than 90 deg from the inward skin normal, s >= -5 mm
                                          warning on stderr: the probe faces away
                                          from the skin.
 A warning does not stop the command: the scene graph of such a pose is still drawn.
@@ -180,7 +180,9 @@ def check_pose(volume, X_BP: np.ndarray, max_outside_mm: float) -> str | None:
             f"{side} the body)"
         )
     angle = contact.beam_angle_deg
-    if angle is not None and angle > MAX_BEAM_ANGLE_DEG:
+    # Deep inside the body the nearest skin may be the back: no direction to judge.
+    near_or_outside = distance_mm >= -CONTACT_TOLERANCE_MM
+    if angle is not None and near_or_outside and angle > MAX_BEAM_ANGLE_DEG:
         problems.append(
             f"the probe faces away from the skin (beam {angle:.0f} deg from the "
             "inward skin normal)"
