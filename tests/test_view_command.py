@@ -134,6 +134,8 @@ def test_pose_far_outside_the_body_is_refused(label_file, tmp_path, capsys, pose
     assert "more than 50 mm outside the body" in line
     # The message tells where the label map lies (x spans -100..100 mm).
     assert "x -100..100" in line
+    # The body mask is the hull of the labels (no CT): the message says so.
+    assert "the body mask is the hull of the labelled tissue" in line
     assert list(tmp_path.iterdir()) == []
 
 
@@ -300,3 +302,24 @@ def test_deep_inside_only_warns_about_contact():
     assert check_pose(volume, on_skin, 50.0) == (
         "the probe faces away from the skin (beam 180 deg from the inward skin normal)"
     )
+
+
+def test_ct_body_mask_defines_the_skin(label_file, tmp_path, capsys):
+    # A CT whose body reaches 20 mm higher than the labels (soft tissue, 40 HU, for
+    # y < 20 mm): a face at y = 20 mm is then on the skin (nearest body-voxel
+    # centres at (+-1, 19, +-1) mm, 1.7 mm away), where the labels alone say 21 mm
+    # outside.
+    image = nib.load(label_file)
+    shape = image.shape
+    j = np.arange(shape[1])
+    y = -139.0 + 2 * j
+    x = -99.0 + 2 * np.arange(shape[0])
+    inside = (y < 20)[None, :, None] & (np.abs(x) < 90)[:, None, None]
+    hu = np.where(np.broadcast_to(inside, shape), 40, -1000).astype(np.int16)
+    ct = tmp_path / "ct.nii.gz"
+    nib.save(nib.Nifti1Image(hu, image.affine), str(ct))
+    pose = (0, 20, 0, 90, 0, 0)
+    assert main(_view(label_file, tmp_path, pose, "--ct", str(ct))) == 0
+    assert capsys.readouterr().err == ""
+    assert main(_view(label_file, tmp_path, pose)) == 0
+    assert "21 mm outside the body" in capsys.readouterr().err

@@ -13,7 +13,7 @@ The pose X_BP places the probe frame P in the label map's RAS+ frame B:
 
 Pose check (before anything is written).  Let s be the distance from the face centre
 (the origin of P) to the nearest body voxel of the label map (negative inside the
-body; the body mask as `sono-drake anatomy-info` reports it):
+body; the body mask as `sono-drake anatomy-info` reports it, from --ct when given):
   s > --max-outside-mm (default 50 mm)   refused: one error line, exit 2 (catches
                                          poses in the wrong unit or frame);
   |s| > 5 mm                             warning on stderr: the probe does not
@@ -47,6 +47,14 @@ MAX_OUTSIDE_BODY_MM = 50.0
 CONTACT_TOLERANCE_MM = 5.0
 # The beam may make at most this angle with the inward skin normal.
 MAX_BEAM_ANGLE_DEG = 90.0
+# Added to the refusal when the body mask is the hull of the labels: with an
+# organ-only map (no skin layer labelled) that lies inside the real skin.
+_BODY_HINT = {
+    "hull of labelled tissue": (
+        "; the body mask is the hull of the labelled tissue: with an organ-only "
+        "label map give --ct"
+    )
+}
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -55,6 +63,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--label-map",
         default="auto",
         help="auto (default), totalsegmentator, cads or a label-map YAML file",
+    )
+    parser.add_argument(
+        "--ct",
+        default=None,
+        help="CT image (HU) on the label map's grid, for the body mask (skin)",
     )
     pose = parser.add_mutually_exclusive_group(required=True)
     pose.add_argument(
@@ -169,6 +182,7 @@ def check_pose(volume, X_BP: np.ndarray, max_outside_mm: float) -> str | None:
             f"more than {max_outside_mm:g} mm outside the body (the label map spans "
             f"x {lower[0]:.0f}..{upper[0]:.0f}, y {lower[1]:.0f}..{upper[1]:.0f}, "
             f"z {lower[2]:.0f}..{upper[2]:.0f} mm in B; --pose takes mm and degrees)"
+            + _BODY_HINT.get(volume.meta.get("body_source"), "")
         )
     problems = []
     if abs(distance_mm) > CONTACT_TOLERANCE_MM:
@@ -211,7 +225,7 @@ def main(args: argparse.Namespace) -> int:
         sector_angle_deg=args.sector_angle_deg,
         depth_m=args.depth_mm * 1e-3,
     )
-    volume = load_label_volume(args.volume, label_map=args.label_map)
+    volume = load_label_volume(args.volume, label_map=args.label_map, ct=args.ct)
     warning = check_pose(volume, X_BP, args.max_outside_mm)
     if warning:
         print(f"sono-drake view: warning: {warning}", file=sys.stderr)
