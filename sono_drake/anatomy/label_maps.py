@@ -127,8 +127,9 @@ def _ids(value, where: str, source: str) -> tuple[int, ...]:
                 f"{source}: {where}: ids must be integers in 1..{MAX_LABEL_ID}, "
                 f"got {_kind(i)}"
             )
-    if len(set(value)) != len(value):
-        raise LabelMapError(f"{source}: {where}: ids lists an id twice")
+    twice = sorted({i for i in value if value.count(i) > 1})
+    if twice:
+        raise LabelMapError(f"{source}: {where}: id {twice[0]} is listed twice")
     return tuple(value)
 
 
@@ -159,7 +160,9 @@ def _entry(value, where: str, source: str, short_form: bool):
             hint = f" (write `{where}: [{value}]`)" if isinstance(value, int) else ""
         else:
             expected = "{ids: [..], classes: [..]}"
-            hint = f" (write `{where}: {{ids: {value}}}`)" if value else ""
+            hint = ""
+            if isinstance(value, list) and value:
+                hint = f" (write `{where}: {{ids: {value}}}`)"
         raise LabelMapError(
             f"{source}: {where} must be {expected}, got {_kind(value)}{hint}"
         )
@@ -239,6 +242,10 @@ def _construct_unique_mapping(loader: _UniqueKeyLoader, node, deep: bool = False
     keys = set()
     for key_node, _ in node.value:
         key = loader.construct_object(key_node, deep=deep)
+        try:
+            hash(key)
+        except TypeError:
+            continue  # construct_mapping reports unhashable keys itself
         if key in keys:
             mark = key_node.start_mark
             raise yaml.constructor.ConstructorError(

@@ -83,6 +83,14 @@ MALFORMED = {
         "nodes:\n  liver: [5, -2]\n" + OTHER_NODES,
         ["liver: ids must be integers", "-2"],
     ),
+    "id_listed_twice": (
+        "nodes:\n  liver: [5, 9, 5]\n" + OTHER_NODES,
+        ["liver: id 5 is listed twice"],
+    ),
+    "complex_key": (
+        "nodes:\n  liver: [5]\n" + OTHER_NODES + "? [a, b]\n: 1\n",
+        ["not valid YAML", "unhashable"],
+    ),
     "id_is_a_string": (
         "nodes:\n  liver: [five]\n" + OTHER_NODES,
         ["liver: ids must be integers", "'five'"],
