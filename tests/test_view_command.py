@@ -323,3 +323,24 @@ def test_ct_body_mask_defines_the_skin(label_file, tmp_path, capsys):
     assert capsys.readouterr().err == ""
     assert main(_view(label_file, tmp_path, pose)) == 0
     assert "21 mm outside the body" in capsys.readouterr().err
+
+
+def test_out_in_a_folder_that_is_not_writable_is_refused(
+    label_file, tmp_path, capsys, monkeypatch
+):
+    # Root may write anywhere, so os.access answers as for an unprivileged user.
+    import os
+
+    folder = tmp_path / "pictures"
+    folder.mkdir()
+    real_access = os.access
+    monkeypatch.setattr(
+        os,
+        "access",
+        lambda path, mode: (
+            False if str(path) == str(folder) else real_access(path, mode)
+        ),
+    )
+    argv = ["view", "--volume", str(label_file), "--pose", "0", "0", "0", "90", "0"]
+    line = _one_error_line(capsys, argv + ["0", "--out", str(folder / "view.png")])
+    assert f"folder {folder} is not writable" in line
