@@ -301,8 +301,7 @@ def _load_folder(folder: Path, label_map: str, ct, body_file=None) -> LabelVolum
         body_source = "body mask file"
     for cls in mapping.body_classes if body is None else ():
         if cls in files:
-            data, affine_mm, _ = _read_canonical(files[cls])
-            body = _as_integer_labels(data, files[cls]) > 0
+            body = _load_body_mask(files[cls], labels.shape, reference_affine)
             body_source = f"{cls} mask"
             break
     if body is None and ct is not None:
