@@ -344,3 +344,59 @@ def test_out_in_a_folder_that_is_not_writable_is_refused(
     argv = ["view", "--volume", str(label_file), "--pose", "0", "0", "0", "90", "0"]
     line = _one_error_line(capsys, argv + ["0", "--out", str(folder / "view.png")])
     assert f"folder {folder} is not writable" in line
+
+
+def test_view_takes_its_sensing_config_from_a_dataset(label_file, tmp_path, capsys):
+    import json
+
+    from sono_drake.graph.sensing import SensingConfig
+    from sono_drake.imaging.probe import ConvexProbe
+
+    sensing = SensingConfig(probe=ConvexProbe(depth_m=0.08))
+    (tmp_path / "manifest.json").write_text(json.dumps({"sensing": sensing.to_dict()}))
+    volume = label_file
+    sg = tmp_path / "sg.json"
+    code = main(
+        [
+            "view",
+            "--volume",
+            str(volume),
+            "--pose",
+            "0",
+            "0",
+            "0",
+            "90",
+            "0",
+            "0",
+            "--out",
+            str(tmp_path / "v.png"),
+            "--json",
+            str(sg),
+            "--sensing",
+            str(tmp_path),
+        ]
+    )
+    assert code == 0
+    assert json.loads(sg.read_text())["probe"]["depth_m"] == 0.08
+    missing = tmp_path / "nothing"
+    missing.mkdir()
+    code = main(
+        [
+            "view",
+            "--volume",
+            str(volume),
+            "--pose",
+            "0",
+            "0",
+            "0",
+            "90",
+            "0",
+            "0",
+            "--out",
+            str(tmp_path / "w.png"),
+            "--sensing",
+            str(missing),
+        ]
+    )
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and "neither a dataset" in err[0]

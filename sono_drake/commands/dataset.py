@@ -52,8 +52,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--starts-per-patient",
         type=int,
-        default=14,
-        help="start poses per patient (default 14)",
+        default=16,
+        help="start poses per patient (default 16)",
     )
     parser.add_argument(
         "--ct-pattern",

@@ -92,6 +92,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--radius-mm", type=float, default=46.0, help="probe radius of curvature"
     )
     parser.add_argument(
+        "--sensing",
+        default=None,
+        help="take probe, graph schema and extraction thresholds from a dataset or "
+        "checkpoint folder (its manifest.json / model.json), exactly as it was "
+        "sensed; overrides --depth-mm, --sector-angle-deg and --radius-mm",
+    )
+    parser.add_argument(
         "--max-outside-mm",
         type=float,
         default=MAX_OUTSIDE_BODY_MM,
@@ -207,8 +214,7 @@ def check_pose(volume, X_BP: np.ndarray, max_outside_mm: float) -> str | None:
 def main(args: argparse.Namespace) -> int:
     from sono_drake.anatomy.nifti import load_label_volume
     from sono_drake.atomic import atomic_write_text
-    from sono_drake.graph.extract import GraphExtractor
-    from sono_drake.graph.schema import GraphSchema
+    from sono_drake.graph.sensing import SensingConfig, load_sensing
     from sono_drake.imaging.probe import ConvexProbe
     from sono_drake.imaging.render import bmode_like, render_view
     from sono_drake.imaging.slicing import slice_body_mask
@@ -220,16 +226,27 @@ def main(args: argparse.Namespace) -> int:
         if sg_path.resolve() == out.resolve():
             raise UserError("--json and --out name the same file")
     X_BP = _read_pose(args)
-    probe = ConvexProbe(
-        radius_m=args.radius_mm * 1e-3,
-        sector_angle_deg=args.sector_angle_deg,
-        depth_m=args.depth_mm * 1e-3,
-    )
+    if args.sensing:
+        sensing = load_sensing(args.sensing)
+    else:
+        sensing = SensingConfig(
+            probe=ConvexProbe(
+                radius_m=args.radius_mm * 1e-3,
+                sector_angle_deg=args.sector_angle_deg,
+                depth_m=args.depth_mm * 1e-3,
+            )
+        )
+    probe = sensing.probe
     volume = load_label_volume(args.volume, label_map=args.label_map, ct=args.ct)
     warning = check_pose(volume, X_BP, args.max_outside_mm)
     if warning:
         print(f"sono-drake view: warning: {warning}", file=sys.stderr)
-    extractor = GraphExtractor(GraphSchema(node_names=volume.node_names), probe)
+    if tuple(sensing.schema.node_names) != tuple(volume.node_names):
+        raise UserError(
+            f"the label map's nodes ({', '.join(volume.node_names)}) differ from the "
+            f"sensing config's ({', '.join(sensing.schema.node_names)})"
+        )
+    extractor = sensing.extractor()
     graphs, images = extractor.extract_at_poses(volume, X_BP, return_images=True)
     graph, image = graphs.graph(0), images[0]
     body = slice_body_mask(volume, X_BP, probe)[0]

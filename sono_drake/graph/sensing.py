@@ -85,3 +85,29 @@ def check_same_sensing(
             + "; ".join(differences[:2])
             + more
         )
+
+
+def load_sensing(path) -> SensingConfig:
+    """The sensing config recorded by a dataset (manifest.json) or a checkpoint
+    (model.json): the file itself or the folder holding it."""
+    import json
+    from pathlib import Path
+
+    path = Path(path)
+    candidates = (
+        [path] if path.is_file() else [path / "manifest.json", path / "model.json"]
+    )
+    for candidate in candidates:
+        if candidate.is_file():
+            try:
+                data = json.loads(candidate.read_text())
+            except (OSError, UnicodeDecodeError, json.JSONDecodeError) as error:
+                raise SensingMismatchError(
+                    f"{candidate}: unreadable ({error})"
+                ) from None
+            if not isinstance(data, dict) or "sensing" not in data:
+                raise SensingMismatchError(f"{candidate}: records no sensing config")
+            return SensingConfig.from_dict(data["sensing"])
+    raise SensingMismatchError(
+        f"{path}: neither a dataset (manifest.json) nor a checkpoint (model.json)"
+    )

@@ -67,7 +67,7 @@ _PREVIEW_MIN = 129
 class PathConfig:
     """Start-pose and trajectory settings (see module docstring)."""
 
-    starts_per_patient: int = 14
+    starts_per_patient: int = 16
     start_theta_deg: float = 75.0
     start_height_fraction: float = 0.6
     start_max_tilt_deg: float = 10.0
