@@ -6,6 +6,7 @@ Subcommands (each has --help):
   anatomy-preview   axial/sagittal/coronal slices + skin surface as a PNG
   view              the anatomical scene graph at one probe pose (PNG + JSON)
   dataset           target views, probe trajectories and SG-pose samples
+  train             train the scene-graph world model (also under torchrun)
   run               simulate one Drake scenario
 
 Each subcommand lives in ``sono_drake/commands/<module>.py`` with two functions,
@@ -28,6 +29,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "anatomy-preview": ("anatomy_preview", "slices + skin picture of a label map"),
     "view": ("view", "scene graph at one probe pose (PNG + JSON)"),
     "dataset": ("dataset", "target views, trajectories and SG-pose samples"),
+    "train": ("train", "train the scene-graph world model"),
     "run": ("run", "simulate one Drake scenario"),
 }
 
