@@ -296,17 +296,31 @@ class WorldModel(nn.Module):
     # ---- utilities ----------------------------------------------------------------
     @property
     def dtype(self) -> torch.dtype:
+        """The network's dtype (the output heads may be float32 regardless)."""
         return self.queries.dtype
 
     def cast_weights_(self, dtype: torch.dtype) -> WorldModel:
-        """Convert the parameters (not the fp32 statistics) to ``dtype`` in place.
+        """Convert the network's parameters to ``dtype`` in place.
 
         bf16 weights converted once run much faster on AMX CPUs than fp32 or
-        autocast (which re-casts every weight on every call).
+        autocast (which re-casts every weight on every call).  The output heads
+        (a few small matrices) and the fp32 statistics stay float32: the heads'
+        rounding would otherwise dominate the pose error.
         """
+        heads = {id(p) for m in self._output_heads() for p in m.parameters()}
         for parameter in self.parameters():
-            parameter.data = parameter.data.to(dtype)
+            if id(parameter) not in heads:
+                parameter.data = parameter.data.to(dtype)
         return self
+
+    def _output_heads(self) -> tuple[nn.Module, ...]:
+        return (
+            self.presence_head,
+            self.attribute_head,
+            self.pair_head,
+            self.relation_head,
+            self.pose_head,
+        )
 
     def num_parameters(self) -> int:
         return sum(p.numel() for p in self.parameters())
@@ -409,6 +423,7 @@ class WorldModel(nn.Module):
     def _heads(self, decoded: torch.Tensor) -> dict[str, torch.Tensor]:
         c = self.config
         B, K, _ = decoded.shape
+        decoded = decoded.to(self.pose_head.weight.dtype)  # heads stay fp32
         attributes = self.attribute_head(decoded).float().view(B, K, c.num_nodes, -1)
         pairs = self.pair_head(decoded).float().view(B, K, c.num_pairs, -1)
         pose = self.pose_head(decoded).float()  # (B, K, 9)

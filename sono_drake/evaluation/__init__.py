@@ -1,0 +1,1 @@
+"""Evaluation protocols and their metrics (numpy only; torch stays in learning/)."""
