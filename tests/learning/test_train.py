@@ -1,0 +1,177 @@
+"""Training on a tiny generated dataset: loss falls, resume, CLI, DDP = 1 process."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from sono_drake.cli import main
+from sono_drake.learning import train as train_module
+from sono_drake.learning.checkpoint import check_compatible, load_checkpoint
+from sono_drake.learning.config import TrainConfig
+from sono_drake.learning.dataset import sensing_from_manifest
+from sono_drake.learning.train import select_precision, train
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+def tiny_config(**changes) -> TrainConfig:
+    base = dict(
+        epochs=2,
+        batch_size=16,
+        learning_rate=3e-3,
+        warmup_steps=5,
+        max_train_samples=128,
+        max_validation_samples=256,
+        seed=3,
+    )
+    return TrainConfig(**{**base, **changes})
+
+
+def run(dataset, out, config, **kwargs):
+    return train(
+        dataset,
+        out,
+        preset="tiny",
+        config=config,
+        device="cpu",
+        precision="fp32",
+        threads=1,
+        progress=False,
+        **kwargs,
+    )
+
+
+def test_training_loss_falls(tiny_dataset, tmp_path):
+    run(tiny_dataset, tmp_path, tiny_config(epochs=4, max_train_samples=256))
+    rows = json.loads((tmp_path / "log.json").read_text())["epochs"]
+    assert [r["epoch"] for r in rows] == [1, 2, 3, 4]
+    assert rows[-1]["train_total"] < 0.7 * rows[0]["train_total"]
+    assert rows[-1]["val_total"] < rows[0]["val_total"]
+
+
+def test_training_writes_checkpoint_logs_and_curves(tiny_dataset, tmp_path):
+    run(tiny_dataset, tmp_path, tiny_config(epochs=1))
+    for name in ("model.safetensors", "model.json", "log.csv", "log.json"):
+        assert (tmp_path / name).is_file(), name
+    for term in ("total", "presence", "relations", "rotation"):
+        assert (tmp_path / f"loss_{term}.png").is_file()
+    header = (tmp_path / "log.csv").read_text().splitlines()[0].split(",")
+    assert {"epoch", "train_total", "val_total", "train_rotation"} <= set(header)
+    model, info = load_checkpoint(tmp_path)
+    manifest = json.loads((tiny_dataset / "manifest.json").read_text())
+    check_compatible(info, sensing_from_manifest(manifest), manifest["format"])
+    provenance = info["provenance"]
+    assert provenance["seed"] == 3 and provenance["epochs"] == 1
+    assert provenance["dataset"]["format"] == manifest["format"]
+    assert provenance["git_revision"] and provenance["wall_seconds"] > 0
+    stats = info["normalization"]
+    assert len(stats["attributes"]["std"]) == 8
+    assert 0 < stats["relation_positive_rate"] < 1
+
+
+def test_validation_patients_are_training_patients(tiny_dataset, tmp_path):
+    run(tiny_dataset, tmp_path, tiny_config(epochs=1))
+    manifest = json.loads((tiny_dataset / "manifest.json").read_text())
+    held_out = json.loads((tmp_path / "log.json").read_text())["validation_patients"]
+    assert held_out
+    assert set(held_out) <= set(manifest["splits"]["train"]["patients"])
+    assert not set(held_out) & set(manifest["splits"]["test"]["patients"])
+
+
+def test_an_interrupted_run_resumes_to_the_same_weights(
+    tiny_dataset, tmp_path, monkeypatch
+):
+    config = tiny_config(epochs=2, max_train_samples=64)
+    run(tiny_dataset, tmp_path / "straight", config)
+    steps_per_epoch = 64 // 16
+    original = train_module.learning_rate_at
+
+    def interrupt_in_epoch_2(step, total, cfg):
+        if step == steps_per_epoch + 1:
+            raise KeyboardInterrupt
+        return original(step, total, cfg)
+
+    monkeypatch.setattr(train_module, "learning_rate_at", interrupt_in_epoch_2)
+    with pytest.raises(KeyboardInterrupt):
+        run(tiny_dataset, tmp_path / "resumed", config)
+    monkeypatch.setattr(train_module, "learning_rate_at", original)
+    state = json.loads((tmp_path / "resumed" / "train_state.json").read_text())
+    assert state["epoch"] == 1
+    run(tiny_dataset, tmp_path / "resumed", config)
+    a = load_file(tmp_path / "straight" / "model.safetensors")
+    b = load_file(tmp_path / "resumed" / "model.safetensors")
+    assert a.keys() == b.keys()
+    for key in a:
+        assert torch.equal(a[key], b[key]), key
+
+
+def test_a_folder_with_another_run_is_refused(tiny_dataset, tmp_path):
+    run(tiny_dataset, tmp_path, tiny_config(epochs=1))
+    with pytest.raises(train_module.TrainingError, match="other settings"):
+        run(tiny_dataset, tmp_path, tiny_config(epochs=1, seed=4))
+
+
+def test_train_command_runs_and_refuses_a_missing_dataset(
+    tiny_dataset, tmp_path, capsys
+):
+    args = ["train", "--preset", "tiny", "--epochs", "1", "--batch-size", "16"]
+    args += ["--max-train-samples", "32", "--threads", "1", "--no-progress"]
+    assert (
+        main([*args, "--dataset", str(tiny_dataset), "--out", str(tmp_path / "m")]) == 0
+    )
+    out = capsys.readouterr().out
+    assert out.splitlines()[0].startswith("precision: ")
+    assert (tmp_path / "m" / "model.json").is_file()
+    code = main(
+        [*args, "--dataset", str(tmp_path / "none"), "--out", str(tmp_path / "n")]
+    )
+    assert code == 2
+    error = capsys.readouterr().err.strip()
+    assert len(error.splitlines()) == 1 and "manifest" in error
+
+
+def test_precision_line_names_the_choice():
+    cpu = torch.device("cpu")
+    assert select_precision(cpu, "fp32") == ("fp32", "precision: fp32 (requested)")
+    chosen, line = select_precision(cpu, "auto")
+    assert chosen in ("bf16", "fp32") and line.startswith("precision: ")
+    assert ("AMX" in line) or ("without" in line)
+
+
+def test_two_ddp_processes_match_one_process(tiny_dataset, tmp_path):
+    common = ["train", "--dataset", str(tiny_dataset), "--preset", "tiny"]
+    common += ["--epochs", "2", "--batch-size", "16", "--max-train-samples", "64"]
+    common += ["--precision", "fp32", "--device", "cpu", "--threads", "1"]
+    common += ["--no-progress", "--seed", "7"]
+    assert main([*common, "--out", str(tmp_path / "single")]) == 0
+    env = {**os.environ, "PYTHONPATH": str(REPO), "OMP_NUM_THREADS": "1"}
+    command = [sys.executable, "-m", "torch.distributed.run", "--standalone"]
+    command += ["--nproc_per_node", "2", "-m", "sono_drake.cli"]
+    result = subprocess.run(
+        [*command, *common, "--out", str(tmp_path / "ddp")],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert result.returncode == 0, result.stderr[-2000:]
+    single = json.loads((tmp_path / "single" / "log.json").read_text())
+    ddp = json.loads((tmp_path / "ddp" / "log.json").read_text())
+    assert ddp["world_size"] == 2
+    for a, b in zip(single["epochs"], ddp["epochs"], strict=True):
+        for key in ("train_total", "train_presence", "train_rotation", "val_total"):
+            assert a[key] == pytest.approx(b[key], rel=1e-4, abs=1e-6), key
+    # Weights agree to Adam's amplification of rounding noise: parameters whose
+    # true gradient is zero (attention key biases) move by up to lr x noise sign.
+    wa = load_file(tmp_path / "single" / "model.safetensors")
+    wb = load_file(tmp_path / "ddp" / "model.safetensors")
+    for key in wa:
+        assert torch.allclose(wa[key], wb[key], atol=1e-3, rtol=1e-3), key
