@@ -7,6 +7,7 @@ Subcommands (each has --help):
   view              the anatomical scene graph at one probe pose (PNG + JSON)
   dataset           target views, probe trajectories and SG-pose samples
   train             train the scene-graph world model (also under torchrun)
+  eval-prediction   scene-graph prediction accuracy (paper Table I protocol)
   run               simulate one Drake scenario
 
 Each subcommand lives in ``sono_drake/commands/<module>.py`` with two functions,
@@ -30,6 +31,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "view": ("view", "scene graph at one probe pose (PNG + JSON)"),
     "dataset": ("dataset", "target views, trajectories and SG-pose samples"),
     "train": ("train", "train the scene-graph world model"),
+    "eval-prediction": ("eval_prediction", "prediction accuracy (paper Table I)"),
     "run": ("run", "simulate one Drake scenario"),
 }
 

@@ -1,0 +1,601 @@
+"""Scene-graph prediction accuracy on held-out patients (the paper's Table I).
+
+Protocol (the definitions the paper leaves open are pinned here):
+
+- Samples: the TEST split, conditioned on a gallbladder or pancreas goal set, with a
+  full history (t >= H - 1) and 2K real futures (so every step n = 1..2K has a
+  reference on the trajectory).
+- Initial chunk: the model gets the reference history and the trajectory's action
+  and predicts steps n = 1..K.  Recursive extension: one more chunk whose history is
+  the latest H pairs INCLUDING the predictions (with H = K: the K predictions), whose
+  current pose is the predicted X_{t+K}, and whose action comes from the last two
+  predicted poses, A = X_{t+K-1}^-1 X_{t+K}; it predicts n = K+1..2K.
+- A predicted graph: presence logit > 0, attributes and pair features as predicted
+  (zero where a node is absent), a relation where its logit > 0 and both of its
+  nodes are predicted present; relations over the model's pruned slots (the
+  checkpoint's pruning applied to the dataset's full layout).
+- References: (a) ``predicted_pose``: the graph sensed from the patient's label map
+  AT THE PREDICTED POSE (the paper's protocol), after projecting that pose onto the
+  skin constraint (``trajectories.skin_poses.project_to_skin``: face centre on the
+  skin within the abdomen window, beam within the dataset's tilt limit) when it has
+  left it; (b) ``true_pose``: the trajectory's own graph at step t + n (pure graph
+  prediction).
+- Baseline ``copy_last``: the graph stays as last observed (the history's current
+  graph), and the pose repeats the given action, X_t A^n (constant velocity); scored
+  by the same references (its reference (a) is sensed at its own poses) and metrics.
+- Metrics (``evaluation.metrics``), in %: node-visibility F1, relation F1 strict and
+  co-visible, bbox mIoU, each with its standard error over samples; per test
+  patient as well (the spread).
+
+Outputs: prediction.json (predictor -> target -> initial|recursive -> n -> reference
+-> metrics), prediction_per_patient.json, prediction.md (beside the paper's Table I)
+and prediction.png (each metric vs n, model and copy-last, both references).
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from sono_drake.errors import SonoDrakeError
+
+TARGETS = ("gallbladder", "pancreas")
+PREDICTORS = ("model", "copy_last")
+REFERENCES = ("predicted_pose", "true_pose")
+INITIAL_STEPS = (1, 3, 5, 10)
+METRIC_KEYS = ("node_f1", "relation_f1_strict", "relation_f1_covisible", "bbox_miou")
+
+# Paper Table I (held-out CADS cases): n -> (node F1, relation F1, bbox mIoU), %.
+PAPER_TABLE_I = {
+    "gallbladder": {
+        1: (88.74, 94.45, 39.92),
+        3: (87.69, 94.35, 38.95),
+        5: (86.95, 94.20, 38.34),
+        10: (84.84, 93.80, 36.09),
+        11: (84.21, 94.14, 34.39),
+        13: (84.10, 94.16, 33.57),
+        15: (83.94, 94.12, 32.92),
+        20: (82.70, 93.59, 31.58),
+    },
+    "pancreas": {
+        1: (93.13, 94.89, 42.44),
+        3: (92.33, 94.77, 41.13),
+        5: (91.42, 94.67, 39.79),
+        10: (89.97, 94.69, 38.87),
+        11: (89.21, 94.26, 37.00),
+        13: (89.07, 94.19, 35.60),
+        15: (88.57, 94.28, 34.60),
+        20: (87.50, 94.19, 34.09),
+    },
+}
+
+
+class PredictionEvalError(SonoDrakeError):
+    """The prediction evaluation cannot run on these inputs (one line)."""
+
+
+# ---- predictions ----------------------------------------------------------------
+def _graphs_from_outputs(outputs: dict, slot_nodes: torch.Tensor, pairs: torch.Tensor):
+    """Predicted graphs (presence bool, attributes, pair features, relations bool)."""
+    presence = outputs["presence_logits"] > 0  # (B, K, N)
+    attributes = outputs["attributes"] * presence[..., None]
+    both = presence[..., pairs[:, 0]] & presence[..., pairs[:, 1]]  # (B, K, P)
+    pair_features = outputs["pair_features"] * both[..., None]
+    visible = presence[..., slot_nodes[:, 0]] & presence[..., slot_nodes[:, 1]]
+    relations = (outputs["relation_logits"] > 0) & visible  # (B, K, R)
+    return presence, attributes, pair_features, relations
+
+
+def _encode_action(A: np.ndarray) -> np.ndarray:
+    from sono_drake.data.samples import encode_actions
+
+    return encode_actions(A)
+
+
+def rollout_two_chunks(model, batch: dict, history: int) -> dict:
+    """Model predictions for n = 1..2K from one batch (module docstring).
+
+    Args:
+        batch: a model batch (relations already in the model's pruned layout).
+    Returns numpy arrays: presence (B, 2K, N) bool, attributes (B, 2K, N, A),
+    relations (B, 2K, R) bool, poses (B, 2K, 4, 4) in the batch's frame.
+    """
+    schema = model.schema
+    slot_nodes = torch.as_tensor(
+        [
+            (s, o)
+            for s, _, o in (schema.triplet_indices[i] for i in model.relation_slots)
+        ],
+        dtype=torch.long,
+    ).reshape(-1, 2)
+    pairs = torch.as_tensor(schema.pairs, dtype=torch.long).reshape(-1, 2)
+    with torch.no_grad():
+        first = model(batch)
+        presence1, attributes1, pairs1, relations1 = _graphs_from_outputs(
+            first, slot_nodes, pairs
+        )
+        current = batch["current_pose"].double()
+        poses1 = current[:, None] @ first["delta"].double()  # (B, K, 4, 4)
+
+        # The latest H pairs of (reference history + predictions).
+        def latest(real, predicted):
+            return torch.cat([real, predicted.to(real.dtype)], 1)[:, -history:]
+
+        second_batch = dict(batch)
+        second_batch["history_presence"] = latest(
+            batch["history_presence"], presence1.float()
+        )
+        second_batch["history_attributes"] = latest(
+            batch["history_attributes"], attributes1
+        )
+        second_batch["history_pair_features"] = latest(
+            batch["history_pair_features"], pairs1
+        )
+        second_batch["history_relations"] = latest(
+            batch["history_relations"], relations1.float()
+        )
+        second_batch["history_poses"] = latest(
+            batch["history_poses"].double(), poses1
+        ).float()
+        second_batch["history_mask"] = torch.ones_like(batch["history_mask"])
+        X_last, X_before = poses1[:, -1], poses1[:, -2]
+        second_batch["current_pose"] = X_last.float()
+        A = torch.linalg.inv(X_before) @ X_last
+        second_batch["action"] = torch.from_numpy(
+            _encode_action(A.numpy()).astype(np.float32)
+        )
+        second = model(second_batch)
+        presence2, attributes2, _, relations2 = _graphs_from_outputs(
+            second, slot_nodes, pairs
+        )
+        poses2 = X_last[:, None] @ second["delta"].double()
+    return {
+        "presence": torch.cat([presence1, presence2], 1).numpy(),
+        "attributes": torch.cat([attributes1, attributes2], 1).float().numpy(),
+        "relations": torch.cat([relations1, relations2], 1).numpy(),
+        "poses": torch.cat([poses1, poses2], 1).numpy(),
+    }
+
+
+def copy_last(batch: dict, steps: int) -> dict:
+    """The copy-last baseline for n = 1..steps (module docstring)."""
+    from sono_drake.data.samples import decode_actions
+
+    presence = batch["history_presence"][:, -1].numpy() > 0.5
+    attributes = batch["history_attributes"][:, -1].numpy()
+    relations = batch["history_relations"][:, -1].numpy() > 0.5
+    A = decode_actions(batch["action"].numpy().astype(np.float64))  # (B, 4, 4)
+    X = batch["current_pose"].numpy().astype(np.float64)
+    poses = np.zeros((len(X), steps, 4, 4))
+    for n in range(steps):
+        X = X @ A
+        poses[:, n] = X
+    repeat = (slice(None), None)
+    return {
+        "presence": np.repeat(presence[repeat], steps, 1),
+        "attributes": np.repeat(attributes[repeat], steps, 1),
+        "relations": np.repeat(relations[repeat], steps, 1),
+        "poses": poses,
+    }
+
+
+# ---- evaluation -----------------------------------------------------------------
+class _PatientScene:
+    """A test patient's label volume, skin and extractor (to sense at any pose)."""
+
+    def __init__(self, record: dict, sensing, tilt_limit_rad: float, cache_dir):
+        from sono_drake.anatomy.nifti import load_label_volume
+        from sono_drake.anatomy.surface import BodySurface
+
+        try:
+            self.volume = load_label_volume(
+                record["labels"],
+                record.get("label_map", "auto"),
+                ct=record.get("ct"),
+                body=record.get("body"),
+            )
+        except SonoDrakeError as error:
+            raise PredictionEvalError(f"test patient: {error}") from None
+        self.surface = BodySurface.from_volume(self.volume, cache_dir=cache_dir)
+        self.region = self.surface.abdomen_region(margin=0.02)
+        self.extractor = sensing.extractor()
+        self.tilt_limit = tilt_limit_rad
+
+    def sense(self, X_BP: np.ndarray):
+        """Graphs at poses (n, 4, 4) in B, projected onto the skin constraint."""
+        from sono_drake.trajectories.skin_poses import project_to_skin
+
+        projected, _ = project_to_skin(self.surface, X_BP, self.tilt_limit, self.region)
+        return self.extractor.extract_at_poses(self.volume, projected)
+
+
+def eligible_samples(split, history: int, future: int, organ: int) -> np.ndarray:
+    """Sample indices with a full history and 2K real futures, for one organ."""
+    samples = np.asarray(split.samples)
+    rows = np.asarray(split.trajectories)[samples[:, 0]]
+    t, length = samples[:, 1], rows[:, 1]
+    ok = (t >= history - 1) & (t + 2 * future <= length - 1) & (rows[:, 3] == organ)
+    return np.flatnonzero(ok)
+
+
+def evaluate_prediction(
+    checkpoint: str | Path,
+    dataset: str | Path,
+    out_dir: str | Path,
+    threads: int | None = None,
+    batch_size: int = 128,
+    max_samples: int | None = None,
+    seed: int = 0,
+    cache_dir: str | None = None,
+    progress: bool = True,
+) -> dict:
+    """Run the protocol (module docstring); writes the outputs, returns the JSON."""
+    from tqdm import tqdm
+
+    from sono_drake.atomic import atomic_write_json, prepare_output_dir
+    from sono_drake.data.store import DatasetSplit, dataset_sensing, read_manifest
+    from sono_drake.data.torch_dataset import SGPoseDataset
+    from sono_drake.learning.checkpoint import check_compatible, load_checkpoint
+    from sono_drake.learning.dataset import model_batch
+
+    started = time.perf_counter()
+    if threads:
+        torch.set_num_threads(int(threads))
+    manifest = read_manifest(dataset)
+    model, info = load_checkpoint(checkpoint)
+    check_compatible(
+        info, manifest["sensing"], manifest.get("format"), f"dataset {dataset}"
+    )
+    out_dir = prepare_output_dir(out_dir, "output folder")
+    sensing = dataset_sensing(manifest)
+    schema = sensing.schema
+    slots = list(model.relation_slots)
+    history, future = int(manifest["history"]), int(manifest["future"])
+    if history != model.config.history or future != model.config.future:
+        raise PredictionEvalError(
+            f"dataset H/K {history}/{future} differ from the model's "
+            f"{model.config.history}/{model.config.future}"
+        )
+    steps = 2 * future
+    test = DatasetSplit(Path(dataset), "test")
+    torch_dataset = SGPoseDataset(dataset, "test")
+    patients = manifest["splits"]["test"]["patients"]
+    sources = manifest.get("patients", {})
+    missing = [p for p in patients if p not in sources]
+    if missing:
+        raise PredictionEvalError(
+            f"the dataset manifest does not record where patient {missing[0]}'s "
+            "label map is; rebuild it with this version"
+        )
+    X_CB = np.asarray(test.patient_X_CB)
+    tilt_limit = np.deg2rad(manifest["config"]["paths"]["max_tilt_deg"])
+    targets = [t for t in TARGETS if t in manifest["targets"]]
+    if not targets:
+        raise PredictionEvalError("the dataset has neither gallbladder nor pancreas")
+    bbox = [
+        schema.attribute_names.index(k)
+        for k in ("bbox_u", "bbox_v", "bbox_w", "bbox_h")
+    ]
+    rng = np.random.default_rng(seed)
+    scenes: dict[int, _PatientScene] = {}
+
+    # Collected per predictor, target and reference: arrays over (sample, n).
+    collected: dict = {}
+    for target in targets:
+        organ = manifest["targets"].index(target)
+        indices = eligible_samples(test, history, future, organ)
+        if max_samples is not None and len(indices) > max_samples:
+            indices = np.sort(rng.choice(indices, max_samples, replace=False))
+        if len(indices) == 0:
+            raise PredictionEvalError(
+                f"no {target} test sample has a full history and {steps} futures"
+            )
+        store = {
+            (p, r): {"pred": [], "ref": [], "patient": []}
+            for p in PREDICTORS
+            for r in REFERENCES
+        }
+        bar = tqdm(
+            total=len(indices),
+            desc=f"eval {target}",
+            unit="sample",
+            disable=not progress,
+        )
+        for start in range(0, len(indices), batch_size):
+            chunk = indices[start : start + batch_size]
+            raw = torch_dataset.get_batch(chunk)
+            batch = model_batch(raw, slots)
+            predictions = {
+                "model": rollout_two_chunks(model, batch, history),
+                "copy_last": copy_last(batch, steps),
+            }
+            samples = np.asarray(test.samples)[chunk]
+            rows = np.asarray(test.trajectories)[samples[:, 0]]
+            waypoint = (
+                rows[:, 0][:, None] + samples[:, 1][:, None] + np.arange(1, steps + 1)
+            )
+            true_ref = {
+                "presence": np.asarray(test.presence)[waypoint] > 0,
+                "attributes": np.asarray(test.attributes)[waypoint],
+                "relations": np.asarray(test.relations)[waypoint][..., slots] > 0,
+            }
+            patient = rows[:, 2]
+            for name, predicted in predictions.items():
+                sensed = _sense_at(
+                    predicted["poses"],
+                    patient,
+                    X_CB,
+                    scenes,
+                    patients,
+                    sources,
+                    sensing,
+                    tilt_limit,
+                    cache_dir,
+                )
+                sensed["relations"] = sensed["relations"][..., slots]
+                for reference, ref in (
+                    ("predicted_pose", sensed),
+                    ("true_pose", true_ref),
+                ):
+                    entry = store[(name, reference)]
+                    entry["pred"].append(predicted)
+                    entry["ref"].append(ref)
+                    entry["patient"].append(patient)
+            bar.update(len(chunk))
+        bar.close()
+        collected[target] = store
+
+    from sono_drake.evaluation.metrics import relation_slot_nodes
+
+    slot_nodes = relation_slot_nodes(schema, slots)
+    result, per_patient = {}, {}
+    for predictor in PREDICTORS:
+        result[predictor], per_patient[predictor] = {}, {}
+        for target in targets:
+            result[predictor][target] = {"initial": {}, "recursive": {}}
+            per_patient[predictor][target] = {}
+            for reference in REFERENCES:
+                entry = collected[target][(predictor, reference)]
+                pred = {
+                    k: np.concatenate([p[k] for p in entry["pred"]])
+                    for k in ("presence", "attributes", "relations")
+                }
+                ref = {
+                    k: np.concatenate([r[k] for r in entry["ref"]])
+                    for k in ("presence", "attributes", "relations")
+                }
+                patient = np.concatenate(entry["patient"])
+                for n in range(1, steps + 1):
+                    phase = "initial" if n <= future else "recursive"
+                    if phase == "initial" and n not in INITIAL_STEPS:
+                        continue
+                    values = _metrics_at(pred, ref, n - 1, slot_nodes, bbox)
+                    result[predictor][target][phase].setdefault(str(n), {})[
+                        reference
+                    ] = values
+                    spread = {}
+                    for p in np.unique(patient):
+                        mine = patient == p
+                        sub_pred = {k: v[mine] for k, v in pred.items()}
+                        sub_ref = {k: v[mine] for k, v in ref.items()}
+                        spread[patients[int(p)]] = _metrics_at(
+                            sub_pred, sub_ref, n - 1, slot_nodes, bbox
+                        )
+                    per_patient[predictor][target].setdefault(str(n), {})[reference] = (
+                        spread
+                    )
+    atomic_write_json(out_dir / "prediction.json", result)
+    atomic_write_json(out_dir / "prediction_per_patient.json", per_patient)
+    _write_markdown(
+        out_dir / "prediction.md",
+        result,
+        per_patient,
+        targets,
+        future,
+        info,
+        time.perf_counter() - started,
+    )
+    _write_plot(out_dir / "prediction.png", result, targets, future)
+    return result
+
+
+def _sense_at(
+    poses_C, patient, X_CB, scenes, patients, sources, sensing, tilt_limit, cache_dir
+):
+    """Graphs sensed at predicted poses (B, S, 4, 4) in C, per sample's patient."""
+    B, S = poses_C.shape[:2]
+    N = sensing.schema.num_nodes
+    out = {
+        "presence": np.zeros((B, S, N), bool),
+        "attributes": np.zeros((B, S, N, sensing.schema.num_attributes), np.float32),
+        "relations": np.zeros((B, S, sensing.schema.num_relations), bool),
+    }
+    for p in np.unique(patient):
+        p = int(p)
+        if p not in scenes:
+            scenes[p] = _PatientScene(
+                sources[patients[p]], sensing, tilt_limit, cache_dir
+            )
+        mine = np.flatnonzero(patient == p)
+        X_BP = np.linalg.inv(X_CB[p]) @ poses_C[mine].reshape(-1, 4, 4)
+        graphs = scenes[p].sense(X_BP)
+        out["presence"][mine] = (graphs.presence > 0).reshape(len(mine), S, N)
+        out["attributes"][mine] = graphs.attributes.reshape(len(mine), S, N, -1)
+        out["relations"][mine] = (graphs.relations > 0).reshape(len(mine), S, -1)
+    return out
+
+
+def _metrics_at(pred, ref, j, slot_nodes, bbox) -> dict:
+    from sono_drake.evaluation.metrics import (
+        bbox_miou,
+        node_visibility_f1,
+        relation_f1_covisible,
+        relation_f1_strict,
+    )
+
+    pp, rp = pred["presence"][:, j], ref["presence"][:, j]
+    pr, rr = pred["relations"][:, j], ref["relations"][:, j]
+    metrics = {
+        "node_f1": node_visibility_f1(pp, rp),
+        "relation_f1_strict": relation_f1_strict(pr, rr),
+        "relation_f1_covisible": relation_f1_covisible(pr, rr, pp, rp, slot_nodes),
+        "bbox_miou": bbox_miou(
+            pred["attributes"][:, j][..., bbox],
+            ref["attributes"][:, j][..., bbox],
+            pp,
+            rp,
+        ),
+    }
+    out = {}
+    for key, metric in metrics.items():
+        out[key] = round(100 * metric.value, 3) if np.isfinite(metric.value) else None
+    for key, metric in metrics.items():
+        out[f"{key}_se"] = (
+            round(100 * metric.standard_error, 3)
+            if np.isfinite(metric.standard_error)
+            else None
+        )
+    out["n"] = int(len(pp))
+    return out
+
+
+# ---- reports --------------------------------------------------------------------
+def _fmt(entry: dict, key: str) -> str:
+    value, se = entry.get(key), entry.get(f"{key}_se")
+    if value is None:
+        return "-"
+    return f"{value:.1f} ± {se:.1f}" if se is not None else f"{value:.1f}"
+
+
+def _write_markdown(path, result, per_patient, targets, future, info, seconds) -> None:
+    from sono_drake.atomic import atomic_write_text
+
+    rows_n = [1, 3, 5, 10] + [future + k for k in (1, 3, 5, 10)]
+    lines = [
+        "# Scene-graph prediction (paper Table I protocol)",
+        "",
+        f"Checkpoint: {info.get('parameters', '?')} parameters, preset "
+        f"{info.get('train_config', {}) and info['train_config'].get('preset', '?')}. "
+        f"Evaluated in {seconds:.0f} s. Values in %, mean ± standard error over "
+        "samples. Relation F1 is reported strict (every pruned slot) and "
+        "co-visible (slots whose two nodes are present in both graphs); the paper "
+        "does not define its variant, so both sit beside its single column.",
+        "",
+    ]
+    for reference, title in (
+        (
+            "predicted_pose",
+            "Reference (a): sensed at the predicted pose (the paper's protocol)",
+        ),
+        ("true_pose", "Reference (b): the trajectory's graph at the true pose"),
+    ):
+        lines += [f"## {title}", ""]
+        for target in targets:
+            lines += [
+                f"### {target}",
+                "",
+                "| stage | k | n | predictor | node F1 | relation F1 strict | "
+                "relation F1 co-visible | bbox mIoU |",
+                "|---|---|---|---|---|---|---|---|",
+            ]
+            for n in rows_n:
+                phase = "initial" if n <= future else "recursive"
+                k = n if n <= future else n - future
+                for predictor in PREDICTORS:
+                    entry = (
+                        result[predictor][target][phase].get(str(n), {}).get(reference)
+                    )
+                    if entry is None:
+                        continue
+                    cells = " | ".join(_fmt(entry, key) for key in METRIC_KEYS)
+                    lines.append(f"| {phase} | {k} | {n} | {predictor} | {cells} |")
+                paper = PAPER_TABLE_I.get(target, {}).get(n)
+                if paper and reference == "predicted_pose":
+                    lines.append(
+                        f"| {phase} | {k} | {n} | paper (CADS) | {paper[0]:.1f} | "
+                        f"{paper[1]:.1f} | {paper[1]:.1f} | {paper[2]:.1f} |"
+                    )
+            lines.append("")
+    # Spread over test patients at the last step, reference (a).
+    last = str(2 * future)
+    lines += [f"## Spread over test patients (n = {last}, reference (a), model)", ""]
+    for target in targets:
+        spread = per_patient["model"][target].get(last, {}).get("predicted_pose", {})
+        for patient, entry in spread.items():
+            lines.append(
+                f"- {target} {patient}: node F1 {_fmt(entry, 'node_f1')}, relation F1 "
+                f"strict {_fmt(entry, 'relation_f1_strict')}, co-visible "
+                f"{_fmt(entry, 'relation_f1_covisible')}, bbox mIoU "
+                f"{_fmt(entry, 'bbox_miou')} ({entry['n']} samples)"
+            )
+    atomic_write_text(path, "\n".join(lines) + "\n")
+
+
+def _write_plot(path, result, targets, future) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from sono_drake.atomic import atomic_write
+
+    names = {
+        "node_f1": "node-visibility F1 (%)",
+        "relation_f1_strict": "relation F1 strict (%)",
+        "relation_f1_covisible": "relation F1 co-visible (%)",
+        "bbox_miou": "bbox mIoU (%)",
+    }
+    fig, axes = plt.subplots(
+        len(targets),
+        len(METRIC_KEYS),
+        figsize=(4.2 * len(METRIC_KEYS), 3.4 * len(targets)),
+        squeeze=False,
+    )
+    styles = {
+        ("model", "predicted_pose"): dict(color="#1f77b4", ls="-", marker="o"),
+        ("model", "true_pose"): dict(color="#1f77b4", ls="--", marker="."),
+        ("copy_last", "predicted_pose"): dict(color="#7f7f7f", ls="-", marker="s"),
+        ("copy_last", "true_pose"): dict(color="#7f7f7f", ls="--", marker="."),
+    }
+    for row, target in enumerate(targets):
+        for col, key in enumerate(METRIC_KEYS):
+            ax = axes[row, col]
+            for (predictor, reference), style in styles.items():
+                ns, values = [], []
+                for phase in ("initial", "recursive"):
+                    for n, entry in sorted(
+                        result[predictor][target][phase].items(),
+                        key=lambda x: int(x[0]),
+                    ):
+                        value = entry.get(reference, {}).get(key)
+                        if value is not None:
+                            ns.append(int(n))
+                            values.append(value)
+                ax.plot(ns, values, label=f"{predictor} ({reference})", **style)
+            paper = PAPER_TABLE_I.get(target, {})
+            column = {
+                "node_f1": 0,
+                "relation_f1_strict": 1,
+                "relation_f1_covisible": 1,
+                "bbox_miou": 2,
+            }[key]
+            if paper:
+                ax.plot(
+                    sorted(paper),
+                    [paper[n][column] for n in sorted(paper)],
+                    "k*",
+                    label="paper (CADS)",
+                )
+            ax.axvline(future + 0.5, color="#bbbbbb", lw=0.8)
+            ax.set_title(f"{target}: {names[key]}", fontsize=10)
+            ax.set_xlabel("prediction step n")
+            ax.grid(alpha=0.3)
+    axes[0, 0].legend(fontsize=7)
+    fig.tight_layout()
+    try:
+        atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=90, format="png"))
+    finally:
+        plt.close(fig)

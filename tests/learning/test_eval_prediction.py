@@ -1,0 +1,139 @@
+"""The prediction evaluation (paper Table I protocol) end to end on a tiny model."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from sono_drake.cli import main
+from sono_drake.data.store import DatasetSplit, read_manifest
+from sono_drake.evaluation.prediction import eligible_samples
+
+METRICS = {
+    "node_f1",
+    "relation_f1_strict",
+    "relation_f1_covisible",
+    "bbox_miou",
+    "node_f1_se",
+    "relation_f1_strict_se",
+    "relation_f1_covisible_se",
+    "bbox_miou_se",
+    "n",
+}
+
+
+@pytest.fixture(scope="module")
+def evaluated(tiny_dataset, tmp_path_factory):
+    model = tmp_path_factory.mktemp("eval_model")
+    code = main(
+        [
+            "train",
+            "--dataset",
+            str(tiny_dataset),
+            "--out",
+            str(model),
+            "--preset",
+            "tiny",
+            "--epochs",
+            "1",
+            "--max-train-samples",
+            "256",
+            "--threads",
+            "1",
+            "--no-progress",
+        ]
+    )
+    assert code == 0
+    out = tmp_path_factory.mktemp("eval_out")
+    code = main(
+        [
+            "eval-prediction",
+            "--checkpoint",
+            str(model),
+            "--dataset",
+            str(tiny_dataset),
+            "--out",
+            str(out),
+            "--max-samples",
+            "40",
+            "--threads",
+            "1",
+            "--no-progress",
+        ]
+    )
+    assert code == 0
+    return model, out, json.loads((out / "prediction.json").read_text())
+
+
+def test_prediction_json_has_exactly_the_documented_layout(evaluated):
+    _, out, result = evaluated
+    assert set(result) == {"model", "copy_last"}
+    for predictor in result.values():
+        assert set(predictor) == {"gallbladder", "pancreas"}
+        for target in predictor.values():
+            assert set(target) == {"initial", "recursive"}
+            assert set(target["initial"]) == {"1", "3", "5", "10"}
+            assert set(target["recursive"]) == {str(n) for n in range(11, 21)}
+            for phase in target.values():
+                for by_reference in phase.values():
+                    assert set(by_reference) == {"predicted_pose", "true_pose"}
+                    for entry in by_reference.values():
+                        assert set(entry) == METRICS
+    for name in ("prediction.md", "prediction.png", "prediction_per_patient.json"):
+        assert (out / name).stat().st_size > 0
+    assert "paper (CADS)" in (out / "prediction.md").read_text()
+
+
+def test_copy_last_against_the_true_graph_matches_a_hand_computation(
+    tiny_dataset, evaluated
+):
+    _, _, result = evaluated
+    manifest = read_manifest(tiny_dataset)
+    test = DatasetSplit(tiny_dataset, "test")
+    organ = manifest["targets"].index("pancreas")
+    indices = eligible_samples(test, 10, 10, organ)
+    if len(indices) > 40:
+        indices = np.sort(np.random.default_rng(0).choice(indices, 40, replace=False))
+    samples = np.asarray(test.samples)[indices]
+    offsets = np.asarray(test.trajectories)[samples[:, 0], 0]
+    now = offsets + samples[:, 1]
+    presence = np.asarray(test.presence) > 0
+    for n in (1, 5, 20):
+        predicted, reference = presence[now], presence[now + n]
+        tp = (predicted & reference).sum()
+        fp = (predicted & ~reference).sum()
+        fn = (~predicted & reference).sum()
+        expected = 100 * 2 * tp / (2 * tp + fp + fn)
+        phase = "initial" if n <= 10 else "recursive"
+        entry = result["copy_last"]["pancreas"][phase][str(n)]["true_pose"]
+        assert entry["node_f1"] == pytest.approx(expected, abs=1e-3)
+        assert entry["n"] == len(indices)
+
+
+def test_a_checkpoint_sensed_differently_is_refused_in_one_line(
+    tiny_dataset, evaluated, tmp_path, capsys
+):
+    import shutil
+
+    model, _, _ = evaluated
+    other = tmp_path / "other"
+    shutil.copytree(model, other)
+    info = json.loads((other / "model.json").read_text())
+    info["sensing"]["probe"]["depth_m"] = 0.12
+    (other / "model.json").write_text(json.dumps(info))
+    code = main(
+        [
+            "eval-prediction",
+            "--checkpoint",
+            str(other),
+            "--dataset",
+            str(tiny_dataset),
+            "--out",
+            str(tmp_path / "out"),
+            "--no-progress",
+        ]
+    )
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and "depth_m" in err[0]
