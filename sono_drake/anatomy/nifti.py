@@ -37,6 +37,7 @@ from sono_drake.anatomy.label_maps import (
     load_label_map,
 )
 from sono_drake.anatomy.label_volume import LabelVolume
+from sono_drake.atomic import atomic_write
 from sono_drake.errors import SonoDrakeError
 
 NIFTI_SUFFIXES = (".nii", ".nii.gz")
@@ -130,13 +131,16 @@ def _volume(
     affine[:3, :] *= 1e-3  # mm -> m
     if not labels.any():
         raise AnatomyInputError(f"{meta['source']}: no schema node is labelled")
-    return LabelVolume(
-        labels=labels,
-        affine=affine,
-        node_names=label_map.node_names,
-        body=body,
-        meta=meta,
-    )
+    try:
+        return LabelVolume(
+            labels=labels,
+            affine=affine,
+            node_names=label_map.node_names,
+            body=body,
+            meta=meta,
+        )
+    except ValueError as error:  # e.g. a singular or non-finite affine on disk
+        raise AnatomyInputError(f"{meta['source']}: {error}") from None
 
 
 def _on_label_grid(
@@ -297,8 +301,7 @@ def _load_folder(folder: Path, label_map: str, ct, body_file=None) -> LabelVolum
         body_source = "body mask file"
     for cls in mapping.body_classes if body is None else ():
         if cls in files:
-            data, affine_mm, _ = _read_canonical(files[cls])
-            body = _as_integer_labels(data, files[cls]) > 0
+            body = _load_body_mask(files[cls], labels.shape, reference_affine)
             body_source = f"{cls} mask"
             break
     if body is None and ct is not None:
@@ -327,17 +330,14 @@ def save_label_map(
 ) -> None:
     """Write an integer label array with a voxel->RAS (mm) affine as NIfTI.
 
-    Writes to a temporary name first, then renames, so a crash never leaves a
-    half-written file under the final name.
+    Written atomically (``sono_drake.atomic``): a crash never leaves a half-written
+    file under the final name.
     """
     import nibabel as nib
 
-    path = Path(path)
     image = nib.Nifti1Image(np.asarray(ids, dtype=dtype), np.asarray(affine_mm, float))
     image.header.set_data_dtype(dtype)
     image.header.set_xyzt_units("mm")
     image.set_qform(np.asarray(affine_mm, float), code=1)
     image.set_sform(np.asarray(affine_mm, float), code=1)
-    tmp = path.with_name(path.name + ".part.nii.gz")
-    nib.save(image, str(tmp))
-    tmp.replace(path)
+    atomic_write(path, lambda tmp: nib.save(image, str(tmp)))
