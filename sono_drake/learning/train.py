@@ -197,6 +197,7 @@ def _plot_losses(out: Path, rows: list[dict]) -> None:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.ticker import MaxNLocator
 
     epochs = [row["epoch"] for row in rows]
     for term in ("total", *LOSS_TERMS):
@@ -206,6 +207,7 @@ def _plot_losses(out: Path, rows: list[dict]) -> None:
         if any(v is not None and np.isfinite(v) for v in val):
             ax.plot(epochs, val, "s--", label="validation")
         ax.set_xlabel("epoch")
+        ax.xaxis.set_major_locator(MaxNLocator(integer=True))
         ax.set_ylabel(f"{term} loss")
         ax.set_yscale("log")
         ax.set_title(f"world model: {term}")
@@ -278,6 +280,8 @@ def train(
             raise TrainingError(f"--threads must be >= 1, got {threads}")
         torch.set_num_threads(threads)
     torch_device = select_device(device, local_rank)
+    if torch_device.type == "cuda":
+        torch.cuda.set_device(torch_device)
     if world > 1 and not dist.is_initialized():
         dist.init_process_group("nccl" if torch_device.type == "cuda" else "gloo")
     if config.batch_size % world:

@@ -24,9 +24,8 @@ from sono_drake.learning.dataset import (
     training_statistics,
     validation_split,
 )
+from sono_drake.learning.random_batch import random_batch
 from sono_drake.learning.train import train
-
-from .batches import random_batch
 
 PROBE = ConvexProbe().to_dict()
 SCHEMA = DEFAULT_SCHEMA.to_dict()

@@ -10,9 +10,8 @@ from sono_drake.graph.schema import DEFAULT_SCHEMA
 from sono_drake.imaging.poses import pose_from_xyz_rpy
 from sono_drake.learning.config import PRESETS, model_config_for
 from sono_drake.learning.dataset import model_batch
+from sono_drake.learning.random_batch import random_batch
 from sono_drake.learning.world_model import WorldModel, relative_poses
-
-from .batches import random_batch
 
 SCHEMA = DEFAULT_SCHEMA
 # A pruned layout (every other slot) so the tests exercise the pruning.

@@ -1,4 +1,10 @@
-"""Generated model batches (the data.torch_dataset layout) for model-level tests."""
+"""Random batches in the data.torch_dataset layout, for tests and benchmarks.
+
+Graphs are consistent with the schema's rules (attributes, pair features and
+relations zero unless their nodes are present), poses are rigid transforms near
+a body surface, and the masks pad some history, goal and future entries.
+Relations are in the schema's full layout.
+"""
 
 from __future__ import annotations
 
