@@ -193,6 +193,7 @@ def _write_logs(out: Path, rows: list[dict], header: dict) -> None:
 
 
 def _plot_losses(out: Path, rows: list[dict]) -> None:
+    """One PNG per loss term (train and validation per epoch), log scale."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -200,8 +201,11 @@ def _plot_losses(out: Path, rows: list[dict]) -> None:
     from matplotlib.ticker import MaxNLocator
 
     epochs = [row["epoch"] for row in rows]
+    # One figure redrawn per term: tight_layout per figure costs ~0.3 s each.
+    fig, ax = plt.subplots(figsize=(5, 3.2), dpi=100)
+    fig.subplots_adjust(left=0.16, right=0.97, top=0.9, bottom=0.16)
     for term in ("total", *LOSS_TERMS):
-        fig, ax = plt.subplots(figsize=(5, 3.2), dpi=100)
+        ax.clear()
         ax.plot(epochs, [row[f"train_{term}"] for row in rows], "o-", label="train")
         val = [row.get(f"val_{term}") for row in rows]
         if any(v is not None and np.isfinite(v) for v in val):
@@ -213,9 +217,8 @@ def _plot_losses(out: Path, rows: list[dict]) -> None:
         ax.set_title(f"world model: {term}")
         ax.grid(alpha=0.3)
         ax.legend()
-        fig.tight_layout()
-        atomic_write(out / f"loss_{term}.png", lambda tmp, f=fig: f.savefig(tmp))
-        plt.close(fig)
+        atomic_write(out / f"loss_{term}.png", lambda tmp: fig.savefig(tmp))
+    plt.close(fig)
 
 
 # ---- the run ---------------------------------------------------------------------
