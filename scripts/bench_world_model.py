@@ -28,8 +28,8 @@ from sono_drake.graph.schema import DEFAULT_SCHEMA
 from sono_drake.learning.config import LossConfig, model_config_for
 from sono_drake.learning.dataset import model_batch
 from sono_drake.learning.losses import world_model_loss
+from sono_drake.learning.precision import cpu_has_amx
 from sono_drake.learning.random_batch import random_batch
-from sono_drake.learning.train import cpu_has_amx
 from sono_drake.learning.world_model import WorldModel
 
 SLOTS = list(range(DEFAULT_SCHEMA.num_relations))

@@ -66,6 +66,7 @@ from sono_drake.learning.dataset import (
     validation_split,
 )
 from sono_drake.learning.losses import relation_pos_weight_for, world_model_loss
+from sono_drake.learning.precision import select_precision
 from sono_drake.learning.world_model import WorldModel
 
 STATE_FORMAT = "sono_drake.train_state/1"
@@ -78,21 +79,6 @@ class TrainingError(SonoDrakeError, ValueError):
 # ---- environment -----------------------------------------------------------------
 
 
-def cpu_has_amx() -> bool:
-    """True when this CPU has AMX tiles with bf16 (detected at run time)."""
-    probe = getattr(torch.cpu, "_is_amx_tile_supported", None)
-    if probe is not None:
-        try:
-            return bool(probe())
-        except RuntimeError:
-            pass
-    try:
-        with open("/proc/cpuinfo") as f:
-            return "amx_bf16" in f.read()
-    except OSError:
-        return False
-
-
 def select_device(requested: str, local_rank: int = 0) -> torch.device:
     if requested not in ("auto", "cpu", "cuda"):
         raise TrainingError(f"--device must be auto, cpu or cuda, got {requested!r}")
@@ -101,23 +87,6 @@ def select_device(requested: str, local_rank: int = 0) -> torch.device:
     if requested == "cpu" or not torch.cuda.is_available():
         return torch.device("cpu")
     return torch.device("cuda", local_rank)
-
-
-def select_precision(device: torch.device, requested: str = "auto") -> tuple[str, str]:
-    """("bf16" | "fp32", one line saying why)."""
-    if requested not in ("auto", "bf16", "fp32"):
-        raise TrainingError(f"--precision must be auto, bf16 or fp32: {requested!r}")
-    if requested == "fp32":
-        return "fp32", "precision: fp32 (requested)"
-    if device.type == "cuda":
-        if torch.cuda.is_bf16_supported():
-            return "bf16", "precision: bf16 autocast (GPU)"
-        return "fp32", "precision: fp32 (GPU without bf16)"
-    if cpu_has_amx():
-        return "bf16", "precision: bf16 autocast (CPU with AMX)"
-    if requested == "bf16":
-        return "bf16", "precision: bf16 autocast (requested; this CPU has no AMX)"
-    return "fp32", "precision: fp32 (CPU without AMX)"
 
 
 def _distributed() -> tuple[int, int, int]:
@@ -285,7 +254,8 @@ def train(
     torch_device = select_device(device, local_rank)
     if torch_device.type == "cuda":
         torch.cuda.set_device(torch_device)
-    if world > 1 and not dist.is_initialized():
+    started_group = world > 1 and not dist.is_initialized()
+    if started_group:
         dist.init_process_group("nccl" if torch_device.type == "cuda" else "gloo")
     if config.batch_size % world:
         raise TrainingError(
@@ -564,6 +534,8 @@ def train(
             dist.barrier()
     if epoch_done >= config.epochs:
         say(f"{out}: already trained for {config.epochs} epochs")
+    if world > 1 and started_group:
+        dist.destroy_process_group()
     return row
 
 

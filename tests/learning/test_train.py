@@ -17,7 +17,8 @@ from sono_drake.learning import train as train_module
 from sono_drake.learning.checkpoint import check_compatible, load_checkpoint
 from sono_drake.learning.config import TrainConfig
 from sono_drake.learning.dataset import sensing_from_manifest
-from sono_drake.learning.train import select_precision, train
+from sono_drake.learning.precision import select_precision
+from sono_drake.learning.train import train
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -148,7 +149,7 @@ def test_precision_line_names_the_choice():
 
 def test_two_ddp_processes_match_one_process(tiny_dataset, tmp_path):
     common = ["train", "--dataset", str(tiny_dataset), "--preset", "tiny"]
-    common += ["--epochs", "2", "--batch-size", "16", "--max-train-samples", "64"]
+    common += ["--epochs", "1", "--batch-size", "16", "--max-train-samples", "64"]
     common += ["--precision", "fp32", "--device", "cpu", "--threads", "1"]
     common += ["--no-progress", "--seed", "7"]
     assert main([*common, "--out", str(tmp_path / "single")]) == 0

@@ -197,3 +197,16 @@ def test_model_refuses_relations_in_the_wrong_layout():
     model = make_model()
     with pytest.raises(ValueError, match="slots"):
         model.model_relations(torch.zeros(2, 50))
+
+
+def test_inference_model_uses_bf16_weights_only_with_amx(monkeypatch):
+    from sono_drake.learning import precision
+
+    model = make_model("tiny")
+    monkeypatch.setattr(precision, "cpu_has_amx", lambda: False)
+    same, line = precision.inference_model(model)
+    assert same is model and "fp32" in line
+    monkeypatch.setattr(precision, "cpu_has_amx", lambda: True)
+    fast, line = precision.inference_model(model)
+    assert fast.dtype == torch.bfloat16 and "bf16" in line
+    assert model.dtype == torch.float32  # the original is untouched
