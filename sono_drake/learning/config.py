@@ -8,8 +8,11 @@ with :func:`model_config_for` so no size is typed by hand.  Presets:
   8 heads, feed-forward 1536, dropout 0.1; paper Sec. "Model and Planner
   Configuration").
 - ``small``: sized for training on a 2-core CPU (d = 128, 3 + 3 layers, 4 heads,
-  feed-forward 512, about 1.4 M parameters, a checkpoint of about 6 MB); the CI and
-  shipped-model preset.
+  feed-forward 512, 1.6 M parameters, a 6.4 MB checkpoint); the shipped-model
+  preset.  scripts/bench_world_model.py measured 125-185 training samples/s on one
+  thread of the shared 2-core machine, so a ~45 k-sample training split takes about
+  4-6 min per epoch: the default 12 epochs stay well under 90 minutes.
+- ``tiny``: tests and smoke runs only.
 """
 
 from __future__ import annotations
@@ -248,7 +251,7 @@ PRESETS: dict[str, dict] = {
 # Training defaults per preset (overridable on the command line).
 TRAIN_PRESETS: dict[str, dict] = {
     "paper": dict(epochs=30, batch_size=64, learning_rate=3e-4),
-    "small": dict(epochs=30, batch_size=64, learning_rate=1e-3),
+    "small": dict(epochs=12, batch_size=64, learning_rate=1e-3),
     "tiny": dict(epochs=2, batch_size=16, learning_rate=3e-3, warmup_steps=10),
 }
 

@@ -210,3 +210,14 @@ def test_inference_model_uses_bf16_weights_only_with_amx(monkeypatch):
     fast, line = precision.inference_model(model)
     assert fast.dtype == torch.bfloat16 and "bf16" in line
     assert model.dtype == torch.float32  # the original is untouched
+
+
+def test_a_sample_without_goals_or_past_history_gives_finite_outputs():
+    # The action token is never masked, so attention always has a key.
+    model = make_model()
+    batch = batch_for(batch=2, seed=7)
+    batch["goal_mask"][:] = False
+    batch["history_mask"][:] = False
+    with torch.no_grad():
+        out = model(batch)
+    assert all(torch.isfinite(out[k]).all() for k in OUTPUT_KEYS)
