@@ -66,6 +66,7 @@ from sono_drake.learning.dataset import (
     validation_split,
 )
 from sono_drake.learning.losses import relation_pos_weight_for, world_model_loss
+from sono_drake.learning.precision import select_precision
 from sono_drake.learning.world_model import WorldModel
 
 STATE_FORMAT = "sono_drake.train_state/1"
@@ -78,21 +79,6 @@ class TrainingError(SonoDrakeError, ValueError):
 # ---- environment -----------------------------------------------------------------
 
 
-def cpu_has_amx() -> bool:
-    """True when this CPU has AMX tiles with bf16 (detected at run time)."""
-    probe = getattr(torch.cpu, "_is_amx_tile_supported", None)
-    if probe is not None:
-        try:
-            return bool(probe())
-        except RuntimeError:
-            pass
-    try:
-        with open("/proc/cpuinfo") as f:
-            return "amx_bf16" in f.read()
-    except OSError:
-        return False
-
-
 def select_device(requested: str, local_rank: int = 0) -> torch.device:
     if requested not in ("auto", "cpu", "cuda"):
         raise TrainingError(f"--device must be auto, cpu or cuda, got {requested!r}")
@@ -101,23 +87,6 @@ def select_device(requested: str, local_rank: int = 0) -> torch.device:
     if requested == "cpu" or not torch.cuda.is_available():
         return torch.device("cpu")
     return torch.device("cuda", local_rank)
-
-
-def select_precision(device: torch.device, requested: str = "auto") -> tuple[str, str]:
-    """("bf16" | "fp32", one line saying why)."""
-    if requested not in ("auto", "bf16", "fp32"):
-        raise TrainingError(f"--precision must be auto, bf16 or fp32: {requested!r}")
-    if requested == "fp32":
-        return "fp32", "precision: fp32 (requested)"
-    if device.type == "cuda":
-        if torch.cuda.is_bf16_supported():
-            return "bf16", "precision: bf16 autocast (GPU)"
-        return "fp32", "precision: fp32 (GPU without bf16)"
-    if cpu_has_amx():
-        return "bf16", "precision: bf16 autocast (CPU with AMX)"
-    if requested == "bf16":
-        return "bf16", "precision: bf16 autocast (requested; this CPU has no AMX)"
-    return "fp32", "precision: fp32 (CPU without AMX)"
 
 
 def _distributed() -> tuple[int, int, int]:
@@ -193,27 +162,32 @@ def _write_logs(out: Path, rows: list[dict], header: dict) -> None:
 
 
 def _plot_losses(out: Path, rows: list[dict]) -> None:
+    """One PNG per loss term (train and validation per epoch), log scale."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.ticker import MaxNLocator
 
     epochs = [row["epoch"] for row in rows]
+    # One figure redrawn per term: tight_layout per figure costs ~0.3 s each.
+    fig, ax = plt.subplots(figsize=(5, 3.2), dpi=100)
+    fig.subplots_adjust(left=0.16, right=0.97, top=0.9, bottom=0.16)
     for term in ("total", *LOSS_TERMS):
-        fig, ax = plt.subplots(figsize=(5, 3.2), dpi=100)
+        ax.clear()
         ax.plot(epochs, [row[f"train_{term}"] for row in rows], "o-", label="train")
         val = [row.get(f"val_{term}") for row in rows]
         if any(v is not None and np.isfinite(v) for v in val):
             ax.plot(epochs, val, "s--", label="validation")
         ax.set_xlabel("epoch")
+        ax.xaxis.set_major_locator(MaxNLocator(integer=True))
         ax.set_ylabel(f"{term} loss")
         ax.set_yscale("log")
         ax.set_title(f"world model: {term}")
         ax.grid(alpha=0.3)
         ax.legend()
-        fig.tight_layout()
-        atomic_write(out / f"loss_{term}.png", lambda tmp, f=fig: f.savefig(tmp))
-        plt.close(fig)
+        atomic_write(out / f"loss_{term}.png", lambda tmp: fig.savefig(tmp))
+    plt.close(fig)
 
 
 # ---- the run ---------------------------------------------------------------------
@@ -278,7 +252,10 @@ def train(
             raise TrainingError(f"--threads must be >= 1, got {threads}")
         torch.set_num_threads(threads)
     torch_device = select_device(device, local_rank)
-    if world > 1 and not dist.is_initialized():
+    if torch_device.type == "cuda":
+        torch.cuda.set_device(torch_device)
+    started_group = world > 1 and not dist.is_initialized()
+    if started_group:
         dist.init_process_group("nccl" if torch_device.type == "cuda" else "gloo")
     if config.batch_size % world:
         raise TrainingError(
@@ -557,6 +534,8 @@ def train(
             dist.barrier()
     if epoch_done >= config.epochs:
         say(f"{out}: already trained for {config.epochs} epochs")
+    if world > 1 and started_group:
+        dist.destroy_process_group()
     return row
 
 

@@ -10,9 +10,8 @@ from sono_drake.graph.schema import DEFAULT_SCHEMA
 from sono_drake.imaging.poses import pose_from_xyz_rpy
 from sono_drake.learning.config import PRESETS, model_config_for
 from sono_drake.learning.dataset import model_batch
+from sono_drake.learning.random_batch import random_batch
 from sono_drake.learning.world_model import WorldModel, relative_poses
-
-from .batches import random_batch
 
 SCHEMA = DEFAULT_SCHEMA
 # A pruned layout (every other slot) so the tests exercise the pruning.
@@ -198,3 +197,27 @@ def test_model_refuses_relations_in_the_wrong_layout():
     model = make_model()
     with pytest.raises(ValueError, match="slots"):
         model.model_relations(torch.zeros(2, 50))
+
+
+def test_inference_model_uses_bf16_weights_only_with_amx(monkeypatch):
+    from sono_drake.learning import precision
+
+    model = make_model("tiny")
+    monkeypatch.setattr(precision, "cpu_has_amx", lambda: False)
+    same, line = precision.inference_model(model)
+    assert same is model and "fp32" in line
+    monkeypatch.setattr(precision, "cpu_has_amx", lambda: True)
+    fast, line = precision.inference_model(model)
+    assert fast.dtype == torch.bfloat16 and "bf16" in line
+    assert model.dtype == torch.float32  # the original is untouched
+
+
+def test_a_sample_without_goals_or_past_history_gives_finite_outputs():
+    # The action token is never masked, so attention always has a key.
+    model = make_model()
+    batch = batch_for(batch=2, seed=7)
+    batch["goal_mask"][:] = False
+    batch["history_mask"][:] = False
+    with torch.no_grad():
+        out = model(batch)
+    assert all(torch.isfinite(out[k]).all() for k in OUTPUT_KEYS)
