@@ -78,107 +78,29 @@ class PredictionEvalError(SonoDrakeError):
 
 
 # ---- predictions ----------------------------------------------------------------
-def _graphs_from_outputs(outputs: dict, slot_nodes: torch.Tensor, pairs: torch.Tensor):
-    """Predicted graphs (presence bool, attributes, pair features, relations bool)."""
-    presence = outputs["presence_logits"] > 0  # (B, K, N)
-    attributes = outputs["attributes"] * presence[..., None]
-    both = presence[..., pairs[:, 0]] & presence[..., pairs[:, 1]]  # (B, K, P)
-    pair_features = outputs["pair_features"] * both[..., None]
-    visible = presence[..., slot_nodes[:, 0]] & presence[..., slot_nodes[:, 1]]
-    relations = (outputs["relation_logits"] > 0) & visible  # (B, K, R)
-    return presence, attributes, pair_features, relations
+def model_predictions(model, batch: dict, chunks: int = 2) -> dict:
+    """The model's predictions for n = 1..chunks K (learning.rollout), as numpy:
+    presence (B, S, N) bool, attributes (B, S, N, A), relations (B, S, R) bool (the
+    model's slots), poses (B, S, 4, 4) in the batch's frame."""
+    from sono_drake.learning.rollout import rollout
+
+    parts = rollout(model, batch, chunks)
+    return _as_numpy({k: torch.cat([p[k] for p in parts], 1) for k in parts[0]})
 
 
-def _encode_action(A: np.ndarray) -> np.ndarray:
-    from sono_drake.data.samples import encode_actions
+def copy_last_predictions(batch: dict, steps: int) -> dict:
+    """The copy-last baseline for n = 1..steps (learning.rollout.copy_last)."""
+    from sono_drake.learning.rollout import copy_last
 
-    return encode_actions(A)
+    return _as_numpy(copy_last(batch, steps))
 
 
-def rollout_two_chunks(model, batch: dict, history: int) -> dict:
-    """Model predictions for n = 1..2K from one batch (module docstring).
-
-    Args:
-        batch: a model batch (relations already in the model's pruned layout).
-    Returns numpy arrays: presence (B, 2K, N) bool, attributes (B, 2K, N, A),
-    relations (B, 2K, R) bool, poses (B, 2K, 4, 4) in the batch's frame.
-    """
-    schema = model.schema
-    slot_nodes = torch.as_tensor(
-        [
-            (s, o)
-            for s, _, o in (schema.triplet_indices[i] for i in model.relation_slots)
-        ],
-        dtype=torch.long,
-    ).reshape(-1, 2)
-    pairs = torch.as_tensor(schema.pairs, dtype=torch.long).reshape(-1, 2)
-    with torch.no_grad():
-        first = model(batch)
-        presence1, attributes1, pairs1, relations1 = _graphs_from_outputs(
-            first, slot_nodes, pairs
-        )
-        current = batch["current_pose"].double()
-        poses1 = current[:, None] @ first["delta"].double()  # (B, K, 4, 4)
-
-        # The latest H pairs of (reference history + predictions).
-        def latest(real, predicted):
-            return torch.cat([real, predicted.to(real.dtype)], 1)[:, -history:]
-
-        second_batch = dict(batch)
-        second_batch["history_presence"] = latest(
-            batch["history_presence"], presence1.float()
-        )
-        second_batch["history_attributes"] = latest(
-            batch["history_attributes"], attributes1
-        )
-        second_batch["history_pair_features"] = latest(
-            batch["history_pair_features"], pairs1
-        )
-        second_batch["history_relations"] = latest(
-            batch["history_relations"], relations1.float()
-        )
-        second_batch["history_poses"] = latest(
-            batch["history_poses"].double(), poses1
-        ).float()
-        second_batch["history_mask"] = torch.ones_like(batch["history_mask"])
-        X_last, X_before = poses1[:, -1], poses1[:, -2]
-        second_batch["current_pose"] = X_last.float()
-        A = torch.linalg.inv(X_before) @ X_last
-        second_batch["action"] = torch.from_numpy(
-            _encode_action(A.numpy()).astype(np.float32)
-        )
-        second = model(second_batch)
-        presence2, attributes2, _, relations2 = _graphs_from_outputs(
-            second, slot_nodes, pairs
-        )
-        poses2 = X_last[:, None] @ second["delta"].double()
+def _as_numpy(graphs: dict) -> dict:
     return {
-        "presence": torch.cat([presence1, presence2], 1).numpy(),
-        "attributes": torch.cat([attributes1, attributes2], 1).float().numpy(),
-        "relations": torch.cat([relations1, relations2], 1).numpy(),
-        "poses": torch.cat([poses1, poses2], 1).numpy(),
-    }
-
-
-def copy_last(batch: dict, steps: int) -> dict:
-    """The copy-last baseline for n = 1..steps (module docstring)."""
-    from sono_drake.data.samples import decode_actions
-
-    presence = batch["history_presence"][:, -1].numpy() > 0.5
-    attributes = batch["history_attributes"][:, -1].numpy()
-    relations = batch["history_relations"][:, -1].numpy() > 0.5
-    A = decode_actions(batch["action"].numpy().astype(np.float64))  # (B, 4, 4)
-    X = batch["current_pose"].numpy().astype(np.float64)
-    poses = np.zeros((len(X), steps, 4, 4))
-    for n in range(steps):
-        X = X @ A
-        poses[:, n] = X
-    repeat = (slice(None), None)
-    return {
-        "presence": np.repeat(presence[repeat], steps, 1),
-        "attributes": np.repeat(attributes[repeat], steps, 1),
-        "relations": np.repeat(relations[repeat], steps, 1),
-        "poses": poses,
+        "presence": graphs["presence"].numpy() > 0.5,
+        "attributes": graphs["attributes"].float().numpy(),
+        "relations": graphs["relations"].numpy() > 0.5,
+        "poses": graphs["poses"].double().numpy(),
     }
 
 
@@ -309,8 +231,8 @@ def evaluate_prediction(
             raw = torch_dataset.get_batch(chunk)
             batch = model_batch(raw, slots)
             predictions = {
-                "model": rollout_two_chunks(model, batch, history),
-                "copy_last": copy_last(batch, steps),
+                "model": model_predictions(model, batch, chunks=2),
+                "copy_last": copy_last_predictions(batch, steps),
             }
             samples = np.asarray(test.samples)[chunk]
             rows = np.asarray(test.trajectories)[samples[:, 0]]
