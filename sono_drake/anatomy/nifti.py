@@ -168,11 +168,13 @@ def _load_ct_body(ct: str | Path, shape: tuple, affine_mm: np.ndarray) -> np.nda
     """Body mask from a CT on the label map's grid, or on a larger grid that holds
     it (e.g. a CT with more slices than its segmentation)."""
     ct_data, ct_affine, _ = _read_canonical(Path(ct))
+    ct_shape = tuple(ct_data.shape)
     ct_data = _on_label_grid(ct_data, ct_affine, shape, affine_mm)
     if ct_data is None:
         raise AnatomyInputError(
-            f"CT {ct} does not share the label map's grid (nor contain it at an "
-            f"integer voxel offset with the same spacing); label shape {shape}"
+            f"CT {ct} does not share the label map's grid ({ct_shape} vs "
+            f"{tuple(shape)}) nor hold it at an integer voxel offset with the same "
+            "spacing"
         )
     return body_from_ct(ct_data.astype(np.float32))
 
