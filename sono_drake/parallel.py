@@ -23,6 +23,8 @@ from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 
+from sono_drake.errors import SonoDrakeError
+
 
 @dataclass(frozen=True)
 class TaskFailure:
@@ -34,8 +36,6 @@ class TaskFailure:
 
 def _one_line(error: BaseException) -> str:
     message = " ".join(str(error).split()) or "(no message)"
-    from sono_drake.errors import SonoDrakeError
-
     if isinstance(error, SonoDrakeError):
         return message
     return f"{type(error).__name__}: {message}"
@@ -49,12 +49,14 @@ def map_with_progress(
     unit: str = "task",
     progress: bool = True,
     collect_failures: bool = False,
+    names: Sequence[str] | None = None,
 ) -> list:
     """[function(task) for task in tasks] over up to ``workers`` processes.
 
     With ``collect_failures`` a failed task's slot holds a ``TaskFailure`` (module
     docstring); without it the first exception propagates (a dead worker then
-    raises ``WorkerDied`` naming the task's position).
+    raises ``WorkerDied``, a one-line user error naming the task: ``names[i]`` when
+    given, else its position).
     """
     from tqdm import tqdm
 
@@ -90,11 +92,12 @@ def map_with_progress(
                 continue
             again = _run_pool(function, tasks, [i], 1, record, fail)
             if again:
-                fail(i, WorkerDied(f"task {i}: worker process died"))
+                name = names[i] if names is not None else f"task {i}"
+                fail(i, WorkerDied(f"{name}: worker process died (killed for memory?)"))
     return results
 
 
-class WorkerDied(RuntimeError):
+class WorkerDied(SonoDrakeError):
     """A worker process exited while running a task (e.g. killed for memory)."""
 
 

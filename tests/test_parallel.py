@@ -45,5 +45,9 @@ def test_a_dead_worker_is_named_and_the_others_complete():
 
 
 def test_without_collecting_a_dead_worker_raises_a_named_error():
-    with pytest.raises(WorkerDied, match="task 1"):
+    with pytest.raises(WorkerDied, match="task 1: worker process died"):
         map_with_progress(_square_or_fail, [2, 5], 2, progress=False)
+    with pytest.raises(WorkerDied, match="patient_b: worker process died"):
+        map_with_progress(
+            _square_or_fail, [2, 5], 2, progress=False, names=["patient_a", "patient_b"]
+        )

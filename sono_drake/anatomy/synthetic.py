@@ -673,7 +673,13 @@ def write_cohort(
     (out_dir / "cohort.json").unlink(missing_ok=True)
     tasks = [(str(out_dir), seed, i, spacing_mm) for i in range(patients)]
     records = map_with_progress(
-        _write_one, tasks, workers, desc="cohort", unit="patient", progress=progress
+        _write_one,
+        tasks,
+        workers,
+        desc="cohort",
+        unit="patient",
+        progress=progress,
+        names=[f"patient_{i:03d}" for i in range(patients)],
     )
     cohort = {
         "format": "sono_drake.cohort/1",
