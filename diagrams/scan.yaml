@@ -11,8 +11,10 @@
 scan:
   simulation_duration: 8.5
   plant_config:
-    time_step: 0.001
-    discrete_contact_approximation: tamsi
+    time_step: 0.002
+    discrete_contact_approximation: lagged
+    use_sampled_output_ports: false
+    contact_model: hydroelastic
   patient: {seed: 0, index: 0, spacing_mm: 1.5}
   log_period: 0.005
   phantom:
@@ -21,6 +23,7 @@ scan:
   probe: {resolution_hint: 0.010}
   controller:
     force_target: 6.0
+    control_period: 0.002
   scan_path:
     waypoints: [[0.05, -0.025], [0.05, 0.025]]
     speed: 0.01

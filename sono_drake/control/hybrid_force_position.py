@@ -188,8 +188,8 @@ class HybridForcePositionConfig:
     reference_time_constant: float = 0.05
     max_reference_speed: float = 0.05
     max_reference_angular_speed: float = 0.5
-    # Control period (s).
-    control_period: float = 0.001
+    # Control period (s); in a simulation an exact multiple of the plant step.
+    control_period: float = 0.002
     safety: SafetyConfig = field(default_factory=SafetyConfig)
 
     def __post_init__(self) -> None:

@@ -7,7 +7,7 @@ A scenario file maps names to scenarios::
 
     scan:
       simulation_duration: 9.0
-      plant_config: {time_step: 0.001, discrete_contact_approximation: tamsi}
+      plant_config: {time_step: 0.002}
       scan_path: {waypoints: [[0.0, -0.025], [0.0, 0.025]], speed: 0.01}
 
 Every field has a default, so an entry only lists what differs.  Drake's own config
@@ -40,6 +40,74 @@ from sono_drake.sim.phantom_mesh import PhantomMeshConfig
 REPO_ROOT = Path(__file__).resolve().parents[2]
 DIAGRAMS_DIR = Path(os.environ.get("SONO_DRAKE_DIAGRAMS", REPO_ROOT / "diagrams"))
 MODELS_DIR = Path(os.environ.get("SONO_DRAKE_MODELS", REPO_ROOT / "models"))
+
+
+# ---- the plant ------------------------------------------------------------------
+def default_plant_config() -> MultibodyPlantConfig:
+    """The station's plant: lagged, 2 ms, unsampled output ports, strict
+    hydroelastic."""
+    return MultibodyPlantConfig(
+        time_step=0.002,
+        discrete_contact_approximation="lagged",
+        use_sampled_output_ports=False,
+        contact_model="hydroelastic",
+    )
+
+
+def legacy_tamsi_plant_config() -> MultibodyPlantConfig:
+    """The first station's plant (TAMSI at 1 ms, sampled output ports), kept only
+    to compare against; needs ``allow_legacy_tamsi``."""
+    return MultibodyPlantConfig(
+        time_step=0.001,
+        discrete_contact_approximation="tamsi",
+        use_sampled_output_ports=True,
+        contact_model="hydroelastic",
+    )
+
+
+# Contact approximations accepted without the legacy flag (all supported by
+# Drake's SAP-family solvers; 'lagged' is the default).
+CONTACT_APPROXIMATIONS = ("lagged", "sap", "similar")
+
+
+def check_plant_config(
+    plant: MultibodyPlantConfig, control_period: float, allow_legacy_tamsi: bool
+) -> None:
+    """Raise ValueError unless ``plant`` is a discrete, strictly hydroelastic plant
+    whose step divides the controller's period exactly."""
+    if not (_finite(plant.time_step) and 0.0 < plant.time_step <= 0.01):
+        raise ValueError(
+            "plant_config.time_step must lie in (0, 0.01] s (a discrete plant), "
+            f"got {plant.time_step}"
+        )
+    if plant.contact_model != "hydroelastic":
+        # Point contact would collide with the phantom mesh's convex hull, and a
+        # silent fallback hides geometry that lacks hydroelastic properties.
+        raise ValueError(
+            "plant_config.contact_model must be 'hydroelastic' (strict), got "
+            f"{plant.contact_model!r}"
+        )
+    approximation = plant.discrete_contact_approximation
+    if approximation == "tamsi":
+        if not allow_legacy_tamsi:
+            raise ValueError(
+                "plant_config.discrete_contact_approximation 'tamsi' is deprecated "
+                "in Drake and removed in later releases; use 'lagged' (the "
+                "default), or set allow_legacy_tamsi: true for a comparison run"
+            )
+    elif approximation not in CONTACT_APPROXIMATIONS:
+        raise ValueError(
+            "plant_config.discrete_contact_approximation must be one of "
+            f"{CONTACT_APPROXIMATIONS}, got {approximation!r}"
+        )
+    ratio = control_period / plant.time_step
+    steps = round(ratio)
+    if steps < 1 or abs(ratio - steps) > 1e-6:
+        raise ValueError(
+            f"controller.control_period ({control_period} s) must be an exact "
+            f"integer multiple of plant_config.time_step ({plant.time_step} s), "
+            f"got {ratio:.6g} steps"
+        )
 
 
 @dataclass
@@ -185,19 +253,24 @@ class ScanPathConfig:
 class Scenario:
     """One simulated scan: station, phantom, controller, path, run settings."""
 
-    # Seed for anything random in a run.  The scan scenarios are deterministic (no
-    # noise sources), so it changes nothing yet; observers with noise will use it.
+    # Seed of Drake's RandomGenerator for everything random in a run (sensor
+    # noise); the same seed gives identical traces.
     random_seed: int = 0
     # Simulated time (s); 0 = the scan path's own length (dwell + path + dwell).
     simulation_duration: float = 0.0
     # Period (s) of the logged traces (status, torques, wrench, state); logging
     # every 1 ms step costs ~7 % of the real-time rate.
     log_period: float = 0.005
-    plant_config: MultibodyPlantConfig = field(
-        default_factory=lambda: MultibodyPlantConfig(
-            time_step=0.001, discrete_contact_approximation="tamsi"
-        )
-    )
+    # The plant (docs/station.md, "Plant and contact solver"): lagged discrete
+    # contact at a 2 ms step, live (unsampled) output ports (the controller's
+    # outputs read only its state, so there is no algebraic loop) and strict
+    # hydroelastic contact (a pair without hydroelastic properties raises instead
+    # of falling back to point contact).
+    plant_config: MultibodyPlantConfig = field(default_factory=default_plant_config)
+    # Allow Drake's deprecated 'tamsi' solver (removed in later Drake releases);
+    # only for comparisons with the first station (scripts/bench_station.py
+    # --legacy-tamsi, the scan_legacy_tamsi scenario).
+    allow_legacy_tamsi: bool = False
     simulator_config: SimulatorConfig = field(
         default_factory=lambda: SimulatorConfig(
             target_realtime_rate=0.0, publish_every_time_step=False
@@ -215,29 +288,9 @@ class Scenario:
     def __post_init__(self) -> None:
         _check_range(self, "simulation_duration", 0.0, 3600.0)
         _check_range(self, "log_period", 1e-4, 1.0)
-        plant = self.plant_config
-        if not (0.0 < plant.time_step <= 0.01):
-            raise ValueError(
-                "plant_config.time_step must lie in (0, 0.01] s (a discrete plant), "
-                f"got {plant.time_step}"
-            )
-        if plant.contact_model not in ("hydroelastic", "hydroelastic_with_fallback"):
-            # Point contact would collide with the phantom mesh's convex hull.
-            raise ValueError(
-                "plant_config.contact_model must be 'hydroelastic' or "
-                f"'hydroelastic_with_fallback', got {plant.contact_model!r}"
-            )
-        approximations = ("tamsi", "sap", "lagged", "similar")
-        if plant.discrete_contact_approximation not in approximations:
-            raise ValueError(
-                "plant_config.discrete_contact_approximation must be one of "
-                f"{approximations}, got {plant.discrete_contact_approximation!r}"
-            )
-        if self.controller.control_period < plant.time_step - 1e-12:
-            raise ValueError(
-                f"controller.control_period ({self.controller.control_period} s) must "
-                f"be >= plant_config.time_step ({plant.time_step} s)"
-            )
+        check_plant_config(
+            self.plant_config, self.controller.control_period, self.allow_legacy_tamsi
+        )
 
 
 # ---- loading ----------------------------------------------------------------------
