@@ -4,7 +4,10 @@
 # structs (plant_config: MultibodyPlantConfig, simulator_config: SimulatorConfig)
 # take Drake's field names.
 #
-#   sono-drake run --scenario_file diagrams/scan.yaml --scenario_name scan --out out/scan
+#   sono-drake run --scenario-file diagrams/scan.yaml --scenario-name scan --out out/scan
+#
+# docs/station.md explains the plant, the curved probe face, arm-contact safety and
+# the sensor/model realism knobs these scenarios exercise.
 
 # Approach the right upper quadrant from 1 cm above the skin, settle at 6 N, then
 # slide 5 cm superiorly at 1 cm/s with the array transverse.
@@ -20,7 +23,7 @@ scan:
   phantom:
     mesh: {voxel_size: 0.012}
     hydroelastic_modulus: 4.0e+5
-  probe: {resolution_hint: 0.010}
+  probe: {resolution_hint: 0.004}
   controller:
     force_target: 6.0
     control_period: 0.002
@@ -49,3 +52,60 @@ push_limit:
     start_dwell: 6.0
     end_dwell: 0.0
     force_profile: [[0.0, 6.0], [2.0, 6.0], [4.0, 30.0]]
+
+# The first station's plant (Drake's deprecated TAMSI solver at 1 ms, sampled
+# output ports, 1 ms control), kept only to compare against the default.
+scan_legacy_tamsi:
+  simulation_duration: 8.5
+  allow_legacy_tamsi: true
+  plant_config:
+    time_step: 0.001
+    discrete_contact_approximation: tamsi
+    use_sampled_output_ports: true
+    contact_model: hydroelastic
+  controller: {control_period: 0.001}
+  scan_path:
+    waypoints: [[0.05, -0.025], [0.05, 0.025]]
+
+# Arm-contact safety: the probe lies tilted 78 deg from the skin normal (leaning in
+# elevation) and approaches from 10 cm along its axis, so the holder reaches the
+# skin before the face does: ARM_CONTACT, retraction along -z_P, hold.
+wrist_contact:
+  simulation_duration: 4.0
+  scan_path:
+    waypoints: [[0.05, 0.0]]
+    start_dwell: 4.0
+    end_dwell: 0.0
+    hover_height: 0.1
+    tilt_deg: 78.0
+
+# A realistic F/T sensor on the scan: 0.15 N / 0.005 N m white noise per axis,
+# a 0.2 N bias along the probe axis, and a 5 ms first-order low-pass.
+scan_sensor_noise:
+  simulation_duration: 8.5
+  random_seed: 1
+  force_torque_sensor:
+    force_noise_std: 0.15
+    torque_noise_std: 0.005
+    force_bias: [0.0, 0.0, 0.2]
+    lowpass_time_constant: 0.005
+  scan_path:
+    waypoints: [[0.05, -0.025], [0.05, 0.025]]
+
+# The controller's model carries 0.1 kg more payload than the simulated probe
+# (a mis-weighed holder): its gravity compensation lifts ~1 N too hard (a slower
+# approach: the approach law has only normal_damping * approach_speed = 1.8 N;
+# 0.2 kg stalls it, docs/station.md) and in contact the force integral removes it.
+scan_payload_mismatch:
+  simulation_duration: 8.5
+  robot: {payload_mass_error: 0.1}
+  scan_path:
+    waypoints: [[0.05, -0.025], [0.05, 0.025]]
+
+# A softer phantom, closer to abdominal tissue (docs/station.md, "Phantom
+# stiffness"): about 12 mm indentation at 6 N instead of about 6 mm.
+scan_soft_phantom:
+  simulation_duration: 8.5
+  phantom: {hydroelastic_modulus: 1.0e+5}
+  scan_path:
+    waypoints: [[0.05, -0.025], [0.05, 0.025]]

@@ -1,17 +1,31 @@
-"""Benchmark: real-time factor of the Drake scan scenario.
+"""Benchmark: real-time factor of the Drake scan scenario, and where a step goes.
 
 Builds the scenario once (the phantom mesh comes from the cache after the first
-run), then simulates it ``--repeats`` times from its start configuration and prints
-the median real-time factor (simulated seconds / wall seconds of the simulation
-loop, build excluded) as ``N.NNx real time``.  The simulation is single-threaded;
-``--cpu`` pins the process to one core.
+run), simulates it ``--repeats`` times from its start configuration and prints the
+median real-time factor (simulated seconds / wall seconds of the simulation loop,
+build excluded).  With ``--legacy-tamsi`` the same station is also built with the
+first station's plant (Drake's deprecated TAMSI solver at 1 ms, sampled output
+ports, 1 ms control period) and measured in the same process, so the two figures
+share the machine's state.
 
-  python scripts/bench_station.py [--scenario_name scan] [--repeats 3]
+Per-step split (``--split``, default on): at ``--split-time`` (in contact) it times,
+on the simulator's own context, the SceneGraph's contact-surface query (geometry),
+one plant discrete update (geometry + contact solver; solver = the difference), and
+the controller's update with its Python inputs (probe wrench, arm contact, F/T
+model): the Python systems.  "other" is the rest of a simulated step (simulator,
+loggers, scan path).  The simulation is single-threaded; ``--cpu`` pins it to one
+core.
+
+  python scripts/bench_station.py [--scenario-name scan] [--repeats 3] [--legacy-tamsi]
+
+The last line printed is ``scan: N.NNx real time (lagged 2 ms)`` followed, with
+--legacy-tamsi, by the TAMSI figure and the ratio.
 """
 
 from __future__ import annotations
 
 import argparse
+import copy
 import os
 import statistics
 import sys
@@ -21,15 +35,143 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 
 
+def _time_per_call(function, calls: int) -> float:
+    """Median seconds per call over 5 batches of ``calls``."""
+    batches = []
+    for _ in range(5):
+        start = time.perf_counter()
+        for _ in range(calls):
+            function()
+        batches.append((time.perf_counter() - start) / calls)
+    return statistics.median(batches)
+
+
+def step_split(scan, scenario, at_time: float, calls: int = 200) -> dict:
+    """Seconds per plant step spent in geometry, solver, Python systems, other."""
+    from pydrake.common import RandomGenerator
+    from pydrake.geometry import HydroelasticContactRepresentation
+    from pydrake.systems.analysis import ApplySimulatorConfig, Simulator
+
+    simulator = Simulator(scan.diagram)
+    ApplySimulatorConfig(scenario.simulator_config, simulator)
+    root = simulator.get_mutable_context()
+    scan.diagram.SetRandomContext(root, RandomGenerator(scenario.random_seed))
+    scan.set_initial_conditions(root)
+    simulator.Initialize()
+    simulator.AdvanceTo(at_time)
+    plant, scene_graph = scan.station.plant, scan.station.scene_graph
+    plant_context = plant.GetMyMutableContextFromRoot(root)
+    sg_context = scene_graph.GetMyContextFromRoot(root)
+    controller = scan.controller
+    controller_context = controller.GetMyContextFromRoot(root)
+    q = plant.GetPositions(plant_context).copy()
+
+    def invalidate():
+        plant.SetPositions(plant_context, q)  # same values, fresh caches
+
+    def geometry():
+        invalidate()
+        query = scene_graph.get_query_output_port().Eval(sg_context)
+        query.ComputeContactSurfaces(HydroelasticContactRepresentation.kPolygon)
+
+    def plant_step():
+        invalidate()
+        plant.EvalUniquePeriodicDiscreteUpdate(plant_context)
+
+    def controller_step():
+        invalidate()
+        plant.EvalUniquePeriodicDiscreteUpdate(plant_context)
+        controller.EvalUniquePeriodicDiscreteUpdate(controller_context)
+
+    t_invalidate = _time_per_call(invalidate, calls)
+    t_geometry = _time_per_call(geometry, calls) - t_invalidate
+    t_plant = _time_per_call(plant_step, calls) - t_invalidate
+    t_python = _time_per_call(controller_step, calls) - t_plant - t_invalidate
+    ft = scan.controlled.ft_sensor
+    if ft is not None:
+        ft_context = ft.GetMyContextFromRoot(root)
+
+        def ft_step():
+            invalidate()
+            plant.EvalUniquePeriodicDiscreteUpdate(plant_context)
+            ft.EvalUniquePeriodicDiscreteUpdate(ft_context)
+
+        t_python += _time_per_call(ft_step, calls) - t_plant - t_invalidate
+    query = scene_graph.get_query_output_port().Eval(sg_context)
+    surfaces = query.ComputeContactSurfaces(HydroelasticContactRepresentation.kPolygon)
+    steps_per_control = round(
+        scenario.controller.control_period / scenario.plant_config.time_step
+    )
+    return {
+        "geometry": t_geometry,
+        "solver": max(t_plant - t_geometry, 0.0),
+        "python": t_python / steps_per_control,
+        "polygons": sum(s.num_faces() for s in surfaces),
+    }
+
+
+def measure(scan, scenario, repeats: int, duration, label: str, split_time):
+    from sono_drake.sim.run import simulate
+
+    factors, per_step = [], []
+    for i in range(repeats):
+        traces = simulate(scan, scenario, duration=duration)
+        factors.append(traces.real_time_factor)
+        steps = traces.simulated_s / scenario.plant_config.time_step
+        per_step.append(traces.wall_s / steps)
+        print(
+            f"  {label} run {i + 1}: {traces.simulated_s:.2f} s simulated in "
+            f"{traces.wall_s:.2f} s = {traces.real_time_factor:.2f}x",
+            file=sys.stderr,
+        )
+    result = {"rtf": statistics.median(factors), "step": statistics.median(per_step)}
+    if split_time is not None and scenario.plant_config.use_sampled_output_ports:
+        # A plant with sampled output ports has no unique periodic update to time.
+        print(f"{label} per step: split not available (sampled output ports)")
+    elif split_time is not None:
+        split = step_split(scan, scenario, split_time)
+        result.update(split)
+        other = result["step"] - split["geometry"] - split["solver"] - split["python"]
+        print(
+            f"{label} per step ({scenario.plant_config.time_step * 1e3:g} ms, "
+            f"{split['polygons']} contact polygons at t = {split_time} s): "
+            f"geometry {split['geometry'] * 1e3:.3f} ms, solver "
+            f"{split['solver'] * 1e3:.3f} ms, Python systems "
+            f"{split['python'] * 1e3:.3f} ms, other {max(other, 0.0) * 1e3:.3f} ms, "
+            f"total {result['step'] * 1e3:.3f} ms (whole-run mean)"
+        )
+    return result
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--scenario_file", default=str(REPO / "diagrams" / "scan.yaml"))
-    parser.add_argument("--scenario_name", default="scan")
+    parser.add_argument(
+        "--scenario-file",
+        "--scenario_file",
+        dest="scenario_file",
+        default=str(REPO / "diagrams" / "scan.yaml"),
+    )
+    parser.add_argument(
+        "--scenario-name", "--scenario_name", dest="scenario_name", default="scan"
+    )
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument(
         "--duration", type=float, default=None, help="simulated s (default: scenario)"
     )
-    parser.add_argument("--cache_dir", default=None, help="phantom mesh cache")
+    parser.add_argument(
+        "--legacy-tamsi",
+        action="store_true",
+        help="also measure the first station's TAMSI 1 ms plant, same process",
+    )
+    parser.add_argument(
+        "--no-split", action="store_true", help="skip the per-step split"
+    )
+    parser.add_argument(
+        "--split-time", type=float, default=1.5, help="sim time (s) of the split"
+    )
+    parser.add_argument(
+        "--cache-dir", "--cache_dir", dest="cache_dir", help="phantom mesh cache"
+    )
     parser.add_argument("--cpu", type=int, default=None, help="pin to this core")
     args = parser.parse_args(argv)
     if args.repeats < 1:
@@ -38,30 +180,45 @@ def main(argv: list[str] | None = None) -> int:
         os.sched_setaffinity(0, {args.cpu})
 
     from sono_drake.sim.diagram import build_scan_diagram
-    from sono_drake.sim.run import simulate
-    from sono_drake.sim.scenario import load_scenario
+    from sono_drake.sim.scenario import legacy_tamsi_plant_config, load_scenario
 
     scenario = load_scenario(args.scenario_file, args.scenario_name)
-    start = time.perf_counter()
-    scan = build_scan_diagram(scenario, cache_dir=args.cache_dir)
-    meta = scan.station.phantom_mesh.meta
-    print(
-        f"built {args.scenario_name} in {time.perf_counter() - start:.1f} s: "
-        f"{meta['num_tetrahedra']} tets, tip hint {scenario.probe.resolution_hint} m, "
-        f"{scenario.plant_config.discrete_contact_approximation}, "
-        f"dt {scenario.plant_config.time_step} s",
-        file=sys.stderr,
-    )
-    factors = []
-    for i in range(args.repeats):
-        traces = simulate(scan, scenario, duration=args.duration)
-        factors.append(traces.real_time_factor)
+    configs = [("lagged", scenario)]
+    if args.legacy_tamsi:
+        legacy = copy.deepcopy(scenario)
+        legacy.plant_config = legacy_tamsi_plant_config()
+        legacy.controller.control_period = legacy.plant_config.time_step
+        legacy.allow_legacy_tamsi = True
+        configs.append(("tamsi", legacy))
+    split_time = None if args.no_split else args.split_time
+    results = {}
+    for label, config in configs:
+        start = time.perf_counter()
+        scan = build_scan_diagram(config, cache_dir=args.cache_dir)
+        meta = scan.station.phantom_mesh.meta
+        plant = config.plant_config
         print(
-            f"run {i + 1}: {traces.simulated_s:.2f} s simulated in "
-            f"{traces.wall_s:.2f} s = {traces.real_time_factor:.2f}x",
+            f"built {args.scenario_name} ({label}) in "
+            f"{time.perf_counter() - start:.1f} s: {meta['num_tetrahedra']} tets, "
+            f"face hint {config.probe.resolution_hint} m, "
+            f"{plant.discrete_contact_approximation}, dt {plant.time_step} s",
             file=sys.stderr,
         )
-    print(f"{statistics.median(factors):.2f}x real time")
+        results[label] = measure(
+            scan, config, args.repeats, args.duration, label, split_time
+        )
+    name = args.scenario_name
+    dt = scenario.plant_config.time_step * 1e3
+    print(
+        f"{name}: {results['lagged']['rtf']:.2f}x real time "
+        f"({scenario.plant_config.discrete_contact_approximation} {dt:g} ms)"
+    )
+    if "tamsi" in results:
+        ratio = results["lagged"]["rtf"] / results["tamsi"]["rtf"]
+        print(
+            f"{name}: {results['tamsi']['rtf']:.2f}x real time (legacy tamsi 1 ms); "
+            f"default / legacy = {ratio:.2f}"
+        )
     return 0
 
 

@@ -1,17 +1,20 @@
 """Simulate one Drake scenario and write its outputs.
 
-  sono-drake run --scenario_file diagrams/scan.yaml --scenario_name scan --out DIR
+  sono-drake run --scenario-file diagrams/scan.yaml --scenario-name scan --out DIR
 
 builds the station (iiwa7 + convex probe + hydroelastic phantom of the scenario's
-patient, meshed once and cached under --cache_dir), runs the hybrid force/position
+patient, meshed once and cached under --cache-dir), runs the hybrid force/position
 controller along the scenario's scan path, and writes into DIR:
 
   summary.json   force statistics (settling, hold and slide phases), tangential
                  tracking error, real-time factor, safety events, phantom facts
   traces.png     normal force, tangential tracking error and joint torques vs time
-  scenario.yaml  the resolved scenario (loadable again with --scenario_name)
+  scenario.yaml  the resolved scenario (loadable again with --scenario-name)
 
-summary.json is written last; a run that fails leaves none.
+summary.json is written last; a run that fails leaves none.  DIR must be a folder
+this process can write (an existing file, a path under a file, or a read-only
+folder is refused before anything runs).  The Drake-style spellings
+--scenario_file, --scenario_name and --cache_dir are accepted too.
 """
 
 from __future__ import annotations
@@ -19,15 +22,24 @@ from __future__ import annotations
 import argparse
 import sys
 
+from sono_drake.atomic import prepare_output_dir
 from sono_drake.cli import UserError
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
-        "--scenario_file", required=True, help="scenario YAML (e.g. diagrams/scan.yaml)"
+        "--scenario-file",
+        "--scenario_file",
+        dest="scenario_file",
+        required=True,
+        help="scenario YAML (e.g. diagrams/scan.yaml)",
     )
     parser.add_argument(
-        "--scenario_name", required=True, help="name of a scenario in that file"
+        "--scenario-name",
+        "--scenario_name",
+        dest="scenario_name",
+        required=True,
+        help="name of a scenario in that file",
     )
     parser.add_argument("--out", required=True, help="output folder")
     parser.add_argument(
@@ -37,7 +49,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="simulated seconds (default: the scenario's simulation_duration)",
     )
     parser.add_argument(
+        "--cache-dir",
         "--cache_dir",
+        dest="cache_dir",
         default=None,
         help="phantom mesh cache (default: $SONO_DRAKE_CACHE or ~/.cache/sono_drake)",
     )
@@ -46,13 +60,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def main(args: argparse.Namespace) -> int:
     if args.duration is not None and not args.duration > 0:
         raise UserError(f"--duration must be > 0 s, got {args.duration}")
+    out = prepare_output_dir(args.out, what="--out folder")
     from sono_drake.sim.run import run_scenario
     from sono_drake.sim.scenario import load_scenario
 
-    scenario = load_scenario(args.scenario_file, args.scenario_name)
+    try:
+        scenario = load_scenario(args.scenario_file, args.scenario_name)
+    except (FileNotFoundError, ValueError) as error:
+        raise UserError(str(error)) from None
     summary = run_scenario(
         scenario,
-        args.out,
+        out,
         name=args.scenario_name,
         duration=args.duration,
         cache_dir=args.cache_dir,
@@ -76,6 +94,6 @@ def main(args: argparse.Namespace) -> int:
         )
     latched = summary["safety"]["events_latched"]
     lines.append("safety events: " + (", ".join(latched) if latched else "none"))
-    lines.append(f"wrote {args.out}/summary.json, traces.png, scenario.yaml")
+    lines.append(f"wrote {out}/summary.json, traces.png, scenario.yaml")
     print("\n".join(lines), file=sys.stdout)
     return 0

@@ -42,6 +42,8 @@ Modes and safety (always on; events latch in a bitmask and are counted):
 - APPROACH or CONTACT -> RETRACT when |f_probe| > ``force_limit``: FORCE_LIMIT;
   RETRACT -> HOLD after ``retract_distance`` along -n.  HOLD is final for the
   episode (a new episode starts with a new state).
+- an arm link or the probe holder touching the phantom (the ``arm_contact``
+  input): ARM_CONTACT, and the same retraction as the force limit.
 - joint speed above ``velocity_limit_fraction`` of its limit: VELOCITY_LIMIT, HOLD.
 - a joint inside ``joint_limit_margin`` of a limit: JOINT_LIMIT (while inside) and a
   repulsive spring torque.
@@ -82,6 +84,7 @@ class SafetyEvent(IntFlag):
     WORKSPACE = 16
     TORQUE_SATURATION = 32
     APPROACH_FAILED = 64
+    ARM_CONTACT = 128
 
 
 # The controller_status vector, in order (units: N, m, rad, m/s; flags as integers).
@@ -369,6 +372,7 @@ class HybridForcePositionLaw:
         p_WP_desired: np.ndarray,
         R_WP_desired: np.ndarray,
         force_desired: float,
+        arm_contact: bool = False,
     ) -> np.ndarray:
         """One control period.
 
@@ -383,6 +387,7 @@ class HybridForcePositionLaw:
                 the probe, about P's origin, in W.
             p_WP_desired, R_WP_desired: desired probe pose in W.
             force_desired: desired normal force (N).
+            arm_contact: an arm link or the probe holder touches the phantom.
         Returns:
             The next state; its ``StateLayout.torque`` slice is the joint torque
             command (N m) and ``StateLayout.status`` the status vector.
@@ -437,6 +442,13 @@ class HybridForcePositionLaw:
                 mode = Mode.RETRACT
                 ax, ay, az = px, py, pz
                 x_next[L.force_limit_count] += 1
+
+        # -- the arm touching the phantom: retract the same way.
+        if arm_contact:
+            flags |= SafetyEvent.ARM_CONTACT
+            if mode == Mode.APPROACH or mode == Mode.CONTACT:
+                mode = Mode.RETRACT
+                ax, ay, az = px, py, pz
 
         # -- joint speed: stop.
         if (np.abs(v) > self._speed_trip).any():

@@ -3,28 +3,38 @@
 ``run_scenario(scenario, out_dir, name)`` is the pipeline behind ``sono-drake run``:
 
 1. build the scan diagram (station, scan path, controller, wrench sensor, loggers);
-2. put the arm at its start configuration (probe hovering above the first skin
-   point) and simulate ``simulation_duration`` seconds, timing the wall clock;
+2. seed every random source from the scenario's random_seed (Drake's
+   RandomGenerator), put the arm at its start configuration (probe hovering above
+   the first skin point) and simulate ``simulation_duration`` seconds, timing the
+   wall clock;
 3. summarise the logged traces (force statistics per phase, tracking error,
    real-time factor, safety events) and plot them;
 4. write scenario.yaml, traces.png and, last, summary.json into ``out_dir``, each
-   through a temporary file renamed into place, so a run that fails leaves no
-   summary.json (the marker of a complete run).
+   through a temporary file renamed into place (sono_drake.atomic), so a run that
+   fails leaves no summary.json (the marker of a complete run).
+
+Force figures in the summary are of the true contact force on the probe face (the
+ideal wrench along z_P); ``force.sensor_slide_n`` is what the controller's F/T
+sensor reported, noise and bias included.
 """
 
 from __future__ import annotations
 
-import json
-import os
 import sys
-import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from pydrake.common import RandomGenerator
 from pydrake.systems.analysis import ApplySimulatorConfig, Simulator
 
+from sono_drake.atomic import (
+    atomic_write,
+    atomic_write_json,
+    atomic_write_text,
+    prepare_output_dir,
+)
 from sono_drake.control.hybrid_force_position import (
     STATUS_INDEX,
     Mode,
@@ -32,6 +42,7 @@ from sono_drake.control.hybrid_force_position import (
 )
 from sono_drake.sim.diagram import ScanDiagram, build_scan_diagram
 from sono_drake.sim.scenario import Scenario, dump_scenario
+from sono_drake.sim.station import PROBE_FRAME
 
 # Force band (N) around the target counted as "settled".
 SETTLE_BAND = 0.5
@@ -44,8 +55,12 @@ class Traces:
     times: np.ndarray  # (N,) s
     status: np.ndarray  # (N, len(STATUS_FIELDS))
     torque: np.ndarray  # (N, 7) N m
-    wrench: np.ndarray  # (N, 6) [torque N m; force N] on the probe, about P, in W
+    # (N, 6) [torque N m; force N] the environment exerts on the probe face, about
+    # P, in W: the true (ideal) wrench, and what the F/T sensor reports.
+    wrench: np.ndarray
+    wrench_measured: np.ndarray
     state: np.ndarray  # (N, 14) q rad, v rad/s
+    arm_contact: np.ndarray  # (N,) contacts of wrist links / holder with the phantom
     simulated_s: float
     wall_s: float
 
@@ -79,6 +94,9 @@ def simulate(
     simulator = Simulator(scan.diagram)
     ApplySimulatorConfig(scenario.simulator_config, simulator)
     context = simulator.get_mutable_context()
+    # Seed every random source (this also resets the state to its defaults, so
+    # it comes before the initial conditions).
+    scan.diagram.SetRandomContext(context, RandomGenerator(scenario.random_seed))
     scan.set_initial_conditions(context)
     simulator.Initialize()
     # Advance in 1 s chunks only to report progress; the result is the same.  On a
@@ -102,7 +120,9 @@ def simulate(
         status=logs["status"].data().T.copy(),
         torque=logs["torque"].data().T.copy(),
         wrench=logs["wrench"].data().T.copy(),
+        wrench_measured=logs["wrench_measured"].data().T.copy(),
         state=logs["state"].data().T.copy(),
+        arm_contact=logs["arm_contact"].data()[0].copy(),
         simulated_s=float(duration),
         wall_s=float(wall),
     )
@@ -157,11 +177,27 @@ def safety_events(traces: Traces) -> list[dict]:
     return sorted(events, key=lambda e: e["time_s"])
 
 
+def true_normal_force(traces: Traces, scan: ScanDiagram) -> np.ndarray:
+    """-(f_face . z_P) per sample from the true wrench, z_P by forward kinematics
+    of the logged joint angles (N)."""
+    plant = scan.controlled.controller_plant
+    context = plant.CreateDefaultContext()
+    frame_P = plant.GetFrameByName(PROBE_FRAME)
+    world = plant.world_frame()
+    force = np.empty(len(traces.times))
+    for i, (state, wrench) in enumerate(zip(traces.state, traces.wrench, strict=True)):
+        plant.SetPositions(context, state[:7])
+        z_P = plant.CalcRelativeTransform(context, world, frame_P).rotation().col(2)
+        force[i] = -float(np.dot(wrench[3:], z_P))
+    return force
+
+
 def summarize(traces: Traces, scan: ScanDiagram, scenario: Scenario) -> dict:
     """The run's summary.json content (see module docstring)."""
     t = traces.times
     mode = traces.column("mode").astype(int)
-    force = traces.column("normal_force_measured")
+    force = true_normal_force(traces, scan)
+    sensed = traces.column("normal_force_measured")
     tangential = traces.column("tangential_error")
     orientation = traces.column("orientation_error")
     path = scan.path
@@ -195,6 +231,8 @@ def summarize(traces: Traces, scan: ScanDiagram, scenario: Scenario) -> dict:
                 else None
             ),
             "in_contact_n": _stats(force[in_contact]),
+            # The controller's F/T reading while sliding (noise, bias, filter).
+            "sensor_slide_n": _stats(sensed[slide]),
             "max_n": float(force.max()) if len(force) else None,
             # Depth of P beyond the undeformed skin point while holding (m).
             "hold_indentation_m": _stats(traces.column("indentation")[hold]),
@@ -217,6 +255,10 @@ def summarize(traces: Traces, scan: ScanDiagram, scenario: Scenario) -> dict:
             "speed_m_per_s": scenario.scan_path.speed,
         },
         "safety": {
+            "arm_contact_s": next(
+                (e["time_s"] for e in events if e["event"] == "ARM_CONTACT"), None
+            ),
+            "arm_contact_at_end": bool(traces.arm_contact[-1] > 0) if len(t) else None,
             "events": events[:200],
             "events_latched": [e.name for e in SafetyEvent if latched & int(e)],
             "force_limit_count": int(traces.column("force_limit_count")[-1]),
@@ -231,6 +273,7 @@ def summarize(traces: Traces, scan: ScanDiagram, scenario: Scenario) -> dict:
             "num_vertices": mesh_meta["num_vertices"],
             "voxel_size_m": scenario.phantom.mesh.voxel_size,
             "hydroelastic_modulus_pa": scenario.phantom.hydroelastic_modulus,
+            "probe_face_resolution_hint_m": scenario.probe.resolution_hint,
             "cache_key": mesh_meta["cache_key"],
             "X_WB": scan.station.X_WB.GetAsMatrix4().round(9).tolist(),
         },
@@ -251,7 +294,10 @@ def plot_traces(traces: Traces, scan: ScanDiagram, scenario: Scenario, path: Pat
     target = scenario.controller.force_target
     fig, axes = plt.subplots(3, 1, figsize=(9, 8), sharex=True, constrained_layout=True)
     ax = axes[0]
-    ax.plot(t, traces.column("normal_force_measured"), lw=1, label="measured")
+    ax.plot(t, true_normal_force(traces, scan), lw=1, label="contact (true)")
+    ax.plot(
+        t, traces.column("normal_force_measured"), lw=0.6, alpha=0.6, label="sensor"
+    )
     ax.plot(
         t, traces.column("normal_force_reference"), lw=1, ls="--", label="reference"
     )
@@ -283,31 +329,11 @@ def plot_traces(traces: Traces, scan: ScanDiagram, scenario: Scenario, path: Pat
         "time (shaded: probe moving)",
         fontsize=10,
     )
-    _atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=110, format="png"))
+    atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=110, format="png"))
     plt.close(fig)
 
 
 # ---- pipeline -------------------------------------------------------------------
-def _atomic_write(path: Path, write) -> None:
-    """Call ``write(tmp_path)`` and rename the temporary file to ``path``."""
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-    os.close(fd)
-    try:
-        write(tmp)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-
-
-def _write_text(path: Path, text: str) -> None:
-    def write(tmp):
-        with open(tmp, "w") as f:
-            f.write(text)
-
-    _atomic_write(path, write)
-
-
 def run_scenario(
     scenario: Scenario,
     out_dir: str | Path,
@@ -321,8 +347,7 @@ def run_scenario(
     Returns:
         The summary dict (also in ``out_dir/summary.json``).
     """
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    out_dir = prepare_output_dir(out_dir)
     # A stale summary from an earlier run must not pass for this one's.
     (out_dir / "summary.json").unlink(missing_ok=True)
 
@@ -339,7 +364,7 @@ def run_scenario(
     traces = simulate(scan, scenario, duration=duration, progress=progress)
     summary = summarize(traces, scan, scenario)
     summary = {"scenario_name": name, **summary}
-    _write_text(out_dir / "scenario.yaml", dump_scenario(scenario, name))
+    atomic_write_text(out_dir / "scenario.yaml", dump_scenario(scenario, name))
     plot_traces(traces, scan, scenario, out_dir / "traces.png")
-    _write_text(out_dir / "summary.json", json.dumps(summary, indent=2) + "\n")
+    atomic_write_json(out_dir / "summary.json", summary, indent=2)
     return summary

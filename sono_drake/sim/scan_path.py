@@ -6,8 +6,8 @@ the anterior skin: the polyline is densified, projected onto the phantom surface
 along -y_B, re-parameterised by arc length on the skin, and timed with a smooth
 velocity profile (cosine ramps of ``accel_time`` at both ends, ``speed`` between),
 after ``start_dwell`` at the first point and followed by ``end_dwell`` at the last.
-z_P is the inward skin normal (averaged over the probe footprint); x_P is
-``array_direction`` projected onto the tangent plane.  Positions and orientations
+z_P is the inward skin normal (averaged over the probe footprint), tilted by
+``tilt_deg`` about x_P; x_P is ``array_direction`` projected onto the tangent plane.  Positions and orientations
 therefore change continuously; the controller's reference ramp smooths whatever a
 later planner sends on top.
 
@@ -166,11 +166,14 @@ def make_scan_path(
         times, arcs = np.array([0.0, 1e-3]), np.array([0.0, 0.0])
 
     array_B = np.asarray(config.array_direction, dtype=np.float64)
+    tilt = np.radians(config.tilt_deg)
+    c, s_ = np.cos(tilt), np.sin(tilt)
+    R_tilt = np.array([[1.0, 0.0, 0.0], [0.0, c, -s_], [0.0, s_, c]])  # about x_P
     positions, rotations = [], []
     for s in arcs:
         p_B = np.array([np.interp(s, arc, points_B[:, k]) for k in range(3)])
         n_B = np.array([np.interp(s, arc, normals_B[:, k]) for k in range(3)])
-        R_BP = probe_rotation(n_B / np.linalg.norm(n_B), array_B)
+        R_BP = probe_rotation(n_B / np.linalg.norm(n_B), array_B) @ R_tilt
         positions.append(R_WB @ p_B + p_WB)
         rotations.append(R_WB @ R_BP)
 

@@ -168,27 +168,67 @@ class PhantomConfig:
 
 @dataclass
 class ProbeConfig:
-    """The probe tool (models/probe/convex_probe.sdf)."""
+    """The probe tool (models/probe/convex_probe.sdf + the generated curved face)."""
 
-    # Resolution hint (m) of the rigid hydroelastic tip mesh: finer is more exact and
-    # slower (contact cost grows with the number of contact polygons).
-    resolution_hint: float = 0.010
+    # Target edge length (m) of the generated face mesh (sim/probe_face.py): finer
+    # is closer to the true curved face (indentation bias: the sagitta of the
+    # elevation profile, 0.07 mm at 2 mm) and slower (contact cost grows with the
+    # face triangles inside the patch).  At most probe_face.MAX_TRIANGLES.
+    resolution_hint: float = 0.002
 
     def __post_init__(self) -> None:
-        _check_range(self, "resolution_hint", 0.001, 0.05)
+        _check_range(self, "resolution_hint", 0.0005, 0.02)
+
+
+@dataclass
+class ForceTorqueSensorConfig:
+    """The F/T sensor between the probe wrench and the controller (defaults: ideal,
+    no sensor model in the diagram).  Frame: the probe frame P; seeded by
+    Scenario.random_seed."""
+
+    # White Gaussian noise, standard deviation per axis: force (N), torque (N m).
+    force_noise_std: float = 0.0
+    torque_noise_std: float = 0.0
+    # Constant bias in P: force (N) and torque (N m), [x, y, z].
+    force_bias: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
+    torque_bias: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
+    # Time constant (s) of the first-order low-pass on the reading; 0 = none.
+    lowpass_time_constant: float = 0.0
+
+    @property
+    def is_ideal(self) -> bool:
+        return (
+            self.force_noise_std == 0.0
+            and self.torque_noise_std == 0.0
+            and not any(self.force_bias)
+            and not any(self.torque_bias)
+            and self.lowpass_time_constant == 0.0
+        )
+
+    def __post_init__(self) -> None:
+        _check_range(self, "force_noise_std", 0.0, 10.0)
+        _check_range(self, "torque_noise_std", 0.0, 1.0)
+        _check_list(self, "force_bias", 3)
+        _check_list(self, "torque_bias", 3)
+        _check_range(self, "lowpass_time_constant", 0.0, 1.0)
 
 
 @dataclass
 class RobotConfig:
-    """The arm: initial-posture seed for the inverse kinematics of the start pose."""
+    """The arm: start-pose IK seed; the controller model's payload mismatch."""
 
     # Joint angles (rad) the start-pose IK begins from (elbow up, wrist down).
     posture_seed: list[float] = field(
         default_factory=lambda: [0.0, 0.5, 0.0, -1.5, 0.0, 1.1, 0.0]
     )
+    # Payload-mass mismatch (kg): the controller's model of the probe + holder is
+    # this much heavier than the simulated one (negative: lighter), so its gravity
+    # compensation is off by payload_mass_error * g at the probe's centre of mass.
+    payload_mass_error: float = 0.0
 
     def __post_init__(self) -> None:
         _check_list(self, "posture_seed", 7)
+        _check_range(self, "payload_mass_error", -0.4, 2.0)
 
 
 @dataclass
@@ -213,6 +253,10 @@ class ScanPathConfig:
     # x_P (array axis) reference direction in B, projected onto the skin's tangent
     # plane: [1, 0, 0] = transverse view (array across the body).
     array_direction: list[float] = field(default_factory=lambda: [1.0, 0.0, 0.0])
+    # Tilt (deg) of the probe axis z_P away from the inward skin normal, about x_P
+    # (the probe leans in elevation).  0 = normal to the skin; tilts near 80 deg
+    # lay the probe down until its holder meets the skin (wrist_contact scenario).
+    tilt_deg: float = 0.0
     # Radius (m) of the disc over which skin normals are averaged (probe footprint).
     normal_smoothing_radius: float = 0.015
     # Desired normal force over time as [[t (s), force (N)], ...], linearly
@@ -232,6 +276,7 @@ class ScanPathConfig:
         _check_range(self, "end_dwell", 0.0, 600.0)
         _check_range(self, "hover_height", 0.0, 0.1)
         _check_list(self, "array_direction", 3)
+        _check_range(self, "tilt_deg", -85.0, 85.0)
         _check_range(self, "normal_smoothing_radius", 0.0, 0.05)
         last_t = -math.inf
         for i, entry in enumerate(self.force_profile):
@@ -279,6 +324,9 @@ class Scenario:
     patient: PatientConfig = field(default_factory=PatientConfig)
     phantom: PhantomConfig = field(default_factory=PhantomConfig)
     probe: ProbeConfig = field(default_factory=ProbeConfig)
+    force_torque_sensor: ForceTorqueSensorConfig = field(
+        default_factory=ForceTorqueSensorConfig
+    )
     robot: RobotConfig = field(default_factory=RobotConfig)
     controller: HybridForcePositionConfig = field(
         default_factory=HybridForcePositionConfig

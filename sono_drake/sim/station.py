@@ -17,9 +17,13 @@ of the phantom's left-right / cranio-caudal extent lands at
 The phantom is a rigid body welded at X_WB carrying the compliant hydroelastic tet
 mesh; the observer slices the same LabelVolume with the same X_WB.
 
-Only the probe tip collides with the phantom: arm links are filtered against the
-phantom and the table (the workspace guard keeps them clear), and robot self-contact
-is not modelled.
+Contact with the phantom (all hydroelastic, strict): the probe's curved face
+(sim/probe_face.py, generated from the sensing config's ConvexProbe) is the rigid
+contact geometry that scans; the wrist links 5-7 and the probe holder are rigid
+hydroelastic too, so they push on the phantom physically when they touch it and
+``Station.arm_contact_geometries`` lets a monitor raise ARM_CONTACT
+(docs/station.md).  Links 0-4 are filtered against the phantom (the workspace guard
+keeps them clear), and robot self-contact is not modelled.
 """
 
 from __future__ import annotations
@@ -31,12 +35,13 @@ import numpy as np
 from pydrake.geometry import (
     AddCompliantHydroelasticProperties,
     AddContactMaterial,
+    AddRigidHydroelasticProperties,
     Box,
     CollisionFilterDeclaration,
+    GeometryId,
     GeometrySet,
     Mesh,
     ProximityProperties,
-    RoleAssign,
     SceneGraph,
 )
 from pydrake.math import RigidTransform, RotationMatrix
@@ -51,8 +56,14 @@ from pydrake.systems.framework import Diagram, DiagramBuilder
 
 from sono_drake.anatomy.label_volume import LabelVolume
 from sono_drake.control.hybrid_force_position import RobotLimits
-from sono_drake.sim.phantom_mesh import PhantomMesh, phantom_mesh_files
+from sono_drake.imaging.probe import ConvexProbe
+from sono_drake.sim.phantom_mesh import (
+    PhantomMesh,
+    default_cache_dir,
+    phantom_mesh_files,
+)
 from sono_drake.sim.phantom_surface import PhantomSurface
+from sono_drake.sim.probe_face import face_obj_file
 from sono_drake.sim.scenario import MODELS_DIR, PatientConfig, PhantomConfig, Scenario
 
 IIWA_URL = "package://sono_drake/iiwa7/iiwa7.sdf"
@@ -62,6 +73,10 @@ PROBE_FRAME = "probe_face"
 # R_WB of the supine patient: x_B -> -x_W, y_B -> +z_W, z_B -> +y_W.
 R_WB_SUPINE = np.array([[-1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, 1.0, 0.0]])
 TABLE_THICKNESS = 0.05
+# Collision geometries that must never touch the phantom (ARM_CONTACT): the wrist
+# links and the probe holder, by (model instance name, body name, geometry name).
+ARM_CONTACT_BODIES = ("iiwa_link_5", "iiwa_link_6", "iiwa_link_7")
+HOLDER_GEOMETRY = "holder"
 
 
 @dataclass
@@ -79,6 +94,12 @@ class Station:
     volume: LabelVolume
     phantom_mesh: PhantomMesh
     surface: PhantomSurface
+    # The probe face (the only geometry a probe wrench sensor reads) and the
+    # geometries whose contact with the phantom is an ARM_CONTACT event.
+    probe_face_geometry: GeometryId
+    arm_contact_geometries: list[GeometryId]
+    # The transducer geometry the face mesh was generated from.
+    probe_geometry: ConvexProbe
 
     @property
     def probe_frame(self):
@@ -202,7 +223,8 @@ def build_station(
     builder = DiagramBuilder()
     plant, scene_graph = AddMultibodyPlant(scenario.plant_config, builder)
     iiwa, probe = add_robot_and_probe(plant)
-    _set_probe_contact(plant, scene_graph, probe, scenario)
+    probe_geometry = ConvexProbe()
+    face = _add_probe_face(plant, probe, probe_geometry, scenario, cache_dir)
 
     phantom = plant.AddModelInstance("phantom")
     body = plant.AddRigidBody(
@@ -225,7 +247,7 @@ def build_station(
     )
     _add_table(plant, X_WB, mesh.mesh.vertices, scenario.phantom)
     plant.Finalize()
-    _filter_arm_collisions(plant, scene_graph, iiwa, probe, body)
+    arm_contact = _filter_arm_collisions(plant, scene_graph, iiwa, probe, body)
 
     builder.ExportInput(plant.get_actuation_input_port(iiwa), "iiwa_torque_commanded")
     builder.ExportOutput(plant.get_state_output_port(iiwa), "iiwa_state_measured")
@@ -245,23 +267,31 @@ def build_station(
         volume=volume,
         phantom_mesh=mesh,
         surface=surface,
+        probe_face_geometry=face,
+        arm_contact_geometries=arm_contact,
+        probe_geometry=probe_geometry,
     )
 
 
-def _set_probe_contact(plant, scene_graph, probe, scenario: Scenario) -> None:
-    """Apply the scenario's tip resolution and the gel friction to the probe tip."""
-    inspector = scene_graph.model_inspector()
+def _add_probe_face(
+    plant, probe, geometry: ConvexProbe, scenario: Scenario, cache_dir
+) -> GeometryId:
+    """Register the generated curved face (collision + visual) on the probe body,
+    its frame P being the face frame of the probe model."""
+    root = Path(cache_dir) if cache_dir is not None else default_cache_dir()
+    obj = face_obj_file(geometry, scenario.probe.resolution_hint, root)
     body = plant.GetBodyByName("probe", probe)
+    X_BodyP = plant.GetFrameByName(PROBE_FRAME, probe).GetFixedPoseInBodyFrame()
+    props = ProximityProperties()
+    # A rigid mesh is used as it is: its own triangles are the contact mesh.
+    AddRigidHydroelasticProperties(properties=props)
     friction = CoulombFriction(scenario.phantom.friction, scenario.phantom.friction)
-    for geometry in plant.GetCollisionGeometriesForBody(body):
-        props = ProximityProperties(inspector.GetProximityProperties(geometry))
-        props.UpdateProperty(
-            "hydroelastic", "resolution_hint", scenario.probe.resolution_hint
-        )
-        props.UpdateProperty("material", "coulomb_friction", friction)
-        scene_graph.AssignRole(
-            plant.get_source_id(), geometry, props, RoleAssign.kReplace
-        )
+    AddContactMaterial(friction=friction, properties=props)
+    shape = Mesh(str(obj))
+    plant.RegisterVisualGeometry(
+        body, X_BodyP, shape, "face_visual", np.array([0.1, 0.3, 0.8, 1.0])
+    )
+    return plant.RegisterCollisionGeometry(body, X_BodyP, shape, "face", props)
 
 
 def _add_table(plant, X_WB: RigidTransform, vertices_B: np.ndarray, config) -> None:
@@ -287,19 +317,38 @@ def _add_table(plant, X_WB: RigidTransform, vertices_B: np.ndarray, config) -> N
     )
 
 
-def _filter_arm_collisions(plant, scene_graph, iiwa, probe, phantom_body) -> None:
+def _filter_arm_collisions(
+    plant, scene_graph, iiwa, probe, phantom_body
+) -> list[GeometryId]:
+    """Filter robot self-contact and links 0-4 against the phantom; return the
+    geometries left to touch it besides the face (wrist links and holder)."""
+    inspector = scene_graph.model_inspector()
+
     def geometries(instance):
         ids = []
         for index in plant.GetBodyIndices(instance):
             ids += plant.GetCollisionGeometriesForBody(plant.get_body(index))
         return ids
 
-    arm = GeometrySet(geometries(iiwa))
+    wrist = []
+    for name in ARM_CONTACT_BODIES:
+        wrist += plant.GetCollisionGeometriesForBody(plant.GetBodyByName(name, iiwa))
+    holder = [
+        g
+        for g in plant.GetCollisionGeometriesForBody(
+            plant.GetBodyByName("probe", probe)
+        )
+        if inspector.GetName(g).endswith(HOLDER_GEOMETRY)
+    ]
+    if len(holder) != 1:
+        raise RuntimeError(f"the probe model needs one collision '{HOLDER_GEOMETRY}'")
+    upper_arm = GeometrySet([g for g in geometries(iiwa) if g not in wrist])
     robot = GeometrySet(geometries(iiwa) + geometries(probe))
     environment = GeometrySet(plant.GetCollisionGeometriesForBody(phantom_body))
     manager = scene_graph.collision_filter_manager()
     manager.Apply(
         CollisionFilterDeclaration()
         .ExcludeWithin(robot)
-        .ExcludeBetween(arm, environment)
+        .ExcludeBetween(upper_arm, environment)
     )
+    return wrist + holder

@@ -223,15 +223,34 @@ def test_joint_speed_above_its_limit_holds():
 def test_desired_position_outside_the_workspace_is_clamped():
     s = Setup()
     safety = s.config.safety
+    bound = safety.workspace_max[0]
     outside = np.array([5.0, 0.0, 0.2])
+    # Long enough for the speed-capped ramp to cover the distance to the bound
+    # twice over: without the clamp the reference would run past it toward 5 m.
+    distance = bound - s.p[0]
+    steps = int(2 * distance / (s.config.max_reference_speed * s.config.control_period))
     x = s.x
-    for _ in range(3):
+    for _ in range(steps):
         x = s.step(p_d=outside, x=x)
-    assert int(_status(x, "safety_flags")) & SafetyEvent.WORKSPACE
-    direction = x[L.p_ref] - s.p
-    assert direction[0] > 0 and abs(direction[1]) < 1e-12
-    # The ramp heads for the clamped point, never beyond the box.
-    assert x[L.p_ref][0] <= safety.workspace_max[0]
+        assert x[L.p_ref][0] <= bound + 1e-12
+        assert int(_status(x, "safety_flags")) & SafetyEvent.WORKSPACE
+    # The reference settled on the clamped point (the box's face), in x only.
+    np.testing.assert_allclose(x[L.p_ref], [bound, s.p[1], s.p[2]], atol=1e-6)
+
+
+def test_arm_contact_retracts_like_the_force_limit():
+    s = Setup()
+    x = s.step(f_meas=3.0)
+    assert Mode(int(x[L.mode])) == Mode.CONTACT
+    x = s.law.step(
+        x, s.q, s.v, s.p, s.R, s.J, s.tau_g, s.wrench(3.0), s.p, s.R, 6.0, True
+    )
+    assert Mode(int(x[L.mode])) == Mode.RETRACT
+    assert int(_status(x, "safety_flags")) & SafetyEvent.ARM_CONTACT
+    assert int(x[L.events]) & SafetyEvent.ARM_CONTACT
+    # Not a force-limit event, and the retraction starts where the probe is.
+    assert not int(x[L.events]) & SafetyEvent.FORCE_LIMIT
+    np.testing.assert_allclose(x[L.anchor], s.p)
 
 
 def test_approach_without_contact_past_the_overshoot_fails_safe():

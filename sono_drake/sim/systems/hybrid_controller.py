@@ -7,7 +7,7 @@ from pydrake.common.value import AbstractValue
 from pydrake.math import RigidTransform
 from pydrake.multibody.plant import MultibodyPlant
 from pydrake.multibody.tree import Frame, JacobianWrtVariable
-from pydrake.systems.framework import BasicVector, LeafSystem
+from pydrake.systems.framework import BasicVector, Context, LeafSystem
 
 from sono_drake.control.hybrid_force_position import (
     NUM_JOINTS,
@@ -30,6 +30,9 @@ class HybridForcePositionController(LeafSystem):
                                    probe about P, in W (ProbeWrenchSensor)
       probe_force_desired    [1]   desired normal force (N); optional, default
                                    config.force_target when unconnected
+      arm_contact            [1]   > 0 while an arm link or the probe holder
+                                   touches the phantom (ArmContactMonitor):
+                                   ARM_CONTACT, retract; optional
     Output ports:
       iiwa_torque_commanded  [7]   joint torques (N m), gravity compensation included
       controller_status      [11]  STATUS_FIELDS of control/hybrid_force_position.py
@@ -44,7 +47,9 @@ class HybridForcePositionController(LeafSystem):
     compensation), so the first step already holds the arm.
 
     Kinematics come from ``controller_plant``, a plant of the arm + probe alone
-    (sim.station.make_controller_plant), whose positions are the iiwa's.
+    (sim.station.make_controller_plant), whose positions are the iiwa's; pass
+    ``plant_context`` to give that model other parameters than the defaults (a
+    mismatched payload mass).
     """
 
     def __init__(
@@ -53,6 +58,7 @@ class HybridForcePositionController(LeafSystem):
         probe_frame: Frame,
         config: HybridForcePositionConfig,
         limits: RobotLimits,
+        plant_context: Context | None = None,
     ):
         super().__init__()
         if controller_plant.num_positions() != NUM_JOINTS:
@@ -62,7 +68,11 @@ class HybridForcePositionController(LeafSystem):
             )
         self._plant = controller_plant
         # Scratch context for kinematics (a cache of the law's inputs, not state).
-        self._plant_context = controller_plant.CreateDefaultContext()
+        self._plant_context = (
+            plant_context
+            if plant_context is not None
+            else controller_plant.CreateDefaultContext()
+        )
         self._frame_P = probe_frame
         self._frame_W = controller_plant.world_frame()
         self._law = HybridForcePositionLaw(config, limits)
@@ -77,6 +87,7 @@ class HybridForcePositionController(LeafSystem):
         )
         self._wrench_port = self.DeclareVectorInputPort("probe_wrench_measured", 6)
         self._force_port = self.DeclareVectorInputPort("probe_force_desired", 1)
+        self._arm_contact_port = self.DeclareVectorInputPort("arm_contact", 1)
 
         self._state_index = self.DeclareDiscreteState(StateLayout.size)
         ticket = {self.discrete_state_ticket(self._state_index)}
@@ -135,6 +146,9 @@ class HybridForcePositionController(LeafSystem):
             force_desired = float(self._force_port.Eval(context)[0])
         else:
             force_desired = self._config.force_target
+        arm_contact = self._arm_contact_port.HasValue(context) and (
+            self._arm_contact_port.Eval(context)[0] > 0.0
+        )
         x = context.get_discrete_state(self._state_index).get_value()
         x_next = self._law.step(
             x,
@@ -148,6 +162,7 @@ class HybridForcePositionController(LeafSystem):
             X_WP_desired.translation(),
             X_WP_desired.rotation().matrix(),
             force_desired,
+            arm_contact,
         )
         discrete_state.set_value(self._state_index, x_next)
 

@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterable
+
 import numpy as np
 from pydrake.common.value import AbstractValue
+from pydrake.geometry import GeometryId
 from pydrake.math import RigidTransform
 from pydrake.multibody.plant import ContactResults, MultibodyPlant
 from pydrake.multibody.tree import Body, Frame
@@ -22,16 +25,26 @@ class ProbeWrenchSensor(LeafSystem):
       probe_wrench_measured  [6]  [torque (N m, about P's origin); force (N)],
                                   expressed in W
 
-    Every hydroelastic contact whose surface touches a probe collision geometry
+    Every hydroelastic contact whose surface touches a sensed probe geometry
     contributes its F_Ac_W (Drake reports it acting on the body of the surface's
     id_M at the surface centroid Ac; negated when the probe is id_N), shifted to P;
-    point contacts add contact_force() at the contact point (acting on bodyB).
+    point contacts add contact_force() at the contact point (acting on the body of
+    geometry B).
     """
 
-    def __init__(self, plant: MultibodyPlant, probe_body: Body, probe_frame: Frame):
+    def __init__(
+        self,
+        plant: MultibodyPlant,
+        probe_body: Body,
+        probe_frame: Frame,
+        geometries: Iterable[GeometryId] | None = None,
+    ):
         super().__init__()
         self._probe_body_index = probe_body.index()
-        self._probe_geometries = set(plant.GetCollisionGeometriesForBody(probe_body))
+        # The sensed geometries (the transducer face); default: all of the body's.
+        if geometries is None:
+            geometries = plant.GetCollisionGeometriesForBody(probe_body)
+        self._probe_geometries = set(geometries)
         # P's pose in the probe body frame (fixed: P is a frame on that body).
         self._p_BodyP = probe_frame.GetFixedPoseInBodyFrame().translation().copy()
         self._contact_port = self.DeclareAbstractInputPort(
@@ -79,9 +92,10 @@ class ProbeWrenchSensor(LeafSystem):
                 )
             for i in range(n_point):
                 info = results.point_pair_contact_info(i)
-                if info.bodyB_index() == self._probe_body_index:
+                pair = info.point_pair()
+                if pair.id_B in self._probe_geometries:
                     sign = 1.0
-                elif info.bodyA_index() == self._probe_body_index:
+                elif pair.id_A in self._probe_geometries:
                     sign = -1.0
                 else:
                     continue

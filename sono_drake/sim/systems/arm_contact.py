@@ -1,0 +1,54 @@
+"""ArmContactMonitor: does any arm link or the probe holder touch the phantom?"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+
+from pydrake.common.value import AbstractValue
+from pydrake.geometry import GeometryId
+from pydrake.multibody.plant import ContactResults
+from pydrake.systems.framework import BasicVector, LeafSystem
+
+
+class ArmContactMonitor(LeafSystem):
+    """Counts the contacts of the watched geometries (wrist links, probe holder).
+
+    Input ports:
+      contact_results  abstract ContactResults (the plant's contact_results port)
+    Output ports:
+      arm_contact      [1]  number of hydroelastic contact surfaces (or point
+                            pairs) that involve a watched geometry; > 0 is an
+                            ARM_CONTACT event for the controller
+
+    The output is a direct function of the contact results of the current plant
+    state; the controller reads it at every control period (docs/station.md).
+    """
+
+    def __init__(self, geometries: Iterable[GeometryId]):
+        super().__init__()
+        self._watched = set(geometries)
+        if not self._watched:
+            raise ValueError("ArmContactMonitor needs at least one geometry")
+        self._contact_port = self.DeclareAbstractInputPort(
+            "contact_results", AbstractValue.Make(ContactResults())
+        )
+        self.DeclareVectorOutputPort(
+            "arm_contact",
+            BasicVector(1),
+            self._calc_arm_contact,
+            prerequisites_of_calc={self._contact_port.ticket()},
+        )
+
+    def _calc_arm_contact(self, context, output) -> None:
+        results: ContactResults = self._contact_port.Eval(context)
+        watched = self._watched
+        count = 0
+        for i in range(results.num_hydroelastic_contacts()):
+            surface = results.hydroelastic_contact_info(i).contact_surface()
+            if surface.id_M() in watched or surface.id_N() in watched:
+                count += 1
+        for i in range(results.num_point_pair_contacts()):
+            pair = results.point_pair_contact_info(i).point_pair()
+            if pair.id_A in watched or pair.id_B in watched:
+                count += 1
+        output.SetAtIndex(0, float(count))

@@ -1,0 +1,67 @@
+"""Arm-contact safety: the wrist_contact scenario lays the probe down until its
+holder meets the skin; ARM_CONTACT must fire and the arm retract clear."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from sono_drake.control.hybrid_force_position import Mode, SafetyEvent
+from sono_drake.sim.diagram import build_scan_diagram
+from sono_drake.sim.run import simulate
+from sono_drake.sim.scenario import DIAGRAMS_DIR, load_scenario
+
+from .conftest import reference_arm_plant
+
+
+@pytest.fixture(scope="module")
+def wrist_run(default_volume, phantom_cache):
+    scenario = load_scenario(DIAGRAMS_DIR / "scan.yaml", "wrist_contact")
+    scan = build_scan_diagram(scenario, cache_dir=phantom_cache, volume=default_volume)
+    return scenario, scan, simulate(scan, scenario)
+
+
+def test_the_holder_touches_the_phantom_before_the_face(wrist_run):
+    _, _, traces = wrist_run
+    touching = np.flatnonzero(traces.arm_contact > 0)
+    assert len(touching) > 0
+    # The face never pressed on the skin: this is the holder's contact.
+    first = touching[0]
+    assert np.all(np.abs(traces.wrench[: first + 1, 3:]) < 1e-9)
+
+
+def test_arm_contact_raises_the_event_and_retracts(wrist_run):
+    scenario, _, traces = wrist_run
+    t = traces.times
+    mode = traces.column("mode").astype(int)
+    first_touch = t[np.flatnonzero(traces.arm_contact > 0)[0]]
+    events = traces.column("safety_events").astype(int)
+    raised = np.flatnonzero(events & SafetyEvent.ARM_CONTACT)
+    assert len(raised) > 0
+    # Raised within one log period of the first logged contact, and only that.
+    assert t[raised[0]] - first_touch <= scenario.log_period + 1e-9
+    assert events[-1] == SafetyEvent.ARM_CONTACT
+    retract = np.flatnonzero(mode == Mode.RETRACT)
+    assert len(retract) > 0 and t[retract[0]] >= t[raised[0]] - 1e-9
+    assert mode[-1] == Mode.HOLD
+
+
+def test_the_retraction_backs_off_along_the_probe_axis_and_clears(wrist_run):
+    scenario, _, traces = wrist_run
+    plant = reference_arm_plant()
+    context = plant.CreateDefaultContext()
+    frame_P = plant.GetFrameByName("probe_face")
+
+    def pose(index):
+        plant.SetPositions(context, traces.state[index, :7])
+        return plant.CalcRelativeTransform(context, plant.world_frame(), frame_P)
+
+    mode = traces.column("mode").astype(int)
+    start = np.flatnonzero(mode == Mode.RETRACT)[0]
+    X_start, X_end = pose(start), pose(len(mode) - 1)
+    z_P = X_start.rotation().matrix()[:, 2]
+    backed_off = -(X_end.translation() - X_start.translation()) @ z_P
+    safety = scenario.controller.safety
+    assert backed_off >= safety.retract_distance - 0.002
+    # Clear of the phantom at the end.
+    assert traces.arm_contact[-1] == 0
