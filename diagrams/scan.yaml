@@ -97,10 +97,11 @@ scan_sensor_noise:
 # approach: the approach law has only normal_damping * approach_speed = 1.8 N;
 # 0.2 kg stalls it, docs/station.md) and in contact the force integral removes it.
 scan_payload_mismatch:
-  simulation_duration: 8.5
+  simulation_duration: 9.5
   robot: {payload_mass_error: 0.1}
   scan_path:
     waypoints: [[0.05, -0.025], [0.05, 0.025]]
+    start_dwell: 3.0
 
 # A softer phantom, closer to abdominal tissue (docs/station.md, "Phantom
 # stiffness"): about 12 mm indentation at 6 N instead of about 6 mm.

@@ -7,9 +7,9 @@ along -y_B, re-parameterised by arc length on the skin, and timed with a smooth
 velocity profile (cosine ramps of ``accel_time`` at both ends, ``speed`` between),
 after ``start_dwell`` at the first point and followed by ``end_dwell`` at the last.
 z_P is the inward skin normal (averaged over the probe footprint), tilted by
-``tilt_deg`` about x_P; x_P is ``array_direction`` projected onto the tangent plane.  Positions and orientations
-therefore change continuously; the controller's reference ramp smooths whatever a
-later planner sends on top.
+``tilt_deg`` about x_P; x_P is ``array_direction`` projected onto the tangent
+plane.  Positions and orientations therefore change continuously; the
+controller's reference ramp smooths whatever a later planner sends on top.
 
 Pure numpy (the Drake source system is sim/systems/probe_pose_source.py).
 """

@@ -4,11 +4,18 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from pydrake.multibody.plant import ContactModel, DiscreteContactApproximation
 from pydrake.systems.analysis import Simulator
+from pydrake.systems.framework import DiagramBuilder
 
 from sono_drake.control.hybrid_force_position import STATUS_FIELDS, Mode
-from sono_drake.sim.diagram import build_scan_diagram
-from sono_drake.sim.scenario import ScanPathConfig, Scenario, load_scenario
+from sono_drake.sim.diagram import build_controlled_station, build_scan_diagram
+from sono_drake.sim.scenario import (
+    ForceTorqueSensorConfig,
+    ScanPathConfig,
+    Scenario,
+    load_scenario,
+)
 
 from .test_scenario import NAMED
 
@@ -39,7 +46,11 @@ def test_station_exports_the_documented_ports(small_scan):
 def test_systems_are_named_and_wired(small_scan):
     diagram = small_scan.diagram
     names = {system.get_name() for system in diagram.GetSystems()}
-    assert {"station", "scan_path", "controller", "probe_wrench"} <= names
+    assert {"station", "scan_path", "controller", "probe_wrench", "arm_contact"} <= (
+        names
+    )
+    # An ideal F/T sensor adds no sensor model.
+    assert not {"ft_sensor", "ft_noise"} & names
     assert (
         _ports(small_scan.probe_wrench, "output")["probe_wrench_measured"].size() == 6
     )
@@ -51,6 +62,45 @@ def test_systems_are_named_and_wired(small_scan):
     # Every controller input is connected: nothing is left for the user to fix.
     for port in _ports(small_scan.controller, "input").values():
         assert diagram.AreConnected(_source_of(diagram, port), port), port.get_name()
+
+
+def test_plant_is_lagged_at_2_ms_and_strictly_hydroelastic(small_scan):
+    plant = small_scan.station.plant
+    assert plant.get_contact_model() == ContactModel.kHydroelastic
+    assert (
+        plant.get_discrete_contact_approximation()
+        == DiscreteContactApproximation.kLagged
+    )
+    assert plant.time_step() == 0.002
+
+
+def test_controlled_station_leaves_only_the_targets_open(
+    elliptic_volume, phantom_cache
+):
+    scenario = Scenario(
+        force_torque_sensor=ForceTorqueSensorConfig(force_noise_std=0.1)
+    )
+    builder = DiagramBuilder()
+    controlled = build_controlled_station(
+        builder, scenario, cache_dir=phantom_cache, volume=elliptic_volume
+    )
+    names = {system.get_name() for system in builder.GetSystems()}
+    assert {"station", "controller", "probe_wrench", "arm_contact"} <= names
+    assert {"ft_sensor", "ft_noise"} <= names
+    open_inputs = {
+        port.get_name()
+        for port in _ports(controlled.controller, "input").values()
+        if not builder.IsConnectedOrExported(port)
+    }
+    assert open_inputs == {"probe_pose_desired", "probe_force_desired"}
+    # The controller reads the sensor model's output, not the ideal wrench.
+    source = builder.connection_map()[
+        (
+            controlled.controller,
+            controlled.controller.GetInputPort("probe_wrench_measured").get_index(),
+        )
+    ]
+    assert source[0] is controlled.ft_sensor
 
 
 def _source_of(diagram, input_port):

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from pydrake.geometry import Capsule
+from pydrake.geometry import Cylinder
 from pydrake.multibody.plant import AddMultibodyPlantSceneGraph
 from pydrake.systems.framework import DiagramBuilder
 
@@ -61,25 +61,34 @@ def test_iiwa_chain_lengths_and_mass(models):
     assert arm == pytest.approx(23.9, rel=0.03)
 
 
-def test_probe_frame_is_the_lowest_point_of_the_capsule_tip(models):
+def test_probe_model_collides_only_with_its_holder(models):
+    # The face is generated and registered by the station (test_probe_face.py);
+    # the model's one collision shape is the holder clamp behind the handle.
     plant, scene_graph, _, probe = models
     inspector = scene_graph.model_inspector()
     body = plant.GetBodyByName("probe", probe)
-    (tip,) = plant.GetCollisionGeometriesForBody(body)
-    capsule = inspector.GetShape(tip)
-    assert isinstance(capsule, Capsule)
-    X_BodyTip = inspector.GetPoseInFrame(tip)
+    (holder,) = plant.GetCollisionGeometriesForBody(body)
+    assert inspector.GetName(holder).endswith("holder")
+    cylinder = inspector.GetShape(holder)
+    assert isinstance(cylinder, Cylinder)
     X_BodyP = plant.GetFrameByName("probe_face", probe).GetFixedPoseInBodyFrame()
-    R_P_tip = X_BodyP.rotation().inverse() @ X_BodyTip.rotation()
-    # Capsule axis (its local z) along x_P; centre one radius behind P along z_P.
-    np.testing.assert_allclose(
-        np.abs(R_P_tip.matrix()[:, 2]), [1.0, 0.0, 0.0], atol=1e-12
+    p_P_holder = X_BodyP.inverse().multiply(
+        inspector.GetPoseInFrame(holder).translation()
     )
-    p_P_tip = X_BodyP.inverse().multiply(X_BodyTip.translation())
-    np.testing.assert_allclose(p_P_tip, [0.0, 0.0, -capsule.radius()], atol=1e-12)
-    # Overall length ~ the 53 mm face chord of a 46 mm, 70 deg array.
-    chord = 2 * 0.046 * np.sin(np.radians(35))
-    assert capsule.length() + 2 * capsule.radius() == pytest.approx(chord, abs=0.002)
-    assert inspector.GetProximityProperties(tip).HasProperty(
-        "hydroelastic", "compliance_type"
-    )
+    # Its front end lies 100 mm behind the face along the tool axis.
+    assert p_P_holder[2] + cylinder.length() / 2 == pytest.approx(-0.100)
+    assert _is_rigid_hydroelastic(inspector, holder)
+
+
+def test_wrist_links_are_rigid_hydroelastic_and_the_upper_arm_is_not(models):
+    plant, scene_graph, iiwa, _ = models
+    inspector = scene_graph.model_inspector()
+    for link in range(8):
+        body = plant.GetBodyByName(f"iiwa_link_{link}", iiwa)
+        for geometry in plant.GetCollisionGeometriesForBody(body):
+            assert _is_rigid_hydroelastic(inspector, geometry) == (link >= 5), link
+
+
+def _is_rigid_hydroelastic(inspector, geometry) -> bool:
+    props = inspector.GetProximityProperties(geometry)
+    return props.HasProperty("hydroelastic", "compliance_type")

@@ -30,7 +30,11 @@ MASS, RADIUS, LENGTH = 0.6, 0.008, 0.036
 def test_resting_probe_wrench_is_its_weight_about_p():
     builder = DiagramBuilder()
     plant, _ = AddMultibodyPlant(
-        MultibodyPlantConfig(time_step=0.001, discrete_contact_approximation="tamsi"),
+        MultibodyPlantConfig(
+            time_step=0.002,
+            discrete_contact_approximation="lagged",
+            contact_model="hydroelastic",
+        ),
         builder,
     )
     soft = ProximityProperties()

@@ -1,10 +1,15 @@
-"""`sono-drake run`: outputs written, failures leave no summary.json."""
+"""`sono-drake run`: outputs written, failures leave no summary.json, unusable
+output paths and bad names are one line on stderr."""
 
 from __future__ import annotations
 
 import json
+import os
+from pathlib import Path
 
-from sono_drake.cli import main
+import pytest
+
+from sono_drake.cli import build_parser, main
 from sono_drake.sim.scenario import DIAGRAMS_DIR, load_scenario
 
 SCENARIOS = str(DIAGRAMS_DIR / "scan.yaml")
@@ -15,15 +20,15 @@ def test_run_writes_summary_traces_and_the_resolved_scenario(tmp_path, phantom_c
     code = main(
         [
             "run",
-            "--scenario_file",
+            "--scenario-file",
             SCENARIOS,
-            "--scenario_name",
+            "--scenario-name",
             "approach",
             "--out",
             str(out),
             "--duration",
             "0.3",
-            "--cache_dir",
+            "--cache-dir",
             str(phantom_cache),
         ]
     )
@@ -74,3 +79,70 @@ def test_bad_duration_is_a_user_error(tmp_path):
     )
     assert code == 2
     assert not (tmp_path / "summary.json").exists()
+
+
+@pytest.mark.parametrize(
+    "spelling",
+    [
+        ["--scenario-file", "F", "--scenario-name", "N", "--cache-dir", "C"],
+        ["--scenario_file", "F", "--scenario_name", "N", "--cache_dir", "C"],
+    ],
+    ids=["dashes", "drake_underscores"],
+)
+def test_both_option_spellings_are_accepted(spelling):
+    argv = ["run", *spelling, "--out", "O"]
+    args = build_parser(argv).parse_args(argv)
+    assert (args.scenario_file, args.scenario_name, args.cache_dir) == ("F", "N", "C")
+
+
+def _run_into(out, capsys) -> tuple[int, list[str]]:
+    code = main(
+        [
+            "run",
+            "--scenario-file",
+            SCENARIOS,
+            "--scenario-name",
+            "approach",
+            "--out",
+            str(out),
+        ]
+    )
+    return code, capsys.readouterr().err.strip().splitlines()
+
+
+def test_out_that_is_an_existing_file_is_one_line_and_exit_2(tmp_path, capsys):
+    out = tmp_path / "taken"
+    out.write_text("not a folder")
+    code, err = _run_into(out, capsys)
+    assert code == 2
+    assert len(err) == 1 and "is an existing file" in err[0]
+    assert out.read_text() == "not a folder"
+
+
+def test_out_under_a_file_is_one_line_and_exit_2(tmp_path, capsys):
+    parent = tmp_path / "file"
+    parent.write_text("x")
+    code, err = _run_into(parent / "sub" / "out", capsys)
+    assert code == 2
+    assert len(err) == 1 and "lies under the file" in err[0]
+
+
+@pytest.mark.skipif(os.geteuid() == 0, reason="root writes into read-only folders")
+def test_out_in_a_read_only_folder_is_one_line_and_exit_2(tmp_path, capsys):
+    locked = tmp_path / "locked"
+    locked.mkdir()
+    locked.chmod(0o500)
+    try:
+        code, err = _run_into(locked / "out", capsys)
+    finally:
+        locked.chmod(0o700)
+    assert code == 2
+    assert len(err) == 1 and "cannot create" in err[0]
+
+
+@pytest.mark.skipif(not Path("/proc/self").is_dir(), reason="needs Linux /proc")
+def test_out_that_cannot_be_created_is_one_line_and_exit_2(capsys):
+    # /proc refuses new folders even for root.
+    code, err = _run_into(Path("/proc") / "sono_drake_out", capsys)
+    assert code == 2
+    assert len(err) == 1 and "cannot create" in err[0]

@@ -125,3 +125,92 @@ def test_push_beyond_the_limit_triggers_the_retraction(push_run):
     assert depth[-1] <= depth[np.searchsorted(t, trip)] - (
         scenario.controller.safety.retract_distance - 0.002
     )
+
+
+# ---- realism knobs -------------------------------------------------------------
+def _run(name, default_volume, phantom_cache, duration=None, seed=None):
+    scenario = load_scenario(SCENARIOS, name)
+    if seed is not None:
+        scenario.random_seed = seed
+    scan = build_scan_diagram(scenario, cache_dir=phantom_cache, volume=default_volume)
+    traces = simulate(scan, scenario, duration=duration)
+    return scenario, scan, traces
+
+
+@pytest.fixture(scope="module")
+def noisy_run(default_volume, phantom_cache):
+    scenario, scan, traces = _run("scan_sensor_noise", default_volume, phantom_cache)
+    return scenario, scan, traces, _normal_force(traces)
+
+
+def test_with_sensor_noise_the_force_settles_and_stays_in_band(noisy_run):
+    scenario, scan, traces, force = noisy_run
+    sensor = scenario.force_torque_sensor
+    assert sensor.force_noise_std > 0 and sensor.lowpass_time_constant > 0
+    t = traces.times
+    hold = (t >= 1.5) & (t < scan.path.motion_start)
+    slide = (t >= scan.path.motion_start) & (t <= scan.path.motion_end)
+    # The controller regulates the biased reading to 6 N, so the true force
+    # sits one bias (along z_P) above it.
+    bias = sensor.force_bias[2]
+    assert np.all(np.abs(force[hold] - (6.0 + bias)) <= 0.5)
+    assert np.all(np.abs(force[slide] - 6.0) <= 2.0)
+    assert np.mean(force[slide]) == pytest.approx(6.0 + bias, abs=0.05)
+    assert traces.column("safety_events")[-1] == 0
+
+
+def test_the_sensor_reading_carries_the_configured_noise(noisy_run):
+    scenario, scan, traces, force = noisy_run
+    sensor = scenario.force_torque_sensor
+    t = traces.times
+    slide = (t >= scan.path.motion_start) & (t <= scan.path.motion_end)
+    reading = traces.column("normal_force_measured")[slide]
+    # The low-pass keeps sigma sqrt(a / (2 - a)) of the white noise (a the gain
+    # per plant step); the contact force itself varies far less (< 0.03 N std).
+    a = 1.0 - np.exp(-scenario.plant_config.time_step / sensor.lowpass_time_constant)
+    expected = sensor.force_noise_std * np.sqrt(a / (2.0 - a))
+    assert np.std(reading - force[slide]) == pytest.approx(expected, rel=0.15)
+    assert np.mean(force[slide] - reading) == pytest.approx(
+        sensor.force_bias[2], abs=0.01
+    )
+
+
+def test_same_seed_gives_identical_station_traces(default_volume, phantom_cache):
+    runs = [
+        _run("scan_sensor_noise", default_volume, phantom_cache, 0.8, seed)[2]
+        for seed in (5, 5, 6)
+    ]
+    for field in ("status", "torque", "wrench", "wrench_measured", "state"):
+        np.testing.assert_array_equal(getattr(runs[0], field), getattr(runs[1], field))
+    assert not np.array_equal(runs[0].wrench_measured, runs[2].wrench_measured)
+
+
+def test_payload_mismatch_still_settles_and_slides_in_band(
+    default_volume, phantom_cache
+):
+    scenario, scan, traces = _run(
+        "scan_payload_mismatch", default_volume, phantom_cache
+    )
+    assert scenario.robot.payload_mass_error > 0
+    force = _normal_force(traces)
+    t = traces.times
+    first_contact = t[np.flatnonzero(traces.column("mode") == Mode.CONTACT)[0]]
+    settled = (t >= first_contact + 1.5) & (t < scan.path.motion_start)
+    slide = (t >= scan.path.motion_start) & (t <= scan.path.motion_end)
+    assert settled.sum() > 20
+    assert np.all(np.abs(force[settled] - 6.0) <= 0.5)
+    assert np.all(np.abs(force[slide] - 6.0) <= 2.0)
+    assert traces.column("safety_events")[-1] == 0
+
+
+def test_soft_phantom_indents_like_abdominal_tissue(default_volume, phantom_cache):
+    scenario, scan, traces = _run("scan_soft_phantom", default_volume, phantom_cache)
+    force = _normal_force(traces)
+    t = traces.times
+    hold = (t >= 1.5) & (t < scan.path.motion_start)
+    slide = (t >= scan.path.motion_start) & (t <= scan.path.motion_end)
+    assert np.all(np.abs(force[hold] - 6.0) <= 0.5)
+    assert np.all(np.abs(force[slide] - 6.0) <= 2.0)
+    # Real abdominal tissue indents roughly 10-20 mm at 6 N.
+    depth = traces.column("indentation")[hold]
+    assert 0.010 <= depth.mean() <= 0.020

@@ -6,6 +6,7 @@ import pytest
 
 from sono_drake.sim.scenario import (
     DIAGRAMS_DIR,
+    Scenario,
     dump_scenario,
     load_scenario,
     scenario_names,
@@ -19,7 +20,16 @@ NAMED = [
 
 
 def test_the_scan_scenarios_are_shipped():
-    assert {"scan", "approach", "push_limit"} <= {name for _, name in NAMED}
+    assert {
+        "scan",
+        "approach",
+        "push_limit",
+        "scan_legacy_tamsi",
+        "wrist_contact",
+        "scan_sensor_noise",
+        "scan_payload_mismatch",
+        "scan_soft_phantom",
+    } <= {name for _, name in NAMED}
 
 
 @pytest.mark.parametrize("path,name", NAMED, ids=[n for _, n in NAMED])
@@ -79,3 +89,55 @@ def test_unknown_scenario_lists_the_names(tmp_path):
 def test_missing_file_is_file_not_found(tmp_path):
     with pytest.raises(FileNotFoundError):
         load_scenario(tmp_path / "none.yaml", "scan")
+
+
+# ---- the plant config -------------------------------------------------------------
+def test_default_plant_is_lagged_at_2_ms_unsampled_and_strictly_hydroelastic():
+    plant = Scenario().plant_config
+    assert plant.discrete_contact_approximation == "lagged"
+    assert plant.time_step == 0.002
+    assert plant.use_sampled_output_ports is False
+    assert plant.contact_model == "hydroelastic"
+    assert Scenario().controller.control_period == 0.002
+
+
+@pytest.mark.parametrize("period", [0.002, 0.004, 0.010])
+def test_control_period_an_integer_multiple_of_the_step_is_accepted(period, tmp_path):
+    path = _write(tmp_path, f"s:\n  controller: {{control_period: {period}}}\n")
+    assert load_scenario(path, "s").controller.control_period == period
+
+
+@pytest.mark.parametrize("period", [0.001, 0.003, 0.005])
+def test_control_period_off_the_step_grid_is_rejected(period, tmp_path):
+    path = _write(tmp_path, f"s:\n  controller: {{control_period: {period}}}\n")
+    with pytest.raises(ValueError, match="exact integer multiple of plant_config"):
+        load_scenario(path, "s")
+
+
+@pytest.mark.parametrize("model", ["hydroelastic_with_fallback", "point"])
+def test_contact_models_other_than_strict_hydroelastic_are_rejected(model, tmp_path):
+    path = _write(tmp_path, f"s:\n  plant_config: {{contact_model: {model}}}\n")
+    with pytest.raises(ValueError, match="must be 'hydroelastic' \\(strict\\)"):
+        load_scenario(path, "s")
+
+
+def test_tamsi_needs_the_explicit_legacy_flag(tmp_path):
+    tamsi = (
+        "  plant_config: {time_step: 0.001, discrete_contact_approximation: tamsi}\n"
+        "  controller: {control_period: 0.001}\n"
+    )
+    path = _write(
+        tmp_path, "s:\n" + tamsi + "t:\n" + tamsi + "  allow_legacy_tamsi: true\n"
+    )
+    with pytest.raises(ValueError, match="'tamsi' is deprecated"):
+        load_scenario(path, "s")
+    assert load_scenario(path, "t").plant_config.discrete_contact_approximation == (
+        "tamsi"
+    )
+
+
+def test_the_legacy_plant_is_only_in_its_named_scenario():
+    for path, name in NAMED:
+        scenario = load_scenario(path, name)
+        tamsi = scenario.plant_config.discrete_contact_approximation == "tamsi"
+        assert tamsi == (name == "scan_legacy_tamsi"), name
