@@ -3,10 +3,11 @@
 Builds the scenario once (the phantom mesh comes from the cache after the first
 run), simulates it ``--repeats`` times from its start configuration and prints the
 median real-time factor (simulated seconds / wall seconds of the simulation loop,
-build excluded).  With ``--legacy-tamsi`` the same station is also built with the
+build excluded; the best run too, the figure least disturbed by other jobs on a
+shared machine).  With ``--legacy-tamsi`` the same station is also built with the
 first station's plant (Drake's deprecated TAMSI solver at 1 ms, sampled output
-ports, 1 ms control period) and measured in the same process, so the two figures
-share the machine's state.
+ports, 1 ms control period) and measured in the same process, runs interleaved,
+so the two figures share the machine's state.
 
 Per-step split (``--split``, default on): at ``--split-time`` (in contact) it times,
 on the simulator's own context, the SceneGraph's contact-surface query (geometry),
@@ -18,8 +19,10 @@ core.
 
   python scripts/bench_station.py [--scenario-name scan] [--repeats 3] [--legacy-tamsi]
 
-The last line printed is ``scan: N.NNx real time (lagged 2 ms)`` followed, with
---legacy-tamsi, by the TAMSI figure and the ratio.
+The summary lines give the wall-clock real-time factor and, because this machine
+is shared, the simulated seconds per CPU second of this process as well (the
+two agree on an idle core); with --legacy-tamsi, the TAMSI figures and the
+ratios follow.
 """
 
 from __future__ import annotations
@@ -110,37 +113,50 @@ def step_split(scan, scenario, at_time: float, calls: int = 200) -> dict:
     }
 
 
-def measure(scan, scenario, repeats: int, duration, label: str, split_time):
+def run_once(scan, scenario, duration, label: str, i: int) -> dict:
     from sono_drake.sim.run import simulate
 
-    factors, per_step = [], []
-    for i in range(repeats):
-        traces = simulate(scan, scenario, duration=duration)
-        factors.append(traces.real_time_factor)
-        steps = traces.simulated_s / scenario.plant_config.time_step
-        per_step.append(traces.wall_s / steps)
-        print(
-            f"  {label} run {i + 1}: {traces.simulated_s:.2f} s simulated in "
-            f"{traces.wall_s:.2f} s = {traces.real_time_factor:.2f}x",
-            file=sys.stderr,
-        )
-    result = {"rtf": statistics.median(factors), "step": statistics.median(per_step)}
-    if split_time is not None and scenario.plant_config.use_sampled_output_ports:
+    cpu_start = time.process_time()
+    traces = simulate(scan, scenario, duration=duration)
+    cpu = time.process_time() - cpu_start
+    print(
+        f"  {label} run {i + 1}: {traces.simulated_s:.2f} s simulated in "
+        f"{traces.wall_s:.2f} s = {traces.real_time_factor:.2f}x "
+        f"({traces.simulated_s / cpu:.2f}x per CPU second)",
+        file=sys.stderr,
+    )
+    steps = traces.simulated_s / scenario.plant_config.time_step
+    return {
+        "rtf": traces.real_time_factor,
+        "cpu_rtf": traces.simulated_s / cpu,
+        "step": traces.wall_s / steps,
+    }
+
+
+def summarise_runs(runs: list[dict]) -> dict:
+    return {
+        "rtf": statistics.median(r["rtf"] for r in runs),
+        "best_rtf": max(r["rtf"] for r in runs),
+        "cpu_rtf": statistics.median(r["cpu_rtf"] for r in runs),
+        "step": statistics.median(r["step"] for r in runs),
+    }
+
+
+def print_split(scan, scenario, label: str, split_time: float, result: dict) -> None:
+    if scenario.plant_config.use_sampled_output_ports:
         # A plant with sampled output ports has no unique periodic update to time.
         print(f"{label} per step: split not available (sampled output ports)")
-    elif split_time is not None:
-        split = step_split(scan, scenario, split_time)
-        result.update(split)
-        other = result["step"] - split["geometry"] - split["solver"] - split["python"]
-        print(
-            f"{label} per step ({scenario.plant_config.time_step * 1e3:g} ms, "
-            f"{split['polygons']} contact polygons at t = {split_time} s): "
-            f"geometry {split['geometry'] * 1e3:.3f} ms, solver "
-            f"{split['solver'] * 1e3:.3f} ms, Python systems "
-            f"{split['python'] * 1e3:.3f} ms, other {max(other, 0.0) * 1e3:.3f} ms, "
-            f"total {result['step'] * 1e3:.3f} ms (whole-run mean)"
-        )
-    return result
+        return
+    split = step_split(scan, scenario, split_time)
+    other = result["step"] - split["geometry"] - split["solver"] - split["python"]
+    print(
+        f"{label} per step ({scenario.plant_config.time_step * 1e3:g} ms, "
+        f"{split['polygons']} contact polygons at t = {split_time} s): "
+        f"geometry {split['geometry'] * 1e3:.3f} ms, solver "
+        f"{split['solver'] * 1e3:.3f} ms, Python systems "
+        f"{split['python'] * 1e3:.3f} ms, other {max(other, 0.0) * 1e3:.3f} ms, "
+        f"total {result['step'] * 1e3:.3f} ms (whole-run median)"
+    )
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -191,7 +207,7 @@ def main(argv: list[str] | None = None) -> int:
         legacy.allow_legacy_tamsi = True
         configs.append(("tamsi", legacy))
     split_time = None if args.no_split else args.split_time
-    results = {}
+    built = []
     for label, config in configs:
         start = time.perf_counter()
         scan = build_scan_diagram(config, cache_dir=args.cache_dir)
@@ -204,20 +220,32 @@ def main(argv: list[str] | None = None) -> int:
             f"{plant.discrete_contact_approximation}, dt {plant.time_step} s",
             file=sys.stderr,
         )
-        results[label] = measure(
-            scan, config, args.repeats, args.duration, label, split_time
-        )
+        built.append((label, config, scan))
+    # Interleave the configurations' runs so that both see the same machine load.
+    runs = {label: [] for label, _, _ in built}
+    for i in range(args.repeats):
+        for label, config, scan in built:
+            runs[label].append(run_once(scan, config, args.duration, label, i))
+    results = {label: summarise_runs(r) for label, r in runs.items()}
+    if split_time is not None:
+        for label, config, scan in built:
+            print_split(scan, config, label, split_time, results[label])
     name = args.scenario_name
     dt = scenario.plant_config.time_step * 1e3
+    new = results["lagged"]
     print(
-        f"{name}: {results['lagged']['rtf']:.2f}x real time "
+        f"{name}: {new['rtf']:.2f}x real time (median; best {new['best_rtf']:.2f}x), "
+        f"{new['cpu_rtf']:.2f}x per CPU second "
         f"({scenario.plant_config.discrete_contact_approximation} {dt:g} ms)"
     )
     if "tamsi" in results:
-        ratio = results["lagged"]["rtf"] / results["tamsi"]["rtf"]
+        old = results["tamsi"]
         print(
-            f"{name}: {results['tamsi']['rtf']:.2f}x real time (legacy tamsi 1 ms); "
-            f"default / legacy = {ratio:.2f}"
+            f"{name}: {old['rtf']:.2f}x real time (median; best "
+            f"{old['best_rtf']:.2f}x), {old['cpu_rtf']:.2f}x per CPU "
+            f"second (legacy tamsi 1 ms); default / legacy = "
+            f"{new['rtf'] / old['rtf']:.2f} (wall), "
+            f"{new['cpu_rtf'] / old['cpu_rtf']:.2f} (CPU)"
         )
     return 0
 

@@ -79,11 +79,16 @@ def main(args: argparse.Namespace) -> int:
     force = summary["force"]
     slide = force["slide_n"]
     settle = force["settle_time_s"]
+    contact = force["first_contact_s"]
+    depth = force["hold_indentation_m"].get("mean")
     lines = [
         f"real time factor {summary['real_time_factor']:.2f}x "
         f"({summary['simulated_s']:.1f} s simulated in {summary['wall_s']:.1f} s)",
-        "settled to {:.1f} +- 0.5 N at {}".format(
-            force["target_n"], f"{settle:.2f} s" if settle is not None else "never"
+        "first contact at {}, settled to {:.1f} +- 0.5 N at {}{}".format(
+            f"{contact:.3f} s" if contact is not None else "never",
+            force["target_n"],
+            f"{settle:.3f} s" if settle is not None else "never",
+            f", holding at {depth * 1e3:.1f} mm indentation" if depth else "",
         ),
     ]
     if summary["path"]["length_m"] > 0 and slide.get("samples"):
@@ -92,8 +97,14 @@ def main(args: argparse.Namespace) -> int:
             f"(mean {slide['mean']:.2f}), tangential error rms "
             f"{summary['tracking']['slide_tangential_error_rms_m'] * 1e3:.2f} mm"
         )
-    latched = summary["safety"]["events_latched"]
-    lines.append("safety events: " + (", ".join(latched) if latched else "none"))
+    firsts = {}
+    for event in summary["safety"]["events"]:
+        firsts.setdefault(event["event"], event["time_s"])
+    lines.append(
+        "safety events: "
+        + (", ".join(f"{e} at {t:.3f} s" for e, t in firsts.items()) or "none")
+        + (f"; max force {force['max_n']:.2f} N" if force["max_n"] else "")
+    )
     lines.append(f"wrote {out}/summary.json, traces.png, scenario.yaml")
     print("\n".join(lines), file=sys.stdout)
     return 0

@@ -30,7 +30,6 @@ the same patient and settings never regenerate.
 import hashlib
 import json
 import os
-import tempfile
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -38,6 +37,7 @@ import numpy as np
 from scipy import ndimage
 
 from sono_drake.anatomy.label_volume import LabelVolume
+from sono_drake.atomic import atomic_write, atomic_write_json
 
 # Bump when the meshing algorithm changes, so cached meshes are rebuilt.
 MESH_FORMAT_VERSION = 1
@@ -413,23 +413,10 @@ def phantom_mesh_files(
         ],
         "source": str(volume.meta.get("source", "")),
     }
-    # Write into a temporary sibling folder and rename it into place, so a crash
-    # never leaves a half-written mesh that looks cached.
-    folder.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{key}-", dir=folder.parent))
-    try:
-        write_vtk(tmp / "phantom.vtk", mesh)
-        write_obj(tmp / "phantom.obj", mesh)
-        (tmp / "phantom.json").write_text(json.dumps(meta, indent=2) + "\n")
-        try:
-            os.replace(tmp, folder)
-        except OSError:
-            # Another process cached the same key first; use theirs.
-            if not meta_path.is_file():
-                raise
-    finally:
-        if tmp.exists():
-            for child in tmp.iterdir():
-                child.unlink()
-            tmp.rmdir()
+    # Each file is written atomically (sono_drake.atomic) and phantom.json, the
+    # marker the cache looks for, last: an interrupted build leaves no marker and
+    # is rebuilt; two processes building the same key write identical files.
+    atomic_write(vtk_path, lambda tmp: write_vtk(tmp, mesh))
+    atomic_write(obj_path, lambda tmp: write_obj(tmp, mesh))
+    atomic_write_json(meta_path, meta, indent=2)
     return PhantomMesh(mesh, vtk_path, obj_path, meta)

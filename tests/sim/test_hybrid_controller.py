@@ -45,7 +45,9 @@ def test_ports_have_the_documented_names_and_sizes(controller):
         "probe_pose_desired",
         "probe_wrench_measured",
         "probe_force_desired",
+        "arm_contact",
     }
+    assert inputs["arm_contact"].size() == 1
     assert inputs["iiwa_state_measured"].size() == 14
     assert inputs["probe_wrench_measured"].size() == 6
     assert inputs["probe_force_desired"].size() == 1
@@ -106,7 +108,11 @@ def test_torques_equal_JT_F_minus_gravity_for_a_fixed_state(controller):
     torque = controller.GetOutputPort("iiwa_torque_commanded").Eval(context)
 
     force_error = 1.0
-    f_n = 6.0 + cfg.force_kp * force_error + cfg.force_ki * force_error * 1e-3
+    f_n = (
+        6.0
+        + cfg.force_kp * force_error
+        + cfg.force_ki * force_error * cfg.control_period
+    )
     F = np.concatenate(
         [
             cfg.rotational_stiffness * 0.02 * R[:, 0],
