@@ -23,7 +23,7 @@ scan:
   phantom:
     mesh: {voxel_size: 0.012}
     hydroelastic_modulus: 4.0e+5
-  probe: {resolution_hint: 0.004}
+  probe: {resolution_hint: 0.005}
   controller:
     force_target: 6.0
     control_period: 0.002
@@ -104,7 +104,7 @@ scan_payload_mismatch:
     start_dwell: 3.0
 
 # A softer phantom, closer to abdominal tissue (docs/station.md, "Phantom
-# stiffness"): about 12 mm indentation at 6 N instead of about 6 mm.
+# stiffness"): about 15 mm indentation at 6 N instead of about 7 mm.
 scan_soft_phantom:
   simulation_duration: 8.5
   phantom: {hydroelastic_modulus: 1.0e+5}

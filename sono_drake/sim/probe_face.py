@@ -17,12 +17,13 @@ hemispherical caps, so that
 
 Resolution: ``resolution_hint`` (m) is the target edge length around the elevation
 profile: rings have ``ceil(2 pi r / hint)`` vertices (a multiple of 4, at least 8).
-Vertices lie on the true surface and the flat facets inside it, by at most the
-sagitta r (1 - cos(pi / n_ring)): the indentation bias (``indentation_bias``; 0.20 mm
-at the default 4 mm hint, docs/station.md).  The sweep along the array (radius R)
-gets the fewest segments (even, so a ring lies at the centre) whose sagitta stays
-within that bias.  ``MAX_TRIANGLES`` is the polygon budget: contact cost grows with
-the face triangles inside the contact patch.
+The sweep along the array (radius R) gets the fewest segments (even, so a ring lies
+at the centre) whose sagitta stays within the ring's, r (1 - cos(pi / n_ring)).
+Vertices lie on the true surface and the flat facets inside it, by at most the two
+sagittas together: the indentation bias (``indentation_bias``; 0.91 mm at the
+default 5 mm hint, 0.41 mm at 4 mm, 0.15 mm at 2 mm; docs/station.md).
+``MAX_TRIANGLES`` is the polygon budget (the default mesh has 112 triangles, 264 at
+4 mm): contact cost grows with the face triangles inside the contact patch.
 """
 
 from __future__ import annotations

@@ -138,9 +138,11 @@ class PhantomConfig:
 
     # Tet mesh from the body mask (voxel size, smoothing; see sim/phantom_mesh.py).
     mesh: PhantomMeshConfig = field(default_factory=PhantomMeshConfig)
-    # Hydroelastic modulus (Pa).  Drake's pressure is modulus * (depth / deepest
-    # depth of the mesh), so for a torso (deepest point ~11 cm) 4e5 Pa gives about
-    # 5 mm indentation at 6 N under the probe tip (12 mm mesh, 10 mm tip hint).
+    # Hydroelastic modulus (Pa): the phantom's stiffness.  Drake's pressure is
+    # modulus * (depth / deepest depth of the mesh), so for a torso (deepest point
+    # ~11 cm) 4e5 Pa gives about 7 mm indentation at 6 N under the curved face and
+    # 1e5 Pa about 15 mm, like abdominal tissue (calibration: docs/station.md,
+    # scripts/calibrate_phantom.py).
     hydroelastic_modulus: float = 4.0e5
     # Hunt-Crossley dissipation (s/m), used by the tamsi/lagged contact solvers.
     hunt_crossley_dissipation: float = 5.0
@@ -170,11 +172,12 @@ class PhantomConfig:
 class ProbeConfig:
     """The probe tool (models/probe/convex_probe.sdf + the generated curved face)."""
 
-    # Target edge length (m) of the generated face mesh (sim/probe_face.py): finer
-    # is closer to the true curved face (indentation bias: the sagitta of the
-    # elevation profile, 0.07 mm at 2 mm) and slower (contact cost grows with the
-    # face triangles inside the patch).  At most probe_face.MAX_TRIANGLES.
-    resolution_hint: float = 0.002
+    # Target edge length (m) around the generated face's elevation profile
+    # (sim/probe_face.py): finer is closer to the true curved face (indentation
+    # bias 0.91 mm at 5 mm, 0.41 mm at 4 mm, 0.15 mm at 2 mm) and slower (contact
+    # cost grows with the face triangles inside the patch; 4 mm runs about 1.4x
+    # slower than 5 mm).  At most probe_face.MAX_TRIANGLES triangles.
+    resolution_hint: float = 0.005
 
     def __post_init__(self) -> None:
         _check_range(self, "resolution_hint", 0.0005, 0.02)

@@ -125,7 +125,9 @@ def _expected_depth() -> float:
     return optimize.brentq(lambda d: force(d) - FORCE, 1e-5, r)
 
 
-@pytest.fixture(scope="module", params=[0.004, 0.002], ids=["hint4mm", "hint2mm"])
+@pytest.fixture(
+    scope="module", params=[0.005, 0.004, 0.002], ids=["hint5mm", "hint4mm", "hint2mm"]
+)
 def resting_face(request, tmp_path_factory):
     """The face (free to slide along z_W only) resting on a compliant slab under a
     weight of FORCE; returns its contact results, depth and resolution hint."""

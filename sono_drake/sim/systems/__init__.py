@@ -1,3 +1,4 @@
 """LeafSystems of the Drake diagrams: hybrid_controller.py (the hybrid force/position
-controller), probe_wrench.py (contact wrench on the probe), probe_pose_source.py
-(a scan path as desired probe poses)."""
+controller), probe_wrench.py (contact wrench on the probe face), arm_contact.py (wrist
+links / holder touching the phantom), force_torque_sensor.py (F/T noise, bias,
+low-pass), probe_pose_source.py (a scan path as desired probe poses)."""
