@@ -14,8 +14,7 @@ on the simulator's own context, the SceneGraph's contact-surface query (geometry
 one plant discrete update (geometry + contact solver; solver = the difference), and
 the controller's update with its Python inputs (probe wrench, arm contact, F/T
 model): the Python systems.  "other" is the rest of a simulated step (simulator,
-loggers, scan path).  The simulation is single-threaded; ``--cpu`` pins it to one
-core.
+loggers, scan path).  ``--cpu`` pins the process to one core.
 
   python scripts/bench_station.py [--scenario-name scan] [--repeats 3] [--legacy-tamsi]
 
