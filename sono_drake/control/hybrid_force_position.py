@@ -172,8 +172,9 @@ class HybridForcePositionConfig:
     # Tangential (and HOLD) translational impedance: N/m, N s/m.
     tangential_stiffness: float = 800.0
     tangential_damping: float = 50.0
-    # Rotational impedance: N m/rad, N m s/rad.  Keep the damping well below
-    # 2 I / dt of the light wrist (DRAKE_NOTES.md: explicit damping chatters).
+    # Rotational impedance: N m/rad, N m s/rad.  Keep the damping below 2 I / dt
+    # of the light wrist (I ~ 4e-4 kg m^2: 0.4 at a 2 ms period): explicit damping
+    # above it chatters every step.
     rotational_stiffness: float = 12.0
     rotational_damping: float = 0.3
     # Null-space posture impedance per joint: N m/rad, N m s/rad.
