@@ -7,7 +7,7 @@ A scenario file maps names to scenarios::
 
     scan:
       simulation_duration: 9.0
-      plant_config: {time_step: 0.001, discrete_contact_approximation: tamsi}
+      plant_config: {time_step: 0.002}
       scan_path: {waypoints: [[0.0, -0.025], [0.0, 0.025]], speed: 0.01}
 
 Every field has a default, so an entry only lists what differs.  Drake's own config
@@ -42,6 +42,74 @@ DIAGRAMS_DIR = Path(os.environ.get("SONO_DRAKE_DIAGRAMS", REPO_ROOT / "diagrams"
 MODELS_DIR = Path(os.environ.get("SONO_DRAKE_MODELS", REPO_ROOT / "models"))
 
 
+# ---- the plant ------------------------------------------------------------------
+def default_plant_config() -> MultibodyPlantConfig:
+    """The station's plant: lagged, 2 ms, unsampled output ports, strict
+    hydroelastic."""
+    return MultibodyPlantConfig(
+        time_step=0.002,
+        discrete_contact_approximation="lagged",
+        use_sampled_output_ports=False,
+        contact_model="hydroelastic",
+    )
+
+
+def legacy_tamsi_plant_config() -> MultibodyPlantConfig:
+    """The first station's plant (TAMSI at 1 ms, sampled output ports), kept only
+    to compare against; needs ``allow_legacy_tamsi``."""
+    return MultibodyPlantConfig(
+        time_step=0.001,
+        discrete_contact_approximation="tamsi",
+        use_sampled_output_ports=True,
+        contact_model="hydroelastic",
+    )
+
+
+# Contact approximations accepted without the legacy flag (all supported by
+# Drake's SAP-family solvers; 'lagged' is the default).
+CONTACT_APPROXIMATIONS = ("lagged", "sap", "similar")
+
+
+def check_plant_config(
+    plant: MultibodyPlantConfig, control_period: float, allow_legacy_tamsi: bool
+) -> None:
+    """Raise ValueError unless ``plant`` is a discrete, strictly hydroelastic plant
+    whose step divides the controller's period exactly."""
+    if not (_finite(plant.time_step) and 0.0 < plant.time_step <= 0.01):
+        raise ValueError(
+            "plant_config.time_step must lie in (0, 0.01] s (a discrete plant), "
+            f"got {plant.time_step}"
+        )
+    if plant.contact_model != "hydroelastic":
+        # Point contact would collide with the phantom mesh's convex hull, and a
+        # silent fallback hides geometry that lacks hydroelastic properties.
+        raise ValueError(
+            "plant_config.contact_model must be 'hydroelastic' (strict), got "
+            f"{plant.contact_model!r}"
+        )
+    approximation = plant.discrete_contact_approximation
+    if approximation == "tamsi":
+        if not allow_legacy_tamsi:
+            raise ValueError(
+                "plant_config.discrete_contact_approximation 'tamsi' is deprecated "
+                "in Drake and removed in later releases; use 'lagged' (the "
+                "default), or set allow_legacy_tamsi: true for a comparison run"
+            )
+    elif approximation not in CONTACT_APPROXIMATIONS:
+        raise ValueError(
+            "plant_config.discrete_contact_approximation must be one of "
+            f"{CONTACT_APPROXIMATIONS}, got {approximation!r}"
+        )
+    ratio = control_period / plant.time_step
+    steps = round(ratio)
+    if steps < 1 or abs(ratio - steps) > 1e-6:
+        raise ValueError(
+            f"controller.control_period ({control_period} s) must be an exact "
+            f"integer multiple of plant_config.time_step ({plant.time_step} s), "
+            f"got {ratio:.6g} steps"
+        )
+
+
 @dataclass
 class PatientConfig:
     """Which label map the phantom is made from."""
@@ -70,9 +138,11 @@ class PhantomConfig:
 
     # Tet mesh from the body mask (voxel size, smoothing; see sim/phantom_mesh.py).
     mesh: PhantomMeshConfig = field(default_factory=PhantomMeshConfig)
-    # Hydroelastic modulus (Pa).  Drake's pressure is modulus * (depth / deepest
-    # depth of the mesh), so for a torso (deepest point ~11 cm) 4e5 Pa gives about
-    # 5 mm indentation at 6 N under the probe tip (12 mm mesh, 10 mm tip hint).
+    # Hydroelastic modulus (Pa): the phantom's stiffness.  Drake's pressure is
+    # modulus * (depth / deepest depth of the mesh), so for a torso (deepest point
+    # ~11 cm) 4e5 Pa gives about 7 mm indentation at 6 N under the curved face and
+    # 1e5 Pa about 15 mm, like abdominal tissue (calibration: docs/station.md,
+    # scripts/calibrate_phantom.py).
     hydroelastic_modulus: float = 4.0e5
     # Hunt-Crossley dissipation (s/m), used by the tamsi/lagged contact solvers.
     hunt_crossley_dissipation: float = 5.0
@@ -100,27 +170,68 @@ class PhantomConfig:
 
 @dataclass
 class ProbeConfig:
-    """The probe tool (models/probe/convex_probe.sdf)."""
+    """The probe tool (models/probe/convex_probe.sdf + the generated curved face)."""
 
-    # Resolution hint (m) of the rigid hydroelastic tip mesh: finer is more exact and
-    # slower (contact cost grows with the number of contact polygons).
-    resolution_hint: float = 0.010
+    # Target edge length (m) around the generated face's elevation profile
+    # (sim/probe_face.py): finer is closer to the true curved face (indentation
+    # bias 0.91 mm at 5 mm, 0.41 mm at 4 mm, 0.15 mm at 2 mm) and slower (contact
+    # cost grows with the face triangles inside the patch; 4 mm runs about 1.4x
+    # slower than 5 mm).  At most probe_face.MAX_TRIANGLES triangles.
+    resolution_hint: float = 0.005
 
     def __post_init__(self) -> None:
-        _check_range(self, "resolution_hint", 0.001, 0.05)
+        _check_range(self, "resolution_hint", 0.0005, 0.02)
+
+
+@dataclass
+class ForceTorqueSensorConfig:
+    """The F/T sensor between the probe wrench and the controller (defaults: ideal,
+    no sensor model in the diagram).  Frame: the probe frame P; seeded by
+    Scenario.random_seed."""
+
+    # White Gaussian noise, standard deviation per axis: force (N), torque (N m).
+    force_noise_std: float = 0.0
+    torque_noise_std: float = 0.0
+    # Constant bias in P: force (N) and torque (N m), [x, y, z].
+    force_bias: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
+    torque_bias: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
+    # Time constant (s) of the first-order low-pass on the reading; 0 = none.
+    lowpass_time_constant: float = 0.0
+
+    @property
+    def is_ideal(self) -> bool:
+        return (
+            self.force_noise_std == 0.0
+            and self.torque_noise_std == 0.0
+            and not any(self.force_bias)
+            and not any(self.torque_bias)
+            and self.lowpass_time_constant == 0.0
+        )
+
+    def __post_init__(self) -> None:
+        _check_range(self, "force_noise_std", 0.0, 10.0)
+        _check_range(self, "torque_noise_std", 0.0, 1.0)
+        _check_list(self, "force_bias", 3)
+        _check_list(self, "torque_bias", 3)
+        _check_range(self, "lowpass_time_constant", 0.0, 1.0)
 
 
 @dataclass
 class RobotConfig:
-    """The arm: initial-posture seed for the inverse kinematics of the start pose."""
+    """The arm: start-pose IK seed; the controller model's payload mismatch."""
 
     # Joint angles (rad) the start-pose IK begins from (elbow up, wrist down).
     posture_seed: list[float] = field(
         default_factory=lambda: [0.0, 0.5, 0.0, -1.5, 0.0, 1.1, 0.0]
     )
+    # Payload-mass mismatch (kg): the controller's model of the probe + holder is
+    # this much heavier than the simulated one (negative: lighter), so its gravity
+    # compensation is off by payload_mass_error * g at the probe's centre of mass.
+    payload_mass_error: float = 0.0
 
     def __post_init__(self) -> None:
         _check_list(self, "posture_seed", 7)
+        _check_range(self, "payload_mass_error", -0.4, 2.0)
 
 
 @dataclass
@@ -145,6 +256,10 @@ class ScanPathConfig:
     # x_P (array axis) reference direction in B, projected onto the skin's tangent
     # plane: [1, 0, 0] = transverse view (array across the body).
     array_direction: list[float] = field(default_factory=lambda: [1.0, 0.0, 0.0])
+    # Tilt (deg) of the probe axis z_P away from the inward skin normal, about x_P
+    # (the probe leans in elevation).  0 = normal to the skin; tilts near 80 deg
+    # lay the probe down until its holder meets the skin (wrist_contact scenario).
+    tilt_deg: float = 0.0
     # Radius (m) of the disc over which skin normals are averaged (probe footprint).
     normal_smoothing_radius: float = 0.015
     # Desired normal force over time as [[t (s), force (N)], ...], linearly
@@ -164,6 +279,7 @@ class ScanPathConfig:
         _check_range(self, "end_dwell", 0.0, 600.0)
         _check_range(self, "hover_height", 0.0, 0.1)
         _check_list(self, "array_direction", 3)
+        _check_range(self, "tilt_deg", -85.0, 85.0)
         _check_range(self, "normal_smoothing_radius", 0.0, 0.05)
         last_t = -math.inf
         for i, entry in enumerate(self.force_profile):
@@ -185,19 +301,24 @@ class ScanPathConfig:
 class Scenario:
     """One simulated scan: station, phantom, controller, path, run settings."""
 
-    # Seed for anything random in a run.  The scan scenarios are deterministic (no
-    # noise sources), so it changes nothing yet; observers with noise will use it.
+    # Seed of Drake's RandomGenerator for everything random in a run (sensor
+    # noise); the same seed gives identical traces.
     random_seed: int = 0
     # Simulated time (s); 0 = the scan path's own length (dwell + path + dwell).
     simulation_duration: float = 0.0
     # Period (s) of the logged traces (status, torques, wrench, state); logging
     # every 1 ms step costs ~7 % of the real-time rate.
     log_period: float = 0.005
-    plant_config: MultibodyPlantConfig = field(
-        default_factory=lambda: MultibodyPlantConfig(
-            time_step=0.001, discrete_contact_approximation="tamsi"
-        )
-    )
+    # The plant (docs/station.md, "Plant and contact solver"): lagged discrete
+    # contact at a 2 ms step, live (unsampled) output ports (the controller's
+    # outputs read only its state, so there is no algebraic loop) and strict
+    # hydroelastic contact (a pair without hydroelastic properties raises instead
+    # of falling back to point contact).
+    plant_config: MultibodyPlantConfig = field(default_factory=default_plant_config)
+    # Allow Drake's deprecated 'tamsi' solver (removed in later Drake releases);
+    # only for comparisons with the first station (scripts/bench_station.py
+    # --legacy-tamsi, the scan_legacy_tamsi scenario).
+    allow_legacy_tamsi: bool = False
     simulator_config: SimulatorConfig = field(
         default_factory=lambda: SimulatorConfig(
             target_realtime_rate=0.0, publish_every_time_step=False
@@ -206,6 +327,9 @@ class Scenario:
     patient: PatientConfig = field(default_factory=PatientConfig)
     phantom: PhantomConfig = field(default_factory=PhantomConfig)
     probe: ProbeConfig = field(default_factory=ProbeConfig)
+    force_torque_sensor: ForceTorqueSensorConfig = field(
+        default_factory=ForceTorqueSensorConfig
+    )
     robot: RobotConfig = field(default_factory=RobotConfig)
     controller: HybridForcePositionConfig = field(
         default_factory=HybridForcePositionConfig
@@ -215,29 +339,9 @@ class Scenario:
     def __post_init__(self) -> None:
         _check_range(self, "simulation_duration", 0.0, 3600.0)
         _check_range(self, "log_period", 1e-4, 1.0)
-        plant = self.plant_config
-        if not (0.0 < plant.time_step <= 0.01):
-            raise ValueError(
-                "plant_config.time_step must lie in (0, 0.01] s (a discrete plant), "
-                f"got {plant.time_step}"
-            )
-        if plant.contact_model not in ("hydroelastic", "hydroelastic_with_fallback"):
-            # Point contact would collide with the phantom mesh's convex hull.
-            raise ValueError(
-                "plant_config.contact_model must be 'hydroelastic' or "
-                f"'hydroelastic_with_fallback', got {plant.contact_model!r}"
-            )
-        approximations = ("tamsi", "sap", "lagged", "similar")
-        if plant.discrete_contact_approximation not in approximations:
-            raise ValueError(
-                "plant_config.discrete_contact_approximation must be one of "
-                f"{approximations}, got {plant.discrete_contact_approximation!r}"
-            )
-        if self.controller.control_period < plant.time_step - 1e-12:
-            raise ValueError(
-                f"controller.control_period ({self.controller.control_period} s) must "
-                f"be >= plant_config.time_step ({plant.time_step} s)"
-            )
+        check_plant_config(
+            self.plant_config, self.controller.control_period, self.allow_legacy_tamsi
+        )
 
 
 # ---- loading ----------------------------------------------------------------------
