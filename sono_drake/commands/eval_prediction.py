@@ -20,7 +20,11 @@ import argparse
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--checkpoint", required=True, help="checkpoint folder")
+    parser.add_argument(
+        "--checkpoint",
+        default=None,
+        help="checkpoint folder (default: the shipped models/checkpoints/small)",
+    )
     parser.add_argument("--dataset", required=True, help="SG-pose dataset folder")
     parser.add_argument("--out", required=True, help="output folder")
     parser.add_argument("--threads", type=int, default=None, help="torch threads")
@@ -46,8 +50,10 @@ def main(args: argparse.Namespace) -> int:
         value = getattr(args, name)
         if value is not None and value < 1:
             raise PredictionEvalError(f"--{name.replace('_', '-')} must be >= 1")
+    from sono_drake.learning.checkpoint import shipped_checkpoint_dir
+
     result = evaluate_prediction(
-        args.checkpoint,
+        args.checkpoint or shipped_checkpoint_dir(),
         args.dataset,
         args.out,
         threads=args.threads,

@@ -32,6 +32,8 @@ from sono_drake.learning.config import WorldModelConfig
 from sono_drake.learning.world_model import WorldModel
 
 CHECKPOINT_FORMAT = "sono_drake.world_model/1"
+# The shipped `small` model (README "Shipped model"): models/checkpoints/small of
+# the checkout (found from the editable install), or $SONO_DRAKE_MODELS/checkpoints.
 WEIGHTS_FILE = "model.safetensors"
 CONFIG_FILE = "model.json"
 SENSING_KEYS = ("probe", "schema", "extraction")
@@ -76,6 +78,15 @@ def _sha256(path: Path) -> str:
         for block in iter(lambda: f.read(1 << 20), b""):
             digest.update(block)
     return digest.hexdigest()
+
+
+def shipped_checkpoint_dir() -> Path:
+    """Folder of the shipped `small` checkpoint (see CHECKPOINT_FORMAT's note)."""
+    import os
+
+    models = os.environ.get("SONO_DRAKE_MODELS")
+    root = Path(models) if models else Path(__file__).resolve().parents[2] / "models"
+    return root / "checkpoints" / "small"
 
 
 def save_checkpoint(

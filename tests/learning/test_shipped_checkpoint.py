@@ -1,0 +1,22 @@
+"""The shipped `small` checkpoint: present, small, loadable, and sensed as the
+default dataset is."""
+
+from __future__ import annotations
+
+from sono_drake.graph.sensing import SensingConfig
+from sono_drake.learning.checkpoint import (
+    check_compatible,
+    load_checkpoint,
+    shipped_checkpoint_dir,
+)
+
+
+def test_the_shipped_checkpoint_loads_and_fits_the_default_sensing():
+    folder = shipped_checkpoint_dir()
+    weights = folder / "model.safetensors"
+    assert weights.stat().st_size <= 25 * 2**20  # the issue's 25 MB budget
+    model, info = load_checkpoint(folder)
+    assert info["model_config"]["d_model"] == 128  # the `small` preset
+    check_compatible(info, SensingConfig().to_dict(), "sono_drake.sg_pose_dataset/2")
+    assert 0 < len(model.relation_slots) <= info["relation_slots"]["layout_size"]
+    assert info["provenance"]["epochs"] == info["provenance"]["epochs_planned"]
