@@ -399,8 +399,9 @@ def _write_markdown(path, result, per_patient, targets, future, info, seconds) -
     lines = [
         "# Scene-graph prediction (paper Table I protocol)",
         "",
-        f"Checkpoint: {info.get('parameters', '?')} parameters, preset "
-        f"{info.get('train_config', {}) and info['train_config'].get('preset', '?')}. "
+        f"Checkpoint: {info.get('parameters', '?'):,} parameters (d_model "
+        f"{info['model_config'].get('d_model', '?')}, trained "
+        f"{info.get('provenance', {}).get('epochs', '?')} epochs). "
         f"Evaluated in {seconds:.0f} s. Values in %, mean ± standard error over "
         "samples. Relation F1 is reported strict (every pruned slot) and "
         "co-visible (slots whose two nodes are present in both graphs); the paper "
