@@ -1,0 +1,216 @@
+"""Kinematic navigation environment: a probe moved over one patient's label map.
+
+- ``PatientScene``: a patient's label volume, skin (BodySurface), accessible window,
+  graph extractor and canonical frame X_CB, with the dataset's tilt limit: it
+  projects probe poses onto the skin constraint exactly as the dataset does
+  (``trajectories.skin_poses.project_to_skin``: face centre on the skin within the
+  abdomen window, beam within the tilt limit of the inward normal) and senses the
+  TRUE scene graph at any pose.
+- ``KinematicEnv``: one navigation trial.  ``step(A)`` executes a relative action
+  (4, 4) in the probe frame: the pose X_BP A is projected onto the skin constraint,
+  the true graph is observed there (optionally through an observation model, see
+  ``evaluation.navigation``), and success (an OBSERVED graph with d_goal <= tau) is
+  checked after every executed step.  A trial ends at success or after ``budget``
+  executed actions (paper protocol: 150).  ``problem()`` gives the planner the
+  latest H observed (graph, pose) pairs with the training samples' padding (the
+  first observation repeated, masked) and the last executed action.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from sono_drake.data.samples import encode_actions
+from sono_drake.graph.anatomy_graph import GraphBatch
+from sono_drake.graph.distance import batch_goal_distance
+from sono_drake.planning.planner import PlanningProblem, SkinModel
+
+
+class PatientScene:
+    """One patient's anatomy for navigation (module docstring).
+
+    Args:
+        volume: the LabelVolume; surface: its BodySurface; extractor: the dataset's
+        GraphExtractor (``SensingConfig.extractor()``); X_CB: B -> C (4, 4);
+        max_tilt_rad: the dataset's tilt limit.
+    """
+
+    def __init__(self, volume, surface, extractor, X_CB, max_tilt_rad: float):
+        self.volume = volume
+        self.surface = surface
+        self.region = surface.abdomen_region(margin=0.02)
+        self.extractor = extractor
+        self.X_CB = np.asarray(X_CB, float)
+        self.max_tilt_rad = float(max_tilt_rad)
+        corners = np.array(
+            [[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)], float
+        ) * (np.asarray(volume.shape, float) - 1)
+        points = volume.voxel_to_B(corners)
+        self.volume_bounds_B = np.stack([points.min(0), points.max(0)])
+
+    @classmethod
+    def from_record(cls, record: dict, sensing, X_CB, max_tilt_rad, cache_dir=None):
+        """From a dataset manifest's patient record {labels, label_map, ct, body}."""
+        from sono_drake.anatomy.nifti import load_label_volume
+        from sono_drake.anatomy.surface import BodySurface
+
+        volume = load_label_volume(
+            record["labels"],
+            record.get("label_map", "auto"),
+            ct=record.get("ct"),
+            body=record.get("body"),
+        )
+        surface = BodySurface.from_volume(volume, cache_dir=cache_dir)
+        return cls(volume, surface, sensing.extractor(), X_CB, max_tilt_rad)
+
+    def skin_model(self) -> SkinModel:
+        if getattr(self, "_skin", None) is None:
+            self._skin = self._make_skin_model()
+        return self._skin
+
+    def _make_skin_model(self) -> SkinModel:
+        return SkinModel(
+            X_CB=self.X_CB,
+            surface=self.surface,
+            region=self.region,
+            max_tilt_rad=self.max_tilt_rad,
+            volume_bounds_B=self.volume_bounds_B,
+        )
+
+    def project(self, X_BP: np.ndarray) -> np.ndarray:
+        """Poses (n, 4, 4) moved onto the skin constraint (module docstring)."""
+        from sono_drake.trajectories.skin_poses import project_to_skin
+
+        X, _ = project_to_skin(
+            self.surface,
+            np.asarray(X_BP, float).reshape(-1, 4, 4),
+            self.max_tilt_rad,
+            self.region,
+        )
+        return X
+
+    def sense(self, X_BP: np.ndarray) -> GraphBatch:
+        """True graphs (full relation layout) at poses (n, 4, 4) in B."""
+        return self.extractor.extract_at_poses(
+            self.volume, np.asarray(X_BP, float).reshape(-1, 4, 4)
+        )
+
+
+class KinematicEnv:
+    """One navigation trial on a PatientScene (module docstring).
+
+    Args:
+        goals: the goal graphs (GraphBatch, full layout); tau: the match threshold;
+        history: H of the planner's history; budget: executed actions allowed;
+        observe: optional (GraphBatch of one graph, rng) -> GraphBatch, the
+            observation model applied to every observed graph (None: exact).
+    """
+
+    def __init__(
+        self,
+        scene: PatientScene,
+        goals: GraphBatch,
+        tau: float,
+        history: int,
+        budget: int = 150,
+        observe=None,
+        rng: np.random.Generator | None = None,
+        goal_key=None,
+    ):
+        if budget < 1 or history < 1:
+            raise ValueError("budget and history must be >= 1")
+        self.scene = scene
+        self.goals = goals
+        self.tau = float(tau)
+        self.history = int(history)
+        self.budget = int(budget)
+        self.observe = observe
+        self.rng = np.random.default_rng(0) if rng is None else rng
+        self.goal_key = goal_key
+
+    # ---- state --------------------------------------------------------------------
+    def reset(self, X_BP: np.ndarray) -> float:
+        """Start at X_BP (projected onto the skin); returns the observed d_goal."""
+        X = self.scene.project(X_BP)[0]
+        self.poses_B: list[np.ndarray] = [X]
+        self.graphs: list[GraphBatch] = [self._observe(X)]
+        self.goal_distances = [self._d_goal(self.graphs[-1])]
+        self.actions = 0
+        self.last_action = np.zeros(6)
+        self.success = bool(self.goal_distances[-1] <= self.tau)
+        return self.goal_distances[-1]
+
+    @property
+    def X_BP(self) -> np.ndarray:
+        return self.poses_B[-1]
+
+    @property
+    def done(self) -> bool:
+        return self.success or self.actions >= self.budget
+
+    def _observe(self, X_BP: np.ndarray) -> GraphBatch:
+        graph = self.scene.sense(X_BP[None])
+        return graph if self.observe is None else self.observe(graph, self.rng)
+
+    def _d_goal(self, graph: GraphBatch) -> float:
+        return float(batch_goal_distance(graph, self.goals)[0])
+
+    # ---- acting -------------------------------------------------------------------
+    def step(self, A: np.ndarray) -> bool:
+        """Execute relative action A (4, 4) (probe frame); returns success.
+
+        Raises ValueError for a non-finite action or a finished trial.
+        """
+        A = np.asarray(A, float)
+        if A.shape != (4, 4) or not np.isfinite(A).all():
+            raise ValueError("an action must be a finite 4x4 transform")
+        if self.done:
+            raise ValueError("the trial is over (success or budget)")
+        X = self.scene.project(self.X_BP @ A)[0]
+        executed = np.linalg.inv(self.X_BP) @ X
+        self.last_action = encode_actions(executed)
+        self.poses_B.append(X)
+        self.graphs.append(self._observe(X))
+        self.goal_distances.append(self._d_goal(self.graphs[-1]))
+        self.actions += 1
+        self.success = bool(self.goal_distances[-1] <= self.tau)
+        return self.success
+
+    def execute_plan(self, actions: np.ndarray, horizon: int) -> int:
+        """Execute up to ``horizon`` planned relative actions (n, 4, 4), stopping at
+        success or the budget; returns how many were executed."""
+        done = 0
+        for A in actions[:horizon]:
+            if self.done:
+                break
+            self.step(A)
+            done += 1
+        return done
+
+    # ---- what the planner sees ----------------------------------------------------
+    def problem(self) -> PlanningProblem:
+        """The planner's input (module docstring); poses in C."""
+        H = self.history
+        n = len(self.graphs)
+        index = np.arange(n - H, n)
+        mask = index >= 0
+        index = np.maximum(index, 0)
+        graphs = [self.graphs[i] for i in index]
+        X_CB = self.scene.X_CB
+        return PlanningProblem(
+            history_presence=np.concatenate([g.presence for g in graphs]),
+            history_attributes=np.concatenate([g.attributes for g in graphs]),
+            history_pair_features=np.concatenate([g.pair_features for g in graphs]),
+            history_relations=np.concatenate([g.relations for g in graphs]),
+            history_poses=X_CB @ np.stack([self.poses_B[i] for i in index]),
+            history_mask=mask,
+            goals=self.goals,
+            last_action=self.last_action.copy(),
+            skin=self.scene.skin_model(),
+            goal_key=self.goal_key,
+            scene=self.scene,
+        )
+
+    def path_B(self) -> np.ndarray:
+        """(n, 3) executed face-centre positions in B."""
+        return np.stack(self.poses_B)[:, :3, 3]

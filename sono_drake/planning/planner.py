@@ -1,0 +1,582 @@
+"""Planning by recursive imagination (paper Sec. "Planning by Recursive Imagination").
+
+One planning iteration for many trials at once (``plan``):
+
+1. Candidates: C first actions per trial (6-D [translation mm, rotation vector rad]
+   in the probe frame of the current pose, ``data.samples.encode_actions``).  When
+   the trial's last executed action is non-zero, each candidate is that action plus
+   Gaussian noise (``PlannerConfig.sigma_translation_mm`` per translation component,
+   ``sigma_rotation_deg`` per rotation-vector component).  At a trial's start (last
+   action zero) the C candidates are translations of ``nominal_step_mm`` in C
+   directions spread evenly over the skin's tangent plane at the current face
+   centre (angles 2 pi c / C from the probe's lateral axis projected onto the
+   plane), plus the same noise.  The noise comes from one numpy Generator seeded by
+   ``random_seed`` and the call's ``seed``, so a plan is deterministic for a seed.
+2. Rollout: each candidate is an independent branch rolled out in K-step chunks;
+   every chunk of every live branch of every trial goes through the imaginer (the
+   world model, ``WorldModelImaginer``, or a perfect stand-in) in ONE batched call.
+   The next chunk's action comes from the last two predicted poses,
+   A = X_{s+K-1}^-1 X_{s+K}; the history is the latest H pairs including the
+   predictions.
+3. Termination, checking the predicted states of a chunk in temporal order: a
+   branch ends at its first goal match (d_goal <= tau against the trial's goal
+   graphs, ``graph.distance``; predicted relations are mapped back to the full
+   layout), just BEFORE an invalid state (``SkinModel.valid_poses``: the face
+   centre more than ``skin_band_mm`` off the skin or outside the abdomen window, the
+   beam tilted beyond the dataset's limit plus ``tilt_tolerance_deg``, the face
+   centre outside the label map's volume; or the predicted presence all empty; or a
+   non-finite value), or at ``max_states`` predicted states.  Finished branches
+   leave the batch.
+4. Selection: among the branches that reached the goal, the one with the shortest
+   predicted translational path from the current position to its goal match (paper
+   Eq. (shortest branch)); ties go to the lowest final d_goal.  When no branch
+   reaches the goal the status is NO_GOAL_REACHED and the fallback is the branch
+   whose best state has the lowest predicted d_goal, cut after that state (so the
+   robot moves toward the most goal-like imagined view); a branch without any valid
+   state is never chosen unless all are empty, in which case the plan holds only
+   the first candidate's first action.
+
+Frames: the planner works in each patient's canonical frame C (the frame the
+dataset stores and the model sees); ``SkinModel`` maps to B for the skin checks.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+from enum import StrEnum
+
+import numpy as np
+import torch
+
+from sono_drake.data.samples import decode_actions, encode_actions
+from sono_drake.graph.anatomy_graph import GraphBatch
+
+
+class PlanStatus(StrEnum):
+    GOAL_REACHED = "GOAL_REACHED"
+    NO_GOAL_REACHED = "NO_GOAL_REACHED"
+
+
+class BranchEnd(StrEnum):
+    GOAL = "goal"  # ended at its first predicted goal match
+    INVALID = "invalid"  # ended just before an invalid predicted state
+    LIMIT = "limit"  # reached max_states
+
+
+@dataclass(frozen=True)
+class PlannerConfig:
+    """Settings of one planning iteration (module docstring)."""
+
+    # Candidate first actions = branches per trial (paper: C = 8).
+    candidates: int = 8
+    # Imagination limit n_max: predicted states per branch (paper: 300 = 30 x K).
+    max_states: int = 300
+    # Gaussian noise on each translation component of a candidate (mm, probe frame).
+    sigma_translation_mm: float = 1.5
+    # Gaussian noise on each rotation-vector component of a candidate (deg).
+    sigma_rotation_deg: float = 1.5
+    # Step length of the trial-start candidates (mm; the dataset's typical step).
+    nominal_step_mm: float = 4.5
+    # A predicted face centre farther than this from the skin mesh is invalid (mm).
+    skin_band_mm: float = 10.0
+    # Predicted beams may exceed the dataset's tilt limit by this much (deg).
+    tilt_tolerance_deg: float = 5.0
+    # Seeds the candidate noise (combined with the per-call seed).
+    random_seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.candidates < 1:
+            raise ValueError(f"PlannerConfig.candidates >= 1: {self.candidates}")
+        if self.max_states < 1:
+            raise ValueError(f"PlannerConfig.max_states >= 1: {self.max_states}")
+        for name in (
+            "sigma_translation_mm",
+            "sigma_rotation_deg",
+            "skin_band_mm",
+            "tilt_tolerance_deg",
+        ):
+            value = getattr(self, name)
+            if not np.isfinite(value) or value < 0:
+                raise ValueError(f"PlannerConfig.{name} must be >= 0, got {value}")
+        if not self.nominal_step_mm > 0:
+            raise ValueError(
+                f"PlannerConfig.nominal_step_mm must be > 0: {self.nominal_step_mm}"
+            )
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+@dataclass
+class SkinModel:
+    """What the planner needs of one patient's body to reject imagined poses.
+
+    Args:
+        X_CB: B -> C of the patient (4, 4).
+        surface: the patient's BodySurface (frame B).
+        region: the accessible (theta, height) window (``BodySurface.abdomen_region``).
+        max_tilt_rad: the dataset's beam tilt limit.
+        volume_bounds_B: (2, 3) lower / upper corner of the label map in B (metres);
+            None skips the volume check.
+    """
+
+    X_CB: np.ndarray
+    surface: object
+    region: dict
+    max_tilt_rad: float
+    volume_bounds_B: np.ndarray | None = None
+
+    def to_B(self, X_CP: np.ndarray) -> np.ndarray:
+        return np.linalg.inv(self.X_CB) @ X_CP
+
+    def valid_poses(
+        self, X_CP: np.ndarray, skin_band_m: float, tilt_tolerance_rad: float
+    ) -> np.ndarray:
+        """(n,) bool: on the skin band, in the window, within tilt and volume."""
+        X_BP = self.to_B(np.asarray(X_CP, float).reshape(-1, 4, 4))
+        ok = np.isfinite(X_BP).all(axis=(1, 2))
+        X_BP = np.where(ok[:, None, None], X_BP, np.eye(4))
+        p = X_BP[:, :3, 3]
+        closest, normals, distance = self.surface.closest_points(p)
+        theta, height = self.surface.point_to_param(closest)
+        ok &= distance <= skin_band_m
+        ok &= (theta >= self.region["theta"][0]) & (theta <= self.region["theta"][1])
+        ok &= (height >= self.region["height"][0]) & (
+            height <= self.region["height"][1]
+        )
+        cos_tilt = np.einsum("ni,ni->n", X_BP[:, :3, 2], -normals)
+        ok &= np.arccos(np.clip(cos_tilt, -1, 1)) <= self.max_tilt_rad + (
+            tilt_tolerance_rad
+        )
+        if self.volume_bounds_B is not None:
+            lo, hi = self.volume_bounds_B
+            ok &= ((p >= lo) & (p <= hi)).all(axis=1)
+        return ok
+
+    def tangent_directions(self, X_CP: np.ndarray, count: int) -> np.ndarray:
+        """(count, 3) unit directions in the probe frame spread evenly over the
+        skin's tangent plane at the face centre of X_CP (4, 4)."""
+        X_BP = self.to_B(np.asarray(X_CP, float))
+        _, normal, _ = self.surface.closest_points(X_BP[None, :3, 3])
+        n_P = X_BP[:3, :3].T @ normal[0]
+        e1 = np.array([1.0, 0.0, 0.0]) - n_P[0] * n_P
+        if np.linalg.norm(e1) < 1e-6:
+            e1 = np.array([0.0, 1.0, 0.0]) - n_P[1] * n_P
+        e1 /= np.linalg.norm(e1)
+        e2 = np.cross(n_P, e1)
+        angles = 2 * np.pi * np.arange(count) / count
+        return np.cos(angles)[:, None] * e1 + np.sin(angles)[:, None] * e2
+
+
+@dataclass
+class PlanningProblem:
+    """One trial's state at a planning iteration (graphs in the FULL relation layout).
+
+    history_*: the latest H observed graphs (H, ...), oldest first, current last;
+    history_poses (H, 4, 4) X_CP; history_mask (H,) False where padded (the padding
+    the training samples use: the first observation repeated).
+    goals: the goal graphs (M real graphs; a GraphBatch, full layout).
+    last_action: (6,) the last executed action, encoded; zeros at a trial's start.
+    goal_key: any hashable naming the goal set (lets an imaginer cache its tokens).
+    scene: the patient's true anatomy, for imaginers that sense it (the oracle).
+    """
+
+    history_presence: np.ndarray
+    history_attributes: np.ndarray
+    history_pair_features: np.ndarray
+    history_relations: np.ndarray
+    history_poses: np.ndarray
+    history_mask: np.ndarray
+    goals: GraphBatch
+    last_action: np.ndarray
+    skin: SkinModel
+    goal_key: object = None
+    scene: object = None
+
+    @property
+    def current_pose(self) -> np.ndarray:
+        return np.asarray(self.history_poses[-1], float)
+
+
+@dataclass
+class Branch:
+    """One imagined branch: its first action and predicted states (frame C)."""
+
+    first_action: np.ndarray  # (6,)
+    poses: np.ndarray  # (n, 4, 4) predicted X_CP
+    goal_distance: np.ndarray  # (n,) predicted d_goal
+    presence: np.ndarray  # (n, N) predicted presence
+    end: BranchEnd
+    # Translational path length from the current pose to the last kept state (m).
+    path_length_m: float
+
+    @property
+    def reached_goal(self) -> bool:
+        return self.end == BranchEnd.GOAL
+
+
+@dataclass
+class Plan:
+    """Result of one planning iteration for one trial."""
+
+    status: PlanStatus
+    chosen: int
+    branches: list[Branch]
+    # The poses to follow (n, 4, 4) in C: the chosen branch up to its goal match, or
+    # (fallback) up to its lowest-d_goal state.
+    poses: np.ndarray
+    # Relative actions (n, 4, 4) between consecutive poses, from the current pose.
+    actions: np.ndarray = field(default_factory=lambda: np.zeros((0, 4, 4)))
+
+
+@dataclass
+class ChunkPrediction:
+    """K predicted states per live branch (numpy, physical units, full layout)."""
+
+    presence: np.ndarray  # (B, K, N) bool
+    attributes: np.ndarray  # (B, K, N, A)
+    pair_features: np.ndarray  # (B, K, P, F)
+    relations: np.ndarray  # (B, K, R_full) bool
+    poses: np.ndarray  # (B, K, 4, 4) X_CP float64
+    extra: dict = field(default_factory=dict)  # imaginer-private (e.g. tensors)
+
+
+# ---- the world model as an imaginer ----------------------------------------------
+class WorldModelImaginer:
+    """Batched chunk predictions with a WorldModel, reusing what does not change.
+
+    Goal tokens are encoded once per goal set (cached by ``goal_key``), the observed
+    history's SG embeddings once per planning iteration and trial (shared by its C
+    branches), and every predicted graph's embedding once (when it joins the
+    history); finished branches are dropped before anything is computed for them.
+    """
+
+    def __init__(self, model, cache_goals: bool = True):
+        self.model = model.eval()
+        self.history = model.config.history
+        self.future = model.config.future
+        self.slots = torch.as_tensor(model.relation_slots, dtype=torch.long)
+        schema = model.schema
+        self.layout_size = schema.num_relations
+        self.pairs = torch.as_tensor(schema.pairs, dtype=torch.long).reshape(-1, 2)
+        self.slot_nodes = model.relation_nodes
+        self.cache_goals = cache_goals
+        self._goal_cache: dict = {}
+        self.batch_sizes: list[int] = []
+
+    def _goal_tokens(self, problem: PlanningProblem, M: int):
+        key = problem.goal_key
+        if self.cache_goals and key is not None and key in self._goal_cache:
+            return self._goal_cache[key]
+        goals = problem.goals
+        n = min(len(goals), M)
+
+        def t(a):  # (M', ...) -> (1, M, ...) float32, zero-padded to M goals
+            a = np.asarray(a, np.float32)[:n]
+            a = np.concatenate([a, np.zeros((M - n,) + a.shape[1:], np.float32)])
+            return torch.from_numpy(a)[None]
+
+        tokens = self.model.encode_goals(
+            t(goals.presence),
+            t(goals.attributes),
+            t(goals.pair_features),
+            t(goals.relations)[..., self.slots],
+        )[0]  # (M, d)
+        mask = torch.arange(M) < n
+        if self.cache_goals and key is not None:
+            self._goal_cache[key] = (tokens, mask)
+        return tokens, mask
+
+    @torch.inference_mode()
+    def start(self, problems: list[PlanningProblem], branch_trial: np.ndarray):
+        M = max(len(p.goals) for p in problems)
+        goals = [self._goal_tokens(p, M) for p in problems]
+        goal_tokens = torch.stack([g[0] for g in goals])  # (T, M, d)
+        goal_mask = torch.stack([g[1] for g in goals])  # (T, M)
+
+        def stack(key):
+            return torch.from_numpy(
+                np.stack([np.asarray(getattr(p, key), np.float32) for p in problems])
+            )
+
+        embeddings = self.model.encode_graphs(
+            stack("history_presence"),
+            stack("history_attributes"),
+            stack("history_pair_features"),
+            stack("history_relations")[..., self.slots],
+        )  # (T, H, d)
+        index = torch.from_numpy(branch_trial)
+        return {
+            "embeddings": embeddings[index],  # (B, H, d)
+            "poses": np.stack([p.history_poses for p in problems])[branch_trial],
+            "mask": torch.from_numpy(
+                np.stack([np.asarray(p.history_mask, bool) for p in problems])
+            )[index],
+            "trial": branch_trial.copy(),
+            "goal_tokens": goal_tokens,
+            "goal_mask": goal_mask,
+        }
+
+    @torch.inference_mode()
+    def predict(self, state: dict, actions: np.ndarray) -> ChunkPrediction:
+        model = self.model
+        self.batch_sizes.append(len(actions))
+        poses = state["poses"]  # (B, H, 4, 4) float64
+        current = poses[:, -1]
+        relative = np.linalg.inv(current)[:, None] @ poses  # (B, H, 4, 4)
+        tokens = model.encode_states(
+            state["embeddings"], torch.from_numpy(relative.astype(np.float32))
+        )
+        trial = torch.from_numpy(state["trial"])
+        out = model.predict(
+            tokens,
+            state["mask"],
+            torch.from_numpy(np.asarray(actions, np.float32)),
+            state["goal_tokens"][trial],
+            state["goal_mask"][trial],
+        )
+        presence = out["presence_logits"] > 0  # (B, K, N)
+        attributes = out["attributes"] * presence[..., None]
+        both = presence[..., self.pairs[:, 0]] & presence[..., self.pairs[:, 1]]
+        pair_features = out["pair_features"] * both[..., None]
+        visible = (
+            presence[..., self.slot_nodes[:, 0]] & presence[..., self.slot_nodes[:, 1]]
+        )
+        relations = (out["relation_logits"] > 0) & visible  # (B, K, R) pruned
+        full = np.zeros(relations.shape[:2] + (self.layout_size,), bool)
+        full[..., self.slots.numpy()] = relations.numpy()
+        predicted = current[:, None] @ out["delta"].double().numpy()  # (B, K, 4, 4)
+        return ChunkPrediction(
+            presence=presence.numpy(),
+            attributes=attributes.numpy(),
+            pair_features=pair_features.numpy(),
+            relations=full,
+            poses=predicted,
+            extra={
+                "presence": presence,
+                "attributes": attributes,
+                "pair_features": pair_features,
+                "relations": relations,
+            },
+        )
+
+    @torch.inference_mode()
+    def advance(self, state: dict, keep: np.ndarray, prediction: ChunkPrediction):
+        H = self.history
+        index = torch.from_numpy(np.flatnonzero(keep))
+        extra = prediction.extra
+        new = self.model.encode_graphs(
+            extra["presence"][index].float(),
+            extra["attributes"][index],
+            extra["pair_features"][index],
+            extra["relations"][index].float(),
+        )  # (b, K, d)
+        K = new.shape[1]
+        mask = state["mask"][index]
+        return {
+            "embeddings": torch.cat([state["embeddings"][index], new], 1)[:, -H:],
+            "poses": np.concatenate([state["poses"][keep], prediction.poses[keep]], 1)[
+                :, -H:
+            ],
+            "mask": torch.cat([mask, torch.ones(len(index), K, dtype=torch.bool)], 1)[
+                :, -H:
+            ],
+            "trial": state["trial"][keep],
+            "goal_tokens": state["goal_tokens"],
+            "goal_mask": state["goal_mask"],
+        }
+
+
+# ---- goal distance against per-branch goal sets ------------------------------------
+def _goal_distances(prediction: ChunkPrediction, trial, problems) -> np.ndarray:
+    """(B, K) d_goal of every predicted state against its own trial's goal set."""
+    from sono_drake.graph.distance import batch_goal_distance
+
+    B, K = prediction.presence.shape[:2]
+    out = np.empty((B, K))
+    schema = problems[0].goals.schema
+    for t in np.unique(trial):
+        rows = np.flatnonzero(trial == t)
+        states = GraphBatch(
+            prediction.presence[rows].reshape((-1,) + prediction.presence.shape[2:]),
+            prediction.attributes[rows].reshape(
+                (-1,) + prediction.attributes.shape[2:]
+            ),
+            prediction.pair_features[rows].reshape(
+                (-1,) + prediction.pair_features.shape[2:]
+            ),
+            prediction.relations[rows].reshape((-1,) + prediction.relations.shape[2:]),
+            schema=schema,
+        )
+        out[rows] = batch_goal_distance(states, problems[t].goals).reshape(len(rows), K)
+    return out
+
+
+# ---- candidates -----------------------------------------------------------------
+def candidate_actions(
+    problem: PlanningProblem, config: PlannerConfig, rng: np.random.Generator
+) -> np.ndarray:
+    """(C, 6) candidate first actions of one trial (module docstring, step 1)."""
+    C = config.candidates
+    noise = np.concatenate(
+        [
+            rng.normal(0.0, config.sigma_translation_mm, (C, 3)),
+            rng.normal(0.0, np.deg2rad(config.sigma_rotation_deg), (C, 3)),
+        ],
+        1,
+    )
+    last = np.asarray(problem.last_action, float).reshape(6)
+    if np.abs(last).max() > 1e-9:
+        return last[None] + noise
+    directions = problem.skin.tangent_directions(problem.current_pose, C)
+    base = np.zeros((C, 6))
+    base[:, :3] = config.nominal_step_mm * directions
+    return base + noise
+
+
+# ---- one planning iteration -----------------------------------------------------
+def plan(
+    problems: list[PlanningProblem],
+    imaginer,
+    tau: float,
+    config: PlannerConfig | None = None,
+    seed: int = 0,
+) -> list[Plan]:
+    """Plan every trial of ``problems`` together (module docstring).
+
+    Args:
+        imaginer: ``WorldModelImaginer`` or any object with the same ``future``,
+            ``start``, ``predict`` and ``advance``.
+        tau: the goal-match threshold (the dataset manifest's tau).
+        seed: combined with ``config.random_seed`` for the candidate noise.
+    Returns one Plan per problem.
+    """
+    config = PlannerConfig() if config is None else config
+    if not problems:
+        return []
+    rng = np.random.default_rng([config.random_seed, seed])
+    T, C = len(problems), config.candidates
+    first = np.concatenate([candidate_actions(p, config, rng) for p in problems])
+    branch_trial = np.repeat(np.arange(T), C)
+    n_branches = T * C
+    band = config.skin_band_mm * 1e-3
+    tilt_tolerance = np.deg2rad(config.tilt_tolerance_deg)
+
+    # Per branch: kept predicted poses / d_goal / presence chunks, and its end.
+    kept_poses: list[list] = [[] for _ in range(n_branches)]
+    kept_d: list[list] = [[] for _ in range(n_branches)]
+    kept_presence: list[list] = [[] for _ in range(n_branches)]
+    ends: list[BranchEnd | None] = [None] * n_branches
+    counts = np.zeros(n_branches, int)
+
+    live = np.arange(n_branches)  # branch ids of the batch rows
+    state = imaginer.start(problems, branch_trial)
+    actions = first
+    while len(live):
+        prediction = imaginer.predict(state, actions)
+        trial = branch_trial[live]
+        B, K = prediction.presence.shape[:2]
+        d_goal = _goal_distances(prediction, trial, problems)  # (B, K)
+        valid = np.ones((B, K), bool)
+        for t in np.unique(trial):
+            rows = np.flatnonzero(trial == t)
+            valid[rows] = (
+                problems[t]
+                .skin.valid_poses(
+                    prediction.poses[rows].reshape(-1, 4, 4),
+                    band,
+                    tilt_tolerance,
+                )
+                .reshape(len(rows), K)
+            )
+        finite = (
+            np.isfinite(prediction.poses).all(axis=(2, 3))
+            & np.isfinite(prediction.attributes).all(axis=(2, 3))
+            & np.isfinite(prediction.pair_features).all(axis=(2, 3))
+            & np.isfinite(d_goal)
+        )
+        valid &= finite & prediction.presence.any(axis=2)
+        match = valid & (d_goal <= tau)
+        room = config.max_states - counts[live]  # states each branch may still add
+        keep_rows = np.zeros(B, bool)
+        for row in range(B):
+            b = live[row]
+            first_invalid = np.flatnonzero(~valid[row])
+            first_match = np.flatnonzero(match[row])
+            stop = K
+            end = None
+            if len(first_invalid):
+                stop, end = int(first_invalid[0]), BranchEnd.INVALID
+            if len(first_match) and first_match[0] < stop:
+                stop, end = int(first_match[0]) + 1, BranchEnd.GOAL
+            if stop > room[row]:  # the imagination limit comes first
+                stop, end = int(room[row]), BranchEnd.LIMIT
+            elif end is None and stop == room[row]:
+                end = BranchEnd.LIMIT
+            if stop:
+                kept_poses[b].append(prediction.poses[row, :stop])
+                kept_d[b].append(d_goal[row, :stop])
+                kept_presence[b].append(prediction.presence[row, :stop])
+                counts[b] += stop
+            if end is None:
+                keep_rows[row] = True
+            else:
+                ends[b] = end
+        if not keep_rows.any():
+            break
+        last_two = prediction.poses[keep_rows, -2:]  # (b, 2, 4, 4)
+        actions = encode_actions(np.linalg.inv(last_two[:, 0]) @ last_two[:, 1])
+        state = imaginer.advance(state, keep_rows, prediction)
+        live = live[keep_rows]
+
+    return [
+        _select(problems[t], first, kept_poses, kept_d, kept_presence, ends, t, C)
+        for t in range(T)
+    ]
+
+
+def _select(problem, first, kept_poses, kept_d, kept_presence, ends, t, C) -> Plan:
+    """Build the branches of trial t and choose (module docstring, step 4)."""
+    N = problem.goals.presence.shape[1]
+    p0 = problem.current_pose[:3, 3]
+    branches = []
+    for b in range(t * C, (t + 1) * C):
+        poses = np.concatenate(kept_poses[b]) if kept_poses[b] else np.zeros((0, 4, 4))
+        d = np.concatenate(kept_d[b]) if kept_d[b] else np.zeros(0)
+        presence = (
+            np.concatenate(kept_presence[b]) if kept_presence[b] else np.zeros((0, N))
+        )
+        points = np.concatenate([p0[None], poses[:, :3, 3]])
+        length = float(np.linalg.norm(np.diff(points, axis=0), axis=1).sum())
+        branches.append(
+            Branch(
+                first_action=first[b],
+                poses=poses,
+                goal_distance=d,
+                presence=presence,
+                end=ends[b] or BranchEnd.LIMIT,
+                path_length_m=length,
+            )
+        )
+    reaching = [j for j, br in enumerate(branches) if br.reached_goal]
+    if reaching:
+        chosen = min(
+            reaching,
+            key=lambda j: (branches[j].path_length_m, branches[j].goal_distance[-1]),
+        )
+        status, poses = PlanStatus.GOAL_REACHED, branches[chosen].poses
+    else:
+        status = PlanStatus.NO_GOAL_REACHED
+        nonempty = [j for j, br in enumerate(branches) if len(br.poses)]
+        if nonempty:
+            chosen = min(nonempty, key=lambda j: branches[j].goal_distance.min())
+            best = int(np.argmin(branches[chosen].goal_distance))
+            poses = branches[chosen].poses[: best + 1]
+        else:
+            chosen = 0
+            poses = problem.current_pose[None] @ decode_actions(first[t * C])[None]
+    previous = np.concatenate([problem.current_pose[None], poses[:-1]])
+    actions = np.linalg.inv(previous) @ poses
+    return Plan(
+        status=status, chosen=chosen, branches=branches, poses=poses, actions=actions
+    )
