@@ -32,6 +32,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "dataset": ("dataset", "target views, trajectories and SG-pose samples"),
     "train": ("train", "train the scene-graph world model"),
     "eval-prediction": ("eval_prediction", "prediction accuracy (paper Table I)"),
+    "eval-navigation": ("eval_navigation", "closed-loop navigation (paper Table II)"),
     "run": ("run", "simulate one Drake scenario"),
 }
 

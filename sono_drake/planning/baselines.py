@@ -12,11 +12,12 @@
   next is tried.  When no neighbour improves, one random-walk move escapes the
   local minimum.  Success is checked after every executed move, probes included.
 - ``OracleImaginer``: a perfect world model with the planner's interface: for a
-  branch's action A it imagines exactly what executing A repeatedly would give, the
-  pose X_{k+1} = project(X_k A) on the skin constraint and the TRUE graph of the
-  label map there (``PatientScene``).  The same planner (candidates, chunks,
-  termination, selection) runs on it, so it bounds what better imagination alone
-  can give the learned model.
+  branch's action A it imagines the skin-constrained motion of executing A
+  repeatedly, X_k = poses_from_q(q_0 + k dq) with dq the skin-parameter change of
+  one executed step (project(X_0 A); clamped to the window and tilt limit), and the
+  TRUE graph of the label map at every imagined pose (``PatientScene``).  The same
+  planner (candidates, chunks, termination, selection) runs on it, so it bounds
+  what better imagination alone can give the learned model.
 """
 
 from __future__ import annotations
@@ -83,21 +84,34 @@ class OracleImaginer:
         return {"poses": poses, "trial": branch_trial.copy(), "problems": problems}
 
     def predict(self, state: dict, actions: np.ndarray) -> ChunkPrediction:
+        from sono_drake.trajectories.skin_poses import clamp_q, poses_from_q
+
         self.batch_sizes.append(len(actions))
         A = decode_actions(np.asarray(actions, float))  # (B, 4, 4)
         B, K = len(A), self.future
         poses = np.zeros((B, K, 4, 4))
         trial = state["trial"]
+        scenes = [p.scene for p in state["problems"]]
+        keys = np.array([id(scenes[t]) for t in trial])
         graphs = {}
-        for t in np.unique(trial):
-            rows = np.flatnonzero(trial == t)
-            scene = state["problems"][t].scene
+        for key in dict.fromkeys(keys.tolist()):
+            rows = np.flatnonzero(keys == key)
+            scene = scenes[trial[rows[0]]]
             X_BC = np.linalg.inv(scene.X_CB)
-            X = X_BC @ state["poses"][rows]
-            for k in range(K):
-                X = scene.project(X @ A[rows])
-                poses[rows, k] = scene.X_CB @ X
-            graphs[t] = (rows, scene.sense((X_BC @ poses[rows]).reshape(-1, 4, 4)))
+            X = X_BC @ state["poses"][rows]  # (b, 4, 4) on the skin
+            # One executed step in skin parameters, then repeated K times.
+            q0 = self._q(scene, X)
+            dq = self._q(scene, scene.project(X @ A[rows])) - q0
+            dq[:, 2] = (dq[:, 2] + np.pi) % (2 * np.pi) - np.pi
+            steps = np.arange(1, K + 1)[None, :, None]
+            q = clamp_q(
+                (q0[:, None] + steps * dq[:, None]).reshape(-1, 5),
+                scene.region,
+                scene.max_tilt_rad,
+            )
+            X_BP, _, _ = poses_from_q(scene.surface, q)
+            poses[rows] = (scene.X_CB @ X_BP).reshape(len(rows), K, 4, 4)
+            graphs[key] = (rows, scene.sense(X_BP))
         schema_graph = next(iter(graphs.values()))[1]
         out = {
             key: np.zeros((B, K) + getattr(schema_graph, key).shape[1:], np.float32)
@@ -115,6 +129,12 @@ class OracleImaginer:
             relations=out["relations"] > 0.5,
             poses=poses,
         )
+
+    @staticmethod
+    def _q(scene, X_BP):
+        from sono_drake.trajectories.skin_poses import q_from_poses
+
+        return q_from_poses(scene.surface, X_BP)
 
     def advance(self, state: dict, keep: np.ndarray, prediction: ChunkPrediction):
         return {

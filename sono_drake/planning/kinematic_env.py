@@ -50,7 +50,8 @@ class PatientScene:
 
     @classmethod
     def from_record(cls, record: dict, sensing, X_CB, max_tilt_rad, cache_dir=None):
-        """From a dataset manifest's patient record {labels, label_map, ct, body}."""
+        """From a dataset manifest's patient record {labels, label_map, ct, body}
+        (``sensing`` None: geometry only, no extractor)."""
         from sono_drake.anatomy.nifti import load_label_volume
         from sono_drake.anatomy.surface import BodySurface
 
@@ -61,7 +62,8 @@ class PatientScene:
             body=record.get("body"),
         )
         surface = BodySurface.from_volume(volume, cache_dir=cache_dir)
-        return cls(volume, surface, sensing.extractor(), X_CB, max_tilt_rad)
+        extractor = None if sensing is None else sensing.extractor()
+        return cls(volume, surface, extractor, X_CB, max_tilt_rad)
 
     def skin_model(self) -> SkinModel:
         if getattr(self, "_skin", None) is None:

@@ -387,7 +387,14 @@ class WorldModelImaginer:
         }
 
 
-# ---- goal distance against per-branch goal sets ------------------------------------
+# ---- goal distance and validity, grouped by shared goal sets / skins --------------
+def _groups(objects: list, trial: np.ndarray) -> list[np.ndarray]:
+    """Rows of ``trial`` grouped by the identity of objects[trial] (shared goal
+    sets or skins of trials on one patient are checked in one call)."""
+    keys = np.array([id(objects[t]) for t in trial])
+    return [np.flatnonzero(keys == k) for k in dict.fromkeys(keys.tolist())]
+
+
 def _goal_distances(prediction: ChunkPrediction, trial, problems) -> np.ndarray:
     """(B, K) d_goal of every predicted state against its own trial's goal set."""
     from sono_drake.graph.distance import batch_goal_distance
@@ -395,21 +402,37 @@ def _goal_distances(prediction: ChunkPrediction, trial, problems) -> np.ndarray:
     B, K = prediction.presence.shape[:2]
     out = np.empty((B, K))
     schema = problems[0].goals.schema
-    for t in np.unique(trial):
-        rows = np.flatnonzero(trial == t)
+    goals = [p.goals for p in problems]
+
+    def flat(a, rows):
+        return a[rows].reshape((-1,) + a.shape[2:])
+
+    for rows in _groups(goals, trial):
         states = GraphBatch(
-            prediction.presence[rows].reshape((-1,) + prediction.presence.shape[2:]),
-            prediction.attributes[rows].reshape(
-                (-1,) + prediction.attributes.shape[2:]
-            ),
-            prediction.pair_features[rows].reshape(
-                (-1,) + prediction.pair_features.shape[2:]
-            ),
-            prediction.relations[rows].reshape((-1,) + prediction.relations.shape[2:]),
+            flat(prediction.presence, rows),
+            flat(prediction.attributes, rows),
+            flat(prediction.pair_features, rows),
+            flat(prediction.relations, rows),
             schema=schema,
         )
-        out[rows] = batch_goal_distance(states, problems[t].goals).reshape(len(rows), K)
+        distances = batch_goal_distance(states, goals[trial[rows[0]]])
+        out[rows] = distances.reshape(len(rows), K)
     return out
+
+
+def _valid_states(prediction, trial, problems, band, tilt_tolerance) -> np.ndarray:
+    """(B, K) SkinModel validity of every predicted pose (module docstring)."""
+    B, K = prediction.presence.shape[:2]
+    valid = np.ones((B, K), bool)
+    skins = [p.skin for p in problems]
+    for rows in _groups(skins, trial):
+        poses = prediction.poses[rows].reshape(-1, 4, 4)
+        valid[rows] = (
+            skins[trial[rows[0]]]
+            .valid_poses(poses, band, tilt_tolerance)
+            .reshape(len(rows), K)
+        )
+    return valid
 
 
 # ---- candidates -----------------------------------------------------------------
@@ -477,18 +500,7 @@ def plan(
         trial = branch_trial[live]
         B, K = prediction.presence.shape[:2]
         d_goal = _goal_distances(prediction, trial, problems)  # (B, K)
-        valid = np.ones((B, K), bool)
-        for t in np.unique(trial):
-            rows = np.flatnonzero(trial == t)
-            valid[rows] = (
-                problems[t]
-                .skin.valid_poses(
-                    prediction.poses[rows].reshape(-1, 4, 4),
-                    band,
-                    tilt_tolerance,
-                )
-                .reshape(len(rows), K)
-            )
+        valid = _valid_states(prediction, trial, problems, band, tilt_tolerance)
         finite = (
             np.isfinite(prediction.poses).all(axis=(2, 3))
             & np.isfinite(prediction.attributes).all(axis=(2, 3))

@@ -1,0 +1,98 @@
+"""Closed-loop navigation of a checkpoint on a dataset's test patients, the paper's
+Table II protocol (sono_drake/evaluation/navigation.py pins every definition):
+starts drawn with the dataset's start-region rule, spread over the test patients;
+the recursive-imagination planner (world_model), its perfect-imagination bound
+(oracle) and model-free baselines (greedy, random) in the same kinematic
+environment; execute h = 1, 5, 10 planned steps before replanning; budget 150
+actions; success only on an observed goal match; near / far split at the median d0
+of the training trajectories.
+
+Writes DIR/navigation.json, DIR/navigation_trials.json, DIR/navigation_config.json,
+DIR/navigation.md (beside the paper's Table II), DIR/navigation_paths.png and
+DIR/navigation_success.png.  --checkpoint defaults to the shipped
+models/checkpoints/small when it exists.  Example:
+
+  sono-drake eval-navigation --dataset out/dataset --out out/navigation \\
+      --planner world_model oracle greedy random --trials 120 --execute 1 5 10
+"""
+
+from __future__ import annotations
+
+import argparse
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--checkpoint",
+        default=None,
+        help="checkpoint folder (default: models/checkpoints/small when shipped)",
+    )
+    parser.add_argument("--dataset", required=True, help="SG-pose dataset folder")
+    parser.add_argument("--out", required=True, help="output folder")
+    parser.add_argument(
+        "--trials", type=int, default=120, help="trials per target (default 120)"
+    )
+    parser.add_argument(
+        "--execute",
+        type=int,
+        nargs="+",
+        default=[1, 5, 10],
+        help="execution horizons h (default 1 5 10)",
+    )
+    parser.add_argument(
+        "--planner",
+        nargs="+",
+        default=["world_model"],
+        choices=["world_model", "oracle", "greedy", "random"],
+        help="planners to run (default world_model)",
+    )
+    parser.add_argument("--budget", type=int, default=150, help="actions per trial")
+    parser.add_argument("--seed", type=int, default=0, help="seed (default 0)")
+    parser.add_argument("--threads", type=int, default=None, help="torch threads")
+    parser.add_argument("--cache-dir", default=None, help="skin-mesh cache")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def main(args: argparse.Namespace) -> int:
+    from sono_drake.evaluation.navigation import (
+        NavigationConfig,
+        NavigationEvalError,
+        default_checkpoint,
+        evaluate_navigation,
+    )
+
+    for name in ("trials", "budget", "threads"):
+        value = getattr(args, name)
+        if value is not None and value < 1:
+            raise NavigationEvalError(f"--{name} must be >= 1")
+    if min(args.execute) < 1:
+        raise NavigationEvalError("--execute horizons must be >= 1")
+    checkpoint = args.checkpoint
+    if checkpoint is None:
+        checkpoint = default_checkpoint()
+    config = NavigationConfig(
+        trials=args.trials,
+        execute=tuple(dict.fromkeys(args.execute)),
+        planners=tuple(dict.fromkeys(args.planner)),
+        budget=args.budget,
+        seed=args.seed,
+    )
+    result = evaluate_navigation(
+        checkpoint,
+        args.dataset,
+        args.out,
+        config,
+        cache_dir=args.cache_dir,
+        threads=args.threads,
+        progress=not args.no_progress,
+    )
+    for planner, targets in result.items():
+        for target, horizons in targets.items():
+            cells = ", ".join(
+                f"{key.replace('execute_', 'h=')}: {entry['overall']['successes']}/"
+                f"{entry['overall']['trials']}"
+                for key, entry in horizons.items()
+            )
+            print(f"{planner} {target}: {cells}")
+    print(f"-> {args.out}/navigation.md")
+    return 0

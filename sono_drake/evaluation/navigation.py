@@ -1,0 +1,772 @@
+"""Closed-loop navigation on held-out patients (the paper's Table II protocol).
+
+Definitions the paper leaves open, pinned here:
+
+- Trials: per target organ ``trials`` (paper: 120) spread evenly over the dataset's
+  TEST patients (patient i gets trials // P, the first trials % P one more).  Start
+  poses are drawn with the dataset's start-region rule (``trajectories.paths.
+  sample_start_poses`` with the manifest's PathConfig: the lower / mid abdomen
+  window, random array direction, tilt up to start_max_tilt_deg, at least
+  min_start_to_target_mm from every target view) from ``numpy.random.
+  default_rng((seed, 7919, patient index))``, with the starts' spacing lowered to
+  ``start_spacing_mm`` so that enough fit; starts whose OBSERVED graph already
+  matches the target's goal set are excluded.  The same starts serve every planner
+  and execution horizon.
+- d0: the surface-path distance from the start to the nearest hidden target-view
+  pose of the target: the length of the straight segment in the skin's (theta,
+  height) parameters mapped onto the skin (``surface_path_length``, 64 samples), the
+  minimum over the target's views.  d_split = the median d0 of the TRAINING
+  patients' trajectories (their start waypoint to the nearest view of their goal
+  set, the same measure), fixed before any trial runs; near: d0 <= d_split.
+- Goal poses never reach a planner: it gets the goal graphs (the patient's own goal
+  set for the target) and tau from the manifest; the poses are used for starts, d0
+  and the final position error only.
+- A trial: the environment (``planning.kinematic_env``) with a budget of 150
+  executed actions; the world-model and oracle planners plan, execute ``h`` planned
+  steps (1, 5 or 10), observe and replan; success = an observed goal match, checked
+  after every executed step.  All active trials of one (planner, h) are planned
+  together in one batch.  Greedy and random walk act per step (``planning.
+  baselines``).
+- Metrics per target, horizon and group (near, far, overall): successes / trials,
+  success rate (% of trials), actions to goal (executed actions until the first
+  observed match; mean and population sd over successes), final position error
+  (the minimum distance from the final face centre to the target's view positions,
+  mm; mean and sd over successes).
+
+Outputs: navigation.json (planner -> target -> "execute_<h>" -> "near" | "far" |
+"overall" -> {successes, trials, success_rate, actions_mean, actions_sd,
+final_error_mm_mean, final_error_mm_sd}; success_rate in %), navigation_trials.json
+(every trial), navigation_config.json (the resolved settings, planner config, tau,
+d_split), navigation.md (beside the paper's Table II), navigation_paths.png
+(executed paths and imagined branches on the skin map) and navigation_success.png
+(success rate vs d0 per planner).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+
+from sono_drake.errors import SonoDrakeError
+from sono_drake.planning.planner import PlannerConfig
+
+TARGETS = ("gallbladder", "pancreas")
+PLANNERS = ("world_model", "oracle", "greedy", "random")
+GROUPS = ("near", "far", "overall")
+METRICS = (
+    "successes",
+    "trials",
+    "success_rate",
+    "actions_mean",
+    "actions_sd",
+    "final_error_mm_mean",
+    "final_error_mm_sd",
+)
+
+# Paper Table II (held-out CT cases): target -> h -> group ->
+# (successes, trials, rate %, actions mean, sd, final error mm mean, sd).
+PAPER_TABLE_II = {
+    "gallbladder": {
+        1: {
+            "near": (52, 64, 81.25, 19.37, 11.76, 12.43, 11.86),
+            "far": (41, 56, 73.21, 37.51, 15.67, 16.25, 11.77),
+            "overall": (93, 120, 77.50, 27.37, 16.29, 14.11, 11.91),
+        },
+        5: {
+            "near": (22, 64, 34.38, 19.64, 15.84, 15.32, 13.29),
+            "far": (27, 56, 48.21, 38.59, 16.32, 12.14, 9.08),
+            "overall": (49, 120, 40.83, 30.08, 18.57, 13.56, 11.16),
+        },
+        10: {
+            "near": (25, 64, 39.06, 27.64, 28.30, 11.69, 9.60),
+            "far": (21, 56, 37.50, 42.76, 25.40, 13.38, 11.04),
+            "overall": (46, 120, 38.33, 34.54, 27.78, 12.46, 10.20),
+        },
+    },
+    "pancreas": {
+        1: {
+            "near": (52, 65, 80.00, 18.33, 10.57, 15.15, 8.11),
+            "far": (38, 55, 69.09, 33.18, 13.56, 13.10, 7.08),
+            "overall": (90, 120, 75.00, 24.60, 13.96, 14.28, 7.72),
+        },
+        5: {
+            "near": (19, 65, 29.23, 13.95, 22.02, 15.80, 9.58),
+            "far": (9, 55, 16.36, 46.89, 34.60, 19.77, 3.52),
+            "overall": (28, 120, 23.33, 24.54, 30.39, 17.08, 8.27),
+        },
+        10: {
+            "near": (21, 65, 32.31, 17.57, 21.42, 12.38, 7.97),
+            "far": (6, 55, 10.91, 58.00, 35.01, 16.80, 2.55),
+            "overall": (27, 120, 22.50, 26.56, 29.70, 13.36, 7.33),
+        },
+    },
+}
+
+# Seed stream of the navigation starts (kept apart from the dataset's own draws).
+_START_STREAM = 7919
+
+
+class NavigationEvalError(SonoDrakeError):
+    """The navigation evaluation cannot run on these inputs (one line)."""
+
+
+@dataclass(frozen=True)
+class NavigationConfig:
+    """Protocol settings (module docstring)."""
+
+    # Trials per target organ, spread over the test patients.
+    trials: int = 120
+    # Execution horizons h (planned steps executed before replanning).
+    execute: tuple[int, ...] = (1, 5, 10)
+    # Planners to run, a subset of PLANNERS.
+    planners: tuple[str, ...] = ("world_model",)
+    # Executed actions per trial.
+    budget: int = 150
+    # Seeds the starts, the planners' candidate noise and the baselines' moves.
+    seed: int = 0
+    # Minimum spacing of the starts' face centres (mm).
+    start_spacing_mm: float = 10.0
+    # Trials whose executed paths and imagined branches are drawn (per target).
+    pictures_per_target: int = 3
+    planner: PlannerConfig = field(default_factory=PlannerConfig)
+
+    def __post_init__(self) -> None:
+        if self.trials < 1 or self.budget < 1:
+            raise ValueError("NavigationConfig.trials and budget must be >= 1")
+        if not self.execute or min(self.execute) < 1:
+            raise ValueError(f"NavigationConfig.execute must be >= 1: {self.execute}")
+        unknown = [p for p in self.planners if p not in PLANNERS]
+        if unknown or not self.planners:
+            raise ValueError(
+                f"NavigationConfig.planners: unknown {unknown}; use {PLANNERS}"
+            )
+
+    def to_dict(self) -> dict:
+        data = asdict(self)
+        data["execute"] = list(self.execute)
+        data["planners"] = list(self.planners)
+        return data
+
+
+# ---- geometry -------------------------------------------------------------------
+def surface_path_length(surface, q0: np.ndarray, q1: np.ndarray, samples=64):
+    """Length (m) of the straight (theta, height) segment q0 -> q1 on the skin.
+
+    q0 (n, >= 2) and q1 (m, >= 2) skin parameters; returns (n, m).
+    """
+    q0 = np.asarray(q0, float).reshape(-1, q0.shape[-1])[:, :2]
+    q1 = np.asarray(q1, float).reshape(-1, q1.shape[-1])[:, :2]
+    s = np.linspace(0.0, 1.0, samples)
+    path = q0[:, None, None] + s[None, None, :, None] * (
+        q1[None, :, None] - q0[:, None, None]
+    )  # (n, m, S, 2)
+    points, _ = surface.param_to_point(
+        path[..., 0].ravel(), path[..., 1].ravel(), clip=True
+    )
+    points = points.reshape(path.shape[:3] + (3,))
+    return np.linalg.norm(np.diff(points, axis=2), axis=3).sum(axis=2)
+
+
+def start_distances(surface, X_BP_starts, X_BP_views) -> np.ndarray:
+    """(n,) d0: surface-path distance from each start to the nearest view (m)."""
+    from sono_drake.trajectories.skin_poses import q_from_poses
+
+    q_starts = q_from_poses(surface, np.asarray(X_BP_starts).reshape(-1, 4, 4))
+    q_views = q_from_poses(surface, np.asarray(X_BP_views).reshape(-1, 4, 4))
+    return surface_path_length(surface, q_starts, q_views).min(axis=1)
+
+
+# ---- metrics --------------------------------------------------------------------
+def summarize(records: list[dict], d_split_mm: float) -> dict:
+    """{near, far, overall} -> metrics (module docstring) from trial records with
+    d0_mm, success, actions, final_error_mm."""
+    out = {}
+    for group in GROUPS:
+        if group == "near":
+            chosen = [r for r in records if r["d0_mm"] <= d_split_mm]
+        elif group == "far":
+            chosen = [r for r in records if r["d0_mm"] > d_split_mm]
+        else:
+            chosen = list(records)
+        won = [r for r in chosen if r["success"]]
+        actions = np.array([r["actions"] for r in won], float)
+        errors = np.array([r["final_error_mm"] for r in won], float)
+
+        def stat(values, fn):
+            return round(float(fn(values)), 3) if len(values) else None
+
+        out[group] = {
+            "successes": len(won),
+            "trials": len(chosen),
+            "success_rate": round(100.0 * len(won) / len(chosen), 2)
+            if chosen
+            else None,
+            "actions_mean": stat(actions, np.mean),
+            "actions_sd": stat(actions, np.std),
+            "final_error_mm_mean": stat(errors, np.mean),
+            "final_error_mm_sd": stat(errors, np.std),
+        }
+    return out
+
+
+# ---- trials ---------------------------------------------------------------------
+@dataclass
+class TrialSpec:
+    """One trial: its patient, target, start and hidden view poses (frame B)."""
+
+    index: int
+    patient: str
+    patient_index: int
+    target: str
+    goal_set: int  # index into the test split's goal arrays
+    X_BP_start: np.ndarray
+    X_BP_views: np.ndarray
+    d0_mm: float
+
+
+_GOAL_BATCHES: dict = {}
+
+
+def _goal_batch(split, goal_set: int, schema):
+    """The goal graphs of a goal set (one shared object per split and set, so the
+    planner checks all trials of one goal set in one call)."""
+    from sono_drake.graph.anatomy_graph import GraphBatch
+
+    key = (id(split), goal_set)
+    if key in _GOAL_BATCHES:
+        return _GOAL_BATCHES[key]
+
+    mask = np.asarray(split.goal_mask[goal_set], bool)
+    arrays = [
+        np.asarray(getattr(split, f"goal_{key}")[goal_set])[mask]
+        for key in ("presence", "attributes", "pair_features", "relations")
+    ]
+    _GOAL_BATCHES[key] = GraphBatch(*arrays, schema=schema)
+    return _GOAL_BATCHES[key]
+
+
+def _make_env(spec: TrialSpec, scenes, split, schema, tau, history, budget, rng):
+    from sono_drake.planning.kinematic_env import KinematicEnv
+
+    env = KinematicEnv(
+        scenes[spec.patient],
+        _goal_batch(split, spec.goal_set, schema),
+        tau,
+        history,
+        budget=budget,
+        rng=rng,
+        goal_key=(spec.patient, spec.target),
+    )
+    env.reset(spec.X_BP_start)
+    return env
+
+
+def _record(spec: TrialSpec, env, d_split_mm: float) -> dict:
+    final = env.X_BP[:3, 3]
+    error = np.linalg.norm(spec.X_BP_views[:, :3, 3] - final, axis=1).min()
+    return {
+        "index": spec.index,
+        "patient": spec.patient,
+        "target": spec.target,
+        "d0_mm": round(spec.d0_mm, 3),
+        "group": "near" if spec.d0_mm <= d_split_mm else "far",
+        "success": bool(env.success),
+        "actions": int(env.actions),
+        "final_error_mm": round(1e3 * float(error), 3),
+        "final_goal_distance": round(float(env.goal_distances[-1]), 5),
+    }
+
+
+def run_planner_trials(
+    specs: list[TrialSpec],
+    envs: list,
+    imaginer,
+    tau: float,
+    horizon: int,
+    config: PlannerConfig,
+    seed: int,
+    keep_branches: set[int] = frozenset(),
+    progress=None,
+) -> dict[int, list]:
+    """Plan-execute-replan every trial together until all are done.
+
+    Returns {trial index: [first plan's branch poses (n, 4, 4) in C]} for the
+    trials in ``keep_branches`` (for pictures).
+    """
+    from sono_drake.planning.planner import plan
+
+    kept: dict[int, list] = {}
+    iteration = 0
+    while True:
+        active = [i for i, env in enumerate(envs) if not env.done]
+        if not active:
+            break
+        plans = plan(
+            [envs[i].problem() for i in active],
+            imaginer,
+            tau,
+            config,
+            seed=seed * 100_003 + iteration,
+        )
+        for i, result in zip(active, plans, strict=True):
+            if specs[i].index in keep_branches and specs[i].index not in kept:
+                kept[specs[i].index] = [b.poses for b in result.branches]
+            envs[i].execute_plan(result.actions, horizon)
+        iteration += 1
+        if progress is not None:
+            progress(sum(env.done for env in envs))
+    return kept
+
+
+def run_policy_trials(envs: list, step, config: PlannerConfig, seed: int) -> None:
+    """Greedy or random walk: ``step(env, rng, config)`` until each trial is done."""
+    for i, env in enumerate(envs):
+        rng = np.random.default_rng((seed, 104_729, i))
+        while not env.done:
+            step(env, rng, config)
+
+
+# ---- the protocol ---------------------------------------------------------------
+def default_checkpoint() -> Path | None:
+    """The shipped checkpoint (models/checkpoints/small) when it exists."""
+    path = Path(__file__).resolve().parents[2] / "models" / "checkpoints" / "small"
+    return path if (path / "model.json").exists() else None
+
+
+def _load_scenes(patients, split, manifest, sensing, tilt, cache_dir):
+    from sono_drake.planning.kinematic_env import PatientScene
+
+    scenes = {}
+    for p, pid in enumerate(patients):
+        record = manifest.get("patients", {}).get(pid)
+        if record is None:
+            raise NavigationEvalError(
+                f"the dataset manifest does not record where patient {pid}'s label "
+                "map is; rebuild it with this version"
+            )
+        try:
+            scenes[pid] = PatientScene.from_record(
+                record, sensing, split.patient_X_CB[p], tilt, cache_dir
+            )
+        except SonoDrakeError as error:
+            raise NavigationEvalError(f"patient {pid}: {error}") from None
+    return scenes
+
+
+def training_d_split(dataset, manifest, sensing, tilt, cache_dir) -> float:
+    """Median d0 (m) of the training trajectories (module docstring)."""
+    from sono_drake.data.store import DatasetSplit
+
+    train = DatasetSplit(Path(dataset), "train")
+    patients = manifest["splits"]["train"]["patients"]
+    scenes = _load_scenes(patients, train, manifest, None, tilt, cache_dir)
+    rows = np.asarray(train.trajectories)
+    d0 = []
+    for p, pid in enumerate(patients):
+        mine = rows[rows[:, 2] == p]
+        if not len(mine):
+            continue
+        X_BC = np.linalg.inv(np.asarray(train.patient_X_CB[p]))
+        starts = X_BC @ np.asarray(train.poses)[mine[:, 0]]
+        surface = scenes[pid].surface
+        for goal in np.unique(mine[:, 6]):
+            views = X_BC @ np.asarray(train.goal_poses[goal])[train.goal_mask[goal]]
+            chosen = mine[:, 6] == goal
+            d0.append(start_distances(surface, starts[chosen], views))
+    if not d0:
+        raise NavigationEvalError("the training split has no trajectories")
+    return float(np.median(np.concatenate(d0)))
+
+
+def draw_trials(manifest, split, scenes, targets, config: NavigationConfig, tau):
+    """TrialSpecs per target (module docstring), spread over the test patients."""
+    from sono_drake.graph.distance import batch_goal_distance
+    from sono_drake.trajectories.paths import PathConfig, sample_start_poses
+
+    patients = manifest["splits"]["test"]["patients"]
+    n_targets = len(manifest["targets"])
+    paths = PathConfig(**manifest["config"]["paths"])
+    specs = []
+    for p, pid in enumerate(patients):
+        scene = scenes[pid]
+        X_BC = np.linalg.inv(scene.X_CB)
+        views_all = np.concatenate(
+            [
+                X_BC @ np.asarray(split.goal_poses[g])[split.goal_mask[g]]
+                for g in range(p * n_targets, (p + 1) * n_targets)
+            ]
+        )
+        want = max(
+            config.trials // len(patients) + (p < config.trials % len(patients)), 0
+        )
+        rng = np.random.default_rng((config.seed, _START_STREAM, p))
+        settings = replace(
+            paths,
+            starts_per_patient=3 * want + 8,
+            min_start_spacing_mm=config.start_spacing_mm,
+        )
+        _, X_starts, _ = sample_start_poses(
+            scene.surface, views_all, scene.extractor.probe, settings, rng
+        )
+        X_starts = scene.project(X_starts[rng.permutation(len(X_starts))])
+        observed = scene.sense(X_starts)
+        for target in targets:
+            organ = manifest["targets"].index(target)
+            goal_set = p * n_targets + organ
+            goals = _goal_batch(split, goal_set, scene.extractor.schema)
+            d_goal = batch_goal_distance(observed, goals)
+            usable = np.flatnonzero(d_goal > tau)[:want]
+            views = (
+                X_BC @ np.asarray(split.goal_poses[goal_set])[split.goal_mask[goal_set]]
+            )
+            d0 = start_distances(scene.surface, X_starts[usable], views)
+            for k, s in enumerate(usable):
+                specs.append(
+                    TrialSpec(
+                        index=len(specs),
+                        patient=pid,
+                        patient_index=p,
+                        target=target,
+                        goal_set=goal_set,
+                        X_BP_start=X_starts[s],
+                        X_BP_views=views,
+                        d0_mm=1e3 * float(d0[k]),
+                    )
+                )
+    return specs
+
+
+def evaluate_navigation(
+    checkpoint: str | Path | None,
+    dataset: str | Path,
+    out_dir: str | Path,
+    config: NavigationConfig | None = None,
+    cache_dir: str | None = None,
+    threads: int | None = None,
+    progress: bool = True,
+) -> dict:
+    """Run the protocol (module docstring); writes the outputs, returns the JSON."""
+    import torch
+    from tqdm import tqdm
+
+    from sono_drake.atomic import atomic_write_json, prepare_output_dir
+    from sono_drake.data.store import DatasetSplit, dataset_sensing, read_manifest
+    from sono_drake.planning.baselines import (
+        OracleImaginer,
+        greedy_step,
+        random_walk_step,
+    )
+
+    config = NavigationConfig() if config is None else config
+    started = time.perf_counter()
+    if threads:
+        torch.set_num_threads(int(threads))
+    manifest = read_manifest(dataset)
+    sensing = dataset_sensing(manifest)
+    model, info = None, {}
+    if "world_model" in config.planners:
+        from sono_drake.learning.checkpoint import check_compatible, load_checkpoint
+
+        if checkpoint is None:
+            raise NavigationEvalError(
+                "the world_model planner needs --checkpoint (no shipped checkpoint "
+                "in models/checkpoints/small)"
+            )
+        model, info = load_checkpoint(checkpoint)
+        check_compatible(
+            info, manifest["sensing"], manifest.get("format"), f"dataset {dataset}"
+        )
+    history, future = int(manifest["history"]), int(manifest["future"])
+    if model is not None and (
+        history != model.config.history or future != model.config.future
+    ):
+        raise NavigationEvalError(
+            f"dataset H/K {history}/{future} differ from the model's "
+            f"{model.config.history}/{model.config.future}"
+        )
+    out_dir = prepare_output_dir(out_dir, "output folder")
+    targets = [t for t in TARGETS if t in manifest["targets"]]
+    if not targets:
+        raise NavigationEvalError("the dataset has neither gallbladder nor pancreas")
+    tau = float(manifest["tau"]["tau"])
+    tilt = np.deg2rad(manifest["config"]["paths"]["max_tilt_deg"])
+    test = DatasetSplit(Path(dataset), "test")
+    patients = manifest["splits"]["test"]["patients"]
+    d_split_mm = 1e3 * training_d_split(dataset, manifest, sensing, tilt, cache_dir)
+    scenes = _load_scenes(patients, test, manifest, sensing, tilt, cache_dir)
+    specs = draw_trials(manifest, test, scenes, targets, config, tau)
+    if not specs:
+        raise NavigationEvalError("no usable start pose on the test patients")
+    schema = sensing.schema
+    pictured = set()
+    for target in targets:
+        mine = [s.index for s in specs if s.target == target]
+        pictured |= set(mine[: config.pictures_per_target])
+
+    result: dict = {}
+    trials_out: dict = {}
+    branches_out: dict = {}
+    paths_out: dict = {}
+    for planner_name in config.planners:
+        result[planner_name] = {t: {} for t in targets}
+        horizons = config.execute if planner_name in ("world_model", "oracle") else (1,)
+        for horizon in horizons:
+            rng = np.random.default_rng((config.seed, 15_485_863, horizon))
+            envs = [
+                _make_env(s, scenes, test, schema, tau, history, config.budget, rng)
+                for s in specs
+            ]
+            bar = tqdm(
+                total=len(envs),
+                desc=f"{planner_name} h={horizon}",
+                unit="trial",
+                disable=not progress,
+            )
+
+            def update(done, bar=bar):
+                bar.n = done
+                bar.refresh()
+
+            kept = {}
+            if planner_name == "world_model":
+                from sono_drake.planning.planner import WorldModelImaginer
+
+                kept = run_planner_trials(
+                    specs,
+                    envs,
+                    WorldModelImaginer(model),
+                    tau,
+                    horizon,
+                    config.planner,
+                    config.seed,
+                    pictured if horizon == min(horizons) else set(),
+                    update,
+                )
+            elif planner_name == "oracle":
+                kept = run_planner_trials(
+                    specs,
+                    envs,
+                    OracleImaginer(future),
+                    tau,
+                    horizon,
+                    config.planner,
+                    config.seed,
+                    pictured if horizon == min(horizons) else set(),
+                    update,
+                )
+            else:
+                step = greedy_step if planner_name == "greedy" else random_walk_step
+                run_policy_trials(envs, step, config.planner, config.seed)
+            update(len(envs))
+            bar.close()
+            records = [
+                _record(s, e, d_split_mm) for s, e in zip(specs, envs, strict=True)
+            ]
+            for target in targets:
+                mine = [r for r in records if r["target"] == target]
+                summary = summarize(mine, d_split_mm)
+                # Greedy and random walk do not plan: one run serves every h.
+                for h in config.execute if horizons == (1,) else (horizon,):
+                    result[planner_name][target][f"execute_{h}"] = summary
+            trials_out.setdefault(planner_name, {})[f"execute_{horizon}"] = records
+            if horizon == min(horizons):
+                paths_out[planner_name] = {
+                    i: envs[i].path_B() for i in range(len(specs)) if i in pictured
+                }
+                branches_out[planner_name] = kept
+    seconds = time.perf_counter() - started
+    settings = {
+        "navigation": config.to_dict(),
+        "tau": tau,
+        "d_split_mm": round(d_split_mm, 3),
+        "history": history,
+        "future": future,
+        "checkpoint": str(checkpoint) if model is not None else None,
+        "checkpoint_parameters": info.get("parameters"),
+        "test_patients": patients,
+        "trials_per_target": {t: sum(s.target == t for s in specs) for t in targets},
+        "seconds": round(seconds, 1),
+    }
+    atomic_write_json(out_dir / "navigation.json", result)
+    atomic_write_json(out_dir / "navigation_trials.json", trials_out)
+    atomic_write_json(out_dir / "navigation_config.json", settings)
+    _write_markdown(out_dir / "navigation.md", result, targets, config, settings)
+    _write_paths_plot(
+        out_dir / "navigation_paths.png",
+        specs,
+        scenes,
+        paths_out,
+        branches_out,
+        pictured,
+    )
+    _write_success_plot(
+        out_dir / "navigation_success.png", trials_out, targets, d_split_mm
+    )
+    return result
+
+
+# ---- reports --------------------------------------------------------------------
+def _cell_mean_sd(mean, sd) -> str:
+    return "-" if mean is None else f"{mean:.2f} ± {sd:.2f}"
+
+
+def _write_markdown(path, result, targets, config, settings) -> None:
+    from sono_drake.atomic import atomic_write_text
+
+    lines = [
+        "# Closed-loop navigation (paper Table II protocol)",
+        "",
+        f"{sum(settings['trials_per_target'].values())} trials "
+        f"({', '.join(f'{t}: {n}' for t, n in settings['trials_per_target'].items())})"
+        f" on test patients {', '.join(settings['test_patients'])}; budget "
+        f"{config.budget} actions; tau = {settings['tau']:.4f}; near: d0 <= "
+        f"d_split = {settings['d_split_mm']:.1f} mm (median of the training "
+        f"trajectories); planner: {config.planner.to_dict()}; "
+        f"{settings['seconds']:.0f} s. Actions and final position error: mean ± sd "
+        "over successful trials. Paper rows: held-out CT cases of the paper.",
+        "",
+    ]
+    for target in targets:
+        lines += [
+            f"## {target}",
+            "",
+            "| planner | h | group | successes / trials | success rate (%) | "
+            "actions to goal | final position error (mm) |",
+            "|---|---|---|---|---|---|---|",
+        ]
+        for h in config.execute:
+            for planner_name in result:
+                entry = result[planner_name][target].get(f"execute_{h}")
+                if entry is None:
+                    continue
+                for group in GROUPS:
+                    e = entry[group]
+                    actions = _cell_mean_sd(e["actions_mean"], e["actions_sd"])
+                    error = _cell_mean_sd(
+                        e["final_error_mm_mean"], e["final_error_mm_sd"]
+                    )
+                    rate = (
+                        "-" if e["success_rate"] is None else f"{e['success_rate']:.2f}"
+                    )
+                    lines.append(
+                        f"| {planner_name} | {h} | {group} | {e['successes']}/"
+                        f"{e['trials']} | {rate} | {actions} | {error} |"
+                    )
+            paper = PAPER_TABLE_II.get(target, {}).get(h)
+            if paper:
+                for group in GROUPS:
+                    n, total, rate, am, asd, em, esd = paper[group]
+                    lines.append(
+                        f"| paper | {h} | {group} | {n}/{total} | {rate:.2f} | "
+                        f"{am:.2f} ± {asd:.2f} | {em:.2f} ± {esd:.2f} |"
+                    )
+        lines.append("")
+    atomic_write_text(path, "\n".join(lines) + "\n")
+
+
+def _skin_map(scene, points_B):
+    """(n, 2) (theta deg, height mm) of points projected onto the skin."""
+    closest, _, _ = scene.surface.closest_points(np.asarray(points_B).reshape(-1, 3))
+    theta, height = scene.surface.point_to_param(closest)
+    return np.stack([np.rad2deg(theta), 1e3 * height], 1)
+
+
+def _write_paths_plot(path, specs, scenes, paths_out, branches_out, pictured):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from sono_drake.atomic import atomic_write
+
+    chosen = [s for s in specs if s.index in pictured]
+    planners = [p for p in paths_out if paths_out[p]]
+    if not chosen or not planners:
+        chosen = chosen or specs[:1]
+        planners = planners or list(paths_out)[:1]
+    fig, axes = plt.subplots(
+        len(planners),
+        len(chosen),
+        figsize=(3.2 * len(chosen), 3.0 * max(len(planners), 1)),
+        squeeze=False,
+    )
+    for row, planner_name in enumerate(planners):
+        for col, spec in enumerate(chosen):
+            ax = axes[row, col]
+            scene = scenes[spec.patient]
+            X_BC = np.linalg.inv(scene.X_CB)
+            for poses in branches_out.get(planner_name, {}).get(spec.index, []):
+                if len(poses):
+                    q = _skin_map(scene, (X_BC @ poses)[:, :3, 3])
+                    ax.plot(q[:, 0], q[:, 1], color="#9ecae1", lw=0.8)
+            executed = paths_out.get(planner_name, {}).get(spec.index)
+            if executed is not None:
+                q = _skin_map(scene, executed)
+                ax.plot(q[:, 0], q[:, 1], color="#d62728", lw=1.4)
+                ax.plot(q[0, 0], q[0, 1], "ko", ms=4)
+            views = _skin_map(scene, spec.X_BP_views[:, :3, 3])
+            ax.plot(views[:, 0], views[:, 1], "g*", ms=9)
+            ax.set_title(
+                f"{planner_name}: {spec.target} {spec.patient}\nd0 {spec.d0_mm:.0f} mm",
+                fontsize=8,
+            )
+            ax.set_xlabel("theta (deg)", fontsize=7)
+            ax.set_ylabel("height (mm)", fontsize=7)
+            ax.tick_params(labelsize=6)
+    fig.suptitle(
+        "executed path (red), first plan's imagined branches (blue), target views "
+        "(green)",
+        fontsize=9,
+    )
+    fig.tight_layout()
+    try:
+        atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=90, format="png"))
+    finally:
+        plt.close(fig)
+
+
+def _write_success_plot(path, trials_out, targets, d_split_mm):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from sono_drake.atomic import atomic_write
+
+    fig, axes = plt.subplots(1, len(targets), figsize=(5 * len(targets), 3.6))
+    axes = np.atleast_1d(axes)
+    for ax, target in zip(axes, targets, strict=True):
+        for planner_name, by_h in trials_out.items():
+            for key, records in by_h.items():
+                mine = [r for r in records if r["target"] == target]
+                if not mine:
+                    continue
+                d0 = np.array([r["d0_mm"] for r in mine])
+                won = np.array([r["success"] for r in mine], float)
+                edges = np.unique(np.percentile(d0, np.linspace(0, 100, 6)))
+                if len(edges) < 2:
+                    edges = np.array([d0.min(), d0.max() + 1e-6])
+                which = np.clip(
+                    np.searchsorted(edges, d0, "right") - 1, 0, len(edges) - 2
+                )
+                centres, rates = [], []
+                for b in range(len(edges) - 1):
+                    if (which == b).any():
+                        centres.append(d0[which == b].mean())
+                        rates.append(100 * won[which == b].mean())
+                ax.plot(centres, rates, marker="o", label=f"{planner_name} {key}")
+        ax.axvline(d_split_mm, color="#999999", ls="--", lw=0.8)
+        ax.set_title(f"{target}: success rate vs d0", fontsize=10)
+        ax.set_xlabel("d0 (mm)")
+        ax.set_ylabel("success (%)")
+        ax.set_ylim(-5, 105)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=6)
+    fig.tight_layout()
+    try:
+        atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=90, format="png"))
+    finally:
+        plt.close(fig)

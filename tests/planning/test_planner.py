@@ -1,0 +1,128 @@
+"""The recursive-imagination planner on a scripted imaginer (tests/planning)."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import torch
+
+from sono_drake.planning.planner import (
+    BranchEnd,
+    PlannerConfig,
+    PlanStatus,
+    WorldModelImaginer,
+    plan,
+)
+from tests.planning.scripted import FlatSkin, ScriptedImaginer, start_problem
+
+# No noise: candidate c moves 4.5 mm per step at angle 2 pi c / 8 in the x-y plane.
+EXACT = PlannerConfig(
+    sigma_translation_mm=0.0, sigma_rotation_deg=0.0, nominal_step_mm=4.5
+)
+TAU = 0.05
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(previous)
+
+
+def test_picks_the_shortest_goal_reaching_branch():
+    # Goal where x >= 20 mm or y <= -12 mm: the +x branch (0) needs 5 steps
+    # (22.5 mm), the -y branch (6) 3 steps (13.5 mm), the diagonals more.
+    imaginer = ScriptedImaginer(goal=lambda p: p[0] >= 0.02 or p[1] <= -0.012)
+    (result,) = plan([start_problem()], imaginer, TAU, EXACT)
+    assert result.status == PlanStatus.GOAL_REACHED
+    assert result.chosen == 6
+    chosen = result.branches[6]
+    assert chosen.end == BranchEnd.GOAL and len(chosen.poses) == 3
+    assert chosen.path_length_m == pytest.approx(3 * 0.0045)
+    assert len(result.branches[0].poses) == 5
+    np.testing.assert_allclose(result.poses[-1][:3, 3], [0, -0.0135, 0], atol=1e-12)
+    # The plan's relative actions rebuild its poses from the current pose.
+    X = np.eye(4)
+    for A in result.actions:
+        X = X @ A
+    np.testing.assert_allclose(X, result.poses[-1], atol=1e-12)
+
+
+def test_no_goal_reached_falls_back_to_the_lowest_goal_distance():
+    # d_goal falls toward the attractor at +x: the +x branch gets closest.
+    config = replace(EXACT, max_states=12)
+    imaginer = ScriptedImaginer(attractor=(0.03, 0.0))
+    (result,) = plan([start_problem()], imaginer, TAU, config)
+    assert result.status == PlanStatus.NO_GOAL_REACHED
+    assert all(b.end == BranchEnd.LIMIT for b in result.branches)
+    assert all(len(b.poses) == 12 for b in result.branches)  # n_max, K = 3 chunks
+    assert result.chosen == 0
+    best = int(np.argmin(result.branches[0].goal_distance))
+    # Closest approach to x = 30 mm at 7 steps (31.5 mm); the plan stops there.
+    assert best == 6 and len(result.poses) == 7
+
+
+def test_invalid_states_end_branches_just_before_them():
+    # Wall at y = 10 mm: the +y branch (2) keeps y = 4.5, 9 mm; the -x branch (4)
+    # sees nothing present from x = -10 mm on: keeps x = -4.5, -9 mm.
+    imaginer = ScriptedImaginer(empty=lambda p: p[0] <= -0.01)
+    problem = start_problem(skin=FlatSkin(wall_y=0.01))
+    (result,) = plan([problem], imaginer, TAU, replace(EXACT, max_states=30))
+    for j in (2, 4):
+        assert result.branches[j].end == BranchEnd.INVALID
+        assert len(result.branches[j].poses) == 2
+    assert result.branches[0].end == BranchEnd.LIMIT
+
+
+def test_finished_branches_leave_the_batch():
+    # Two trials planned together (16 branches), a wall at y = 10 mm and nothing
+    # present below y = -10 mm: the +-y branches (2, 6) end in the first chunk
+    # (3 steps of 4.5 mm reach 13.5 mm), the four diagonals (|y| = 3.2 mm per
+    # step) in the second, the +-x branches (0, 4) run to the limit.
+    imaginer = ScriptedImaginer(empty=lambda p: p[1] <= -0.01)
+    problems = [start_problem(skin=FlatSkin(wall_y=0.01)) for _ in range(2)]
+    plan(problems, imaginer, TAU, replace(EXACT, max_states=9))
+    assert imaginer.batch_sizes == [16, 12, 4]
+
+
+def test_imagination_limit_cuts_the_last_chunk():
+    imaginer = ScriptedImaginer()
+    (result,) = plan([start_problem()], imaginer, TAU, replace(EXACT, max_states=7))
+    assert [len(b.poses) for b in result.branches] == [7] * 8
+    assert imaginer.batch_sizes == [8, 8, 8]
+
+
+def test_same_seed_same_plan_and_noise_follows_the_last_action():
+    config = PlannerConfig(max_states=9)
+    last = np.array([4.0, 0.0, 0.0, 0.0, 0.0, 0.0])
+    problem = start_problem(last_action=last)
+    a = plan([problem], ScriptedImaginer(), TAU, config, seed=3)[0]
+    b = plan([problem], ScriptedImaginer(), TAU, config, seed=3)[0]
+    c = plan([problem], ScriptedImaginer(), TAU, config, seed=4)[0]
+    first = np.stack([br.first_action for br in a.branches])
+    np.testing.assert_array_equal(first, [br.first_action for br in b.branches])
+    np.testing.assert_array_equal(a.poses, b.poses)
+    assert not np.allclose(first, [br.first_action for br in c.branches])
+    # Candidates scatter around the last action with the configured sigma.
+    assert np.abs(first.mean(0)[:3] - last[:3]).max() < 3 * config.sigma_translation_mm
+
+
+def test_world_model_imaginer_runs_one_batched_call_per_chunk():
+    from sono_drake.graph.schema import DEFAULT_SCHEMA
+    from sono_drake.learning.config import model_config_for
+    from sono_drake.learning.world_model import WorldModel
+
+    torch.manual_seed(0)
+    config = model_config_for("tiny", DEFAULT_SCHEMA, 10, history=3, future=3, goals=1)
+    model = WorldModel(config, DEFAULT_SCHEMA, list(range(10)))
+    imaginer = WorldModelImaginer(model)
+    problems = [start_problem(), start_problem()]
+    settings = replace(PlannerConfig(max_states=9), skin_band_mm=1e9)
+    first = plan(problems, imaginer, -1.0, settings, seed=1)
+    assert imaginer.batch_sizes[0] == 16 and len(imaginer.batch_sizes) <= 3
+    again = plan(problems, WorldModelImaginer(model), -1.0, settings, seed=1)
+    for x, y in zip(first, again, strict=True):
+        np.testing.assert_array_equal(x.poses, y.poses)
