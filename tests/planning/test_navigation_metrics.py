@@ -1,0 +1,63 @@
+"""Table II metrics on scripted trial records (evaluation.navigation)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from sono_drake.evaluation.navigation import TrialSpec, _record, summarize
+
+
+def _trial(d0, success, actions, error):
+    return {
+        "d0_mm": d0,
+        "success": success,
+        "actions": actions,
+        "final_error_mm": error,
+    }
+
+
+def test_groups_rates_and_statistics_over_successes():
+    records = [
+        _trial(10.0, True, 10, 1.0),
+        _trial(20.0, False, 150, 80.0),  # failures never enter the statistics
+        _trial(30.0, True, 20, 3.0),
+        _trial(40.0, True, 40, 5.0),
+    ]
+    result = summarize(records, d_split_mm=20.0)  # d0 == d_split is near
+    near, far, overall = result["near"], result["far"], result["overall"]
+    assert (near["successes"], near["trials"], near["success_rate"]) == (1, 2, 50.0)
+    assert near["actions_mean"] == 10.0 and near["actions_sd"] == 0.0
+    assert (far["successes"], far["trials"], far["success_rate"]) == (2, 2, 100.0)
+    assert far["actions_mean"] == 30.0 and far["actions_sd"] == 10.0
+    assert far["final_error_mm_mean"] == 4.0 and far["final_error_mm_sd"] == 1.0
+    assert (overall["successes"], overall["trials"]) == (3, 4)
+    assert overall["success_rate"] == 75.0
+    assert overall["actions_mean"] == pytest.approx(70 / 3, abs=1e-3)
+    sd = np.sqrt(((np.array([10, 20, 40]) - 70 / 3) ** 2).mean())  # population sd
+    assert overall["actions_sd"] == pytest.approx(sd, abs=1e-3)
+
+
+def test_a_group_without_successes_has_no_statistics():
+    result = summarize([_trial(50.0, False, 150, 9.0)], d_split_mm=20.0)
+    assert result["near"]["trials"] == 0 and result["near"]["success_rate"] is None
+    assert result["far"]["success_rate"] == 0.0
+    assert result["far"]["actions_mean"] is None
+
+
+def test_final_error_is_the_distance_to_the_nearest_view_position():
+    views = np.repeat(np.eye(4)[None], 3, 0)
+    views[:, :3, 3] = [[0.0, 0.0, 0.0], [0.05, 0.0, 0.0], [0.0, 0.03, 0.0]]
+    spec = TrialSpec(0, "p", 0, "gallbladder", 0, np.eye(4), views, d0_mm=12.0)
+
+    class Finished:
+        X_BP = np.eye(4)
+        success = True
+        actions = 7
+        goal_distances = [0.01]
+
+    Finished.X_BP = np.eye(4)
+    Finished.X_BP[:3, 3] = [0.0, 0.02, 0.0]  # 10 mm from the third view
+    record = _record(spec, Finished(), d_split_mm=10.0)
+    assert record["final_error_mm"] == pytest.approx(10.0)
+    assert record["group"] == "far" and record["actions"] == 7
