@@ -14,6 +14,11 @@ models/checkpoints/small when it exists.  Example:
 
   sono-drake eval-navigation --dataset out/dataset --out out/navigation \\
       --planner world_model oracle greedy random --trials 120 --execute 1 5 10
+
+Beyond the paper: --goals other conditions on a training patient's goal graphs;
+--observation-noise 0 0.1 0.2 corrupts every observed graph (the noise model of
+sono_drake/planning/observation_noise.py) and adds a sweep table and
+DIR/navigation_noise.json + DIR/navigation_noise.png.
 """
 
 from __future__ import annotations
@@ -46,7 +51,29 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         choices=["world_model", "oracle", "greedy", "random"],
         help="planners to run (default world_model)",
     )
+    parser.add_argument(
+        "--goals",
+        choices=["own", "other"],
+        default="own",
+        help="goal graphs of the test patient (own, default) or of a training "
+        "patient (other)",
+    )
+    parser.add_argument(
+        "--observation-noise",
+        type=float,
+        nargs="+",
+        default=[0.0],
+        metavar="P",
+        help="perception-noise levels; the first fills navigation.json, several "
+        "give a sweep (e.g. 0 0.1 0.2; default 0)",
+    )
     parser.add_argument("--budget", type=int, default=150, help="actions per trial")
+    parser.add_argument(
+        "--workers",
+        type=int,
+        default=1,
+        help="processes over (planner, horizon, noise) groups (default 1)",
+    )
     parser.add_argument("--seed", type=int, default=0, help="seed (default 0)")
     parser.add_argument("--threads", type=int, default=None, help="torch threads")
     parser.add_argument("--cache-dir", default=None, help="skin-mesh cache")
@@ -61,12 +88,14 @@ def main(args: argparse.Namespace) -> int:
         evaluate_navigation,
     )
 
-    for name in ("trials", "budget", "threads"):
+    for name in ("trials", "budget", "threads", "workers"):
         value = getattr(args, name)
         if value is not None and value < 1:
             raise NavigationEvalError(f"--{name} must be >= 1")
     if min(args.execute) < 1:
         raise NavigationEvalError("--execute horizons must be >= 1")
+    if not all(0.0 <= p <= 1.0 for p in args.observation_noise):
+        raise NavigationEvalError("--observation-noise levels must lie in [0, 1]")
     checkpoint = args.checkpoint
     if checkpoint is None:
         checkpoint = default_checkpoint()
@@ -76,6 +105,8 @@ def main(args: argparse.Namespace) -> int:
         planners=tuple(dict.fromkeys(args.planner)),
         budget=args.budget,
         seed=args.seed,
+        goals=args.goals,
+        observation_noise=tuple(dict.fromkeys(args.observation_noise)),
     )
     result = evaluate_navigation(
         checkpoint,
@@ -84,6 +115,7 @@ def main(args: argparse.Namespace) -> int:
         config,
         cache_dir=args.cache_dir,
         threads=args.threads,
+        workers=args.workers,
         progress=not args.no_progress,
     )
     for planner, targets in result.items():

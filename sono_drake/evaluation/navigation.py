@@ -131,6 +131,12 @@ class NavigationConfig:
     start_spacing_mm: float = 10.0
     # Trials whose executed paths and imagined branches are drawn (per target).
     pictures_per_target: int = 3
+    # Goal graphs: the test patient's "own" target views, or "other": those of a
+    # training patient (test patient i gets training patient i mod n_train).
+    goals: str = "own"
+    # Perception-noise levels P (planning.observation_noise); the first one fills
+    # navigation.json, all of them the sweep (navigation_noise.json).
+    observation_noise: tuple[float, ...] = (0.0,)
     planner: PlannerConfig = field(default_factory=PlannerConfig)
 
     def __post_init__(self) -> None:
@@ -138,6 +144,17 @@ class NavigationConfig:
             raise ValueError("NavigationConfig.trials and budget must be >= 1")
         if not self.execute or min(self.execute) < 1:
             raise ValueError(f"NavigationConfig.execute must be >= 1: {self.execute}")
+        if self.goals not in ("own", "other"):
+            raise ValueError(
+                f"NavigationConfig.goals must be own or other: {self.goals}"
+            )
+        if not self.observation_noise or not all(
+            0.0 <= p <= 1.0 for p in self.observation_noise
+        ):
+            raise ValueError(
+                "NavigationConfig.observation_noise levels must lie in [0, 1]: "
+                f"{self.observation_noise}"
+            )
         unknown = [p for p in self.planners if p not in PLANNERS]
         if unknown or not self.planners:
             raise ValueError(
@@ -148,6 +165,7 @@ class NavigationConfig:
         data = asdict(self)
         data["execute"] = list(self.execute)
         data["planners"] = list(self.planners)
+        data["observation_noise"] = list(self.observation_noise)
         return data
 
 
@@ -221,10 +239,12 @@ class TrialSpec:
     patient: str
     patient_index: int
     target: str
-    goal_set: int  # index into the test split's goal arrays
+    goal_set: int  # index into the goal arrays of goal_split
     X_BP_start: np.ndarray
     X_BP_views: np.ndarray
     d0_mm: float
+    # The split whose goal arrays hold the trial's goal graphs ("test" or "train").
+    goal_split: str = "test"
 
 
 _GOAL_BATCHES: dict = {}
@@ -248,17 +268,19 @@ def _goal_batch(split, goal_set: int, schema):
     return _GOAL_BATCHES[key]
 
 
-def _make_env(spec: TrialSpec, scenes, split, schema, tau, history, budget, rng):
+def _make_env(spec: TrialSpec, scenes, splits, schema, tau, history, budget, rng, P):
     from sono_drake.planning.kinematic_env import KinematicEnv
+    from sono_drake.planning.observation_noise import observation_model
 
     env = KinematicEnv(
         scenes[spec.patient],
-        _goal_batch(split, spec.goal_set, schema),
+        _goal_batch(splits[spec.goal_split], spec.goal_set, schema),
         tau,
         history,
         budget=budget,
+        observe=observation_model(P),
         rng=rng,
-        goal_key=(spec.patient, spec.target),
+        goal_key=(spec.goal_split, spec.goal_set),
     )
     env.reset(spec.X_BP_start)
     return env
@@ -381,8 +403,14 @@ def training_d_split(dataset, manifest, sensing, tilt, cache_dir) -> float:
     return float(np.median(np.concatenate(d0)))
 
 
-def draw_trials(manifest, split, scenes, targets, config: NavigationConfig, tau):
-    """TrialSpecs per target (module docstring), spread over the test patients."""
+def draw_trials(
+    manifest, split, scenes, targets, config: NavigationConfig, tau, train=None
+):
+    """TrialSpecs per target (module docstring), spread over the test patients.
+
+    With ``config.goals == "other"`` the goal graphs come from the training split
+    ``train`` (test patient i: training patient i mod n_train); starts whose
+    observed graph already matches the goals used are excluded either way."""
     from sono_drake.graph.distance import batch_goal_distance
     from sono_drake.trajectories.paths import PathConfig, sample_start_poses
 
@@ -416,7 +444,16 @@ def draw_trials(manifest, split, scenes, targets, config: NavigationConfig, tau)
         for target in targets:
             organ = manifest["targets"].index(target)
             goal_set = p * n_targets + organ
-            goals = _goal_batch(split, goal_set, scene.extractor.schema)
+            goal_split, used_set = "test", goal_set
+            if config.goals == "other":
+                n_train = len(manifest["splits"]["train"]["patients"])
+                goal_split = "train"
+                used_set = (p % n_train) * n_targets + organ
+            goals = _goal_batch(
+                train if goal_split == "train" else split,
+                used_set,
+                scene.extractor.schema,
+            )
             d_goal = batch_goal_distance(observed, goals)
             usable = np.flatnonzero(d_goal > tau)[:want]
             views = (
@@ -430,13 +467,147 @@ def draw_trials(manifest, split, scenes, targets, config: NavigationConfig, tau)
                         patient=pid,
                         patient_index=p,
                         target=target,
-                        goal_set=goal_set,
+                        goal_set=used_set,
                         X_BP_start=X_starts[s],
                         X_BP_views=views,
                         d0_mm=1e3 * float(d0[k]),
+                        goal_split=goal_split,
                     )
                 )
     return specs
+
+
+@dataclass
+class GroupTask:
+    """One (planner, horizon, noise level) over every trial: a unit of work."""
+
+    planner: str
+    horizon: int
+    noise: float
+    dataset: str
+    checkpoint: str | None
+    cache_dir: str | None
+    threads: int | None
+    config: NavigationConfig
+    specs: list
+    d_split_mm: float
+    pictured: frozenset
+    progress: bool = False
+
+
+# Per process: what a GroupTask needs, loaded once (dataset path, checkpoint).
+_CONTEXT: dict = {}
+
+
+def _context(task: GroupTask) -> dict:
+    """Manifest, splits, scenes and model for a task (cached per process)."""
+    from sono_drake.data.store import DatasetSplit, dataset_sensing, read_manifest
+
+    key = (task.dataset, task.checkpoint, task.cache_dir)
+    if key in _CONTEXT:
+        return _CONTEXT[key]
+    manifest = read_manifest(task.dataset)
+    sensing = dataset_sensing(manifest)
+    tilt = np.deg2rad(manifest["config"]["paths"]["max_tilt_deg"])
+    test = DatasetSplit(Path(task.dataset), "test")
+    splits = {"test": test, "train": DatasetSplit(Path(task.dataset), "train")}
+    patients = manifest["splits"]["test"]["patients"]
+    scenes = _load_scenes(patients, test, manifest, sensing, tilt, task.cache_dir)
+    model = None
+    if task.checkpoint is not None:
+        from sono_drake.learning.checkpoint import load_checkpoint
+
+        model, _ = load_checkpoint(task.checkpoint)
+    _CONTEXT.clear()
+    _CONTEXT[key] = {
+        "manifest": manifest,
+        "sensing": sensing,
+        "splits": splits,
+        "scenes": scenes,
+        "model": model,
+    }
+    return _CONTEXT[key]
+
+
+def run_group(task: GroupTask) -> dict:
+    """Run every trial of one (planner, horizon, noise); returns records, the
+    pictured trials' executed paths (B) and first-plan branches (C)."""
+    import torch
+    from tqdm import tqdm
+
+    from sono_drake.planning.baselines import (
+        OracleImaginer,
+        greedy_step,
+        random_walk_step,
+    )
+    from sono_drake.planning.planner import WorldModelImaginer
+
+    if task.threads:
+        torch.set_num_threads(int(task.threads))
+    context = _context(task)
+    manifest, config = context["manifest"], task.config
+    tau = float(manifest["tau"]["tau"])
+    history, future = int(manifest["history"]), int(manifest["future"])
+    rng = np.random.default_rng(
+        (config.seed, 15_485_863, task.horizon, int(round(1e6 * task.noise)))
+    )
+    envs = [
+        _make_env(
+            s,
+            context["scenes"],
+            context["splits"],
+            context["sensing"].schema,
+            tau,
+            history,
+            config.budget,
+            rng,
+            task.noise,
+        )
+        for s in task.specs
+    ]
+    bar = tqdm(
+        total=len(envs),
+        desc=f"{task.planner} h={task.horizon} P={task.noise:g}",
+        unit="trial",
+        disable=not task.progress,
+    )
+
+    def update(done):
+        bar.n = done
+        bar.refresh()
+
+    kept: dict = {}
+    if task.planner in ("world_model", "oracle"):
+        imaginer = (
+            WorldModelImaginer(context["model"])
+            if task.planner == "world_model"
+            else OracleImaginer(future)
+        )
+        kept = run_planner_trials(
+            task.specs,
+            envs,
+            imaginer,
+            tau,
+            task.horizon,
+            config.planner,
+            config.seed,
+            task.pictured,
+            update,
+        )
+    else:
+        step = greedy_step if task.planner == "greedy" else random_walk_step
+        run_policy_trials(envs, step, config.planner, config.seed)
+    update(len(envs))
+    bar.close()
+    records = [
+        _record(s, e, task.d_split_mm) for s, e in zip(task.specs, envs, strict=True)
+    ]
+    paths = {s.index: e.path_B() for s, e in zip(task.specs, envs, strict=True)}
+    return {
+        "records": records,
+        "paths": {i: p for i, p in paths.items() if i in task.pictured},
+        "branches": kept,
+    }
 
 
 def evaluate_navigation(
@@ -446,154 +617,166 @@ def evaluate_navigation(
     config: NavigationConfig | None = None,
     cache_dir: str | None = None,
     threads: int | None = None,
+    workers: int = 1,
     progress: bool = True,
 ) -> dict:
-    """Run the protocol (module docstring); writes the outputs, returns the JSON."""
-    import torch
-    from tqdm import tqdm
+    """Run the protocol (module docstring); writes the outputs, returns the JSON.
 
+    ``workers`` > 1 runs the (planner, horizon, noise) groups in that many
+    processes (each loads the scenes and the model once); results are identical.
+    """
     from sono_drake.atomic import atomic_write_json, prepare_output_dir
-    from sono_drake.data.store import DatasetSplit, dataset_sensing, read_manifest
-    from sono_drake.planning.baselines import (
-        OracleImaginer,
-        greedy_step,
-        random_walk_step,
-    )
+    from sono_drake.data.store import dataset_sensing, read_manifest
+    from sono_drake.parallel import TaskFailure, map_with_progress
 
     config = NavigationConfig() if config is None else config
     started = time.perf_counter()
-    if threads:
-        torch.set_num_threads(int(threads))
     manifest = read_manifest(dataset)
     sensing = dataset_sensing(manifest)
-    model, info = None, {}
+    info: dict = {}
     if "world_model" in config.planners:
-        from sono_drake.learning.checkpoint import check_compatible, load_checkpoint
+        from sono_drake.learning.checkpoint import (
+            check_compatible,
+            read_checkpoint_info,
+        )
 
         if checkpoint is None:
             raise NavigationEvalError(
                 "the world_model planner needs --checkpoint (no shipped checkpoint "
                 "in models/checkpoints/small)"
             )
-        model, info = load_checkpoint(checkpoint)
+        info = read_checkpoint_info(checkpoint)
         check_compatible(
             info, manifest["sensing"], manifest.get("format"), f"dataset {dataset}"
         )
-    history, future = int(manifest["history"]), int(manifest["future"])
-    if model is not None and (
-        history != model.config.history or future != model.config.future
-    ):
-        raise NavigationEvalError(
-            f"dataset H/K {history}/{future} differ from the model's "
-            f"{model.config.history}/{model.config.future}"
-        )
-    out_dir = prepare_output_dir(out_dir, "output folder")
+        model_config = info.get("model_config", {})
+        H, K = int(manifest["history"]), int(manifest["future"])
+        if (model_config.get("history"), model_config.get("future")) != (H, K):
+            raise NavigationEvalError(
+                f"dataset H/K {H}/{K} differ from the model's "
+                f"{model_config.get('history')}/{model_config.get('future')}"
+            )
+    else:
+        checkpoint = None
     targets = [t for t in TARGETS if t in manifest["targets"]]
     if not targets:
         raise NavigationEvalError("the dataset has neither gallbladder nor pancreas")
+    if config.goals == "other" and not manifest["splits"]["train"]["patients"]:
+        raise NavigationEvalError("--goals other needs training patients")
+    out_dir = prepare_output_dir(out_dir, "output folder")
     tau = float(manifest["tau"]["tau"])
     tilt = np.deg2rad(manifest["config"]["paths"]["max_tilt_deg"])
-    test = DatasetSplit(Path(dataset), "test")
-    patients = manifest["splits"]["test"]["patients"]
     d_split_mm = 1e3 * training_d_split(dataset, manifest, sensing, tilt, cache_dir)
-    scenes = _load_scenes(patients, test, manifest, sensing, tilt, cache_dir)
-    specs = draw_trials(manifest, test, scenes, targets, config, tau)
+    base = GroupTask(
+        "random",
+        1,
+        0.0,
+        str(dataset),
+        None if checkpoint is None else str(checkpoint),
+        cache_dir,
+        threads,
+        config,
+        [],
+        d_split_mm,
+        frozenset(),
+        progress,
+    )
+    context = _context(base)
+    test, scenes = context["splits"]["test"], context["scenes"]
+    specs = draw_trials(
+        manifest, test, scenes, targets, config, tau, context["splits"]["train"]
+    )
     if not specs:
         raise NavigationEvalError("no usable start pose on the test patients")
-    schema = sensing.schema
     pictured = set()
     for target in targets:
         mine = [s.index for s in specs if s.target == target]
         pictured |= set(mine[: config.pictures_per_target])
 
-    result: dict = {}
+    tasks = []
+    for noise in config.observation_noise:
+        for name in config.planners:
+            # Greedy and random walk do not plan: one run serves every h.
+            planned = name in ("world_model", "oracle")
+            for horizon in config.execute if planned else (1,):
+                tasks.append(
+                    replace(
+                        base,
+                        planner=name,
+                        horizon=horizon,
+                        noise=noise,
+                        specs=specs,
+                        pictured=frozenset(
+                            pictured
+                            if noise == config.observation_noise[0]
+                            and horizon == (min(config.execute) if planned else 1)
+                            else ()
+                        ),
+                        progress=progress and workers <= 1,
+                    )
+                )
+    outputs = map_with_progress(
+        run_group,
+        tasks,
+        workers=workers,
+        desc="navigation",
+        unit="group",
+        progress=progress and workers > 1,
+        collect_failures=True,
+    )
+    failed = [
+        (t, o)
+        for t, o in zip(tasks, outputs, strict=True)
+        if isinstance(o, TaskFailure)
+    ]
+    if failed:
+        task, failure = failed[0]
+        raise NavigationEvalError(f"{task.planner} h={task.horizon}: {failure.reason}")
+
+    sweep: dict = {}
     trials_out: dict = {}
-    branches_out: dict = {}
     paths_out: dict = {}
-    for planner_name in config.planners:
-        result[planner_name] = {t: {} for t in targets}
-        horizons = config.execute if planner_name in ("world_model", "oracle") else (1,)
-        for horizon in horizons:
-            rng = np.random.default_rng((config.seed, 15_485_863, horizon))
-            envs = [
-                _make_env(s, scenes, test, schema, tau, history, config.budget, rng)
-                for s in specs
+    branches_out: dict = {}
+    for task, output in zip(tasks, outputs, strict=True):
+        planned = task.planner in ("world_model", "oracle")
+        table = sweep.setdefault(f"{task.noise:g}", {}).setdefault(
+            task.planner, {t: {} for t in targets}
+        )
+        for target in targets:
+            mine = [r for r in output["records"] if r["target"] == target]
+            summary = summarize(mine, d_split_mm)
+            for h in (task.horizon,) if planned else config.execute:
+                table[target][f"execute_{h}"] = summary
+        if task.noise == config.observation_noise[0]:
+            trials_out.setdefault(task.planner, {})[f"execute_{task.horizon}"] = output[
+                "records"
             ]
-            bar = tqdm(
-                total=len(envs),
-                desc=f"{planner_name} h={horizon}",
-                unit="trial",
-                disable=not progress,
-            )
-
-            def update(done, bar=bar):
-                bar.n = done
-                bar.refresh()
-
-            kept = {}
-            if planner_name == "world_model":
-                from sono_drake.planning.planner import WorldModelImaginer
-
-                kept = run_planner_trials(
-                    specs,
-                    envs,
-                    WorldModelImaginer(model),
-                    tau,
-                    horizon,
-                    config.planner,
-                    config.seed,
-                    pictured if horizon == min(horizons) else set(),
-                    update,
-                )
-            elif planner_name == "oracle":
-                kept = run_planner_trials(
-                    specs,
-                    envs,
-                    OracleImaginer(future),
-                    tau,
-                    horizon,
-                    config.planner,
-                    config.seed,
-                    pictured if horizon == min(horizons) else set(),
-                    update,
-                )
-            else:
-                step = greedy_step if planner_name == "greedy" else random_walk_step
-                run_policy_trials(envs, step, config.planner, config.seed)
-            update(len(envs))
-            bar.close()
-            records = [
-                _record(s, e, d_split_mm) for s, e in zip(specs, envs, strict=True)
-            ]
-            for target in targets:
-                mine = [r for r in records if r["target"] == target]
-                summary = summarize(mine, d_split_mm)
-                # Greedy and random walk do not plan: one run serves every h.
-                for h in config.execute if horizons == (1,) else (horizon,):
-                    result[planner_name][target][f"execute_{h}"] = summary
-            trials_out.setdefault(planner_name, {})[f"execute_{horizon}"] = records
-            if horizon == min(horizons):
-                paths_out[planner_name] = {
-                    i: envs[i].path_B() for i in range(len(specs)) if i in pictured
-                }
-                branches_out[planner_name] = kept
+        if task.pictured:
+            paths_out[task.planner] = output["paths"]
+            branches_out[task.planner] = output["branches"]
+    result = sweep[f"{config.observation_noise[0]:g}"]
     seconds = time.perf_counter() - started
+    patients = manifest["splits"]["test"]["patients"]
     settings = {
         "navigation": config.to_dict(),
         "tau": tau,
         "d_split_mm": round(d_split_mm, 3),
-        "history": history,
-        "future": future,
-        "checkpoint": str(checkpoint) if model is not None else None,
+        "history": int(manifest["history"]),
+        "future": int(manifest["future"]),
+        "checkpoint": None if checkpoint is None else str(checkpoint),
         "checkpoint_parameters": info.get("parameters"),
         "test_patients": patients,
         "trials_per_target": {t: sum(s.target == t for s in specs) for t in targets},
+        "workers": workers,
         "seconds": round(seconds, 1),
     }
     atomic_write_json(out_dir / "navigation.json", result)
     atomic_write_json(out_dir / "navigation_trials.json", trials_out)
     atomic_write_json(out_dir / "navigation_config.json", settings)
-    _write_markdown(out_dir / "navigation.md", result, targets, config, settings)
+    if len(config.observation_noise) > 1:
+        atomic_write_json(out_dir / "navigation_noise.json", sweep)
+        _write_noise_plot(out_dir / "navigation_noise.png", sweep, targets, config)
+    _write_markdown(out_dir / "navigation.md", result, targets, config, settings, sweep)
     _write_paths_plot(
         out_dir / "navigation_paths.png",
         specs,
@@ -613,7 +796,7 @@ def _cell_mean_sd(mean, sd) -> str:
     return "-" if mean is None else f"{mean:.2f} ± {sd:.2f}"
 
 
-def _write_markdown(path, result, targets, config, settings) -> None:
+def _write_markdown(path, result, targets, config, settings, sweep=None) -> None:
     from sono_drake.atomic import atomic_write_text
 
     lines = [
@@ -625,8 +808,11 @@ def _write_markdown(path, result, targets, config, settings) -> None:
         f"{config.budget} actions; tau = {settings['tau']:.4f}; near: d0 <= "
         f"d_split = {settings['d_split_mm']:.1f} mm (median of the training "
         f"trajectories); planner: {config.planner.to_dict()}; "
-        f"{settings['seconds']:.0f} s. Actions and final position error: mean ± sd "
-        "over successful trials. Paper rows: held-out CT cases of the paper.",
+        f"goals: {config.goals} (own: the test patient's target views; other: a "
+        f"training patient's); observation noise P = "
+        f"{config.observation_noise[0]:g}; {settings['seconds']:.0f} s. Actions and "
+        "final position error: mean ± sd over successful trials. Paper rows: "
+        "held-out CT cases of the paper (own goals, exact observations).",
         "",
     ]
     for target in targets:
@@ -664,7 +850,69 @@ def _write_markdown(path, result, targets, config, settings) -> None:
                         f"{am:.2f} ± {asd:.2f} | {em:.2f} ± {esd:.2f} |"
                     )
         lines.append("")
+    if sweep and len(sweep) > 1:
+        lines += [
+            "## Perception noise sweep (overall success rate, %)",
+            "",
+            "Noise model: planning/observation_noise.py (nodes dropped with "
+            "probability P, bbox / centroid jitter sd 0.2 P, relations between "
+            "present nodes flipped with probability P / 4).",
+            "",
+            "| target | planner | h | " + " | ".join(f"P = {p}" for p in sweep) + " |",
+            "|---|---|---|" + "---|" * len(sweep),
+        ]
+        for target in targets:
+            for planner_name in result:
+                for h in config.execute:
+                    cells = []
+                    for p in sweep:
+                        entry = sweep[p][planner_name][target].get(f"execute_{h}")
+                        rate = entry["overall"]["success_rate"] if entry else None
+                        cells.append("-" if rate is None else f"{rate:.2f}")
+                    lines.append(
+                        f"| {target} | {planner_name} | {h} | {' | '.join(cells)} |"
+                    )
+        lines.append("")
     atomic_write_text(path, "\n".join(lines) + "\n")
+
+
+def _write_noise_plot(path, sweep, targets, config) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from sono_drake.atomic import atomic_write
+
+    levels = list(sweep)
+    fig, axes = plt.subplots(1, len(targets), figsize=(5 * len(targets), 3.6))
+    axes = np.atleast_1d(axes)
+    for ax, target in zip(axes, targets, strict=True):
+        for planner_name in sweep[levels[0]]:
+            for h in config.execute:
+                rates = [
+                    sweep[p][planner_name][target][f"execute_{h}"]["overall"][
+                        "success_rate"
+                    ]
+                    for p in levels
+                ]
+                ax.plot(
+                    [float(p) for p in levels],
+                    [np.nan if r is None else r for r in rates],
+                    marker="o",
+                    label=f"{planner_name} h={h}",
+                )
+        ax.set_title(f"{target}: success vs observation noise", fontsize=10)
+        ax.set_xlabel("noise level P")
+        ax.set_ylabel("success (%)")
+        ax.set_ylim(-5, 105)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=6)
+    fig.tight_layout()
+    try:
+        atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=90, format="png"))
+    finally:
+        plt.close(fig)
 
 
 def _skin_map(scene, points_B):
