@@ -1,0 +1,124 @@
+"""The eval-navigation command: flags, bad input, and (slow) an end-to-end run."""
+
+from __future__ import annotations
+
+import json
+import re
+
+import pytest
+
+from sono_drake.cli import build_parser, main
+
+DASHED = re.compile(r"^--[a-z0-9]+(-[a-z0-9]+)*$")
+
+
+def test_every_flag_uses_dashes():
+    parser = build_parser(["eval-navigation"])
+    action = next(a for a in parser._actions if a.dest == "command")
+    flags = [
+        option
+        for a in action.choices["eval-navigation"]._actions
+        for option in a.option_strings
+        if option not in ("-h", "--help")
+    ]
+    assert "--observation-noise" in flags and "--workers" in flags
+    assert [f for f in flags if not DASHED.match(f)] == []
+
+
+def test_a_missing_dataset_is_one_line_and_exit_2(tmp_path, capsys):
+    code = main(
+        [
+            "eval-navigation",
+            "--dataset",
+            str(tmp_path / "none"),
+            "--out",
+            str(tmp_path / "out"),
+            "--planner",
+            "random",
+        ]
+    )
+    assert code == 2
+    assert len(capsys.readouterr().err.strip().splitlines()) == 1
+    assert not (tmp_path / "out" / "navigation.json").exists()
+
+
+@pytest.mark.slow
+def test_end_to_end_on_a_tiny_dataset_and_model(tmp_path):
+    from dataclasses import replace
+
+    from sono_drake.anatomy.synthetic import write_cohort
+    from sono_drake.data.build import DatasetConfig, build_dataset
+    from sono_drake.trajectories.paths import PathConfig
+
+    cohort, dataset, cache = tmp_path / "c", tmp_path / "d", str(tmp_path / "s")
+    write_cohort(cohort, 3, seed=11, spacing_mm=3.0, workers=1, progress=False)
+    config = DatasetConfig(
+        test_patients=1,
+        seed=5,
+        paths=replace(PathConfig(), starts_per_patient=2),
+        pictures=False,
+    )
+    build_dataset(cohort, dataset, config, workers=1, cache_dir=cache, progress=False)
+    model = tmp_path / "m"
+    assert (
+        main(
+            [
+                "train",
+                "--dataset",
+                str(dataset),
+                "--out",
+                str(model),
+                "--preset",
+                "tiny",
+                "--epochs",
+                "1",
+                "--max-train-samples",
+                "256",
+                "--threads",
+                "1",
+                "--no-progress",
+            ]
+        )
+        == 0
+    )
+    out = tmp_path / "nav"
+    args = [
+        "eval-navigation",
+        "--checkpoint",
+        str(model),
+        "--dataset",
+        str(dataset),
+        "--trials",
+        "2",
+        "--execute",
+        "1",
+        "5",
+        "--planner",
+        "world_model",
+        "oracle",
+        "greedy",
+        "random",
+        "--budget",
+        "6",
+        "--threads",
+        "1",
+        "--cache-dir",
+        cache,
+        "--no-progress",
+    ]
+    assert main(args + ["--out", str(out)]) == 0
+    result = json.loads((out / "navigation.json").read_text())
+    for planner in ("world_model", "oracle", "greedy", "random"):
+        for target in ("gallbladder", "pancreas"):
+            for h in (1, 5):
+                entry = result[planner][target][f"execute_{h}"]
+                assert set(entry) == {"near", "far", "overall"}
+                assert entry["overall"]["trials"] == 2
+    for name in ("navigation.md", "navigation_paths.png", "navigation_success.png"):
+        assert (out / name).stat().st_size > 0
+    # Same seed -> same trials, with one or two worker processes.
+    again = tmp_path / "nav2"
+    assert main(args + ["--out", str(again), "--workers", "2"]) == 0
+    assert json.loads((again / "navigation_trials.json").read_text()) == json.loads(
+        (out / "navigation_trials.json").read_text()
+    )
