@@ -33,7 +33,8 @@ Definitions the paper leaves open, pinned here:
   (the minimum distance from the final face centre to the target's view positions,
   mm; mean and sd over successes).
 
-Outputs: navigation.json (planner -> target -> "execute_<h>" -> "near" | "far" |
+Outputs (navigation.json last, so a failed run leaves nothing that looks
+complete): navigation.json (planner -> target -> "execute_<h>" -> "near" | "far" |
 "overall" -> {successes, trials, success_rate, actions_mean, actions_sd,
 final_error_mm_mean, final_error_mm_sd}; success_rate in %), navigation_trials.json
 (every trial), navigation_config.json (the resolved settings, planner config, tau,
@@ -770,7 +771,7 @@ def evaluate_navigation(
         "workers": workers,
         "seconds": round(seconds, 1),
     }
-    atomic_write_json(out_dir / "navigation.json", result)
+    # navigation.json marks a complete result: it is written last.
     atomic_write_json(out_dir / "navigation_trials.json", trials_out)
     atomic_write_json(out_dir / "navigation_config.json", settings)
     if len(config.observation_noise) > 1:
@@ -788,6 +789,7 @@ def evaluate_navigation(
     _write_success_plot(
         out_dir / "navigation_success.png", trials_out, targets, d_split_mm
     )
+    atomic_write_json(out_dir / "navigation.json", result)
     return result
 
 
