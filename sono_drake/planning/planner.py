@@ -289,7 +289,9 @@ class WorldModelImaginer:
 
     @torch.inference_mode()
     def start(self, problems: list[PlanningProblem], branch_trial: np.ndarray):
-        M = max(len(p.goals) for p in problems)
+        # Goal sets padded to the model's M (more goals than that are cut), so
+        # cached tokens of any goal set stack with any other.
+        M = self.model.config.goals
         goals = [self._goal_tokens(p, M) for p in problems]
         goal_tokens = torch.stack([g[0] for g in goals])  # (T, M, d)
         goal_mask = torch.stack([g[1] for g in goals])  # (T, M)
@@ -495,6 +497,7 @@ def plan(
     live = np.arange(n_branches)  # branch ids of the batch rows
     state = imaginer.start(problems, branch_trial)
     actions = first
+    start_poses = np.stack([p.current_pose for p in problems])[branch_trial]
     while len(live):
         prediction = imaginer.predict(state, actions)
         trial = branch_trial[live]
@@ -536,8 +539,11 @@ def plan(
                 ends[b] = end
         if not keep_rows.any():
             break
-        last_two = prediction.poses[keep_rows, -2:]  # (b, 2, 4, 4)
-        actions = encode_actions(np.linalg.inv(last_two[:, 0]) @ last_two[:, 1])
+        # A_next = X_{s+K-1}^-1 X_{s+K} (with K = 1, X_{s+K-1} is the chunk's start).
+        chunk = np.concatenate([start_poses[:, None], prediction.poses], 1)
+        before, last = chunk[keep_rows, -2], chunk[keep_rows, -1]
+        actions = encode_actions(np.linalg.inv(before) @ last)
+        start_poses = last
         state = imaginer.advance(state, keep_rows, prediction)
         live = live[keep_rows]
 

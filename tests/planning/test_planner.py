@@ -32,10 +32,13 @@ def one_thread():
     torch.set_num_threads(previous)
 
 
-def test_picks_the_shortest_goal_reaching_branch():
+@pytest.mark.parametrize("future", [1, 3])
+def test_picks_the_shortest_goal_reaching_branch(future):
     # Goal where x >= 20 mm or y <= -12 mm: the +x branch (0) needs 5 steps
     # (22.5 mm), the -y branch (6) 3 steps (13.5 mm), the diagonals more.
-    imaginer = ScriptedImaginer(goal=lambda p: p[0] >= 0.02 or p[1] <= -0.012)
+    imaginer = ScriptedImaginer(
+        future=future, goal=lambda p: p[0] >= 0.02 or p[1] <= -0.012
+    )
     (result,) = plan([start_problem()], imaginer, TAU, EXACT)
     assert result.status == PlanStatus.GOAL_REACHED
     assert result.chosen == 6
