@@ -61,3 +61,46 @@ def test_final_error_is_the_distance_to_the_nearest_view_position():
     record = _record(spec, Finished(), d_split_mm=10.0)
     assert record["final_error_mm"] == pytest.approx(10.0)
     assert record["group"] == "far" and record["actions"] == 7
+
+
+class _CountingEnv:
+    """Succeeds after ``needed`` executed actions; records executed chunk sizes."""
+
+    def __init__(self, needed):
+        from tests.planning.scripted import start_problem
+
+        self.needed, self.actions, self.chunks = needed, 0, []
+        self._problem = start_problem()
+
+    @property
+    def done(self):
+        return self.actions >= self.needed
+
+    def problem(self):
+        return self._problem
+
+    def execute_plan(self, actions, horizon):
+        n = min(len(actions), horizon, self.needed - self.actions)
+        self.actions += n
+        self.chunks.append(n)
+        return n
+
+
+def test_closed_loop_plans_active_trials_together_and_executes_h_steps():
+    from sono_drake.evaluation.navigation import run_planner_trials
+    from sono_drake.planning.planner import PlannerConfig
+    from tests.planning.scripted import ScriptedImaginer
+
+    envs = [_CountingEnv(2), _CountingEnv(7)]
+    specs = [
+        TrialSpec(i, "p", 0, "gallbladder", 0, np.eye(4), None, 0.0) for i in (0, 1)
+    ]
+    imaginer = ScriptedImaginer(goal=lambda p: p[0] >= 0.03)  # 7 steps along +x
+    config = PlannerConfig(
+        sigma_translation_mm=0.0, sigma_rotation_deg=0.0, max_states=12
+    )
+    run_planner_trials(specs, envs, imaginer, 0.05, 5, config, seed=0)
+    assert envs[0].chunks == [2] and envs[1].chunks == [5, 2]
+    # First iteration: both trials' 16 branches in one call; then only trial 1's.
+    assert imaginer.batch_sizes[0] == 16
+    assert imaginer.batch_sizes[-1] <= 8
