@@ -460,6 +460,11 @@ def candidate_actions(
 
 
 # ---- one planning iteration -----------------------------------------------------
+# Branch-end codes of the vectorised termination (index into _END_NAMES).
+_LIVE, _GOAL, _INVALID, _LIMIT = 0, 1, 2, 3
+_END_NAMES = (None, BranchEnd.GOAL, BranchEnd.INVALID, BranchEnd.LIMIT)
+
+
 def plan(
     problems: list[PlanningProblem],
     imaginer,
@@ -513,30 +518,26 @@ def plan(
         valid &= finite & prediction.presence.any(axis=2)
         match = valid & (d_goal <= tau)
         room = config.max_states - counts[live]  # states each branch may still add
-        keep_rows = np.zeros(B, bool)
-        for row in range(B):
-            b = live[row]
-            first_invalid = np.flatnonzero(~valid[row])
-            first_match = np.flatnonzero(match[row])
-            stop = K
-            end = None
-            if len(first_invalid):
-                stop, end = int(first_invalid[0]), BranchEnd.INVALID
-            if len(first_match) and first_match[0] < stop:
-                stop, end = int(first_match[0]) + 1, BranchEnd.GOAL
-            if stop > room[row]:  # the imagination limit comes first
-                stop, end = int(room[row]), BranchEnd.LIMIT
-            elif end is None and stop == room[row]:
-                end = BranchEnd.LIMIT
-            if stop:
-                kept_poses[b].append(prediction.poses[row, :stop])
-                kept_d[b].append(d_goal[row, :stop])
-                kept_presence[b].append(prediction.presence[row, :stop])
-                counts[b] += stop
-            if end is None:
-                keep_rows[row] = True
-            else:
-                ends[b] = end
+        # First invalid / first matching step per row (K where there is none).
+        invalid_any, match_any = (~valid).any(1), match.any(1)
+        first_invalid = np.where(invalid_any, (~valid).argmax(1), K)
+        first_match = np.where(match_any, match.argmax(1), K)
+        stop = first_invalid.copy()
+        end = np.where(invalid_any, _INVALID, _LIVE)
+        goal = first_match < first_invalid
+        stop[goal], end[goal] = first_match[goal] + 1, _GOAL
+        over = stop > room  # the imagination limit comes first
+        stop[over], end[over] = room[over], _LIMIT
+        end[(end == _LIVE) & (stop == room)] = _LIMIT
+        for row in np.flatnonzero(stop > 0):
+            b, n = live[row], stop[row]
+            kept_poses[b].append(prediction.poses[row, :n])
+            kept_d[b].append(d_goal[row, :n])
+            kept_presence[b].append(prediction.presence[row, :n])
+        counts[live] += stop
+        keep_rows = end == _LIVE
+        for row in np.flatnonzero(~keep_rows):
+            ends[live[row]] = _END_NAMES[end[row]]
         if not keep_rows.any():
             break
         # A_next = X_{s+K-1}^-1 X_{s+K} (with K = 1, X_{s+K-1} is the chunk's start).
