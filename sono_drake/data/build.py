@@ -261,11 +261,9 @@ def file_digest(path: str | Path | None) -> str:
     """sha256 of a file's bytes (hex, 16 chars); "-" for no file."""
     if path is None:
         return "-"
-    digest = hashlib.sha256()
-    with open(path, "rb") as handle:
-        for block in iter(lambda: handle.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()[:16]
+    from sono_drake.atomic import sha256_file
+
+    return sha256_file(path)[:16]
 
 
 def part_key(task: PatientTask) -> str:

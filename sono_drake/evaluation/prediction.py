@@ -105,35 +105,6 @@ def _as_numpy(graphs: dict) -> dict:
 
 
 # ---- evaluation -----------------------------------------------------------------
-class _PatientScene:
-    """A test patient's label volume, skin and extractor (to sense at any pose)."""
-
-    def __init__(self, record: dict, sensing, tilt_limit_rad: float, cache_dir):
-        from sono_drake.anatomy.nifti import load_label_volume
-        from sono_drake.anatomy.surface import BodySurface
-
-        try:
-            self.volume = load_label_volume(
-                record["labels"],
-                record.get("label_map", "auto"),
-                ct=record.get("ct"),
-                body=record.get("body"),
-            )
-        except SonoDrakeError as error:
-            raise PredictionEvalError(f"test patient: {error}") from None
-        self.surface = BodySurface.from_volume(self.volume, cache_dir=cache_dir)
-        self.region = self.surface.abdomen_region(margin=0.02)
-        self.extractor = sensing.extractor()
-        self.tilt_limit = tilt_limit_rad
-
-    def sense(self, X_BP: np.ndarray):
-        """Graphs at poses (n, 4, 4) in B, projected onto the skin constraint."""
-        from sono_drake.trajectories.skin_poses import project_to_skin
-
-        projected, _ = project_to_skin(self.surface, X_BP, self.tilt_limit, self.region)
-        return self.extractor.extract_at_poses(self.volume, projected)
-
-
 def eligible_samples(split, history: int, future: int, organ: int) -> np.ndarray:
     """Sample indices with a full history and 2K real futures, for one organ."""
     samples = np.asarray(split.samples)
@@ -202,7 +173,7 @@ def evaluate_prediction(
         for k in ("bbox_u", "bbox_v", "bbox_w", "bbox_h")
     ]
     rng = np.random.default_rng(seed)
-    scenes: dict[int, _PatientScene] = {}
+    scenes: dict = {}  # patient index -> planning.kinematic_env.PatientScene
 
     # Collected per predictor, target and reference: arrays over (sample, n).
     collected: dict = {}
@@ -338,12 +309,15 @@ def _sense_at(
     for p in np.unique(patient):
         p = int(p)
         if p not in scenes:
-            scenes[p] = _PatientScene(
-                sources[patients[p]], sensing, tilt_limit, cache_dir
+            from sono_drake.planning.kinematic_env import PatientScene
+
+            scenes[p] = PatientScene.from_record(
+                sources[patients[p]], sensing, X_CB[p], tilt_limit, cache_dir
             )
         mine = np.flatnonzero(patient == p)
         X_BP = np.linalg.inv(X_CB[p]) @ poses_C[mine].reshape(-1, 4, 4)
-        graphs = scenes[p].sense(X_BP)
+        # The reference graph at the predicted pose, projected onto the skin.
+        graphs = scenes[p].sense(scenes[p].project(X_BP))
         out["presence"][mine] = (graphs.presence > 0).reshape(len(mine), S, N)
         out["attributes"][mine] = graphs.attributes.reshape(len(mine), S, N, -1)
         out["relations"][mine] = (graphs.relations > 0).reshape(len(mine), S, -1)

@@ -16,7 +16,6 @@ dataset or scene whose sensing config or dataset format differs from training.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import subprocess
 from pathlib import Path
@@ -25,7 +24,7 @@ import torch
 from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
-from sono_drake.atomic import atomic_write, atomic_write_json
+from sono_drake.atomic import atomic_write, atomic_write_json, sha256_file
 from sono_drake.errors import SonoDrakeError
 from sono_drake.graph.schema import GraphSchema
 from sono_drake.learning.config import WorldModelConfig
@@ -72,14 +71,6 @@ def git_revision(path: str | Path | None = None) -> str:
     return revision + ("-dirty" if dirty else "")
 
 
-def _sha256(path: Path) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
-
-
 def shipped_checkpoint_dir() -> Path:
     """Folder of the shipped `small` checkpoint (see CHECKPOINT_FORMAT's note)."""
     import os
@@ -117,7 +108,7 @@ def save_checkpoint(
     info = {
         "format": CHECKPOINT_FORMAT,
         "weights": WEIGHTS_FILE,
-        "weights_sha256": _sha256(weights),
+        "weights_sha256": sha256_file(weights),
         "parameters": model.num_parameters(),
         "model_config": model.config.to_dict(),
         "sensing": {k: sensing[k] for k in SENSING_KEYS},
@@ -177,7 +168,7 @@ def load_checkpoint(
     if not weights.is_file():
         raise CheckpointError(f"{folder}: no {weights.name}")
     expected = info.get("weights_sha256")
-    if expected and _sha256(weights) != expected:
+    if expected and sha256_file(weights) != expected:
         raise CheckpointError(f"{weights}: SHA-256 differs from model.json (corrupt)")
     try:
         state = load_file(weights, device=str(device))
