@@ -13,17 +13,73 @@ Failures are per task, never a traceback of the pool:
   at a time, each in a fresh one-worker pool, so the task that kills its worker is
   identified: it becomes a ``TaskFailure`` ("worker process died") and the others
   complete.  Each task is attempted at most twice, so the loop is bounded.
+
+``backend="ray"`` runs the same task functions on a Ray cluster instead
+(``ray_address``; none: a Ray instance started here with ``workers`` CPUs, shut
+down afterwards).  Results, and therefore every output file, are the same as on
+the local pool: tasks are pure functions of their inputs and seeds.  On Ray:
+
+- at most 2 x (the cluster's CPUs) tasks are in flight (submitted, not yet
+  collected), or ``workers`` when that is fewer than the cluster's CPUs, so the
+  driver's memory stays bounded however many tasks there are; the progress bar
+  counts tasks completed anywhere in the cluster;
+- a task that raises, or whose worker process dies, is retried by hand
+  ``RAY_RETRIES`` times (``RAY_RETRIES + 1`` attempts in all; Ray's own retries are
+  off so the count is exact), then becomes a ``TaskFailure`` (or, without
+  ``collect_failures``, its error is raised) and the other tasks go on;
+- ``remote`` (a ``RemoteRun``) says how a task that reads or writes files runs on
+  a machine that cannot see the driver's disk: input files travel by content with
+  their task, shared inputs through the object store once per worker, and the
+  task's output folder is a scratch folder on the worker whose files come back to
+  the driver, which alone writes them (atomically) into the real folder.  The
+  local backend ignores ``remote``: its workers share the driver's disk.
 """
 
 from __future__ import annotations
 
 import os
+import shutil
+import tempfile
+from collections import deque
 from collections.abc import Callable, Sequence
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
+from pathlib import Path
 
 from sono_drake.errors import SonoDrakeError
+
+BACKENDS = ("local", "ray")
+# Retries of a failed task on Ray: RAY_RETRIES + 1 attempts in all.
+RAY_RETRIES = 2
+RAY_INSTALL_HINT = 'pip install -e ".[ray]"'
+
+
+class BackendError(SonoDrakeError):
+    """A backend that cannot be used: unknown, Ray not installed or unreachable."""
+
+
+@dataclass(frozen=True)
+class RemoteRun:
+    """How a task's files travel when it runs on a Ray worker (module docstring).
+
+    Names are fields of the task dataclass.  A field whose value is not an existing
+    file or folder on the driver (None, "auto", a label-map name) travels as it is.
+    """
+
+    # Fields naming this task's own input files or folders: their bytes travel
+    # with the task, and the worker sees them under a scratch folder.
+    inputs: tuple[str, ...] = ()
+    # The field naming the task's output folder (None: the task writes no files).
+    output: str | None = None
+    # Driver side, before a task is submitted: the result an earlier run left in
+    # the output folder (resume), or None to run the task.
+    reuse: Callable | None = None
+    # Called once per worker process, before its first task, with ``shared``.
+    install: Callable | None = None
+    # A large input every task needs (loaded scenes, a model): put into the object
+    # store once, fetched and installed once per worker process.
+    shared: object = None
 
 
 @dataclass(frozen=True)
@@ -50,15 +106,49 @@ def map_with_progress(
     progress: bool = True,
     collect_failures: bool = False,
     names: Sequence[str] | None = None,
+    backend: str = "local",
+    ray_address: str | None = None,
+    remote: RemoteRun | None = None,
 ) -> list:
     """[function(task) for task in tasks] over up to ``workers`` processes.
 
     With ``collect_failures`` a failed task's slot holds a ``TaskFailure`` (module
     docstring); without it the first exception propagates (a dead worker then
     raises ``WorkerDied``, a one-line user error naming the task: ``names[i]`` when
-    given, else its position).
+    given, else its position).  ``backend`` is "local" (a process pool here) or
+    "ray" (module docstring; ``workers`` then caps the CPUs used, default all of
+    the cluster's); ``remote`` matters on Ray only.
+
+    Raises:
+        BackendError: an unknown backend, Ray not installed or not reachable, or
+            ``ray_address`` without the ray backend.
     """
     from tqdm import tqdm
+
+    if backend not in BACKENDS:
+        raise BackendError(
+            f"unknown backend {backend!r} (one of {', '.join(BACKENDS)})"
+        )
+    if backend == "ray":
+        ray, started_here = connect_ray(ray_address, workers)
+        try:
+            bar = tqdm(total=len(tasks), desc=desc, unit=unit, disable=not progress)
+            with bar:
+                return _map_on_ray(
+                    ray,
+                    function,
+                    tasks,
+                    workers,
+                    bar,
+                    collect_failures,
+                    names,
+                    remote or RemoteRun(),
+                )
+        finally:
+            if started_here:
+                ray.shutdown()
+    if ray_address is not None:
+        raise BackendError("--ray-address needs --backend ray")
 
     workers = max(1, min(workers or os.cpu_count() or 1, len(tasks)))
     results: list = [None] * len(tasks)
@@ -151,3 +241,231 @@ def _deliver(i: int, outcome: tuple, record, fail) -> None:
         record(i, value)
     else:
         fail(i, value)
+
+
+# ---- the Ray backend ----------------------------------------------------------------
+def connect_ray(address: str | None = None, cpus: int | None = None):
+    """The ray module, connected: (ray, started_here).
+
+    An already initialised Ray (a test's, a notebook's) is used as it is; else
+    ``address`` (or the environment's ``RAY_ADDRESS``) is joined, or without one a
+    Ray instance is started on this machine with ``cpus`` CPUs (default all cores)
+    and shut down when the tasks are done.
+
+    Raises:
+        BackendError: Ray is not installed, or the cluster cannot be reached.
+    """
+    try:
+        import ray
+    except ImportError:
+        raise BackendError(
+            f"the ray backend needs Ray, which is not installed: {RAY_INSTALL_HINT}"
+        ) from None
+    if ray.is_initialized():
+        return ray, False
+    import logging
+
+    options: dict = {"include_dashboard": False, "logging_level": logging.WARNING}
+    address = address or os.environ.get("RAY_ADDRESS") or None
+    if address:
+        _check_reachable(address)
+        options["address"] = address
+    else:
+        options["num_cpus"] = cpus or os.cpu_count() or 1
+    try:
+        ray.init(**options)
+    except (ConnectionError, RuntimeError, ValueError) as error:
+        what = (
+            f"cannot connect to the Ray cluster at {address}"
+            if address
+            else "cannot start a Ray instance on this machine"
+        )
+        raise BackendError(f"{what}: {_one_line(error)}") from None
+    return ray, True
+
+
+def _check_reachable(address: str) -> None:
+    """Fail in seconds, not minutes, when nothing listens at a host:port address."""
+    import re
+    import socket
+
+    match = re.fullmatch(r"([^/:]+):(\d+)", address)
+    if match is None:  # "auto", ray://...: left to Ray
+        return
+    try:
+        socket.create_connection((match[1], int(match[2])), timeout=5).close()
+    except OSError as error:
+        raise BackendError(
+            f"cannot connect to the Ray cluster at {address}: nothing answers there "
+            f"({_one_line(error)}; is `ray start --head` running?)"
+        ) from None
+
+
+def _map_on_ray(ray, function, tasks, workers, bar, collect_failures, names, remote):
+    pending: dict = {}  # ObjectRef -> task index
+    try:
+        cpus = max(1, int(ray.cluster_resources().get("CPU", 1)))
+        # 2 x CPUs keeps every CPU busy while results are collected; fewer
+        # ``workers`` than the cluster's CPUs cap the tasks running at once.
+        in_flight = workers if workers and workers < cpus else 2 * cpus
+        call = ray.remote(num_cpus=1, max_retries=0, retry_exceptions=False)(
+            _run_on_worker
+        )
+        # The function and the file rules once; the shared input once.
+        setup = ray.put((function, replace(remote, shared=None, reuse=None)))
+        shared = None if remote.install is None else [ray.put(remote.shared)]
+        results: list = [None] * len(tasks)
+        attempts = [0] * len(tasks)
+        queue = deque(range(len(tasks)))
+
+        def submit(i: int) -> None:
+            attempts[i] += 1
+            pending[call.remote(setup, _pack_task(tasks[i], remote), shared)] = i
+
+        while queue or pending:
+            while queue and len(pending) < in_flight:
+                i = queue.popleft()
+                earlier = None if remote.reuse is None else remote.reuse(tasks[i])
+                if earlier is not None:
+                    results[i] = earlier
+                    bar.update()
+                else:
+                    submit(i)
+            if not pending:
+                continue
+            ready, _ = ray.wait(list(pending), num_returns=1)
+            for ref in ready:
+                i = pending.pop(ref)
+                try:
+                    value, files = ray.get(ref)
+                except Exception as error:  # the task's, or its worker died
+                    if attempts[i] <= RAY_RETRIES:
+                        submit(i)
+                        continue
+                    cause = _ray_cause(ray, error, names[i] if names else f"task {i}")
+                    if not collect_failures:
+                        raise cause from None
+                    results[i] = TaskFailure(i, _one_line(cause))
+                else:
+                    if remote.output is not None:
+                        _write_outputs(Path(getattr(tasks[i], remote.output)), files)
+                    results[i] = value
+                bar.update()
+        return results
+    finally:
+        for ref in pending:
+            ray.cancel(ref, force=True)
+
+
+def _ray_cause(ray, error: BaseException, name: str) -> BaseException:
+    """The exception a task raised, or WorkerDied when its worker process died."""
+    if isinstance(error, ray.exceptions.RayTaskError):
+        cause = getattr(error, "cause", None)
+        if isinstance(cause, BaseException):
+            return cause
+        return error
+    return WorkerDied(f"{name}: worker process died (killed for memory?)")
+
+
+def _pack_path(value):
+    """("file", name, bytes) / ("folder", name, {relative: bytes}) / None."""
+    if not isinstance(value, str | Path) or not str(value):
+        return None
+    path = Path(value)
+    if path.is_file():
+        return ("file", path.name, path.read_bytes())
+    if path.is_dir():
+        return ("folder", path.name, _read_tree(path))
+    return None
+
+
+def _pack_task(task, remote: RemoteRun) -> tuple:
+    packed = {}
+    for field in remote.inputs:
+        content = _pack_path(getattr(task, field))
+        if content is not None:
+            packed[field] = content
+    return task, packed
+
+
+def _read_tree(folder: Path) -> dict[str, bytes]:
+    return {
+        str(path.relative_to(folder)): path.read_bytes()
+        for path in sorted(folder.rglob("*"))
+        if path.is_file()
+    }
+
+
+def _write_outputs(folder: Path, files: dict[str, bytes]) -> None:
+    from sono_drake.atomic import atomic_write_bytes
+
+    for relative, data in files.items():
+        atomic_write_bytes(folder / relative, data)
+
+
+# Per worker process: the shared inputs already installed (object ids).
+_INSTALLED: set[str] = set()
+
+
+def _run_on_worker(setup: tuple, payload: tuple, shared: list | None) -> tuple:
+    """Runs in a Ray worker: (function(task), {relative path: bytes} written)."""
+    function, remote = setup
+    if shared is not None:  # a list, so Ray hands over the reference unresolved
+        key = shared[0].hex()
+        if key not in _INSTALLED:
+            import ray
+
+            remote.install(ray.get(shared[0]))
+            _INSTALLED.add(key)
+    task, packed = payload
+    if not packed and remote.output is None:
+        return function(task), {}
+    scratch = Path(tempfile.mkdtemp(prefix="sono_drake_task_"))
+    changes = {}
+    try:
+        for field, (kind, name, content) in packed.items():
+            where = scratch / "inputs" / field / name
+            if kind == "file":
+                where.parent.mkdir(parents=True)
+                where.write_bytes(content)
+            else:
+                _write_tree(where, content)
+            changes[field] = str(where)
+        if remote.output is not None:
+            changes[remote.output] = str(scratch / "outputs")
+            (scratch / "outputs").mkdir()
+        value = function(replace(task, **changes))
+        files = _read_tree(scratch / "outputs") if remote.output is not None else {}
+        return value, files
+    except Exception as error:
+        # The user knows the driver's paths, not this worker's scratch copies.
+        _name_driver_paths(
+            error, {v: str(getattr(task, k)) for k, v in changes.items()}
+        )
+        raise
+    finally:
+        shutil.rmtree(scratch, ignore_errors=True)
+
+
+def _name_driver_paths(error: BaseException, paths: dict[str, str]) -> None:
+    """Replace scratch paths by the driver's in an exception's message (in place)."""
+
+    def mapped(value):
+        if not isinstance(value, str):
+            return value
+        for scratch, original in paths.items():
+            value = value.replace(scratch, original)
+        return value
+
+    error.args = tuple(mapped(a) for a in error.args)
+    if isinstance(error, OSError):
+        error.filename, error.filename2 = (
+            mapped(error.filename),
+            mapped(error.filename2),
+        )
+
+
+def _write_tree(folder: Path, files: dict[str, bytes]) -> None:
+    for relative, data in files.items():
+        (folder / relative).parent.mkdir(parents=True, exist_ok=True)
+        (folder / relative).write_bytes(data)

@@ -30,3 +30,12 @@ def test_every_flag_uses_dashes(command):
     assert flags  # the subcommand was built with its own arguments
     bad = [flag for flag in flags if not DASHED.match(flag)]
     assert bad == [], bad
+
+
+@pytest.mark.parametrize("command", ["dataset", "eval-navigation", "trials"])
+def test_the_scale_out_commands_take_the_backend_flags(command):
+    parser = _subparser(command)
+    flags = {option for action in parser._actions for option in action.option_strings}
+    assert {"--backend", "--ray-address", "--workers"} <= flags
+    backend = next(a for a in parser._actions if a.dest == "backend")
+    assert backend.choices == ("local", "ray") and backend.default == "local"

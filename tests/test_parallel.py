@@ -3,10 +3,16 @@
 from __future__ import annotations
 
 import os
+import sys
 
 import pytest
 
-from sono_drake.parallel import TaskFailure, WorkerDied, map_with_progress
+from sono_drake.parallel import (
+    BackendError,
+    TaskFailure,
+    WorkerDied,
+    map_with_progress,
+)
 
 
 def _square_or_fail(task: int) -> int:
@@ -51,3 +57,16 @@ def test_without_collecting_a_dead_worker_raises_a_named_error():
         map_with_progress(
             _square_or_fail, [2, 5], 2, progress=False, names=["patient_a", "patient_b"]
         )
+
+
+def test_the_ray_backend_without_ray_names_the_extra(monkeypatch):
+    monkeypatch.setitem(sys.modules, "ray", None)  # `import ray` raises ImportError
+    with pytest.raises(BackendError, match=r'pip install -e "\.\[ray\]"'):
+        map_with_progress(abs, [1, 2], backend="ray", progress=False)
+
+
+def test_an_unknown_backend_or_an_address_without_ray_is_refused():
+    with pytest.raises(BackendError, match="unknown backend 'dask'"):
+        map_with_progress(abs, [1], backend="dask", progress=False)
+    with pytest.raises(BackendError, match="--ray-address needs --backend ray"):
+        map_with_progress(abs, [1], progress=False, ray_address="head:6379")

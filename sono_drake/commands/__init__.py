@@ -15,3 +15,22 @@ def add_label_map_arguments(parser: argparse.ArgumentParser) -> None:
         help="totalsegmentator | cads | <path.yaml> | auto (default)",
     )
     parser.add_argument("--ct", default=None, help="CT image (HU) for the body mask")
+
+
+def add_backend_arguments(parser: argparse.ArgumentParser) -> None:
+    """--backend and --ray-address: where the tasks run (docs/scaling.md)."""
+    parser.add_argument(
+        "--backend",
+        choices=("local", "ray"),
+        default="local",
+        help="local: a process pool on this machine (default); ray: a Ray cluster "
+        '(needs pip install -e ".[ray]"; --workers then caps the CPUs used)',
+    )
+    parser.add_argument(
+        "--ray-address",
+        default=None,
+        metavar="ADDR",
+        help="Ray cluster to join (HEAD:6379, or auto on a cluster node; default: "
+        "$RAY_ADDRESS, else start a Ray instance on this machine); needs "
+        "--backend ray",
+    )

@@ -15,11 +15,16 @@ DIR/pictures/ and, last, DIR/summary.json.  Rerunning an interrupted build resum
 it; a patient whose inputs or settings changed is rebuilt.  Example:
 
   sono-drake dataset --cohort out/cohort --out out/dataset --workers 2 --seed 0
+
+--backend ray [--ray-address ADDR] builds the patients on a Ray cluster instead
+(docs/scaling.md); the dataset is byte-identical to the local build.
 """
 
 from __future__ import annotations
 
 import argparse
+
+from sono_drake.commands import add_backend_arguments
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -70,6 +75,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=None,
         help="cache for skin meshes (default $SONO_DRAKE_CACHE)",
     )
+    add_backend_arguments(parser)
 
 
 def main(args: argparse.Namespace) -> int:
@@ -98,6 +104,8 @@ def main(args: argparse.Namespace) -> int:
         label_map=args.label_map,
         cache_dir=args.cache_dir,
         ct_pattern=args.ct_pattern,
+        backend=args.backend,
+        ray_address=args.ray_address,
     )
     samples = summary["samples"]
     print(

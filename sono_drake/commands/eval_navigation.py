@@ -19,11 +19,16 @@ Beyond the paper: --goals other conditions on a training patient's goal graphs;
 --observation-noise 0 0.1 0.2 corrupts every observed graph (the noise model of
 sono_drake/planning/observation_noise.py) and adds a sweep table and
 DIR/navigation_noise.json + DIR/navigation_noise.png.
+
+--backend ray [--ray-address ADDR] runs the groups on a Ray cluster
+(docs/scaling.md); navigation.json is the same as on the local pool.
 """
 
 from __future__ import annotations
 
 import argparse
+
+from sono_drake.commands import add_backend_arguments
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -71,13 +76,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--workers",
         type=int,
-        default=1,
-        help="processes over (planner, horizon, noise) groups (default 1)",
+        default=None,
+        help="processes over (planner, horizon, noise) groups (default 1; with "
+        "--backend ray: all the cluster's CPUs)",
     )
     parser.add_argument("--seed", type=int, default=0, help="seed (default 0)")
     parser.add_argument("--threads", type=int, default=None, help="torch threads")
     parser.add_argument("--cache-dir", default=None, help="skin-mesh cache")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_backend_arguments(parser)
     _add_planner_arguments(parser)
 
 
@@ -160,8 +167,10 @@ def main(args: argparse.Namespace) -> int:
         config,
         cache_dir=args.cache_dir,
         threads=args.threads,
-        workers=args.workers,
+        workers=args.workers if args.workers or args.backend == "ray" else 1,
         progress=not args.no_progress,
+        backend=args.backend,
+        ray_address=args.ray_address,
     )
     for planner, targets in result.items():
         for target, horizons in targets.items():

@@ -19,7 +19,8 @@ position error, contact force mean/max, % of scanning time in the force band,
 planner latency, safety stops, real-time factor), written last.  Re-running with
 the same arguments reuses finished trials (resumable).  A trial that fails is
 reported with its reason and the rest go on.  Each trial takes about a minute or
-two of one core; --workers runs trials in parallel processes.
+two of one core; --workers runs trials in parallel processes, --backend ray
+[--ray-address ADDR] on a Ray cluster (docs/scaling.md).
 """
 
 from __future__ import annotations
@@ -29,6 +30,7 @@ import sys
 from pathlib import Path
 
 from sono_drake.cli import UserError
+from sono_drake.commands import add_backend_arguments
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -38,7 +40,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--trials", type=int, default=20, help="number of trials")
     parser.add_argument("--out", required=True, help="output folder")
     parser.add_argument("--seed", type=int, default=0, help="start-pose seed")
-    parser.add_argument("--workers", type=int, default=1, help="parallel processes")
+    parser.add_argument(
+        "--workers",
+        type=int,
+        default=None,
+        help="parallel processes (default 1; with --backend ray: all the "
+        "cluster's CPUs)",
+    )
     parser.add_argument(
         "--targets", nargs="+", default=None, help="target organs (default: all)"
     )
@@ -52,12 +60,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--replay", action="store_true", help="also write replay.html per trial"
     )
+    add_backend_arguments(parser)
 
 
 def main(args: argparse.Namespace) -> int:
     if args.trials < 1:
         raise UserError(f"--trials must be >= 1, got {args.trials}")
-    if args.workers < 1:
+    if args.workers is not None and args.workers < 1:
         raise UserError(f"--workers must be >= 1, got {args.workers}")
     from sono_drake.atomic import prepare_output_dir
     from sono_drake.commands.run import default_scenario_file
@@ -78,10 +87,12 @@ def main(args: argparse.Namespace) -> int:
         out,
         trials=args.trials,
         seed=args.seed,
-        workers=args.workers,
+        workers=args.workers if args.workers or args.backend == "ray" else 1,
         targets=args.targets,
         cache_dir=args.cache_dir,
         replay=args.replay,
+        backend=args.backend,
+        ray_address=args.ray_address,
     )
     for name, s in result["summary"].items():
         rate = "n/a" if s["success_rate"] is None else f"{s['success_rate']:.1f} %"

@@ -2,8 +2,10 @@
 
 Two stages:
 
-1. ``build_patient(task)`` — a plain function of one patient (runs in a process
-   pool here; unchanged on a distributed engine such as Ray): load the label map
+1. ``build_patient(task)`` — a plain function of one patient (runs in a local
+   process pool, or unchanged on Ray: ``sono_drake.parallel``, where its input
+   files travel with the task and the part and pictures come back to the driver,
+   which writes them; the same bytes either way): load the label map
    (and its CT or body mask), build the skin surface (cut faces of the scan are not
    skin), find the target views of every target organ, sample start poses, plan,
    re-time and quality-control every start x view trajectory, extract the SG at
@@ -53,7 +55,7 @@ from sono_drake.errors import SonoDrakeError
 from sono_drake.graph.anatomy_graph import TENSOR_KEYS as GRAPH_KEYS
 from sono_drake.graph.anatomy_graph import GraphBatch
 from sono_drake.graph.sensing import SensingConfig
-from sono_drake.parallel import TaskFailure, map_with_progress
+from sono_drake.parallel import RemoteRun, TaskFailure, map_with_progress
 from sono_drake.trajectories.paths import QC_CHECKS, PathConfig
 from sono_drake.trajectories.views import ViewCriteria
 
@@ -319,6 +321,27 @@ def _pictures_complete(out_dir: str, patient_id: str, summary: dict) -> bool:
     return all((folder / name).exists() for name in summary.get("pictures", []))
 
 
+def reusable_part(task: PatientTask, key: str | None = None) -> dict | None:
+    """The summary of the part an earlier build left for this task (seconds 0), or
+    None when there is none, it is damaged, or it was built from other inputs."""
+    part_path = Path(task.out_dir) / "parts" / f"{task.patient_id}.npz"
+    if not part_path.exists():
+        return None
+    key = part_key(task) if key is None else key
+    try:
+        with np.load(part_path) as existing:
+            if str(existing["key"]) != key:
+                return None
+            summary = json.loads(str(existing["summary"]))
+    except Exception:  # a damaged or older part is rebuilt
+        return None
+    if task.config.pictures and not _pictures_complete(
+        task.out_dir, task.patient_id, summary
+    ):
+        return None
+    return {**summary, "seconds": 0.0, "peak_rss_mb": None}
+
+
 def build_patient(task: PatientTask) -> dict:
     """Stage 1 for one patient; writes DIR/parts/<patient>.npz, returns its summary.
 
@@ -329,17 +352,9 @@ def build_patient(task: PatientTask) -> dict:
     config = task.config
     part_path = Path(task.out_dir) / "parts" / f"{task.patient_id}.npz"
     key = part_key(task)
-    if part_path.exists():
-        try:
-            with np.load(part_path) as existing:
-                if str(existing["key"]) == key:
-                    summary = json.loads(str(existing["summary"]))
-                    if not config.pictures or _pictures_complete(
-                        task.out_dir, task.patient_id, summary
-                    ):
-                        return {**summary, "seconds": 0.0, "peak_rss_mb": None}
-        except Exception:  # a damaged or older part is rebuilt
-            pass
+    earlier = reusable_part(task, key)
+    if earlier is not None:
+        return earlier
     started = time.perf_counter()
     arrays, summary, picture_inputs = _patient_arrays(task, key)
     from sono_drake.atomic import atomic_write
@@ -645,6 +660,16 @@ def _safe_build_patient(task: PatientTask):
         return {"patient": task.patient_id, "failed": " ".join(str(error).split())}
 
 
+# On Ray: a patient's label map, CT and body mask travel with its task; the part
+# and pictures come back to the driver, which writes them; a part an earlier build
+# left is reused without submitting the patient.
+PATIENT_REMOTE_RUN = RemoteRun(
+    inputs=("labels_path", "label_map", "ct_path", "body_path"),
+    output="out_dir",
+    reuse=reusable_part,
+)
+
+
 def build_dataset(
     cohort_dir: str | Path,
     out_dir: str | Path,
@@ -654,8 +679,13 @@ def build_dataset(
     cache_dir: str | None = None,
     progress: bool = True,
     ct_pattern: str | None = None,
+    backend: str = "local",
+    ray_address: str | None = None,
 ) -> dict:
     """Build the whole dataset (module docstring); returns summary.json's content.
+
+    ``backend`` / ``ray_address``: where the patients are built
+    (``sono_drake.parallel``); the outputs are the same on every backend.
 
     Raises DatasetError (one line) for an unusable cohort or output folder, or when
     no patient yields data; per-patient failures are listed in summary.json
@@ -696,6 +726,9 @@ def build_dataset(
         unit="patient",
         progress=progress,
         collect_failures=True,
+        backend=backend,
+        ray_address=ray_address,
+        remote=PATIENT_REMOTE_RUN,
     )
     summaries, failed = [], []
     for task, result in zip(tasks, results, strict=True):

@@ -519,15 +519,46 @@ def _context(task: GroupTask) -> dict:
         from sono_drake.learning.checkpoint import load_checkpoint
 
         model, _ = load_checkpoint(task.checkpoint)
-    _CONTEXT.clear()
-    _CONTEXT[key] = {
-        "manifest": manifest,
-        "sensing": sensing,
-        "splits": splits,
-        "scenes": scenes,
-        "model": model,
-    }
+    _install_context(
+        (
+            key,
+            {
+                "manifest": manifest,
+                "sensing": sensing,
+                "splits": splits,
+                "scenes": scenes,
+                "model": model,
+            },
+        )
+    )
     return _CONTEXT[key]
+
+
+def _shipped_context(context: dict) -> dict:
+    """What ``run_group`` reads of a context, for Ray workers: the splits cut down
+    to their goal graphs (the sample arrays are not needed and stay here)."""
+    from types import SimpleNamespace
+
+    keys = [
+        "goal_mask",
+        "goal_presence",
+        "goal_attributes",
+        "goal_pair_features",
+        "goal_relations",
+    ]
+    splits = {
+        name: SimpleNamespace(**{k: np.asarray(getattr(split, k)) for k in keys})
+        for name, split in context["splits"].items()
+    }
+    return {**context, "splits": splits}
+
+
+def _install_context(keyed: tuple) -> None:
+    """Make ``_context`` return ``keyed[1]`` for the key ``keyed[0]`` in this process
+    (on Ray: the driver's loaded context, shipped once per worker)."""
+    key, context = keyed
+    _CONTEXT.clear()
+    _CONTEXT[key] = context
 
 
 def run_group(task: GroupTask) -> dict:
@@ -618,17 +649,23 @@ def evaluate_navigation(
     config: NavigationConfig | None = None,
     cache_dir: str | None = None,
     threads: int | None = None,
-    workers: int = 1,
+    workers: int | None = 1,
     progress: bool = True,
+    backend: str = "local",
+    ray_address: str | None = None,
 ) -> dict:
     """Run the protocol (module docstring); writes the outputs, returns the JSON.
 
     ``workers`` > 1 runs the (planner, horizon, noise) groups in that many
     processes (each loads the scenes and the model once); results are identical.
+    ``backend="ray"`` runs the groups on a Ray cluster (``sono_drake.parallel``;
+    ``workers`` None: all its CPUs): the test scenes, the goal graphs and the
+    model loaded here travel through the object store once per worker, so the
+    workers need neither the dataset, the cohort nor the checkpoint on their disks.
     """
     from sono_drake.atomic import atomic_write_json, prepare_output_dir
     from sono_drake.data.store import dataset_sensing, read_manifest
-    from sono_drake.parallel import TaskFailure, map_with_progress
+    from sono_drake.parallel import RemoteRun, TaskFailure, map_with_progress
 
     config = NavigationConfig() if config is None else config
     started = time.perf_counter()
@@ -683,6 +720,10 @@ def evaluate_navigation(
         progress,
     )
     context = _context(base)
+    key = (base.dataset, base.checkpoint, base.cache_dir)
+    # One group per process shows its own trial bar; several, or Ray, one bar of
+    # groups.
+    inner_bars = progress and backend == "local" and (workers or 1) <= 1
     test, scenes = context["splits"]["test"], context["scenes"]
     specs = draw_trials(
         manifest, test, scenes, targets, config, tau, context["splits"]["train"]
@@ -713,17 +754,23 @@ def evaluate_navigation(
                             and horizon == (min(config.execute) if planned else 1)
                             else ()
                         ),
-                        progress=progress and workers <= 1,
+                        progress=inner_bars,
                     )
                 )
     outputs = map_with_progress(
         run_group,
         tasks,
-        workers=workers,
+        workers=workers if backend == "ray" else workers or 1,
         desc="navigation",
         unit="group",
-        progress=progress and workers > 1,
+        progress=progress and not inner_bars,
         collect_failures=True,
+        backend=backend,
+        ray_address=ray_address,
+        remote=RemoteRun(
+            install=_install_context,
+            shared=(key, _shipped_context(context) if backend == "ray" else None),
+        ),
     )
     failed = [
         (t, o)
@@ -769,6 +816,7 @@ def evaluate_navigation(
         "test_patients": patients,
         "trials_per_target": {t: sum(s.target == t for s in specs) for t in targets},
         "workers": workers,
+        "backend": backend,
         "seconds": round(seconds, 1),
     }
     # navigation.json marks a complete result: it is written last.

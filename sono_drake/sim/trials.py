@@ -13,7 +13,8 @@ closed loops.  ``run_trials(base, out_dir, trials, ...)``:
   from ``seed``: deterministic, and the same starts for every target.
 - Each trial is ``sim.navigation.run_navigation`` in ``out_dir/trial_XXX_<target>/``
   (summary.json, log.mcap, traces.png, scenario.yaml); a trial folder whose
-  summary.json records the same trial spec is reused (resumable).  A trial that
+  summary.json records the same trial spec is reused (resumable).  Trials run in a
+  local process pool or on Ray (``sono_drake.parallel``).  A trial that
   raises is reported as failed with its reason, and the others go on.
 - trials.json (every trial, per-target and overall summaries) and trials.md (the
   tables), written last.
@@ -126,6 +127,19 @@ class TrialTask:
     replay: bool
 
 
+def reusable_trial(task: TrialTask) -> dict | None:
+    """The summary an earlier run left for this trial, or None (none, damaged, or
+    another spec)."""
+    summary_path = Path(task.out_dir) / task.spec.folder / "summary.json"
+    if not summary_path.is_file():
+        return None
+    try:
+        old = json.loads(summary_path.read_text())
+    except (OSError, json.JSONDecodeError):
+        return None
+    return old if old.get("trial") == asdict(task.spec) else None
+
+
 def run_trial(task: TrialTask) -> dict:
     """One trial (reused when its summary.json records the same spec)."""
     from sono_drake.sim.navigation import run_navigation
@@ -133,13 +147,9 @@ def run_trial(task: TrialTask) -> dict:
     folder = Path(task.out_dir) / task.spec.folder
     summary_path = folder / "summary.json"
     spec = asdict(task.spec)
-    if summary_path.is_file():
-        try:
-            old = json.loads(summary_path.read_text())
-            if old.get("trial") == spec:
-                return old
-        except (OSError, json.JSONDecodeError):
-            pass
+    earlier = reusable_trial(task)
+    if earlier is not None:
+        return earlier
     from sono_drake.sim.scenario import scenario_from_yaml
 
     scenario = trial_scenario(scenario_from_yaml(task.base_yaml, "base"), task.spec)
@@ -247,20 +257,29 @@ def run_trials(
     out_dir,
     trials: int = 20,
     seed: int = 0,
-    workers: int = 1,
+    workers: int | None = 1,
     targets=None,
     cache_dir=None,
     replay: bool = False,
     progress: bool = True,
+    backend: str = "local",
+    ray_address: str | None = None,
 ) -> dict:
-    """Run and summarise the trials (module docstring); returns trials.json."""
+    """Run and summarise the trials (module docstring); returns trials.json.
+
+    ``backend="ray"`` runs the trials on a Ray cluster (``sono_drake.parallel``;
+    ``workers`` None: all its CPUs): each trial folder is written on its worker
+    into scratch space and comes back to this process, which writes it; the base
+    scenario's files (checkpoint, label map) must be at the same path on every
+    node (docs/scaling.md).
+    """
     from sono_drake.atomic import (
         atomic_write_json,
         atomic_write_text,
         prepare_output_dir,
     )
     from sono_drake.learning.checkpoint import read_checkpoint_info
-    from sono_drake.parallel import map_with_progress
+    from sono_drake.parallel import RemoteRun, map_with_progress
     from sono_drake.sim.navigation import checkpoint_directory
 
     if not base.navigation.enabled:
@@ -282,6 +301,9 @@ def run_trials(
         progress=progress,
         collect_failures=True,
         names=[s.folder for s in specs],
+        backend=backend,
+        ray_address=ray_address,
+        remote=RemoteRun(output="out_dir", reuse=reusable_trial),
     )
     rows = [trial_row(s, r) for s, r in zip(specs, results, strict=True)]
     by_target = {
@@ -294,6 +316,7 @@ def run_trials(
             "trials": trials,
             "seed": seed,
             "workers": workers,
+            "backend": backend,
             "targets": list(by_target),
             "checkpoint": str(checkpoint_directory(base)),
         },

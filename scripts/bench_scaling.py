@@ -1,0 +1,164 @@
+"""Local pool vs Ray on this machine: a dataset build and the per-task overhead.
+
+  python scripts/bench_scaling.py --cohort out/cohort [--patients 4]
+
+1. The same ``--patients``-patient dataset (the first patients of the cohort,
+   default settings but 1 test patient, pictures on) is built four times, each in
+   a fresh process with an empty skin-mesh cache: local pool with 1 and 2 workers,
+   Ray (a Ray instance started by the build) with 1 and 2 CPUs.  Printed: wall
+   time, wall time per patient, the per-patient build time averaged over patients
+   (the compute), the overhead per patient ((wall - compute / workers) /
+   patients: start-up, shipping, the merge, idle workers) and the 1-minute load
+   average before and after each build (the machine may be shared).
+2. The scheduling overhead alone: ``--tiny-tasks`` tasks that do nothing, on each
+   backend with 2 workers (Ray's start-up timed separately), in ms per task.
+3. The cost of a 1,000-patient build, extrapolated from the measured per-patient
+   build time of the first run (local, 1 worker by default) with ideal scaling over
+   the cluster's cores: the measured scheduling overhead (ms per task) is
+   negligible next to it.
+
+Every build must give the same part files (checked).  Figures are for this machine
+only; docs/scaling.md quotes them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+BUILD = """
+import json, sys, time
+from sono_drake.data.build import DatasetConfig, build_dataset
+cohort, out, cache, workers, backend = sys.argv[1:6]
+started = time.perf_counter()
+summary = build_dataset(cohort, out, DatasetConfig(test_patients=1),
+                        workers=int(workers), cache_dir=cache, progress=False,
+                        backend=backend)
+wall = time.perf_counter() - started
+print(json.dumps({"wall_s": wall, "patients": summary["patients_with_data"],
+                  "compute_s": sum(p["seconds"] for p in summary["per_patient"])}))
+"""
+
+TINY = """
+import json, sys, time
+from sono_drake.parallel import connect_ray, map_with_progress
+backend, count = sys.argv[1], int(sys.argv[2])
+started = time.perf_counter()
+if backend == "ray":
+    connect_ray(None, 2)
+ready = time.perf_counter()
+map_with_progress(abs, list(range(count)), 2, progress=False, backend=backend)
+done = time.perf_counter()
+print(json.dumps({"startup_s": ready - started,
+                  "per_task_ms": 1e3 * (done - ready) / count}))
+"""
+
+
+def _run(code: str, *args: str) -> dict:
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    result = subprocess.run(
+        [sys.executable, "-c", code, *args],
+        capture_output=True,
+        text=True,
+        env=env,
+        check=False,
+    )
+    if result.returncode != 0:
+        sys.exit(f"bench_scaling: a run failed:\n{result.stderr[-2000:]}")
+    return json.loads(result.stdout.strip().splitlines()[-1])
+
+
+def _sub_cohort(cohort: Path, patients: int, folder: Path) -> Path:
+    manifest = json.loads((cohort / "cohort.json").read_text())
+    if len(manifest["patients"]) < patients:
+        sys.exit(f"bench_scaling: {cohort} has fewer than {patients} patients")
+    manifest["patients"] = manifest["patients"][:patients]
+    for record in manifest["patients"]:
+        record["labels"] = str((cohort / record["labels"]).resolve())
+    folder.mkdir(parents=True)
+    (folder / "cohort.json").write_text(json.dumps(manifest))
+    return folder
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--cohort", required=True, help="a sono-drake cohort folder")
+    parser.add_argument("--patients", type=int, default=4)
+    parser.add_argument("--tiny-tasks", type=int, default=400)
+    parser.add_argument(
+        "--runs",
+        nargs="+",
+        default=["local:1", "local:2", "ray:1", "ray:2"],
+        help="BACKEND:WORKERS builds, in order (the first is the reference)",
+    )
+    args = parser.parse_args()
+    scratch = Path(tempfile.mkdtemp(prefix="bench_scaling_"))
+    cohort = _sub_cohort(Path(args.cohort), args.patients, scratch / "cohort")
+    runs = [(r.split(":")[0], int(r.split(":")[1])) for r in args.runs]
+    rows = {}
+    for backend, workers in runs:
+        out, cache = (
+            scratch / f"{backend}{workers}",
+            scratch / f"cache_{backend}{workers}",
+        )
+        load = os.getloadavg()[0]  # the machine may be shared: say how busy it was
+        rows[backend, workers] = _run(
+            BUILD, str(cohort), str(out), str(cache), str(workers), backend
+        )
+        rows[backend, workers]["load"] = (load, os.getloadavg()[0])
+    first = scratch / f"{runs[0][0]}{runs[0][1]}"
+    reference = sorted((first / "parts").glob("*.npz"))
+    for backend, workers in runs[1:]:
+        for part in reference:
+            other = scratch / f"{backend}{workers}" / "parts" / part.name
+            assert part.read_bytes() == other.read_bytes(), other
+    print(
+        f"dataset build, {args.patients} patients of {args.cohort} (part files "
+        f"byte-identical across all {len(runs)} runs):"
+    )
+    print(
+        "| backend | workers | wall s | wall s / patient | compute s / patient | "
+        "overhead s / patient | load before / after |"
+    )
+    print("|---|---|---|---|---|---|---|")
+    for (backend, workers), row in rows.items():
+        n = row["patients"]
+        # What the wall time holds beyond the patients' own compute spread over
+        # the workers: start-up, shipping, stage 2 (the merge) and idle workers.
+        overhead = (row["wall_s"] - row["compute_s"] / workers) / n
+        print(
+            f"| {backend} | {workers} | {row['wall_s']:.1f} | "
+            f"{row['wall_s'] / n:.1f} | {row['compute_s'] / n:.1f} | "
+            f"{overhead:.2f} | {row['load'][0]:.1f} / {row['load'][1]:.1f} |"
+        )
+    for workers in sorted({w for b, w in rows if ("local", w) in rows}):
+        if ("ray", workers) not in rows:
+            continue
+        extra = rows["ray", workers]["wall_s"] - rows["local", workers]["wall_s"]
+        print(
+            f"ray - local with {workers} worker(s): {extra:+.1f} s in all, "
+            f"{extra / args.patients:+.2f} s per patient (includes Ray's start-up)"
+        )
+    tiny = {b: _run(TINY, b, str(args.tiny_tasks)) for b in ("local", "ray")}
+    print(f"\nscheduling overhead, {args.tiny_tasks} empty tasks, 2 workers:")
+    for backend, row in tiny.items():
+        print(
+            f"  {backend}: {row['per_task_ms']:.2f} ms per task "
+            f"(start-up {row['startup_s']:.1f} s)"
+        )
+    first_row = rows[runs[0]]
+    per_patient = first_row["compute_s"] / first_row["patients"]
+    print(f"\n1,000 patients at {per_patient:.1f} s of one core each (measured):")
+    for cores in (2, 16, 64, 256):
+        core_hours = 1000 * per_patient / 3600
+        hours = core_hours / cores
+        print(f"  {cores:>3} cores: {hours:.2f} h ({core_hours:.1f} core-h)")
+
+
+if __name__ == "__main__":
+    main()

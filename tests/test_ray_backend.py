@@ -1,0 +1,229 @@
+"""The Ray backend: same outputs as the local pool, retries, per-task failures.
+
+A Ray instance with 2 CPUs is started once for the module (no external cluster).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import shutil
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+import pytest
+
+ray = pytest.importorskip(
+    "ray", reason='the ray backend is optional: pip install -e ".[ray]"'
+)
+
+from sono_drake.anatomy.synthetic import write_cohort  # noqa: E402
+from sono_drake.data.build import DatasetConfig, build_dataset  # noqa: E402
+from sono_drake.parallel import (  # noqa: E402
+    RAY_RETRIES,
+    TaskFailure,
+    map_with_progress,
+)
+from sono_drake.trajectories.paths import PathConfig  # noqa: E402
+
+CONFIG = DatasetConfig(
+    test_patients=1, seed=5, paths=replace(PathConfig(), starts_per_patient=2)
+)
+
+
+@pytest.fixture(scope="module", autouse=True)
+def ray_instance():
+    # This module's task functions travel by value: the workers cannot import it.
+    ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])
+    ray.init(num_cpus=2, include_dashboard=False, logging_level=logging.WARNING)
+    yield
+    ray.shutdown()
+
+
+@pytest.fixture(scope="module")
+def cohort_and_local_build(tmp_path_factory):
+    """A 2-patient cohort (3 mm) and its dataset built on the local backend."""
+    cohort = tmp_path_factory.mktemp("ray_cohort")
+    write_cohort(cohort, 2, seed=11, spacing_mm=3.0, workers=1, progress=False)
+    local = tmp_path_factory.mktemp("ray_local_dataset")
+    cache = str(tmp_path_factory.mktemp("ray_cache"))
+    build_dataset(cohort, local, CONFIG, workers=1, cache_dir=cache, progress=False)
+    return cohort, local, cache
+
+
+def _record_attempt(task: tuple[str, int]) -> int:
+    """Leaves one file per attempt; task 3 always raises."""
+    folder, value = task
+    attempt = len(list(Path(folder).glob(f"{value}_*")))
+    (Path(folder) / f"{value}_{attempt}").touch()
+    if value == 3:
+        raise RuntimeError("three is bad")
+    return value * value
+
+
+def test_results_come_back_in_task_order():
+    tasks = list(range(7))
+    assert map_with_progress(abs, tasks, backend="ray", progress=False) == tasks
+
+
+def test_a_raising_task_is_retried_then_reported_and_the_others_complete(tmp_path):
+    tasks = [(str(tmp_path), v) for v in (1, 3, 4)]
+    results = map_with_progress(
+        _record_attempt,
+        tasks,
+        backend="ray",
+        progress=False,
+        collect_failures=True,
+        names=["patient_a", "patient_b", "patient_c"],
+    )
+    assert results[0] == 1 and results[2] == 16
+    assert results[1] == TaskFailure(1, "RuntimeError: three is bad")
+    attempts = sorted(p.name for p in tmp_path.iterdir())
+    assert attempts == ["1_0"] + [f"3_{k}" for k in range(RAY_RETRIES + 1)] + ["4_0"]
+
+
+def _die_on_five(task: int) -> int:
+    if task == 5:
+        os._exit(9)  # the worker process dies, as when killed for memory
+    return task
+
+
+def test_a_task_whose_worker_dies_is_reported_by_name():
+    results = map_with_progress(
+        _die_on_five,
+        [4, 5, 6],
+        backend="ray",
+        progress=False,
+        collect_failures=True,
+        names=["patient_a", "patient_b", "patient_c"],
+    )
+    assert results[0] == 4 and results[2] == 6
+    assert results[1] == TaskFailure(
+        1, "patient_b: worker process died (killed for memory?)"
+    )
+
+
+def test_a_dataset_built_on_ray_is_byte_identical(cohort_and_local_build, tmp_path):
+    cohort, local, cache = cohort_and_local_build
+    on_ray = tmp_path / "ray"
+    build_dataset(
+        cohort, on_ray, CONFIG, cache_dir=cache, progress=False, backend="ray"
+    )
+    files = [
+        p.relative_to(local)
+        for p in sorted(local.rglob("*"))
+        if p.is_file() and p.name != "summary.json"  # it records build times
+    ]
+    assert any(f.parts[0] == "parts" for f in files)
+    assert any(f.parts[0] == "pictures" for f in files)
+    assert sorted(files) == sorted(
+        p.relative_to(on_ray)
+        for p in on_ray.rglob("*")
+        if p.is_file() and p.name != "summary.json"
+    )
+    for name in files:
+        assert (local / name).read_bytes() == (on_ray / name).read_bytes(), name
+    summary = json.loads((on_ray / "summary.json").read_text())
+    assert summary["failed_patients"] == []
+
+
+def test_a_failing_patient_on_ray_is_reported_and_the_others_kept(
+    cohort_and_local_build, tmp_path
+):
+    cohort, local, cache = cohort_and_local_build
+    broken = tmp_path / "broken"
+    shutil.copytree(cohort, broken)
+    (broken / "patient_bad").mkdir()
+    (broken / "patient_bad" / "labels.nii.gz").write_bytes(b"not a nifti at all")
+    manifest = json.loads((broken / "cohort.json").read_text())
+    manifest["patients"].append(
+        {"id": "patient_bad", "labels": "patient_bad/labels.nii.gz"}
+    )
+    (broken / "cohort.json").write_text(json.dumps(manifest))
+    out = tmp_path / "out"
+    summary = build_dataset(
+        broken, out, CONFIG, cache_dir=cache, progress=False, backend="ray"
+    )
+    [failure] = summary["failed_patients"]
+    assert failure["patient"] == "patient_bad"
+    # The reason names the driver's file, not a worker's scratch copy.
+    bad = broken / "patient_bad" / "labels.nii.gz"
+    assert f"cannot read NIfTI file {bad}" in failure["reason"]
+    for part in sorted((local / "parts").glob("*.npz")):
+        assert part.read_bytes() == (out / "parts" / part.name).read_bytes()
+
+
+def test_eval_navigation_on_ray_gives_the_same_navigation_json(
+    cohort_and_local_build, tmp_path
+):
+    from sono_drake.evaluation.navigation import (
+        NavigationConfig,
+        default_checkpoint,
+        evaluate_navigation,
+    )
+
+    _, dataset, cache = cohort_and_local_build
+    # The shipped checkpoint, when there is one, travels to the workers as a model.
+    checkpoint = default_checkpoint()
+    planners = ("world_model", "greedy") if checkpoint else ("oracle", "greedy")
+    config = NavigationConfig(trials=2, execute=(1,), planners=planners, budget=8)
+    results = {}
+    for backend, workers in (("local", 1), ("ray", None)):
+        out = tmp_path / backend
+        evaluate_navigation(
+            checkpoint,
+            dataset,
+            out,
+            config,
+            cache_dir=cache,
+            workers=workers,
+            progress=False,
+            backend=backend,
+        )
+        results[backend] = (out / "navigation.json").read_bytes()
+        trials = (out / "navigation_trials.json").read_bytes()
+        results[backend + "_trials"] = trials
+    assert results["local"] == results["ray"]
+    assert results["local_trials"] == results["ray_trials"]
+
+
+def test_phantom_trials_on_ray_write_the_same_rows_and_resume(tmp_path):
+    from sono_drake.sim.scenario import DIAGRAMS_DIR, load_scenario
+    from sono_drake.sim.trials import run_trials
+
+    quick = "{patient: {spacing_mm: 3.0}, navigation: {budget: 1, hold_after_end: 0}}"
+    base = load_scenario(DIAGRAMS_DIR / "navigation.yaml", "default", quick)
+    cache = str(tmp_path / "phantom_cache")
+    rows = {}
+    for backend in ("local", "ray"):
+        result = run_trials(
+            base,
+            tmp_path / backend,
+            trials=2,
+            workers=2,
+            cache_dir=cache,
+            progress=False,
+            backend=backend,
+        )
+        rows[backend] = result["trials"]
+    # Wall-clock fields differ between any two runs; everything else is the same.
+    timing = {"wall_s", "real_time_factor", "real_time_factor_excluding_planner"}
+    timing |= {"compute_ms_median", "compute_ms_max"}
+    assert [{k: v for k, v in r.items() if k not in timing} for r in rows["ray"]] == [
+        {k: v for k, v in r.items() if k not in timing} for r in rows["local"]
+    ]
+    assert not any(r["failed"] for r in rows["ray"])
+    for row in rows["ray"]:  # the driver wrote each trial folder
+        folder = tmp_path / "ray" / row["folder"]
+        assert {"summary.json", "log.mcap", "scenario.yaml"} <= {
+            p.name for p in folder.iterdir()
+        }
+    stamp = (tmp_path / "ray" / rows["ray"][0]["folder"] / "summary.json").stat()
+    again = run_trials(
+        base, tmp_path / "ray", trials=2, cache_dir=cache, progress=False, backend="ray"
+    )
+    assert again["trials"] == rows["ray"]  # reused, not rerun
+    folder = tmp_path / "ray" / rows["ray"][0]["folder"]
+    assert (folder / "summary.json").stat().st_mtime_ns == stamp.st_mtime_ns
