@@ -64,12 +64,17 @@ class RemoteRun:
     """How a task's files travel when it runs on a Ray worker (module docstring).
 
     Names are fields of the task dataclass.  A field whose value is not an existing
-    file or folder on the driver (None, "auto", a label-map name) travels as it is.
+    file or folder on the driver (None, "auto"), or that ``ships`` declines (a
+    label-map name), travels as it is.
     """
 
     # Fields naming this task's own input files or folders: their bytes travel
     # with the task, and the worker sees them under a scratch folder.
     inputs: tuple[str, ...] = ()
+    # Driver side: ships(field, value) says whether an ``inputs`` value is a path
+    # at all (None: every existing file or folder is), so that a name the task
+    # resolves itself travels as it is even where a file of that name exists.
+    ships: Callable | None = None
     # The field naming the task's output folder (None: the task writes no files).
     output: str | None = None
     # Driver side, before a task is submitted: the result an earlier run left in
@@ -312,7 +317,9 @@ def _map_on_ray(ray, function, tasks, workers, bar, collect_failures, names, rem
             _run_on_worker
         )
         # The function and the file rules once; the shared input once.
-        setup = ray.put((function, replace(remote, shared=None, reuse=None)))
+        setup = ray.put(
+            (function, replace(remote, shared=None, reuse=None, ships=None))
+        )
         shared = None if remote.install is None else [ray.put(remote.shared)]
         results: list = [None] * len(tasks)
         attempts = [0] * len(tasks)
@@ -382,7 +389,10 @@ def _pack_path(value):
 def _pack_task(task, remote: RemoteRun) -> tuple:
     packed = {}
     for field in remote.inputs:
-        content = _pack_path(getattr(task, field))
+        value = getattr(task, field)
+        if remote.ships is not None and not remote.ships(field, value):
+            continue
+        content = _pack_path(value)
         if content is not None:
             packed[field] = content
     return task, packed

@@ -70,3 +70,19 @@ def test_an_unknown_backend_or_an_address_without_ray_is_refused():
         map_with_progress(abs, [1], backend="dask", progress=False)
     with pytest.raises(BackendError, match="--ray-address needs --backend ray"):
         map_with_progress(abs, [1], progress=False, ray_address="head:6379")
+
+
+def test_a_label_map_name_is_not_shipped_as_a_folder_of_that_name(
+    tmp_path, monkeypatch
+):
+    from sono_drake.data.build import PATIENT_REMOTE_RUN, DatasetConfig, PatientTask
+    from sono_drake.parallel import _pack_task
+
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "cads").mkdir()  # e.g. the CADS data set's own folder
+    (tmp_path / "cads" / "big.nii.gz").write_bytes(b"not part of the task")
+    labels = tmp_path / "labels.nii.gz"
+    labels.write_bytes(b"labels")
+    task = PatientTask("p", 0, str(labels), "cads", "out", DatasetConfig())
+    _, packed = _pack_task(task, PATIENT_REMOTE_RUN)
+    assert packed == {"labels_path": ("file", "labels.nii.gz", b"labels")}

@@ -46,7 +46,7 @@ import hashlib
 import json
 import os
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -268,6 +268,12 @@ def file_digest(path: str | Path | None) -> str:
     return sha256_file(path)[:16]
 
 
+def _is_label_map_file(label_map: str) -> bool:
+    """Whether a --label-map value is a YAML file's path (load_label_map's rule),
+    not a shipped map's name or "auto"."""
+    return Path(str(label_map)).suffix.lower() in (".yaml", ".yml")
+
+
 def part_key(task: PatientTask) -> str:
     """What a part depends on: settings, label-map name and the input files' bytes."""
     from sono_drake.anatomy.label_maps import load_label_map
@@ -275,9 +281,15 @@ def part_key(task: PatientTask) -> str:
     mapping = task.label_map
     if mapping != "auto":
         try:  # the resolved map (a YAML's content matters, not its name)
-            mapping = repr(load_label_map(mapping))
+            resolved = load_label_map(mapping)
         except SonoDrakeError:
             pass  # reported when the patient is built
+        else:
+            if _is_label_map_file(mapping) and resolved.name == str(Path(mapping)):
+                # A YAML without a name of its own is named by its path, which
+                # differs between a Ray worker's copy and the driver's file.
+                resolved = replace(resolved, name="")
+            mapping = repr(resolved)
     text = "|".join(
         [
             task.config.settings_hash(),
@@ -660,11 +672,19 @@ def _safe_build_patient(task: PatientTask):
         return {"patient": task.patient_id, "failed": " ".join(str(error).split())}
 
 
+def _ships_patient_input(field: str, value) -> bool:
+    """Whether a PatientTask input is a file to ship: the label map only when it is
+    a YAML path, not a name such as "cads" that a folder in the current directory
+    may share."""
+    return field != "label_map" or _is_label_map_file(value)
+
+
 # On Ray: a patient's label map, CT and body mask travel with its task; the part
 # and pictures come back to the driver, which writes them; a part an earlier build
 # left is reused without submitting the patient.
 PATIENT_REMOTE_RUN = RemoteRun(
     inputs=("labels_path", "label_map", "ct_path", "body_path"),
+    ships=_ships_patient_input,
     output="out_dir",
     reuse=reusable_part,
 )

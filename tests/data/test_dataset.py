@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from sono_drake.cli import main
-from sono_drake.data.build import DatasetError, build_dataset
+from sono_drake.data.build import DatasetError, PatientTask, build_dataset, part_key
 from sono_drake.data.samples import decode_actions
 from sono_drake.data.store import DatasetSplit, read_manifest
 from sono_drake.data.torch_dataset import SGPoseDataset
@@ -214,6 +214,33 @@ def test_interrupted_build_can_be_rerun(small_cohort, small_dataset, tmp_path):
             np.load(out / "train" / f"{name}.npy"),
             np.load(copy / "train" / f"{name}.npy"),
         )
+
+
+def test_a_label_map_files_location_does_not_change_the_part_key(tmp_path):
+    # On Ray a patient's label-map YAML is read from a worker's scratch copy; a map
+    # without a name of its own must key the part by its content alone.
+    from importlib import resources
+
+    text = (
+        resources.files("sono_drake.anatomy")
+        .joinpath("label_maps", "cads.yaml")
+        .read_text()
+    )
+    unnamed = "\n".join(
+        line for line in text.splitlines() if not line.startswith("name:")
+    )
+    labels = tmp_path / "labels.nii.gz"
+    labels.write_bytes(b"the same label volume")
+    keys = []
+    for folder in ("driver", "worker_scratch"):
+        label_map = tmp_path / folder / "map.yaml"
+        label_map.parent.mkdir()
+        label_map.write_text(unnamed)
+        task = PatientTask(
+            "p", 0, str(labels), str(label_map), str(tmp_path / "out"), SMALL_CONFIG
+        )
+        keys.append(part_key(task))
+    assert keys[0] == keys[1]
 
 
 def test_missing_cohort_gives_a_clear_error(tmp_path, capsys):
