@@ -31,7 +31,8 @@ the local pool: tasks are pure functions of their inputs and seeds.  On Ray:
   a machine that cannot see the driver's disk: input files travel by content with
   their task, shared inputs through the object store once per worker, and the
   task's output folder is a scratch folder on the worker whose files come back to
-  the driver, which alone writes them (atomically) into the real folder.  The
+  the driver, which alone writes them (atomically, in the order the task wrote
+  them) into the real folder.  The
   local backend ignores ``remote``: its workers share the driver's disk.
 """
 
@@ -406,7 +407,17 @@ def _read_tree(folder: Path) -> dict[str, bytes]:
     }
 
 
+def _read_outputs(folder: Path) -> dict[str, bytes]:
+    """A task's output files in the order it finished writing them, so that the
+    driver writes a marker the task writes last (a trial's summary.json) last too:
+    an interrupted copy never looks complete."""
+    paths = [path for path in folder.rglob("*") if path.is_file()]
+    paths.sort(key=lambda path: (path.stat().st_mtime_ns, str(path)))
+    return {str(path.relative_to(folder)): path.read_bytes() for path in paths}
+
+
 def _write_outputs(folder: Path, files: dict[str, bytes]) -> None:
+    """Write a task's output files on the driver, atomically, in their order."""
     from sono_drake.atomic import atomic_write_bytes
 
     for relative, data in files.items():
@@ -445,7 +456,7 @@ def _run_on_worker(setup: tuple, payload: tuple, shared: list | None) -> tuple:
             changes[remote.output] = str(scratch / "outputs")
             (scratch / "outputs").mkdir()
         value = function(replace(task, **changes))
-        files = _read_tree(scratch / "outputs") if remote.output is not None else {}
+        files = _read_outputs(scratch / "outputs") if remote.output is not None else {}
         return value, files
     except Exception as error:
         # The user knows the driver's paths, not this worker's scratch copies.

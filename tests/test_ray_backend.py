@@ -10,7 +10,8 @@ import logging
 import os
 import shutil
 import sys
-from dataclasses import replace
+import time
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import pytest
@@ -23,6 +24,7 @@ from sono_drake.anatomy.synthetic import write_cohort  # noqa: E402
 from sono_drake.data.build import DatasetConfig, build_dataset  # noqa: E402
 from sono_drake.parallel import (  # noqa: E402
     RAY_RETRIES,
+    RemoteRun,
     TaskFailure,
     map_with_progress,
 )
@@ -103,6 +105,41 @@ def test_a_task_whose_worker_dies_is_reported_by_name():
     assert results[1] == TaskFailure(
         1, "patient_b: worker process died (killed for memory?)"
     )
+
+
+@dataclass(frozen=True)
+class _WritingTask:
+    out_dir: str
+
+
+def _write_data_then_marker(task: _WritingTask) -> None:
+    (Path(task.out_dir) / "z_data.bin").write_bytes(b"data")
+    time.sleep(0.05)  # beyond the file system's timestamp granularity
+    (Path(task.out_dir) / "a_done.json").write_text("{}")
+
+
+def test_the_driver_writes_a_tasks_files_in_the_order_the_task_did(
+    tmp_path, monkeypatch
+):
+    import sono_drake.atomic
+
+    written = []
+    write = sono_drake.atomic.atomic_write_bytes
+
+    def recording(path, data):
+        written.append(Path(path).name)
+        return write(path, data)
+
+    monkeypatch.setattr(sono_drake.atomic, "atomic_write_bytes", recording)
+    map_with_progress(
+        _write_data_then_marker,
+        [_WritingTask(str(tmp_path))],
+        backend="ray",
+        progress=False,
+        remote=RemoteRun(output="out_dir"),
+    )
+    # The marker last, as the task wrote it, though it sorts first by name.
+    assert written == ["z_data.bin", "a_done.json"]
 
 
 def test_a_dataset_built_on_ray_is_byte_identical(cohort_and_local_build, tmp_path):
