@@ -277,7 +277,7 @@ def connect_ray(address: str | None = None, cpus: int | None = None):
         _check_reachable(address)
         options["address"] = address
     else:
-        options["num_cpus"] = cpus or os.cpu_count() or 1
+        options["num_cpus"] = max(1, cpus or os.cpu_count() or 1)
     try:
         ray.init(**options)
     except (ConnectionError, RuntimeError, ValueError) as error:
@@ -313,7 +313,9 @@ def _map_on_ray(ray, function, tasks, workers, bar, collect_failures, names, rem
         cpus = max(1, int(ray.cluster_resources().get("CPU", 1)))
         # 2 x CPUs keeps every CPU busy while results are collected; fewer
         # ``workers`` than the cluster's CPUs cap the tasks running at once.
-        in_flight = workers if workers and workers < cpus else 2 * cpus
+        # ``workers`` below 1 (the API's; the commands refuse it) counts as 1, as
+        # on the local pool, instead of never submitting anything.
+        in_flight = max(1, workers) if workers and workers < cpus else 2 * cpus
         call = ray.remote(num_cpus=1, max_retries=0, retry_exceptions=False)(
             _run_on_worker
         )

@@ -70,6 +70,24 @@ def test_results_come_back_in_task_order():
     assert map_with_progress(abs, tasks, backend="ray", progress=False) == tasks
 
 
+def test_a_worker_count_below_one_runs_the_tasks_one_at_a_time():
+    import signal
+
+    def hung(signum, frame):
+        raise TimeoutError("map_with_progress never submitted the tasks")
+
+    previous = signal.signal(signal.SIGALRM, hung)
+    signal.alarm(60)
+    try:
+        results = map_with_progress(
+            abs, [-1, -2], workers=-1, backend="ray", progress=False
+        )
+    finally:
+        signal.alarm(0)
+        signal.signal(signal.SIGALRM, previous)
+    assert results == [1, 2]
+
+
 def test_a_raising_task_is_retried_then_reported_and_the_others_complete(tmp_path):
     tasks = [(str(tmp_path), v) for v in (1, 3, 4)]
     results = map_with_progress(
