@@ -34,3 +34,11 @@ def add_backend_arguments(parser: argparse.ArgumentParser) -> None:
         "$RAY_ADDRESS, else start a Ray instance on this machine); needs "
         "--backend ray",
     )
+
+
+def backend_workers(args: argparse.Namespace) -> int | None:
+    """--workers as given; unset, 1 on the local pool, None (all of the cluster's
+    CPUs) on Ray."""
+    if args.workers is not None:
+        return args.workers
+    return None if args.backend == "ray" else 1

@@ -28,7 +28,7 @@ from __future__ import annotations
 
 import argparse
 
-from sono_drake.commands import add_backend_arguments
+from sono_drake.commands import add_backend_arguments, backend_workers
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -167,7 +167,7 @@ def main(args: argparse.Namespace) -> int:
         config,
         cache_dir=args.cache_dir,
         threads=args.threads,
-        workers=args.workers if args.workers or args.backend == "ray" else 1,
+        workers=backend_workers(args),
         progress=not args.no_progress,
         backend=args.backend,
         ray_address=args.ray_address,

@@ -30,7 +30,7 @@ import sys
 from pathlib import Path
 
 from sono_drake.cli import UserError
-from sono_drake.commands import add_backend_arguments
+from sono_drake.commands import add_backend_arguments, backend_workers
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -87,7 +87,7 @@ def main(args: argparse.Namespace) -> int:
         out,
         trials=args.trials,
         seed=args.seed,
-        workers=args.workers if args.workers or args.backend == "ray" else 1,
+        workers=backend_workers(args),
         targets=args.targets,
         cache_dir=args.cache_dir,
         replay=args.replay,
