@@ -368,13 +368,21 @@ def _map_on_ray(ray, function, tasks, workers, bar, collect_failures, names, rem
 
 
 def _ray_cause(ray, error: BaseException, name: str) -> BaseException:
-    """The exception a task raised, or WorkerDied when its worker process died."""
+    """The exception a task raised, WorkerDied when its worker process or node
+    died, else Ray's own error (the task never ran to the end: cancelled, lost
+    objects, an unschedulable task), named for the task."""
     if isinstance(error, ray.exceptions.RayTaskError):
         cause = getattr(error, "cause", None)
         if isinstance(cause, BaseException):
             return cause
         return error
-    return WorkerDied(f"{name}: worker process died (killed for memory?)")
+    if isinstance(
+        error, ray.exceptions.WorkerCrashedError | ray.exceptions.OutOfMemoryError
+    ):
+        return WorkerDied(f"{name}: worker process died (killed for memory?)")
+    if isinstance(error, ray.exceptions.NodeDiedError):
+        return WorkerDied(f"{name}: worker process died (its node left the cluster)")
+    return BackendError(f"{name}: Ray could not run it ({_one_line(error)})")
 
 
 def _pack_path(value):

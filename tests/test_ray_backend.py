@@ -160,6 +160,15 @@ def test_the_driver_writes_a_tasks_files_in_the_order_the_task_did(
     assert written == ["z_data.bin", "a_done.json"]
 
 
+def test_a_ray_failure_that_is_not_a_dead_worker_is_named_as_it_is():
+    from sono_drake.parallel import _ray_cause
+
+    lost = ray.exceptions.RaySystemError("the object store was lost")
+    cause = _ray_cause(ray, lost, "patient_b")
+    assert "worker process died" not in str(cause)
+    assert str(cause).startswith("patient_b: Ray could not run it (RaySystemError:")
+
+
 def test_a_dataset_built_on_ray_is_byte_identical(cohort_and_local_build, tmp_path):
     cohort, local, cache = cohort_and_local_build
     on_ray = tmp_path / "ray"
