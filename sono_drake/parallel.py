@@ -136,23 +136,38 @@ def map_with_progress(
             f"unknown backend {backend!r} (one of {', '.join(BACKENDS)})"
         )
     if backend == "ray":
-        ray, started_here = connect_ray(ray_address, workers)
-        try:
-            bar = tqdm(total=len(tasks), desc=desc, unit=unit, disable=not progress)
-            with bar:
-                return _map_on_ray(
-                    ray,
-                    function,
-                    tasks,
-                    workers,
-                    bar,
-                    collect_failures,
-                    names,
-                    remote or RemoteRun(),
-                )
-        finally:
-            if started_here:
-                ray.shutdown()
+        remote = remote or RemoteRun()
+        results = [None] * len(tasks)
+        with tqdm(total=len(tasks), desc=desc, unit=unit, disable=not progress) as bar:
+            # Resume first, on the driver: a rerun whose tasks are all done needs
+            # no cluster (one that is gone by then is no error).
+            todo = []
+            for i, task in enumerate(tasks):
+                earlier = None if remote.reuse is None else remote.reuse(task)
+                if earlier is None:
+                    todo.append(i)
+                else:
+                    results[i] = earlier
+                    bar.update()
+            if todo:
+                ray, started_here = connect_ray(ray_address, workers)
+                try:
+                    _map_on_ray(
+                        ray,
+                        function,
+                        tasks,
+                        todo,
+                        results,
+                        workers,
+                        bar,
+                        collect_failures,
+                        names,
+                        remote,
+                    )
+                finally:
+                    if started_here:
+                        ray.shutdown()
+        return results
     if ray_address is not None:
         raise BackendError("--ray-address needs --backend ray")
 
@@ -307,7 +322,10 @@ def _check_reachable(address: str) -> None:
         ) from None
 
 
-def _map_on_ray(ray, function, tasks, workers, bar, collect_failures, names, remote):
+def _map_on_ray(
+    ray, function, tasks, todo, results, workers, bar, collect_failures, names, remote
+) -> None:
+    """Run ``tasks[i]`` for i in ``todo`` on Ray, filling ``results[i]``."""
     pending: dict = {}  # ObjectRef -> task index
     try:
         cpus = max(1, int(ray.cluster_resources().get("CPU", 1)))
@@ -324,9 +342,8 @@ def _map_on_ray(ray, function, tasks, workers, bar, collect_failures, names, rem
             (function, replace(remote, shared=None, reuse=None, ships=None))
         )
         shared = None if remote.install is None else [ray.put(remote.shared)]
-        results: list = [None] * len(tasks)
         attempts = [0] * len(tasks)
-        queue = deque(range(len(tasks)))
+        queue = deque(todo)
 
         def submit(i: int) -> None:
             attempts[i] += 1
@@ -334,15 +351,7 @@ def _map_on_ray(ray, function, tasks, workers, bar, collect_failures, names, rem
 
         while queue or pending:
             while queue and len(pending) < in_flight:
-                i = queue.popleft()
-                earlier = None if remote.reuse is None else remote.reuse(tasks[i])
-                if earlier is not None:
-                    results[i] = earlier
-                    bar.update()
-                else:
-                    submit(i)
-            if not pending:
-                continue
+                submit(queue.popleft())
             ready, _ = ray.wait(list(pending), num_returns=1)
             for ref in ready:
                 i = pending.pop(ref)
@@ -361,7 +370,6 @@ def _map_on_ray(ray, function, tasks, workers, bar, collect_failures, names, rem
                         _write_outputs(Path(getattr(tasks[i], remote.output)), files)
                     results[i] = value
                 bar.update()
-        return results
     finally:
         for ref in pending:
             ray.cancel(ref, force=True)

@@ -86,3 +86,18 @@ def test_a_label_map_name_is_not_shipped_as_a_folder_of_that_name(
     task = PatientTask("p", 0, str(labels), "cads", "out", DatasetConfig())
     _, packed = _pack_task(task, PATIENT_REMOTE_RUN)
     assert packed == {"labels_path": ("file", "labels.nii.gz", b"labels")}
+
+
+def test_a_ray_rerun_with_every_task_done_needs_no_cluster(monkeypatch):
+    from sono_drake.parallel import RemoteRun
+
+    monkeypatch.setitem(sys.modules, "ray", None)  # no Ray to connect to
+    results = map_with_progress(
+        abs,
+        [1, 2],
+        backend="ray",
+        ray_address="head:6379",
+        progress=False,
+        remote=RemoteRun(reuse=lambda task: 10 * task),  # both left by a run
+    )
+    assert results == [10, 20]
