@@ -39,3 +39,22 @@ def test_the_scale_out_commands_take_the_backend_flags(command):
     assert {"--backend", "--ray-address", "--workers"} <= flags
     backend = next(a for a in parser._actions if a.dest == "backend")
     assert backend.choices == ("local", "ray") and backend.default == "local"
+
+
+@pytest.mark.parametrize(
+    "arguments",
+    [
+        ["dataset", "--cohort", "{tmp}/no_cohort", "--out", "{tmp}/out"],
+        ["eval-navigation", "--dataset", "{tmp}/no_dataset", "--out", "{tmp}/out"],
+        ["trials", "--trials", "0", "--out", "{tmp}/out"],
+    ],
+)
+def test_a_ray_address_without_the_ray_backend_is_refused_first(
+    arguments, tmp_path, capsys
+):
+    from sono_drake.cli import main
+
+    argv = [a.replace("{tmp}", str(tmp_path)) for a in arguments]
+    assert main([*argv, "--ray-address", "head:6379"]) == 2
+    assert "--ray-address needs --backend ray" in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()

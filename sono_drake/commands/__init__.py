@@ -42,3 +42,11 @@ def backend_workers(args: argparse.Namespace) -> int | None:
     if args.workers is not None:
         return args.workers
     return None if args.backend == "ray" else 1
+
+
+def check_backend_arguments(args: argparse.Namespace) -> None:
+    """Refuse --ray-address without --backend ray before any work starts."""
+    if args.ray_address is not None and args.backend != "ray":
+        from sono_drake.parallel import BackendError
+
+        raise BackendError("--ray-address needs --backend ray")

@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import argparse
 
-from sono_drake.commands import add_backend_arguments
+from sono_drake.commands import add_backend_arguments, check_backend_arguments
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -79,6 +79,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
+    check_backend_arguments(args)
     from dataclasses import replace
 
     from sono_drake.data.build import DatasetConfig, DatasetError, build_dataset

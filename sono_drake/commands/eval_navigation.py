@@ -28,7 +28,11 @@ from __future__ import annotations
 
 import argparse
 
-from sono_drake.commands import add_backend_arguments, backend_workers
+from sono_drake.commands import (
+    add_backend_arguments,
+    backend_workers,
+    check_backend_arguments,
+)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -128,6 +132,7 @@ def planner_config(args: argparse.Namespace):
 
 
 def main(args: argparse.Namespace) -> int:
+    check_backend_arguments(args)
     from sono_drake.evaluation.navigation import (
         NavigationConfig,
         NavigationEvalError,

@@ -30,7 +30,11 @@ import sys
 from pathlib import Path
 
 from sono_drake.cli import UserError
-from sono_drake.commands import add_backend_arguments, backend_workers
+from sono_drake.commands import (
+    add_backend_arguments,
+    backend_workers,
+    check_backend_arguments,
+)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -64,6 +68,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
+    check_backend_arguments(args)
     if args.trials < 1:
         raise UserError(f"--trials must be >= 1, got {args.trials}")
     if args.workers is not None and args.workers < 1:
