@@ -74,6 +74,8 @@ def _run(code: str, *args: str) -> dict:
 
 
 def _sub_cohort(cohort: Path, patients: int, folder: Path) -> Path:
+    if not (cohort / "cohort.json").is_file():
+        sys.exit(f"bench_scaling: {cohort} is not a cohort folder (no cohort.json)")
     manifest = json.loads((cohort / "cohort.json").read_text())
     if len(manifest["patients"]) < patients:
         sys.exit(f"bench_scaling: {cohort} has fewer than {patients} patients")
@@ -97,7 +99,12 @@ def main() -> None:
         help="BACKEND:WORKERS builds, in order (the first is the reference)",
     )
     args = parser.parse_args()
-    scratch = Path(tempfile.mkdtemp(prefix="bench_scaling_"))
+    # The builds (a dataset and a mesh cache each) are removed afterwards.
+    with tempfile.TemporaryDirectory(prefix="bench_scaling_") as folder:
+        _bench(args, Path(folder))
+
+
+def _bench(args: argparse.Namespace, scratch: Path) -> None:
     cohort = _sub_cohort(Path(args.cohort), args.patients, scratch / "cohort")
     runs = [(r.split(":")[0], int(r.split(":")[1])) for r in args.runs]
     rows = {}
