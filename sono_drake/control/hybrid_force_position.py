@@ -45,8 +45,9 @@ Modes and safety (always on; events latch in a bitmask and are counted):
 - an arm link or the probe holder touching the phantom (the ``arm_contact``
   input): ARM_CONTACT, and the same retraction as the force limit.
 - joint speed above ``velocity_limit_fraction`` of its limit: VELOCITY_LIMIT, HOLD.
-- a joint inside ``joint_limit_margin`` of a limit: JOINT_LIMIT (while inside) and a
-  repulsive spring torque.
+- a joint inside ``joint_limit_margin`` of a limit: JOINT_LIMIT (while inside); the
+  commanded torque that would drive it further in fades out and a damped spring
+  (per-joint gains) pushes it back out.
 - the desired position outside the workspace box is clamped onto it: WORKSPACE; the
   probe itself more than ``workspace_escape`` outside: WORKSPACE, HOLD.
 - a torque clipped at its limit: TORQUE_SATURATION (informational).
@@ -117,9 +118,23 @@ class SafetyConfig:
     # contact_loss_time (s) while in CONTACT.
     contact_loss_force: float = 0.5
     contact_loss_time: float = 0.05
-    # Soft zone inside each joint limit (rad) and its repulsive stiffness (N m/rad).
+    # Soft zone inside each joint limit (rad).  Inside it the commanded torque that
+    # would drive the joint further toward its limit fades out (linearly, to zero
+    # at the limit), and a damped spring pushes the joint back out: stiffness
+    # (N m/rad) and damping (N m s/rad) per joint.  The gains follow the diagonal
+    # of the arm's mass matrix (about 4, 4, 0.27, 0.72, 0.031, 0.034 and 6e-4
+    # kg m^2 with the probe, at a scanning posture): damping near critical, and
+    # the last joint's spring soft enough for its tiny inertia at the 2 ms period
+    # (omega dt ~ 0.26; its damping plus rotational_damping below 2 I / dt).  One
+    # undamped 100 N m/rad spring for every joint threw the last joint back out
+    # at 4 rad/s, past the velocity trip: a HOLD at every brush with its limit.
     joint_limit_margin: float = 0.10
-    joint_limit_stiffness: float = 100.0
+    joint_limit_stiffness: list[float] = field(
+        default_factory=lambda: [100.0, 100.0, 100.0, 100.0, 100.0, 100.0, 5.0]
+    )
+    joint_limit_damping: list[float] = field(
+        default_factory=lambda: [20.0, 20.0, 5.0, 10.0, 2.0, 2.0, 0.05]
+    )
     # Joint speed (fraction of each joint's limit) that stops the arm (HOLD).
     velocity_limit_fraction: float = 0.9
     # Workspace box for the probe origin in W (m): desired positions are clamped
@@ -135,7 +150,8 @@ class SafetyConfig:
         _positive(self, "contact_loss_force", "contact_loss_time")
         _positive(self, "joint_limit_margin", "velocity_limit_fraction")
         _positive(self, "workspace_escape", "approach_overshoot")
-        _non_negative(self, "joint_limit_stiffness")
+        _vector(self, "joint_limit_stiffness", NUM_JOINTS, minimum=0.0)
+        _vector(self, "joint_limit_damping", NUM_JOINTS, minimum=0.0)
         if self.velocity_limit_fraction > 1.0:
             raise ValueError(
                 "velocity_limit_fraction must be <= 1, got "
@@ -327,6 +343,8 @@ class HybridForcePositionLaw:
         self._D_q = [float(d) for d in config.posture_damping]
         self._ws_min_list = [float(v) for v in safety.workspace_min]
         self._ws_max_list = [float(v) for v in safety.workspace_max]
+        self._guard_k = np.asarray(safety.joint_limit_stiffness, dtype=np.float64)
+        self._guard_d = np.asarray(safety.joint_limit_damping, dtype=np.float64)
         self._soft_lower = limits.position_lower + safety.joint_limit_margin
         self._soft_upper = limits.position_upper - safety.joint_limit_margin
         self._speed_trip = (safety.velocity_limit_fraction * limits.velocity).tolist()
@@ -582,12 +600,18 @@ class HybridForcePositionLaw:
             q_i < lower or q_i > upper
             for q_i, (lower, upper) in zip(q_list, self._soft_zones, strict=True)
         ):
-            guard = np.maximum(self._soft_lower - q, 0.0) - np.maximum(
-                q - self._soft_upper, 0.0
-            )
-            if guard.any():
+            below = np.maximum(self._soft_lower - q, 0.0)
+            above = np.maximum(q - self._soft_upper, 0.0)
+            inside = (below > 0) | (above > 0)
+            if inside.any():
                 flags |= SafetyEvent.JOINT_LIMIT
-                tau += safety.joint_limit_stiffness * guard
+                # The command that drives a joint further in fades linearly from
+                # the zone's edge to the limit (no step: a step chatters at the
+                # edge); the damped spring pushes the joint back out.
+                fade = np.clip(1.0 - (below + above) / safety.joint_limit_margin, 0, 1)
+                inward = ((below > 0) & (tau < 0)) | ((above > 0) & (tau > 0))
+                tau = np.where(inward, fade * tau, tau)
+                tau += self._guard_k * (below - above) - self._guard_d * inside * v
         tau = [t - g for t, g in zip(tau.tolist(), tau_gravity.tolist(), strict=True)]
         clipped = [
             min(max(t, -limit), limit)

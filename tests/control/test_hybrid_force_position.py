@@ -207,8 +207,71 @@ def test_joint_in_the_soft_limit_zone_is_pushed_out():
     assert int(_status(x, "safety_flags")) & SafetyEvent.JOINT_LIMIT
     assert not int(_status(x_free, "safety_flags")) & SafetyEvent.JOINT_LIMIT
     expected = np.zeros(7)
-    expected[3] = free.config.safety.joint_limit_stiffness * depth
+    expected[3] = free.config.safety.joint_limit_stiffness[3] * depth
     np.testing.assert_allclose(x[L.torque] - x_free[L.torque], expected, atol=1e-9)
+
+
+def _inside_lower_zone(joint: int, depth: float, **safety) -> tuple[Setup, Setup]:
+    """(free, guarded): the same arm with joint ``joint`` at ``depth`` inside its
+    lower soft zone; the free law's zone is too thin to contain it."""
+    guarded = Setup(HybridForcePositionConfig(safety=SafetyConfig(**safety)))
+    margin = guarded.config.safety.joint_limit_margin
+    guarded.q[joint] = LIMITS.position_lower[joint] + margin - depth
+    thin = SafetyConfig(**{**safety, "joint_limit_margin": 1e-9})
+    free = Setup(HybridForcePositionConfig(safety=thin))
+    free.q = guarded.q.copy()
+    for s in (free, guarded):
+        s.tau_g = np.zeros(7)  # no gravity: torques stay far from their limits
+        s.x = s.law.initial_state(s.q, s.p, s.R, s.tau_g)
+    return free, guarded
+
+
+def test_a_command_into_the_limit_fades_out_inside_the_soft_zone():
+    depth = 0.06
+    free, guarded = _inside_lower_zone(
+        4, depth, joint_limit_stiffness=[0.0] * 7, joint_limit_damping=[0.0] * 7
+    )
+    # A desired pose far off: the task commands torque on every joint.
+    p_d = free.p + np.array([0.05, -0.04, 0.03])
+    commanded = free.step(p_d=p_d)[L.torque] + free.tau_g  # task + posture
+    # Pick the pose error whose command on joint 4 points into its lower limit.
+    if commanded[4] > 0:
+        p_d = free.p - (p_d - free.p)
+        commanded = free.step(p_d=p_d)[L.torque] + free.tau_g
+    assert commanded[4] < -0.1
+    tau = guarded.step(p_d=p_d)[L.torque] + guarded.tau_g
+    fade = 1.0 - depth / guarded.config.safety.joint_limit_margin  # 0.4
+    expected = commanded.copy()
+    expected[4] *= fade
+    np.testing.assert_allclose(tau, expected, atol=1e-9)
+
+
+def test_a_command_out_of_the_limit_is_kept_and_the_spring_and_damper_add():
+    depth, speed = 0.02, -0.3  # moving further into the lower limit
+    k, d = [0.0] * 7, [0.0] * 7
+    k[2], d[2] = 50.0, 2.0
+    free, guarded = _inside_lower_zone(
+        2, depth, joint_limit_stiffness=k, joint_limit_damping=d
+    )
+    v = np.zeros(7)
+    v[2] = speed
+    p_d = free.p + np.array([0.01, -0.008, 0.006])  # no torque at its limit
+    commanded = free.step(p_d=p_d, v=v)[L.torque]
+    if commanded[2] < 0:
+        p_d = free.p - (p_d - free.p)
+        commanded = free.step(p_d=p_d, v=v)[L.torque]
+    assert commanded[2] > 0.1  # out of the limit: not faded
+    tau = guarded.step(p_d=p_d, v=v)[L.torque]
+    expected = commanded.copy()
+    expected[2] += 50.0 * depth - 2.0 * speed
+    np.testing.assert_allclose(tau, expected, atol=1e-9)
+
+
+def test_the_guard_gains_are_one_per_joint():
+    with pytest.raises(ValueError, match="joint_limit_stiffness"):
+        SafetyConfig(joint_limit_stiffness=[1.0] * 6)
+    with pytest.raises(ValueError, match="joint_limit_damping"):
+        SafetyConfig(joint_limit_damping=[1.0] * 6 + [-1.0])
 
 
 def test_joint_speed_above_its_limit_holds():
