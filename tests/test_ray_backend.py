@@ -291,3 +291,48 @@ def test_phantom_trials_on_ray_write_the_same_rows_and_resume(tmp_path):
     assert again["trials"] == rows["ray"]  # reused, not rerun
     folder = tmp_path / "ray" / rows["ray"][0]["folder"]
     assert (folder / "summary.json").stat().st_mtime_ns == stamp.st_mtime_ns
+
+
+def test_phantom_trials_on_ray_read_no_checkpoint_from_the_workers_disk(tmp_path):
+    """The model travels through the object store: a trial runs on Ray after its
+    checkpoint folder is gone from disk (the driver loaded it before)."""
+    from sono_drake.learning.checkpoint import (
+        read_checkpoint_info,
+        shipped_checkpoint_dir,
+    )
+    from sono_drake.sim import navigation
+    from sono_drake.sim.scenario import DIAGRAMS_DIR, dump_scenario, load_scenario
+    from sono_drake.sim.trials import (
+        TrialTask,
+        install_shipped,
+        make_specs,
+        reusable_trial,
+        run_trial,
+        shipped_inputs,
+    )
+
+    copy = tmp_path / "checkpoint"
+    shutil.copytree(shipped_checkpoint_dir(), copy)
+    quick = (
+        "{patient: {spacing_mm: 3.0}, navigation: {budget: 1, hold_after_end: 0, "
+        f"checkpoint: '{copy}'}}}}"
+    )
+    base = load_scenario(DIAGRAMS_DIR / "navigation.yaml", "default", quick)
+    specs = make_specs(base, read_checkpoint_info(copy), 1, 0, ["gallbladder"])
+    remote = RemoteRun(
+        output="out_dir",
+        reuse=reusable_trial,
+        install=install_shipped,
+        shared=shipped_inputs(base),
+    )
+    shutil.rmtree(copy)
+    navigation._MODEL_CACHE.clear()  # nor may the driver's cache serve the task
+    out = tmp_path / "out"
+    out.mkdir()
+    cache = str(tmp_path / "phantom_cache")
+    tasks = [TrialTask(dump_scenario(base, "base"), specs[0], str(out), cache, False)]
+    (summary,) = map_with_progress(
+        run_trial, tasks, workers=1, progress=False, backend="ray", remote=remote
+    )
+    assert summary["checkpoint"]["path"] == str(copy)
+    assert (out / specs[0].folder / "summary.json").exists()

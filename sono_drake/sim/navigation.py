@@ -72,6 +72,13 @@ def load_model(checkpoint_dir: Path):
     return _MODEL_CACHE[key]
 
 
+def install_model(checkpoint_dir, loaded) -> None:
+    """Make ``load_model(checkpoint_dir)`` return ``loaded`` in this process (a
+    model the driver loaded and shipped to a Ray worker)."""
+    _MODEL_CACHE.clear()
+    _MODEL_CACHE[str(Path(checkpoint_dir).resolve())] = loaded
+
+
 def checkpoint_directory(scenario) -> Path:
     from sono_drake.learning.checkpoint import shipped_checkpoint_dir
 
@@ -454,9 +461,11 @@ def run_navigation(
     progress: bool = False,
     replay: bool = True,
     diagram_svg: str | Path | None = None,
+    volume=None,
 ) -> dict:
     """Set up, build, simulate and write the trial's outputs (module docstring).
 
+    ``volume``: the patient's LabelVolume when the caller has it loaded already.
     Returns the summary dict (also ``out_dir/summary.json``, written last).
     """
     from functools import partial
@@ -479,7 +488,7 @@ def run_navigation(
             print(message, file=sys.stderr)
 
     say("setting up the patient, its goal views and the world model...")
-    setup = prepare_navigation(scenario, cache_dir=cache_dir)
+    setup = prepare_navigation(scenario, cache_dir=cache_dir, volume=volume)
     atomic_write_text(out_dir / "scenario.yaml", dump_scenario(scenario, name))
     log_path = out_dir / "log.mcap"
     with McapLog(log_path, metadata=log_metadata(scenario, name, setup)) as log:

@@ -140,6 +140,45 @@ def reusable_trial(task: TrialTask) -> dict | None:
     return old if old.get("trial") == asdict(task.spec) else None
 
 
+# On a Ray worker: the large inputs the driver shipped once (``install_shipped``).
+_SHIPPED: dict = {}
+
+
+def shipped_inputs(base) -> dict:
+    """The large inputs every trial of ``base`` reads, loaded once on the driver:
+    the world model (checkpoint folder -> (WorldModel, model.json)) and, for a
+    scenario with a label file, its LabelVolume.  On Ray they go through the object
+    store once per worker, so the workers need neither file on their disk."""
+    from sono_drake.sim.navigation import checkpoint_directory, load_model
+    from sono_drake.sim.station import load_patient_volume
+
+    folder = checkpoint_directory(base)
+    shipped = {"checkpoint": (str(Path(folder).resolve()), load_model(folder))}
+    patient = base.patient
+    if patient.label_file:
+        volume = load_patient_volume(patient)
+        shipped["volume"] = (patient.label_file, patient.label_map, volume)
+    return shipped
+
+
+def install_shipped(shipped: dict) -> None:
+    """Make this worker process use what ``shipped_inputs`` loaded on the driver."""
+    from sono_drake.sim import navigation
+
+    key, loaded = shipped["checkpoint"]
+    navigation.install_model(key, loaded)
+    _SHIPPED.clear()
+    _SHIPPED.update(shipped)
+
+
+def _shipped_volume(patient):
+    """The shipped LabelVolume of ``patient``'s label file, or None."""
+    shipped = _SHIPPED.get("volume")
+    if shipped is not None and shipped[:2] == (patient.label_file, patient.label_map):
+        return shipped[2]
+    return None
+
+
 def run_trial(task: TrialTask) -> dict:
     """One trial (reused when its summary.json records the same spec)."""
     from sono_drake.sim.navigation import run_navigation
@@ -159,6 +198,7 @@ def run_trial(task: TrialTask) -> dict:
         name=task.spec.folder,
         cache_dir=task.cache_dir,
         replay=task.replay,
+        volume=_shipped_volume(scenario.patient),
     )
     summary["trial"] = spec
     from sono_drake.atomic import atomic_write_json
@@ -269,9 +309,9 @@ def run_trials(
 
     ``backend="ray"`` runs the trials on a Ray cluster (``sono_drake.parallel``;
     ``workers`` None: all its CPUs): each trial folder is written on its worker
-    into scratch space and comes back to this process, which writes it; the base
-    scenario's files (checkpoint, label map) must be at the same path on every
-    node (docs/scaling.md).
+    into scratch space and comes back to this process, which writes it; the
+    checkpoint's model and the scenario's label volume are loaded here and shipped
+    once per worker (``shipped_inputs``), so the workers need neither file.
     """
     from sono_drake.atomic import (
         atomic_write_json,
@@ -303,7 +343,12 @@ def run_trials(
         names=[s.folder for s in specs],
         backend=backend,
         ray_address=ray_address,
-        remote=RemoteRun(output="out_dir", reuse=reusable_trial),
+        remote=RemoteRun(
+            output="out_dir",
+            reuse=reusable_trial,
+            install=install_shipped,
+            shared=shipped_inputs(base) if backend == "ray" else None,
+        ),
     )
     rows = [trial_row(s, r) for s, r in zip(specs, results, strict=True)]
     by_target = {
