@@ -494,6 +494,9 @@ class GroupTask:
     d_split_mm: float
     pictured: frozenset
     progress: bool = False
+    # Local pool with several workers: a multiprocessing queue that receives
+    # (group, trials done) as trials finish, for the driver's one trial bar.
+    progress_queue: object = None
 
 
 # Per process: what a GroupTask needs, loaded once (dataset path, checkpoint).
@@ -561,6 +564,52 @@ def _install_context(keyed: tuple) -> None:
     _CONTEXT[key] = context
 
 
+class _TrialProgress:
+    """One bar of finished trials over every group, fed by the local pool's worker
+    processes through a multiprocessing queue (the groups run in parallel, so a
+    bar of groups would stand still until the first whole group is done).
+
+    ``with _TrialProgress(total, enabled) as queue``: queue is None when disabled.
+    """
+
+    def __init__(self, total: int, enabled: bool):
+        self.total, self.enabled = total, enabled
+
+    def __enter__(self):
+        if not self.enabled:
+            return None
+        import multiprocessing
+        import threading
+
+        from tqdm import tqdm
+
+        self._manager = multiprocessing.Manager()
+        self.queue = self._manager.Queue()
+        self._bar = tqdm(total=self.total, desc="navigation", unit="trial")
+        self._thread = threading.Thread(target=self._follow, daemon=True)
+        self._thread.start()
+        return self.queue
+
+    def _follow(self) -> None:
+        done: dict = {}
+        while True:
+            item = self.queue.get()
+            if item is None:
+                return
+            group, count = item
+            done[group] = count
+            self._bar.n = sum(done.values())
+            self._bar.refresh()
+
+    def __exit__(self, *exc) -> None:
+        if not self.enabled:
+            return
+        self.queue.put(None)
+        self._thread.join(timeout=10)
+        self._bar.close()
+        self._manager.shutdown()
+
+
 def run_group(task: GroupTask) -> dict:
     """Run every trial of one (planner, horizon, noise); returns records, the
     pictured trials' executed paths (B) and first-plan branches (C)."""
@@ -604,9 +653,15 @@ def run_group(task: GroupTask) -> dict:
         disable=not task.progress,
     )
 
+    group = (task.planner, task.horizon, task.noise)
+    reported = [0]
+
     def update(done):
         bar.n = done
         bar.refresh()
+        if task.progress_queue is not None and done != reported[0]:
+            reported[0] = done
+            task.progress_queue.put((group, done))
 
     kept: dict = {}
     if task.planner in ("world_model", "oracle"):
@@ -757,21 +812,25 @@ def evaluate_navigation(
                         progress=inner_bars,
                     )
                 )
-    outputs = map_with_progress(
-        run_group,
-        tasks,
-        workers=workers if backend == "ray" else workers or 1,
-        desc="navigation",
-        unit="group",
-        progress=progress and not inner_bars,
-        collect_failures=True,
-        backend=backend,
-        ray_address=ray_address,
-        remote=RemoteRun(
-            install=_install_context,
-            shared=(key, _shipped_context(context) if backend == "ray" else None),
-        ),
-    )
+    trial_bar = progress and backend == "local" and not inner_bars
+    with _TrialProgress(len(tasks) * len(specs), enabled=trial_bar) as queue:
+        if queue is not None:
+            tasks = [replace(t, progress_queue=queue) for t in tasks]
+        outputs = map_with_progress(
+            run_group,
+            tasks,
+            workers=workers if backend == "ray" else workers or 1,
+            desc="navigation",
+            unit="group",
+            progress=progress and not inner_bars and not trial_bar,
+            collect_failures=True,
+            backend=backend,
+            ray_address=ray_address,
+            remote=RemoteRun(
+                install=_install_context,
+                shared=(key, _shipped_context(context) if backend == "ray" else None),
+            ),
+        )
     failed = [
         (t, o)
         for t, o in zip(tasks, outputs, strict=True)

@@ -43,7 +43,7 @@ def test_a_missing_dataset_is_one_line_and_exit_2(tmp_path, capsys):
 
 
 @pytest.mark.slow
-def test_end_to_end_on_a_tiny_dataset_and_model(tmp_path):
+def test_end_to_end_on_a_tiny_dataset_and_model(tmp_path, capsys):
     from dataclasses import replace
 
     from sono_drake.anatomy.synthetic import write_cohort
@@ -122,6 +122,19 @@ def test_end_to_end_on_a_tiny_dataset_and_model(tmp_path):
     assert json.loads((again / "navigation_trials.json").read_text()) == json.loads(
         (out / "navigation_trials.json").read_text()
     )
+    # Two worker processes with the progress bar on: one bar of finished trials
+    # over every group (2 groups x 4 trials), the same trials.
+    bars = tmp_path / "nav3"
+    quiet = [a for a in args if a != "--no-progress"]
+    planners = quiet.index("--planner")
+    quiet[planners + 1 : planners + 5] = ["greedy", "random"]
+    capsys.readouterr()
+    assert main(quiet + ["--out", str(bars), "--workers", "2"]) == 0
+    err = capsys.readouterr().err
+    assert "8/8" in err and "trial" in err
+    first = json.loads((out / "navigation_trials.json").read_text())
+    third = json.loads((bars / "navigation_trials.json").read_text())
+    assert third == {k: first[k] for k in ("greedy", "random")}
 
 
 def test_planner_flags_override_the_planner_config():
@@ -148,3 +161,28 @@ def test_a_bad_planner_flag_is_one_line_and_exit_2(tmp_path, capsys):
     assert main(argv + ["--spread-candidates", "99", "--planner", "random"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "spread_candidates" in err[0]
+
+
+def _report(queue, group, counts):
+    for count in counts:
+        queue.put((group, count))
+
+
+def test_the_trial_bar_sums_the_latest_count_of_every_group():
+    import multiprocessing
+
+    from sono_drake.evaluation.navigation import _TrialProgress
+
+    progress = _TrialProgress(7, enabled=True)
+    with progress as queue:
+        workers = [
+            multiprocessing.Process(target=_report, args=(queue, "a", [1, 2, 4])),
+            multiprocessing.Process(target=_report, args=(queue, "b", [1, 3])),
+        ]
+        for worker in workers:
+            worker.start()
+        for worker in workers:
+            worker.join()
+    assert progress._bar.n == 7  # 4 + 3: counts replace, they do not add up
+    with _TrialProgress(7, enabled=False) as queue:
+        assert queue is None
