@@ -26,24 +26,13 @@ import time
 import numpy as np
 import torch
 
-from sono_drake.data.samples import assemble_samples
-from sono_drake.data.store import DatasetSplit, read_manifest
+from sono_drake.data.torch_dataset import SGPoseDataset
 from sono_drake.graph.anatomy_graph import TENSOR_KEYS as GRAPH_KEYS
 from sono_drake.learning.checkpoint import load_checkpoint, save_checkpoint
 from sono_drake.learning.config import LossConfig
 from sono_drake.learning.dataset import model_batch
 from sono_drake.learning.losses import world_model_loss
 from sono_drake.learning.rollout import action_between, decode_graphs
-
-
-def batch_of(split, index, H: int, K: int, slots) -> dict[str, torch.Tensor]:
-    arrays = assemble_samples(split, index, H, 2 * K)
-    batch = {}
-    for key, value in arrays.items():
-        if value.dtype == np.float64:
-            value = value.astype(np.float32)
-        batch[key] = torch.from_numpy(np.ascontiguousarray(value))
-    return model_batch(batch, slots)
 
 
 def split_chunks(batch: dict, K: int) -> tuple[dict, dict]:
@@ -95,21 +84,20 @@ def main() -> None:
     torch.manual_seed(args.seed)
     rng = np.random.default_rng(args.seed)
     model, info = load_checkpoint(args.checkpoint)
-    manifest = read_manifest(args.dataset)
-    H, K = int(manifest["history"]), int(manifest["future"])
-    split = DatasetSplit(args.dataset, "train")
+    K = model.config.future
+    dataset = SGPoseDataset(args.dataset, "train", future=2 * K)
     slots = list(model.relation_slots)
     loss_config = LossConfig(**(info.get("train_config") or {}).get("loss", {}))
     optimizer = torch.optim.AdamW(
         model.parameters(), lr=args.learning_rate, weight_decay=0.01
     )
-    samples = len(split)
+    samples = len(dataset)
     print(f"{samples} training samples; {args.steps} steps of {args.batch_size}")
     model.train()
     started = time.perf_counter()
     for step in range(args.steps):
         index = np.sort(rng.choice(samples, args.batch_size, replace=False))
-        batch = batch_of(split, index, H, K, slots)
+        batch = model_batch(dataset.get_batch(index), slots)
         first, truth = split_chunks(batch, K)
         out1 = model(first)
         loss1, _ = world_model_loss(out1, first, model, loss_config)

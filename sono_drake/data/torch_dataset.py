@@ -23,7 +23,10 @@ from sono_drake.data.store import DatasetSplit, read_manifest
 class SGPoseDataset(torch.utils.data.Dataset):
     """Samples of one split ("train" or "test") of a dataset directory."""
 
-    def __init__(self, root: str | Path, split: str = "train"):
+    def __init__(
+        self, root: str | Path, split: str = "train", future: int | None = None
+    ):
+        """``future``: future steps per sample (default the dataset's K)."""
         self.manifest = read_manifest(root)
         if split not in self.manifest["splits"]:
             raise ValueError(
@@ -32,7 +35,7 @@ class SGPoseDataset(torch.utils.data.Dataset):
             )
         self.split = DatasetSplit(Path(root), split)
         self.history = int(self.manifest["history"])
-        self.future = int(self.manifest["future"])
+        self.future = int(self.manifest["future"] if future is None else future)
 
     def __len__(self) -> int:
         return len(self.split)

@@ -65,18 +65,23 @@ def load_model(checkpoint_dir: Path):
     """(WorldModel, model.json), cached per process (read-only weights)."""
     from sono_drake.learning.checkpoint import load_checkpoint
 
-    key = str(Path(checkpoint_dir).resolve())
+    key = model_key(checkpoint_dir)
     if key not in _MODEL_CACHE:
         _MODEL_CACHE.clear()
         _MODEL_CACHE[key] = load_checkpoint(checkpoint_dir)
     return _MODEL_CACHE[key]
 
 
-def install_model(checkpoint_dir, loaded) -> None:
-    """Make ``load_model(checkpoint_dir)`` return ``loaded`` in this process (a
-    model the driver loaded and shipped to a Ray worker)."""
+def model_key(checkpoint_dir) -> str:
+    """The checkpoint folder as ``load_model`` caches it (absolute)."""
+    return str(Path(checkpoint_dir).resolve())
+
+
+def install_model(key: str, loaded) -> None:
+    """Make ``load_model`` of the folder ``key`` (``model_key``) return ``loaded`` in
+    this process (a model the driver loaded and shipped to a Ray worker)."""
     _MODEL_CACHE.clear()
-    _MODEL_CACHE[str(Path(checkpoint_dir).resolve())] = loaded
+    _MODEL_CACHE[key] = loaded
 
 
 def checkpoint_directory(scenario) -> Path:

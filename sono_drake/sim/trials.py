@@ -149,11 +149,12 @@ def shipped_inputs(base) -> dict:
     the world model (checkpoint folder -> (WorldModel, model.json)) and, for a
     scenario with a label file, its LabelVolume.  On Ray they go through the object
     store once per worker, so the workers need neither file on their disk."""
-    from sono_drake.sim.navigation import checkpoint_directory, load_model
+    from sono_drake.sim.navigation import checkpoint_directory, load_model, model_key
     from sono_drake.sim.station import load_patient_volume
 
     folder = checkpoint_directory(base)
-    shipped = {"checkpoint": (str(Path(folder).resolve()), load_model(folder))}
+    # Resolved here: a relative path would resolve elsewhere on a worker.
+    shipped = {"checkpoint": (model_key(folder), load_model(folder))}
     patient = base.patient
     if patient.label_file:
         volume = load_patient_volume(patient)
