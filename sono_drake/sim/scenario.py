@@ -336,9 +336,14 @@ class NavigationConfig:
     budget: int = 150
     execute_steps: int = 1
     # Acoustic contact: pressing force (N) and contact-patch offset from the face
-    # centre (mm) (sim/systems/anatomy_observer.py).
+    # centre (mm) (sim/systems/anatomy_observer.py).  A convex face of radius R
+    # rocked by theta against the skin moves its patch R sin(theta) off centre; the
+    # dataset's trajectories tilt up to 30 deg from the skin normal
+    # (paths.max_tilt_deg) and its sensing images them, so the rule admits
+    # 46 mm x sin 30 deg = 23 mm (the face's chord ends at 26.4 mm).  At 12 mm
+    # (15 deg) the loop's own plans decoupled the probe in 7 of 20 phantom trials.
     coupling_force_n: float = 1.0
-    coupling_offset_mm: float = 12.0
+    coupling_offset_mm: float = 23.0
     # Observation noise P (planning.observation_noise): a present node dropped with
     # probability P, bbox/centroid jitter, relations flipped; 0 = exact graphs.
     observation_noise: float = 0.0

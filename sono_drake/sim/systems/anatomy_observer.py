@@ -86,7 +86,7 @@ class AnatomyGraphObserver(LeafSystem):
         face_geometry: GeometryId,
         period: float,
         coupling_force_n: float = 1.0,
-        coupling_offset_m: float = 0.012,
+        coupling_offset_m: float = 0.023,
         return_images: bool = True,
         imaging_pose=None,
     ):
