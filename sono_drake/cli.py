@@ -7,6 +7,7 @@ Subcommands (each has --help):
   view              the anatomical scene graph at one probe pose (PNG + JSON)
   dataset           target views, probe trajectories and SG-pose samples
   train             train the scene-graph world model (also under torchrun)
+  finetune          fine-tune a trained model on its own rollouts (as planned)
   eval-prediction   scene-graph prediction accuracy (paper Table I protocol)
   eval-navigation   closed-loop navigation (paper Table II protocol)
   run               one Drake scenario (default: a closed-loop navigation trial)
@@ -34,6 +35,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "view": ("view", "scene graph at one probe pose (PNG + JSON)"),
     "dataset": ("dataset", "target views, trajectories and SG-pose samples"),
     "train": ("train", "train the scene-graph world model"),
+    "finetune": ("finetune", "fine-tune a trained model on its own rollouts"),
     "eval-prediction": ("eval_prediction", "prediction accuracy (paper Table I)"),
     "eval-navigation": ("eval_navigation", "closed-loop navigation (paper Table II)"),
     "run": ("run", "run one Drake scenario (default: a closed-loop navigation trial)"),

@@ -370,12 +370,20 @@ def _write_markdown(path, result, per_patient, targets, future, info, seconds) -
     from sono_drake.atomic import atomic_write_text
 
     rows_n = [1, 3, 5, 10] + [future + k for k in (1, 3, 5, 10)]
+    provenance = info.get("provenance", {})
+    finetune = provenance.get("rollout_finetune")
+    tuned = (
+        f" + a rollout fine-tune of {finetune.get('chunks', '?')} chunks, "
+        f"{finetune.get('steps', '?')} steps"
+        if isinstance(finetune, dict)
+        else ""
+    )
     lines = [
         "# Scene-graph prediction (paper Table I protocol)",
         "",
         f"Checkpoint: {info.get('parameters', '?'):,} parameters (d_model "
         f"{info['model_config'].get('d_model', '?')}, trained "
-        f"{info.get('provenance', {}).get('epochs', '?')} epochs). "
+        f"{provenance.get('epochs', '?')} epochs{tuned}). "
         f"Evaluated in {seconds:.0f} s. Values in %, mean ± standard error over "
         "samples. Relation F1 is reported strict (every pruned slot) and "
         "co-visible (slots whose two nodes are present in both graphs); the paper "

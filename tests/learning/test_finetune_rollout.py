@@ -1,43 +1,52 @@
-"""scripts/finetune_rollout.py: the second chunk is built as the planner builds it."""
+"""learning.finetune: each later chunk is built as the planner builds it, and a
+fine-tune on a tiny dataset is a complete, deterministic checkpoint."""
 
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
+import json
 
+import pytest
 import torch
 
+from sono_drake.cli import main
 from sono_drake.graph.schema import DEFAULT_SCHEMA
+from sono_drake.learning.checkpoint import load_checkpoint
 from sono_drake.learning.config import model_config_for
 from sono_drake.learning.dataset import model_batch
+from sono_drake.learning.finetune import (
+    FinetuneConfig,
+    FinetuneError,
+    finetune_rollout,
+    next_chunk,
+    rollout_losses,
+    split_chunks,
+)
 from sono_drake.learning.random_batch import random_batch
 from sono_drake.learning.rollout import action_between, decode_graphs
+from sono_drake.learning.train import train
 from sono_drake.learning.world_model import WorldModel
 
-SCRIPT = Path(__file__).resolve().parents[2] / "scripts" / "finetune_rollout.py"
+from .test_train import tiny_config
+
 SLOTS = list(range(0, DEFAULT_SCHEMA.num_relations, 2))
 H = K = 10
 
 
-def _script():
-    spec = importlib.util.spec_from_file_location("finetune_rollout", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+def _model():
+    torch.manual_seed(0)
+    config = model_config_for("small", DEFAULT_SCHEMA, len(SLOTS), H, K, 3)
+    return WorldModel(config, DEFAULT_SCHEMA, SLOTS).eval()
 
 
 def test_the_second_chunk_is_conditioned_on_the_models_own_first_chunk():
-    script = _script()
-    torch.manual_seed(0)
-    config = model_config_for("small", DEFAULT_SCHEMA, len(SLOTS), H, K, 3)
-    model = WorldModel(config, DEFAULT_SCHEMA, SLOTS).eval()
+    model = _model()
     batch = model_batch(random_batch(batch=3, future=2 * K, seed=1), SLOTS)
-    first, truth = script.split_chunks(batch, K)
+    first, (truth,) = split_chunks(batch, K, 2)
     assert first["future_poses"].shape[1] == K == truth["future_poses"].shape[1]
     torch.testing.assert_close(truth["future_poses"], batch["future_poses"][:, K:])
     with torch.no_grad():
         out = model(first)
-    second = script.second_chunk(model, first, out, truth)
+    second = next_chunk(model, first, out, truth)
 
     graphs = decode_graphs(out, model.graph_encoder.pair_nodes, model.relation_nodes)
     for key, value in graphs.items():  # H = K: the whole history is predicted
@@ -53,3 +62,147 @@ def test_the_second_chunk_is_conditioned_on_the_models_own_first_chunk():
     landed = second["current_pose"][:, None] @ second["future_delta"]
     torch.testing.assert_close(landed, truth["future_poses"], atol=1e-5, rtol=0)
     torch.testing.assert_close(second["future_mask"], batch["future_mask"][:, K:])
+
+
+def test_the_third_chunk_continues_from_the_second_chunks_own_poses():
+    model = _model()
+    batch = model_batch(random_batch(batch=2, future=3 * K, seed=2), SLOTS)
+    first, truths = split_chunks(batch, K, 3)
+    assert len(truths) == 2
+    torch.testing.assert_close(
+        truths[1]["future_poses"], batch["future_poses"][:, 2 * K :]
+    )
+    with torch.no_grad():
+        out1 = model(first)
+        second = next_chunk(model, first, out1, truths[0])
+        out2 = model(second)
+    third = next_chunk(model, second, out2, truths[1])
+    # Poses compose: the first chunk's last pose, then the second chunk's deltas.
+    expected = first["current_pose"][:, None] @ out1["delta"][:, -1:] @ out2["delta"]
+    torch.testing.assert_close(third["history_poses"], expected, atol=1e-5, rtol=0)
+    torch.testing.assert_close(
+        third["current_pose"], expected[:, -1], atol=1e-5, rtol=0
+    )
+    landed = third["current_pose"][:, None] @ third["future_delta"]
+    torch.testing.assert_close(landed, truths[1]["future_poses"], atol=1e-5, rtol=0)
+
+
+def test_rollout_losses_has_one_finite_term_per_chunk():
+    model = _model()
+    from sono_drake.learning.config import LossConfig
+
+    batch = model_batch(random_batch(batch=2, future=3 * K, seed=3), SLOTS)
+    losses = rollout_losses(model, batch, 3, LossConfig())
+    assert len(losses) == 3 and all(torch.isfinite(v) for v in losses)
+
+
+@pytest.mark.parametrize(
+    "changes, words",
+    [
+        ({"chunks": 1}, "chunks"),
+        ({"steps": 0}, "steps"),
+        ({"schedule": "step"}, "schedule"),
+    ],
+)
+def test_bad_settings_are_refused_in_one_line(changes, words):
+    with pytest.raises(FinetuneError, match=words):
+        FinetuneConfig(**changes)
+
+
+def test_cosine_schedule_decays_from_the_peak_to_zero():
+    config = FinetuneConfig(steps=100, learning_rate=1e-3)
+    assert config.learning_rate_at(0) == pytest.approx(1e-3)
+    assert config.learning_rate_at(50) == pytest.approx(5e-4)
+    assert config.learning_rate_at(99) < 1e-6
+    assert FinetuneConfig(schedule="constant").learning_rate_at(1999) == 2e-4
+
+
+@pytest.fixture(scope="module")
+def tiny_checkpoint(tiny_dataset, tmp_path_factory):
+    out = tmp_path_factory.mktemp("finetune_base")
+    train(
+        tiny_dataset,
+        out,
+        preset="tiny",
+        config=tiny_config(epochs=1),
+        device="cpu",
+        precision="fp32",
+        threads=1,
+        progress=False,
+    )
+    return out
+
+
+def test_a_fine_tune_is_a_complete_deterministic_checkpoint(
+    tiny_dataset, tiny_checkpoint, tmp_path
+):
+    config = FinetuneConfig(steps=4, chunks=3, batch_size=8, log_every=2, seed=4)
+    for name in ("a", "b"):
+        finetune_rollout(
+            tiny_checkpoint,
+            tiny_dataset,
+            tmp_path / name,
+            config,
+            threads=1,
+            progress=False,
+        )
+    a, b = tmp_path / "a", tmp_path / "b"
+    assert (a / "model.safetensors").read_bytes() == (
+        b / "model.safetensors"
+    ).read_bytes()
+    base = (tiny_checkpoint / "model.safetensors").read_bytes()
+    assert (a / "model.safetensors").read_bytes() != base  # the weights moved
+    model, info = load_checkpoint(a)
+    base_info = json.loads((tiny_checkpoint / "model.json").read_text())
+    record = info["provenance"]["rollout_finetune"]
+    assert record["chunks"] == 3 and record["steps"] == 4
+    assert record["from_weights_sha256"] == base_info["weights_sha256"]
+    assert len(record["final_chunk_losses"]) == 3
+    # The base training's records are kept, for the planner and for provenance.
+    assert info["provenance"]["navigation"] == base_info["provenance"]["navigation"]
+    assert info["normalization"] == base_info["normalization"]
+    rows = json.loads((a / "finetune_log.json").read_text())["steps"]
+    assert [r["step"] for r in rows] == [2, 4]
+    assert (a / "loss_chunks.png").stat().st_size > 0
+    # A fine-tune of a fine-tune keeps the chain of records.
+    again = FinetuneConfig(steps=1, chunks=2, batch_size=8, seed=5)
+    finetune_rollout(a, tiny_dataset, tmp_path / "c", again, threads=1, progress=False)
+    chain = load_checkpoint(tmp_path / "c")[1]["provenance"]["rollout_finetune"]
+    assert chain["chunks"] == 2 and chain["from"] == "a"
+    assert chain["after"]["from_weights_sha256"] == base_info["weights_sha256"]
+
+
+def test_the_command_refuses_its_own_input_and_a_missing_dataset(
+    tiny_dataset, tiny_checkpoint, tmp_path, capsys
+):
+    before = (tiny_checkpoint / "model.safetensors").read_bytes()
+    code = main(
+        [
+            "finetune",
+            "--checkpoint",
+            str(tiny_checkpoint),
+            "--dataset",
+            str(tiny_dataset),
+            "--out",
+            str(tiny_checkpoint),
+            "--steps",
+            "1",
+        ]
+    )
+    assert code == 2 and "is the input checkpoint" in capsys.readouterr().err
+    assert (tiny_checkpoint / "model.safetensors").read_bytes() == before
+    code = main(
+        [
+            "finetune",
+            "--checkpoint",
+            str(tiny_checkpoint),
+            "--dataset",
+            str(tmp_path / "nothing"),
+            "--out",
+            str(tmp_path / "o"),
+            "--steps",
+            "1",
+        ]
+    )
+    err = capsys.readouterr().err
+    assert code == 2 and err.count("\n") == 1 and "nothing" in err

@@ -20,3 +20,7 @@ def test_the_shipped_checkpoint_loads_and_fits_the_default_sensing():
     check_compatible(info, SensingConfig().to_dict(), "sono_drake.sg_pose_dataset/2")
     assert 0 < len(model.relation_slots) <= info["relation_slots"]["layout_size"]
     assert info["provenance"]["epochs"] == info["provenance"]["epochs_planned"]
+    # It is the rollout fine-tune of the trained model, and says of which weights.
+    finetune = info["provenance"]["rollout_finetune"]
+    assert finetune["chunks"] >= 2 and finetune["steps"] >= 1
+    assert finetune["from_weights_sha256"] != info["weights_sha256"]
