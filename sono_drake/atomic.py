@@ -47,6 +47,21 @@ def atomic_write_json(path: str | Path, data, indent: int | None = 1) -> Path:
     return atomic_write_text(path, json.dumps(data, indent=indent) + "\n")
 
 
+def atomic_write_csv(path: str | Path, rows: list[dict]) -> Path:
+    """``rows`` (dicts with the same keys, in column order) as a CSV with a header."""
+    import csv
+
+    columns = list(rows[0]) if rows else []
+
+    def write(tmp: Path) -> None:
+        with open(tmp, "w", newline="") as f:
+            writer = csv.DictWriter(f, fieldnames=columns)
+            writer.writeheader()
+            writer.writerows(rows)
+
+    return atomic_write(path, write)
+
+
 def atomic_write_bytes(path: str | Path, data: bytes) -> Path:
     """Write ``data`` to ``path`` atomically."""
     return atomic_write(path, lambda tmp: tmp.write_bytes(data))

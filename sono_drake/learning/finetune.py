@@ -23,7 +23,6 @@ the shipped checkpoint folder keeps beside them).
 
 from __future__ import annotations
 
-import csv
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -31,7 +30,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from sono_drake.atomic import atomic_write, atomic_write_json
+from sono_drake.atomic import atomic_write, atomic_write_csv, atomic_write_json
 from sono_drake.data.torch_dataset import SGPoseDataset
 from sono_drake.errors import SonoDrakeError
 from sono_drake.graph.anatomy_graph import TENSOR_KEYS as GRAPH_KEYS
@@ -157,14 +156,7 @@ def rollout_losses(
 
 def _write_logs(out: Path, rows: list[dict], header: dict) -> None:
     columns = list(rows[0])
-
-    def write_csv(tmp: Path) -> None:
-        with open(tmp, "w", newline="") as f:
-            writer = csv.DictWriter(f, fieldnames=columns)
-            writer.writeheader()
-            writer.writerows(rows)
-
-    atomic_write(out / "finetune_log.csv", write_csv)
+    atomic_write_csv(out / "finetune_log.csv", rows)
     atomic_write_json(out / "finetune_log.json", {**header, "steps": rows})
 
     import matplotlib

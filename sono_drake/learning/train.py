@@ -30,7 +30,6 @@ elsewhere; one line says which.
 
 from __future__ import annotations
 
-import csv
 import hashlib
 import json
 import math
@@ -45,7 +44,7 @@ import torch.distributed as dist
 from safetensors.torch import load_file, save_file
 from torch.utils.data.distributed import DistributedSampler
 
-from sono_drake.atomic import atomic_write, atomic_write_json
+from sono_drake.atomic import atomic_write, atomic_write_csv, atomic_write_json
 from sono_drake.data.torch_dataset import SGPoseDataset
 from sono_drake.errors import SonoDrakeError
 from sono_drake.learning.checkpoint import git_revision, save_checkpoint
@@ -149,15 +148,7 @@ def _run_key(entries: dict) -> str:
 
 
 def _write_logs(out: Path, rows: list[dict], header: dict) -> None:
-    columns = list(rows[0]) if rows else []
-
-    def write_csv(tmp: Path) -> None:
-        with open(tmp, "w", newline="") as f:
-            writer = csv.DictWriter(f, fieldnames=columns)
-            writer.writeheader()
-            writer.writerows(rows)
-
-    atomic_write(out / "log.csv", write_csv)
+    atomic_write_csv(out / "log.csv", rows)
     atomic_write_json(out / "log.json", {**header, "epochs": rows})
     _plot_losses(out, rows)
 
