@@ -48,7 +48,7 @@ from sono_drake.learning.dataset import (
     sensing_from_manifest,
 )
 from sono_drake.learning.losses import world_model_loss
-from sono_drake.learning.rollout import action_between, decode_graphs
+from sono_drake.learning.rollout import advance, decode_graphs
 
 SCHEDULES = ("constant", "cosine")
 
@@ -116,21 +116,18 @@ def next_chunk(model, previous: dict, output: dict, truth: dict) -> dict:
         graphs = decode_graphs(
             output, model.graph_encoder.pair_nodes, model.relation_nodes
         )
-        poses = previous["current_pose"][:, None] @ output["delta"]  # (B, K, 4, 4)
-    H = previous["history_poses"].shape[1]
+        future = previous["current_pose"][:, None] @ output["delta"]  # (B, K, 4, 4)
+        history, poses, mask, current, action = advance(
+            {k: previous[f"history_{k}"].float() for k in GRAPH_KEYS},
+            previous["history_poses"],
+            previous["history_mask"].bool(),
+            graphs,
+            future,
+        )
     batch = dict(previous)
-    for key in GRAPH_KEYS:
-        history = torch.cat([previous[f"history_{key}"].float(), graphs[key]], 1)
-        batch[f"history_{key}"] = history[:, -H:]
-    sequence = torch.cat([previous["history_poses"], poses], 1)
-    batch["history_poses"] = sequence[:, -H:]
-    mask = torch.ones(poses.shape[:2], dtype=torch.bool, device=poses.device)
-    batch["history_mask"] = torch.cat([previous["history_mask"].bool(), mask], 1)[
-        :, -H:
-    ]
-    current = sequence[:, -1]
-    batch["current_pose"] = current
-    batch["action"] = action_between(sequence[:, -2], sequence[:, -1])
+    batch.update({f"history_{k}": v for k, v in history.items()})
+    batch.update(history_poses=poses, history_mask=mask, current_pose=current)
+    batch["action"] = action
     batch.update(truth)
     batch["future_delta"] = torch.linalg.inv(current)[:, None] @ truth["future_poses"]
     return batch

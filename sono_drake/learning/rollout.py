@@ -82,7 +82,6 @@ def rollout(
     mask = batch["history_mask"].bool()  # (B, H)
     current = batch["current_pose"].float()  # (B, 4, 4)
     action = batch["action"].float()  # (B, 6)
-    H = poses.shape[1]
     results = []
     for _ in range(chunks):
         embeddings = model.encode_graphs(*(history[k] for k in GRAPH_KEYS))
@@ -95,15 +94,36 @@ def rollout(
         results.append(
             {**graphs, "poses": future, "delta": output["delta"], "action": action}
         )
-        # The next chunk: latest H pairs including the predictions.
-        history = {k: torch.cat([history[k], graphs[k]], 1)[:, -H:] for k in history}
-        sequence = torch.cat([poses, future], 1)  # (B, H + K, 4, 4)
-        poses = sequence[:, -H:]
-        predicted = torch.ones(future.shape[:2], dtype=torch.bool, device=mask.device)
-        mask = torch.cat([mask, predicted], 1)[:, -H:]
-        current = sequence[:, -1]
-        action = action_between(sequence[:, -2], sequence[:, -1])
+        history, poses, mask, current, action = advance(
+            history, poses, mask, graphs, future
+        )
     return results
+
+
+def advance(
+    history: dict[str, torch.Tensor],
+    poses: torch.Tensor,
+    mask: torch.Tensor,
+    graphs: dict[str, torch.Tensor],
+    future: torch.Tensor,
+) -> tuple[
+    dict[str, torch.Tensor], torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor
+]:
+    """The next chunk's inputs after K predictions: the latest H (graph, pose) pairs
+    including the predicted ones (marked valid), the last predicted pose as the
+    current pose and A = X_{s+K-1}^-1 X_{s+K} as the action.
+
+    Args: history {key: (B, H, ...)}, poses (B, H, 4, 4), mask (B, H) bool, the
+    decoded ``graphs`` {key: (B, K, ...)} and ``future`` poses (B, K, 4, 4).
+    Returns (history, poses, mask, current pose (B, 4, 4), action (B, 6)).
+    """
+    H = poses.shape[1]
+    history = {k: torch.cat([history[k], graphs[k]], 1)[:, -H:] for k in history}
+    sequence = torch.cat([poses, future], 1)  # (B, H + K, 4, 4)
+    predicted = torch.ones(future.shape[:2], dtype=torch.bool, device=mask.device)
+    mask = torch.cat([mask, predicted], 1)[:, -H:]
+    action = action_between(sequence[:, -2], sequence[:, -1])
+    return history, sequence[:, -H:], mask, sequence[:, -1], action
 
 
 def copy_last(batch: dict[str, torch.Tensor], steps: int) -> dict[str, torch.Tensor]:
