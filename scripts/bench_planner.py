@@ -8,10 +8,18 @@ tau = -1, so every branch runs to the imagination limit.
 Printed, as medians over repeats measured in the same run:
 - paper preset (d = 384, 4 + 4 layers): the planner (``planning.planner.plan`` with
   ``WorldModelImaginer``: goal tokens once, SG embeddings of predicted states once,
-  weights converted to bf16 once) against a naive fp32 loop that calls the full
-  model forward on every chunk (re-encoding history and goals each time); the
-  ratio and the planner's time per iteration (goals: <= 0.4x, <= 500 ms);
-- small preset: the planner's ms per iteration, fp32 and bf16 (goal <= 100 ms).
+  weights converted to bf16 once, the model run through
+  ``learning.fast_predict.FastPredictor``) against a naive fp32 loop that calls the
+  full model forward on every chunk (re-encoding history and goals each time); the
+  ratio and the planner's time per iteration (goals: <= 0.4x, <= 500 ms), and the
+  same planner through the model's own modules (``fast=False``) for comparison;
+- small preset: the planner's ms per iteration, fp32 and bf16 (goal <= 100 ms),
+  and the same layers at width 8: the cost of the calls alone, with next to no
+  arithmetic.
+
+Each planner keeps one imaginer over the repeats (as the evaluation and the closed
+loop do), so its goal tokens and packed weights are made once, outside the timing;
+each repeat runs every variant once, in turn.
 
   OMP_NUM_THREADS=1 python scripts/bench_planner.py [--repeats 5]
 """
@@ -55,9 +63,9 @@ class AnySkin:
         return np.stack([np.cos(angles), np.sin(angles), np.zeros(count)], 1)
 
 
-def make_model(preset: str) -> WorldModel:
+def make_model(preset: str, **overrides) -> WorldModel:
     torch.manual_seed(0)
-    config = model_config_for(preset, DEFAULT_SCHEMA, RELATIONS, H, K, M)
+    config = model_config_for(preset, DEFAULT_SCHEMA, RELATIONS, H, K, M, **overrides)
     model = WorldModel(config, DEFAULT_SCHEMA, list(range(RELATIONS))).eval()
     with torch.no_grad():
         model.presence_head.bias.fill_(5.0)  # every node present: no early end
@@ -87,8 +95,10 @@ def make_problem(rng: np.random.Generator) -> PlanningProblem:
     )
 
 
-def planner_iteration(model, problem) -> float:
-    imaginer = WorldModelImaginer(model)
+def planner_iteration(imaginer: WorldModelImaginer, problem) -> float:
+    """One planning iteration with an imaginer that persists across iterations, as
+    in use (the evaluation and the closed loop keep one per model)."""
+    imaginer.batch_sizes = []
     start = time.perf_counter()
     (result,) = plan([problem], imaginer, tau=-1.0, config=PlannerConfig(), seed=0)
     seconds = time.perf_counter() - start
@@ -139,9 +149,25 @@ def naive_iteration(model, problem) -> float:
     return time.perf_counter() - start
 
 
-def median_time(function, repeats: int) -> float:
-    function()  # warm-up
-    return float(np.median([function() for _ in range(repeats)]))
+def interleaved_medians(functions: dict, repeats: int) -> dict:
+    """{name: median seconds}: each repeat runs every function once, in turn, so
+    they all see the same machine state (a shared CPU's speed drifts)."""
+    for function in functions.values():
+        function()  # warm-up
+    times: dict = {name: [] for name in functions}
+    for _ in range(repeats):
+        for name, function in functions.items():
+            times[name].append(function())
+    return {name: float(np.median(t)) for name, t in times.items()}
+
+
+def planners(models: dict, problem) -> dict:
+    """{name: timed iteration} with one persistent imaginer per planner."""
+    out = {}
+    for name, (model, fast) in models.items():
+        imaginer = WorldModelImaginer(model, fast=fast)
+        out[name] = lambda imaginer=imaginer: planner_iteration(imaginer, problem)
+    return out
 
 
 def main() -> None:
@@ -153,32 +179,57 @@ def main() -> None:
 
     paper = make_model("paper")
     paper_bf16 = copy.deepcopy(paper).cast_weights_(torch.bfloat16)
-    naive = median_time(lambda: naive_iteration(paper, problem), args.repeats)
-    planner_fp32 = median_time(lambda: planner_iteration(paper, problem), args.repeats)
-    planner_bf16 = median_time(
-        lambda: planner_iteration(paper_bf16, problem), args.repeats
+    timed = planners(
+        {
+            "fp32": (paper, True),
+            "bf16": (paper_bf16, True),
+            "modules": (paper_bf16, False),
+        },
+        problem,
     )
+    timed["naive"] = lambda: naive_iteration(paper, problem)
+    t = interleaved_medians(timed, args.repeats)
+    naive = t["naive"]
     print(
         f"paper preset, C={C}, {CHUNKS} chunks x K={K}, 1 thread, median of "
-        f"{args.repeats}:"
+        f"{args.repeats} (interleaved):"
     )
     print(f"  naive fp32 per-chunk loop     {1e3 * naive:8.1f} ms per iteration")
     print(
-        f"  planner fp32                  {1e3 * planner_fp32:8.1f} ms "
-        f"({planner_fp32 / naive:.2f}x)"
+        f"  planner fp32                  {1e3 * t['fp32']:8.1f} ms "
+        f"({t['fp32'] / naive:.2f}x)"
     )
     print(
-        f"  planner bf16 weights          {1e3 * planner_bf16:8.1f} ms "
-        f"({planner_bf16 / naive:.2f}x)   goal <= 0.40x and <= 500 ms"
+        f"  planner bf16 weights          {1e3 * t['bf16']:8.1f} ms "
+        f"({t['bf16'] / naive:.2f}x)   goal <= 0.40x and <= 500 ms"
+    )
+    print(
+        f"  (bf16 through the modules     {1e3 * t['modules']:8.1f} ms "
+        f"({t['modules'] / naive:.2f}x): without FastPredictor)"
     )
 
     small = make_model("small")
     small_bf16 = copy.deepcopy(small).cast_weights_(torch.bfloat16)
-    small_fp32 = median_time(lambda: planner_iteration(small, problem), args.repeats)
-    small_b = median_time(lambda: planner_iteration(small_bf16, problem), args.repeats)
+    # The small preset's layers at width 8: its operations with next to no
+    # arithmetic, i.e. the per-call floor of this structure in eager PyTorch.
+    skeleton = make_model("small", d_model=8, feedforward=8, sg_element_width=2)
+    timed = planners(
+        {
+            "fp32": (small, True),
+            "bf16": (small_bf16, True),
+            "modules": (small_bf16, False),
+            "skeleton": (skeleton, True),
+        },
+        problem,
+    )
+    t = interleaved_medians(timed, args.repeats)
     print(
-        f"small preset: planner fp32 {1e3 * small_fp32:.1f} ms, bf16 weights "
-        f"{1e3 * small_b:.1f} ms per worst-case iteration (goal <= 100 ms)"
+        f"small preset: planner fp32 {1e3 * t['fp32']:.1f} ms, bf16 weights "
+        f"{1e3 * t['bf16']:.1f} ms per worst-case iteration (goal <= 100 ms; bf16 "
+        f"through the modules {1e3 * t['modules']:.1f} ms)"
+    )
+    print(
+        f"  the same layers at width 8 (per-call floor): {1e3 * t['skeleton']:.1f} ms"
     )
 
 

@@ -307,13 +307,14 @@ class WorldModel(nn.Module):
         (a few small matrices) and the fp32 statistics stay float32: the heads'
         rounding would otherwise dominate the pose error.
         """
-        heads = {id(p) for m in self._output_heads() for p in m.parameters()}
+        heads = {id(p) for m in self.output_heads() for p in m.parameters()}
         for parameter in self.parameters():
             if id(parameter) not in heads:
                 parameter.data = parameter.data.to(dtype)
         return self
 
-    def _output_heads(self) -> tuple[nn.Module, ...]:
+    def output_heads(self) -> tuple[nn.Module, ...]:
+        """The five output heads (presence, attributes, pairs, relations, pose)."""
         return (
             self.presence_head,
             self.attribute_head,
@@ -421,22 +422,33 @@ class WorldModel(nn.Module):
         return self._heads(decoded)
 
     def _heads(self, decoded: torch.Tensor) -> dict[str, torch.Tensor]:
-        c = self.config
-        B, K, _ = decoded.shape
         decoded = decoded.to(self.pose_head.weight.dtype)  # heads stay fp32
-        attributes = self.attribute_head(decoded).float().view(B, K, c.num_nodes, -1)
-        pairs = self.pair_head(decoded).float().view(B, K, c.num_pairs, -1)
-        pose = self.pose_head(decoded).float()  # (B, K, 9)
+        return self.outputs_from_heads(*(head(decoded) for head in self.output_heads()))
+
+    def outputs_from_heads(
+        self,
+        presence: torch.Tensor,  # (B, K, N) logits
+        attributes: torch.Tensor,  # (B, K, N * A) normalised
+        pairs: torch.Tensor,  # (B, K, P * F) normalised
+        relations: torch.Tensor,  # (B, K, R) logits
+        pose: torch.Tensor,  # (B, K, 9) normalised translation + 6-D rotation
+    ) -> dict[str, torch.Tensor]:
+        """The output heads' raw values (``output_heads`` order) -> predictions."""
+        c = self.config
+        B, K, _ = pose.shape
+        attributes = attributes.float().view(B, K, c.num_nodes, -1)
+        pairs = pairs.float().view(B, K, c.num_pairs, -1)
+        pose = pose.float()
         translation_mm = (
             pose[..., :3] * self.future_translation_mm_std
             + self.future_translation_mm_mean
         )  # (B, K, 3)
         rotation = rotation_from_6d(pose[..., 3:] + self.identity_6d)  # (B, K, 3, 3)
         return {
-            "presence_logits": self.presence_head(decoded).float(),  # (B, K, N)
+            "presence_logits": presence.float(),  # (B, K, N)
             "attributes": attributes * self.attributes_std + self.attributes_mean,
             "pair_features": pairs * self.pair_features_std + self.pair_features_mean,
-            "relation_logits": self.relation_head(decoded).float(),  # (B, K, R)
+            "relation_logits": relations.float(),  # (B, K, R)
             "translation_mm": translation_mm,
             "rotation": rotation,
             "delta": pose_from_parts(translation_mm * 1e-3, rotation),  # (B, K, 4, 4)

@@ -53,6 +53,7 @@ import torch
 
 from sono_drake.data.samples import decode_actions, encode_actions
 from sono_drake.graph.anatomy_graph import GraphBatch
+from sono_drake.learning.fast_predict import FastPredictor
 
 
 class PlanStatus(StrEnum):
@@ -329,8 +330,10 @@ class WorldModelImaginer:
     history); finished branches are dropped before anything is computed for them.
     """
 
-    def __init__(self, model, cache_goals: bool = True):
+    def __init__(self, model, cache_goals: bool = True, fast: bool = True):
         self.model = model.eval()
+        # The model's inference methods, or the same in fewer operations.
+        self.predictor = FastPredictor(self.model) if fast else self.model
         self.history = model.config.history
         self.future = model.config.future
         self.slots = torch.as_tensor(model.relation_slots, dtype=torch.long)
@@ -379,7 +382,7 @@ class WorldModelImaginer:
                 np.stack([np.asarray(getattr(p, key), np.float32) for p in problems])
             )
 
-        embeddings = self.model.encode_graphs(
+        embeddings = self.predictor.encode_graphs(
             stack("history_presence"),
             stack("history_attributes"),
             stack("history_pair_features"),
@@ -399,16 +402,15 @@ class WorldModelImaginer:
 
     @torch.inference_mode()
     def predict(self, state: dict, actions: np.ndarray) -> ChunkPrediction:
-        model = self.model
         self.batch_sizes.append(len(actions))
         poses = state["poses"]  # (B, H, 4, 4) float64
         current = poses[:, -1]
         relative = np.linalg.inv(current)[:, None] @ poses  # (B, H, 4, 4)
-        tokens = model.encode_states(
+        tokens = self.predictor.encode_states(
             state["embeddings"], torch.from_numpy(relative.astype(np.float32))
         )
         trial = torch.from_numpy(state["trial"])
-        out = model.predict(
+        out = self.predictor.predict(
             tokens,
             state["mask"],
             torch.from_numpy(np.asarray(actions, np.float32)),
@@ -445,7 +447,7 @@ class WorldModelImaginer:
         H = self.history
         index = torch.from_numpy(np.flatnonzero(keep))
         extra = prediction.extra
-        new = self.model.encode_graphs(
+        new = self.predictor.encode_graphs(
             extra["presence"][index].float(),
             extra["attributes"][index],
             extra["pair_features"][index],
