@@ -35,7 +35,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from sono_drake.learning.world_model import ACTION_TYPE, HISTORY_TYPE, rotation_to_6d
+from sono_drake.learning.world_model import ACTION_TYPE, HISTORY_TYPE
 
 
 def _norm(layer_norm: nn.LayerNorm):
@@ -235,21 +235,9 @@ class FastPredictor:
     def encode_graphs(self, presence, attributes, pair_features, relations):
         """``WorldModel.encode_graphs``: SG embeddings (..., d), physical units in."""
         self._current()
-        model, dtype = self.model, self.dtype
-        graph = model.graph_encoder
-        attributes = (attributes - model.attributes_mean) / model.attributes_std
-        pair_features = (pair_features - model.pair_features_mean) / (
-            model.pair_features_std
-        )
-        presence, attributes = presence.to(dtype), attributes.to(dtype)
-        pair_features, relations = pair_features.to(dtype), relations.to(dtype)
-        nodes = graph.pair_nodes
-        both = presence[..., nodes[:, 0]] * presence[..., nodes[:, 1]]
-        node_in = torch.cat([presence[..., None], attributes * presence[..., None]], -1)
-        padded = torch.cat([relations, torch.zeros_like(relations[..., :1])], -1)
-        pair_in = torch.cat(
-            [pair_features * both[..., None], padded[..., graph.pair_relation_index]],
-            -1,
+        model = self.model
+        node_in, pair_in = model.graph_encoder.inputs(
+            *model.normalised_graphs(presence, attributes, pair_features, relations)
         )
         node = self._run_mlp(self.node_mlp, node_in)  # (..., N, e)
         pair = self._run_mlp(self.pair_mlp, pair_in)  # (..., P, e)
@@ -261,13 +249,9 @@ class FastPredictor:
         """``WorldModel.encode_states``: history state tokens (B, H, d)."""
         self._current()
         model = self.model
-        translation = (
-            history_poses_relative[..., :3, 3] * 1e3 - model.history_translation_mm_mean
-        ) / model.history_translation_mm_std
-        pose_features = torch.cat(
-            [translation, rotation_to_6d(history_poses_relative[..., :3, :3])], -1
+        pose = self._run_mlp(
+            self.pose_encoder, model.pose_features(history_poses_relative)
         )
-        pose = self._run_mlp(self.pose_encoder, pose_features.to(self.dtype))
         state = self._run_mlp(
             self.state_fusion, torch.cat([graph_embeddings, pose], -1)
         )
@@ -286,8 +270,7 @@ class FastPredictor:
         self._current()
         model = self.model
         B = state_tokens.shape[0]
-        normalised = (action - model.action_mean) / model.action_std
-        action_token = self._run_mlp(self.action_encoder, normalised.to(self.dtype))
+        action_token = self._run_mlp(self.action_encoder, model.action_features(action))
         action_token = (action_token + model.type_embedding[ACTION_TYPE])[:, None]
         x = torch.cat([state_tokens, action_token, goal_tokens], 1)
         keep = torch.cat(

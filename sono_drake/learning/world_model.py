@@ -163,21 +163,28 @@ class SceneGraphEncoder(nn.Module):
         width = (config.num_nodes + config.num_pairs) * e
         self.project = nn.Sequential(nn.Linear(width, d), nn.GELU(), nn.Linear(d, d))
 
-    def forward(
+    def inputs(
         self,
         presence: torch.Tensor,  # (..., N) 0 / 1
         attributes: torch.Tensor,  # (..., N, A) normalised
         pair_features: torch.Tensor,  # (..., P, F) normalised
         relations: torch.Tensor,  # (..., R) 0 / 1 (or probabilities)
-    ) -> torch.Tensor:
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """The node MLP's (..., N, 1 + A) and the pair MLP's (..., P, F + kinds)
+        inputs: absent nodes' attributes and their pairs' features zeroed."""
         both = (
             presence[..., self.pair_nodes[:, 0]] * presence[..., self.pair_nodes[:, 1]]
         )
         node_in = torch.cat([presence[..., None], attributes * presence[..., None]], -1)
-        node = self.node_mlp(node_in)  # (..., N, e)
         padded = torch.cat([relations, torch.zeros_like(relations[..., :1])], -1)
         pair_relations = padded[..., self.pair_relation_index]  # (..., P, kinds)
         pair_in = torch.cat([pair_features * both[..., None], pair_relations], -1)
+        return node_in, pair_in
+
+    def forward(self, presence, attributes, pair_features, relations) -> torch.Tensor:
+        """Arguments as ``inputs``; (..., d)."""
+        node_in, pair_in = self.inputs(presence, attributes, pair_features, relations)
+        node = self.node_mlp(node_in)  # (..., N, e)
         pair = self.pair_mlp(pair_in)  # (..., P, e)
         flat = torch.cat([node.flatten(-2), pair.flatten(-2)], -1)  # (..., (N+P) e)
         return self.project(flat)  # (..., d)
@@ -345,12 +352,18 @@ class WorldModel(nn.Module):
         relations: torch.Tensor,  # (..., R) pruned slots
     ) -> torch.Tensor:
         """SG embeddings (..., d) of graphs in physical units."""
+        return self.graph_encoder(
+            *self.normalised_graphs(presence, attributes, pair_features, relations)
+        )
+
+    def normalised_graphs(self, presence, attributes, pair_features, relations):
+        """Graphs in physical units -> the SG encoder's arguments (network dtype)."""
         dtype = self.dtype
         attributes = (attributes - self.attributes_mean) / self.attributes_std
         pair_features = (pair_features - self.pair_features_mean) / (
             self.pair_features_std
         )
-        return self.graph_encoder(
+        return (
             presence.to(dtype),
             attributes.to(dtype),
             pair_features.to(dtype),
@@ -374,22 +387,30 @@ class WorldModel(nn.Module):
         history_poses_relative: torch.Tensor,  # (B, H, 4, 4) X_t^-1 X_{t-j}
     ) -> torch.Tensor:
         """History state tokens (B, H, d): fused SG + pose, with temporal embeddings."""
+        pose = self.pose_encoder(self.pose_features(history_poses_relative))
+        state = self.state_fusion(torch.cat([graph_embeddings, pose], -1))  # (B, H, d)
+        return state + self.temporal_embedding + self.type_embedding[HISTORY_TYPE]
+
+    def pose_features(self, history_poses_relative: torch.Tensor) -> torch.Tensor:
+        """(B, H, 4, 4) relative poses -> the pose encoder's (B, H, 9) input:
+        normalised translation (mm) + 6-D rotation, in the network dtype."""
         translation_mm = history_poses_relative[..., :3, 3] * 1e3
         translation = (
             translation_mm - self.history_translation_mm_mean
         ) / self.history_translation_mm_std
-        pose_features = torch.cat(
+        features = torch.cat(
             [translation, rotation_to_6d(history_poses_relative[..., :3, :3])], -1
-        )  # (B, H, 9)
-        pose = self.pose_encoder(pose_features.to(self.dtype))  # (B, H, d)
-        state = self.state_fusion(torch.cat([graph_embeddings, pose], -1))  # (B, H, d)
-        return state + self.temporal_embedding + self.type_embedding[HISTORY_TYPE]
+        )
+        return features.to(self.dtype)
 
     def encode_action(self, action: torch.Tensor) -> torch.Tensor:
         """6-D action (B, 6) [mm, rad] -> action token (B, 1, d)."""
-        normalised = (action - self.action_mean) / self.action_std
-        token = self.action_encoder(normalised.to(self.dtype))
+        token = self.action_encoder(self.action_features(action))
         return (token + self.type_embedding[ACTION_TYPE])[:, None]
+
+    def action_features(self, action: torch.Tensor) -> torch.Tensor:
+        """(B, 6) action [mm, rad] -> the action encoder's normalised input."""
+        return ((action - self.action_mean) / self.action_std).to(self.dtype)
 
     # ---- one chunk ----------------------------------------------------------------
     def predict(

@@ -13,21 +13,13 @@ from sono_drake.learning.config import model_config_for
 from sono_drake.learning.fast_predict import FastPredictor, packing_available
 from sono_drake.learning.world_model import WorldModel, normalization_widths
 from sono_drake.planning.planner import PlannerConfig, WorldModelImaginer, plan
+from tests.learning.test_world_model import OUTPUT_KEYS
 from tests.planning.scripted import start_problem
 
 SCHEMA = DEFAULT_SCHEMA
 SLOTS = list(range(0, SCHEMA.num_relations, 2))
 H = K = 10
 M = 3
-OUTPUT_KEYS = (
-    "presence_logits",
-    "attributes",
-    "pair_features",
-    "relation_logits",
-    "translation_mm",
-    "rotation",
-    "delta",
-)
 
 
 def make_model(preset: str = "small") -> WorldModel:
