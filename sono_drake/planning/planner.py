@@ -35,9 +35,11 @@ One planning iteration for many trials at once (``plan``):
    Eq. (shortest branch)); ties go to the lowest final d_goal.  When no branch
    reaches the goal the status is NO_GOAL_REACHED and the fallback is the branch
    whose best state has the lowest predicted d_goal, cut after that state (so the
-   robot moves toward the most goal-like imagined view); a branch without any valid
-   state is never chosen unless all are empty, in which case the plan holds only
-   the first candidate's first action.
+   robot moves toward the most goal-like imagined view); with
+   ``fallback_tau_scale`` > 0 (off by default) the shortest path to a state with
+   d_goal <= fallback_tau_scale x tau comes first, cut after that state; a branch
+   without any valid state is never chosen unless all are empty, in which case the
+   plan holds only the first candidate's first action.
 
 Frames: the planner works in each patient's canonical frame C (the frame the
 dataset stores and the model sees); ``SkinModel`` maps to B for the skin checks.
@@ -97,6 +99,12 @@ class PlannerConfig:
     # 0.5: the learned model imagines goal matches that the observation then
     # denies; a stricter imagined test helps (same results doc).
     imagined_tau_scale: float = 0.5
+    # Extension (0 = off): when no branch reaches the imagined goal test, the
+    # fallback takes the shortest predicted path to a state with d_goal <=
+    # fallback_tau_scale * tau, if any branch has one, before the lowest-d_goal
+    # rule.  1.0 measured level with off (77 / 86 of 120 against 81 / 83 at h = 1,
+    # docs/results/navigation_rollout_finetune.md), so it is off.
+    fallback_tau_scale: float = 0.0
     # Extension (False = the paper): every imagined pose is projected onto the
     # skin constraint (SkinModel.project: the face centre on the skin within the
     # abdomen window, the beam within the tilt limit) before it is checked and
@@ -133,6 +141,11 @@ class PlannerConfig:
             raise ValueError(
                 "PlannerConfig.imagined_tau_scale must be > 0: "
                 f"{self.imagined_tau_scale}"
+            )
+        if not (np.isfinite(self.fallback_tau_scale) and self.fallback_tau_scale >= 0):
+            raise ValueError(
+                "PlannerConfig.fallback_tau_scale must be >= 0: "
+                f"{self.fallback_tau_scale}"
             )
         if not self.nominal_step_mm > 0:
             raise ValueError(
@@ -653,13 +666,22 @@ def plan(
         state = imaginer.advance(state, keep_rows, prediction)
         live = live[keep_rows]
 
+    near = config.fallback_tau_scale * tau
     return [
-        _select(problems[t], first, kept_poses, kept_d, kept_presence, ends, t, C)
+        _select(problems[t], first, kept_poses, kept_d, kept_presence, ends, t, C, near)
         for t in range(T)
     ]
 
 
-def _select(problem, first, kept_poses, kept_d, kept_presence, ends, t, C) -> Plan:
+def _path_lengths(p0: np.ndarray, poses: np.ndarray) -> np.ndarray:
+    """Cumulative translational path length (m) from p0 through each pose."""
+    points = np.concatenate([p0[None], poses[:, :3, 3]])
+    return np.cumsum(np.linalg.norm(np.diff(points, axis=0), axis=1))
+
+
+def _select(
+    problem, first, kept_poses, kept_d, kept_presence, ends, t, C, near=0.0
+) -> Plan:
     """Build the branches of trial t and choose (module docstring, step 4)."""
     N = problem.goals.presence.shape[1]
     p0 = problem.current_pose[:3, 3]
@@ -692,7 +714,22 @@ def _select(problem, first, kept_poses, kept_d, kept_presence, ends, t, C) -> Pl
     else:
         status = PlanStatus.NO_GOAL_REACHED
         nonempty = [j for j, br in enumerate(branches) if len(br.poses)]
-        if nonempty:
+        # Optional first fallback: the shortest path to a near-goal state.
+        close = {
+            j: int(np.argmax(branches[j].goal_distance <= near))
+            for j in nonempty
+            if near > 0 and (branches[j].goal_distance <= near).any()
+        }
+        if close:
+            chosen = min(
+                close,
+                key=lambda j: (
+                    _path_lengths(p0, branches[j].poses[: close[j] + 1])[-1],
+                    branches[j].goal_distance[close[j]],
+                ),
+            )
+            poses = branches[chosen].poses[: close[chosen] + 1]
+        elif nonempty:
             chosen = min(nonempty, key=lambda j: branches[j].goal_distance.min())
             best = int(np.argmin(branches[chosen].goal_distance))
             poses = branches[chosen].poses[: best + 1]

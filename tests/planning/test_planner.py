@@ -215,3 +215,27 @@ def test_projected_imagination_keeps_drifting_branches_on_the_skin():
     assert all(b.end == BranchEnd.LIMIT for b in held.branches)
     assert all(np.abs(b.poses[:, 2, 3]).max() == 0.0 for b in held.branches)
     assert all(len(b.poses) == 6 for b in held.branches)
+
+
+def test_fallback_tau_scale_takes_the_shortest_path_to_a_near_goal_state():
+    # No branch reaches the goal; d_goal falls toward the attractor at +x, so the
+    # +x branch (0) gets closest (step 7) and the default fallback stops there.
+    config = replace(EXACT, max_states=12)
+    imaginer = ScriptedImaginer(attractor=(0.03, 0.0))
+    (default,) = plan([start_problem()], imaginer, TAU, config)
+    d = default.branches[0].goal_distance
+    assert default.chosen == 0 and len(default.poses) == 7
+    # A near-goal threshold that branch 0 first meets at its 3rd state: the
+    # fallback now stops there (the shortest path to a near-goal state).
+    near = d[2] * (1 + 1e-9)
+    assert d[1] > near and all(b.goal_distance.min() > TAU for b in default.branches)
+    scaled = replace(config, fallback_tau_scale=near / TAU)
+    (result,) = plan([start_problem()], imaginer, TAU, scaled)
+    assert result.status == PlanStatus.NO_GOAL_REACHED
+    assert result.chosen == 0 and len(result.poses) == 3
+    np.testing.assert_allclose(result.poses[-1][:3, 3], [0.0135, 0, 0], atol=1e-12)
+    # The branches themselves are the same: only the choice differs.
+    for a, b in zip(default.branches, result.branches, strict=True):
+        np.testing.assert_array_equal(a.poses, b.poses)
+    with pytest.raises(ValueError, match="fallback_tau_scale"):
+        PlannerConfig(fallback_tau_scale=-1.0)
