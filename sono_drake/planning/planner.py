@@ -112,8 +112,9 @@ class PlannerConfig:
     # drift off the skin within one or two chunks (median 4.3 mm, 90th
     # percentile 12.6 mm), which ends 75 % of its branches after ~8 states; but
     # projecting them measured worse (3/20 and 3/20 vs 7/20 and 8/20 at h = 1,
-    # docs/results/navigation_planner_tuning.md) and costs ~5 ms per trial and
-    # chunk, so it is off by default.
+    # docs/results/navigation_planner_tuning.md; level with the fine-tuned model:
+    # 25/40 and 23/40 vs 24/40 and 25/40, navigation_rollout_finetune.md) and
+    # costs ~5 ms per trial and chunk, so it is off by default.
     project_imagined: bool = False
     # Seeds the candidate noise (combined with the per-call seed).
     random_seed: int = 0
