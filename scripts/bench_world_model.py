@@ -9,7 +9,9 @@ Prints, measured in the same run on random batches of the dataset layout (H = K 
   (``WorldModel.cast_weights_``), with the bf16-weights / fp32 ratio (goal
   <= 0.5 on CPUs with AMX) and the bf16-weights deviation from fp32 (documented
   tolerance, tests/learning/test_world_model.py: presence probability 0.02,
-  translation 0.05 training std, rotation 2.5 deg).
+  translation 0.05 training std, rotation 2.5 deg);
+- the same forward pass through ``learning.fast_predict.FastPredictor`` (the
+  planner's path), fp32 and bf16 weights, with its bf16 deviation from fp32.
 Medians over repeats; the machine is shared, so compare ratios within one run.
 On a CPU without AMX, bf16 is emulated and slow: the planner keeps fp32 there.
 
@@ -27,10 +29,11 @@ import torch
 from sono_drake.graph.schema import DEFAULT_SCHEMA
 from sono_drake.learning.config import LossConfig, model_config_for
 from sono_drake.learning.dataset import model_batch
+from sono_drake.learning.fast_predict import FastPredictor
 from sono_drake.learning.losses import world_model_loss
 from sono_drake.learning.precision import cpu_has_amx
 from sono_drake.learning.random_batch import random_batch
-from sono_drake.learning.world_model import WorldModel
+from sono_drake.learning.world_model import WorldModel, relative_poses
 
 SLOTS = list(range(DEFAULT_SCHEMA.num_relations))
 # Translation statistics of the synthetic cohort's normalization.json (mm).
@@ -95,8 +98,34 @@ def deviation(reference: dict, fast: dict, model: WorldModel) -> dict[str, float
     }
 
 
-def inference(preset: str, repeats: int) -> tuple[dict[str, float], dict]:
-    """(ms per chunk of each variant, bf16-weights deviation from fp32)."""
+def fast_forward(predictor: FastPredictor, batch: dict) -> dict:
+    """``WorldModel.forward`` with the encoders and the chunk through predictor."""
+    model = predictor.model
+    graphs = predictor.encode_graphs(
+        batch["history_presence"],
+        batch["history_attributes"],
+        batch["history_pair_features"],
+        batch["history_relations"],
+    )
+    relative = relative_poses(batch["current_pose"], batch["history_poses"])
+    goals = model.encode_goals(
+        batch["goal_presence"],
+        batch["goal_attributes"],
+        batch["goal_pair_features"],
+        batch["goal_relations"],
+    )
+    return predictor.predict(
+        predictor.encode_states(graphs, relative),
+        batch["history_mask"],
+        batch["action"],
+        goals,
+        batch["goal_mask"],
+    )
+
+
+def inference(preset: str, repeats: int) -> tuple[dict[str, float], dict, dict]:
+    """(ms per chunk of each variant, bf16-weights deviation from fp32, the same
+    for FastPredictor with bf16 weights)."""
     batch = model_batch(random_batch(batch=8, seed=2), SLOTS)
     model = make_model(preset).eval()
     fast = make_model(preset).eval().cast_weights_(torch.bfloat16)
@@ -105,18 +134,24 @@ def inference(preset: str, repeats: int) -> tuple[dict[str, float], dict]:
         with torch.autocast("cpu", torch.bfloat16):
             return model(batch)
 
+    fast_fp32, fast_bf16 = FastPredictor(model), FastPredictor(fast)
     with torch.inference_mode():
         seconds = time_calls(
             {
                 "fp32": lambda: model(batch),
                 "bf16_autocast": autocast_call,
                 "bf16_weights": lambda: fast(batch),
+                "fast_fp32": lambda: fast_forward(fast_fp32, batch),
+                "fast_bf16": lambda: fast_forward(fast_bf16, batch),
             },
             repeats,
             warmup=3,
         )
-        error = deviation(model(batch), fast(batch), model)
-    return {name: value * 1e3 for name, value in seconds.items()}, error
+        reference = model(batch)
+        error = deviation(reference, fast(batch), model)
+        fast_error = deviation(reference, fast_forward(fast_bf16, batch), model)
+    ms = {name: value * 1e3 for name, value in seconds.items()}
+    return ms, error, fast_error
 
 
 def main() -> None:
@@ -142,7 +177,7 @@ def main() -> None:
             f"(batch {args.train_batch}): fp32 {rates['fp32']:6.1f} samples/s, "
             f"bf16 autocast {rates['bf16_autocast']:6.1f} samples/s"
         )
-        ms, d = inference(preset, args.repeats)
+        ms, d, fd = inference(preset, args.repeats)
         print(
             f"{preset:6s} inference ms per chunk (batch 8): fp32 {ms['fp32']:.2f}, "
             f"bf16 autocast {ms['bf16_autocast']:.2f}, bf16 weights "
@@ -150,6 +185,12 @@ def main() -> None:
             f"(goal <= 0.5); bf16 deviation: presence {d['presence']:.4f}, "
             f"translation {d['translation_std']:.4f} std, rotation "
             f"{d['rotation_deg']:.2f} deg"
+        )
+        print(
+            f"{preset:6s} through FastPredictor: fp32 {ms['fast_fp32']:.2f}, bf16 "
+            f"weights {ms['fast_bf16']:.2f} -> {ms['fast_bf16'] / ms['fp32']:.2f} x "
+            f"fp32; bf16 deviation: presence {fd['presence']:.4f}, translation "
+            f"{fd['translation_std']:.4f} std, rotation {fd['rotation_deg']:.2f} deg"
         )
 
 
