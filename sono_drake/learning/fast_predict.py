@@ -118,13 +118,6 @@ class FastPredictor:
         if self.pack_request is True and not (bf16 and packing_available()):
             raise ValueError("packed weights need bf16 weights and oneDNN")
         self.pack = bool(self.pack_request) and bf16 and packing_available()
-
-        def linear(module: nn.Linear) -> _Linear:
-            # The output heads stay fp32 (cast_weights_); F.linear for them.
-            pack = self.pack and module.weight.dtype == torch.bfloat16
-            return _Linear(module.weight, module.bias, pack)
-
-        self._linear = linear
         self.encoder_layers = [self._encoder_layer(m) for m in model.encoder.layers]
         self.decoder_layers = [self._decoder_layer(m) for m in model.decoder.layers]
         self.encoder_norm = _norm(model.encoder.norm)
@@ -133,10 +126,9 @@ class FastPredictor:
         # Cross-attention K / V weights of every decoder layer, stacked: one
         # product with the memory gives all layers' keys and values.
         cross = [m.multihead_attn for m in model.decoder.layers]
-        self.memory_kv = _Linear(
+        self.memory_kv = self._linear(
             torch.cat([a.in_proj_weight[d:] for a in cross]),
             torch.cat([a.in_proj_bias[d:] for a in cross]),
-            self.pack,
         )
         graph = model.graph_encoder
         self.node_mlp = self._mlp(graph.node_mlp)
@@ -147,47 +139,53 @@ class FastPredictor:
         self.action_encoder = self._mlp(model.action_encoder)
         # The five fp32 output heads as one product (split after it).
         heads = model.output_heads()
-        self.heads_linear = _Linear(
-            torch.cat([h.weight for h in heads]),
-            torch.cat([h.bias for h in heads]),
-            False,
+        self.heads_linear = self._linear(
+            torch.cat([h.weight for h in heads]), torch.cat([h.bias for h in heads])
         )
         self.head_widths = [h.out_features for h in heads]
         self._first_block: torch.Tensor | None = None
+
+    def _linear(self, weight: torch.Tensor, bias: torch.Tensor | None) -> _Linear:
+        """Packed when packing is on and the weight is bf16 (the output heads stay
+        fp32 under cast_weights_ and use F.linear)."""
+        return _Linear(weight, bias, self.pack and weight.dtype == torch.bfloat16)
+
+    def _module(self, module: nn.Linear) -> _Linear:
+        return self._linear(module.weight, module.bias)
 
     def _mlp(self, mlp: nn.Sequential) -> tuple[_Linear, _Linear]:
         """Linear -> GELU -> [dropout] -> Linear (MLP and the SG projection)."""
         first, activation, second = mlp[0], mlp[1], mlp[-1]
         if not isinstance(activation, nn.GELU) or activation.approximate != "none":
             raise ValueError("FastPredictor needs exact-GELU MLPs")
-        return self._linear(first), self._linear(second)
+        return self._module(first), self._module(second)
 
     def _encoder_layer(self, layer: nn.TransformerEncoderLayer) -> dict:
         _check_layer(layer)
-        attention, linear = layer.self_attn, self._linear
+        attention, module = layer.self_attn, self._module
         return {
             "norm1": _norm(layer.norm1),
-            "qkv": _Linear(attention.in_proj_weight, attention.in_proj_bias, self.pack),
-            "out": linear(attention.out_proj),
+            "qkv": self._linear(attention.in_proj_weight, attention.in_proj_bias),
+            "out": module(attention.out_proj),
             "norm2": _norm(layer.norm2),
-            "ff1": linear(layer.linear1),
-            "ff2": linear(layer.linear2),
+            "ff1": module(layer.linear1),
+            "ff2": module(layer.linear2),
         }
 
     def _decoder_layer(self, layer: nn.TransformerDecoderLayer) -> dict:
         _check_layer(layer)
         d = layer.self_attn.embed_dim
-        attention, cross, linear = layer.self_attn, layer.multihead_attn, self._linear
+        attention, cross, module = layer.self_attn, layer.multihead_attn, self._module
         return {
             "norm1": _norm(layer.norm1),
-            "qkv": _Linear(attention.in_proj_weight, attention.in_proj_bias, self.pack),
-            "out": linear(attention.out_proj),
+            "qkv": self._linear(attention.in_proj_weight, attention.in_proj_bias),
+            "out": module(attention.out_proj),
             "norm2": _norm(layer.norm2),
-            "q": _Linear(cross.in_proj_weight[:d], cross.in_proj_bias[:d], self.pack),
-            "cross_out": linear(cross.out_proj),
+            "q": self._linear(cross.in_proj_weight[:d], cross.in_proj_bias[:d]),
+            "cross_out": module(cross.out_proj),
             "norm3": _norm(layer.norm3),
-            "ff1": linear(layer.linear1),
-            "ff2": linear(layer.linear2),
+            "ff1": module(layer.linear1),
+            "ff2": module(layer.linear2),
         }
 
     def _current(self) -> None:

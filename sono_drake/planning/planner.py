@@ -674,10 +674,10 @@ def plan(
     ]
 
 
-def _path_lengths(p0: np.ndarray, poses: np.ndarray) -> np.ndarray:
-    """Cumulative translational path length (m) from p0 through each pose."""
+def _path_length(p0: np.ndarray, poses: np.ndarray) -> float:
+    """Translational path length (m) from p0 through poses (n, 4, 4)."""
     points = np.concatenate([p0[None], poses[:, :3, 3]])
-    return np.cumsum(np.linalg.norm(np.diff(points, axis=0), axis=1))
+    return float(np.linalg.norm(np.diff(points, axis=0), axis=1).sum())
 
 
 def _select(
@@ -693,8 +693,6 @@ def _select(
         presence = (
             np.concatenate(kept_presence[b]) if kept_presence[b] else np.zeros((0, N))
         )
-        points = np.concatenate([p0[None], poses[:, :3, 3]])
-        length = float(np.linalg.norm(np.diff(points, axis=0), axis=1).sum())
         branches.append(
             Branch(
                 first_action=first[b],
@@ -702,7 +700,7 @@ def _select(
                 goal_distance=d,
                 presence=presence,
                 end=ends[b] or BranchEnd.LIMIT,
-                path_length_m=length,
+                path_length_m=_path_length(p0, poses),
             )
         )
     reaching = [j for j, br in enumerate(branches) if br.reached_goal]
@@ -725,7 +723,7 @@ def _select(
             chosen = min(
                 close,
                 key=lambda j: (
-                    _path_lengths(p0, branches[j].poses[: close[j] + 1])[-1],
+                    _path_length(p0, branches[j].poses[: close[j] + 1]),
                     branches[j].goal_distance[close[j]],
                 ),
             )
