@@ -20,6 +20,11 @@ Beyond the paper: --goals other conditions on a training patient's goal graphs;
 sono_drake/planning/observation_noise.py) and adds a sweep table and
 DIR/navigation_noise.json + DIR/navigation_noise.png.
 
+Choosing planner settings: --patients train navigates the TRAINING patients
+instead (same protocol; each patient's atlas prior leaves its own views out), so
+settings can be compared without looking at the test patients.  Its rates are
+optimistic (the model has seen those anatomies); only the test run is the table.
+
 --backend ray [--ray-address ADDR] runs the groups on a Ray cluster
 (docs/scaling.md); navigation.json is the same as on the local pool.
 """
@@ -66,6 +71,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default="own",
         help="goal graphs of the test patient (own, default) or of a training "
         "patient (other)",
+    )
+    parser.add_argument(
+        "--patients",
+        choices=["test", "train"],
+        default="test",
+        help="patients navigated: the held-out test patients (default) or the "
+        "training ones, to choose planner settings without the test patients "
+        "(optimistic rates: the model has seen them)",
     )
     parser.add_argument(
         "--observation-noise",
@@ -155,16 +168,20 @@ def main(args: argparse.Namespace) -> int:
     checkpoint = args.checkpoint
     if checkpoint is None:
         checkpoint = default_checkpoint()
-    config = NavigationConfig(
-        trials=args.trials,
-        execute=tuple(dict.fromkeys(args.execute)),
-        planners=tuple(dict.fromkeys(args.planner)),
-        budget=args.budget,
-        seed=args.seed,
-        goals=args.goals,
-        observation_noise=tuple(dict.fromkeys(args.observation_noise)),
-        planner=planner,
-    )
+    try:
+        config = NavigationConfig(
+            trials=args.trials,
+            execute=tuple(dict.fromkeys(args.execute)),
+            planners=tuple(dict.fromkeys(args.planner)),
+            budget=args.budget,
+            seed=args.seed,
+            goals=args.goals,
+            patients=args.patients,
+            observation_noise=tuple(dict.fromkeys(args.observation_noise)),
+            planner=planner,
+        )
+    except ValueError as error:
+        raise NavigationEvalError(str(error)) from None
     result = evaluate_navigation(
         checkpoint,
         args.dataset,

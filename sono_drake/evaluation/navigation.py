@@ -20,7 +20,12 @@ Definitions the paper leaves open, pinned here:
   set, the same measure), fixed before any trial runs; near: d0 <= d_split.
 - Goal poses never reach a planner: it gets the goal graphs (the patient's own goal
   set for the target) and tau from the manifest; the poses are used for starts, d0
-  and the final position error only.
+  and the final position error only.  The planner's atlas prior
+  (``PlannerConfig.prior_radius_mm``) is the mean target-view position of the
+  TRAINING patients (``planning.patient_setup.target_priors``).
+- ``patients = "train"`` runs the same protocol on the training patients, to choose
+  planner settings without the test patients; each one's prior then leaves its own
+  views out.
 - A trial: the environment (``planning.kinematic_env``) with a budget of 150
   executed actions; the world-model and oracle planners plan, execute ``h`` planned
   steps (1, 5 or 10), observe and replan; success = an observed goal match, checked
@@ -52,6 +57,7 @@ from pathlib import Path
 import numpy as np
 
 from sono_drake.errors import SonoDrakeError
+from sono_drake.planning.patient_setup import target_priors
 from sono_drake.planning.planner import PlannerConfig
 
 TARGETS = ("gallbladder", "pancreas")
@@ -138,6 +144,12 @@ class NavigationConfig:
     # Perception-noise levels P (planning.observation_noise); the first one fills
     # navigation.json, all of them the sweep (navigation_noise.json).
     observation_noise: tuple[float, ...] = (0.0,)
+    # The patients navigated: "test" (the held-out protocol) or "train", for
+    # choosing planner settings without looking at the test patients (the model
+    # has seen these anatomies, so their rates are optimistic; compare settings,
+    # not models).  With "train" the atlas prior of each patient leaves out that
+    # patient's own views.
+    patients: str = "test"
     planner: PlannerConfig = field(default_factory=PlannerConfig)
 
     def __post_init__(self) -> None:
@@ -148,6 +160,15 @@ class NavigationConfig:
         if self.goals not in ("own", "other"):
             raise ValueError(
                 f"NavigationConfig.goals must be own or other: {self.goals}"
+            )
+        if self.patients not in ("test", "train"):
+            raise ValueError(
+                f"NavigationConfig.patients must be test or train: {self.patients}"
+            )
+        if self.patients == "train" and self.goals == "other":
+            raise ValueError(
+                "NavigationConfig: goals 'other' (a training patient's goals) needs "
+                "the test patients"
             )
         if not self.observation_noise or not all(
             0.0 <= p <= 1.0 for p in self.observation_noise
@@ -269,7 +290,9 @@ def _goal_batch(split, goal_set: int, schema):
     return _GOAL_BATCHES[key]
 
 
-def _make_env(spec: TrialSpec, scenes, splits, schema, tau, history, budget, rng, P):
+def _make_env(
+    spec: TrialSpec, scenes, splits, schema, tau, history, budget, rng, P, priors=None
+):
     from sono_drake.planning.kinematic_env import KinematicEnv
     from sono_drake.planning.observation_noise import observation_model
 
@@ -282,6 +305,7 @@ def _make_env(spec: TrialSpec, scenes, splits, schema, tau, history, budget, rng
         observe=observation_model(P),
         rng=rng,
         goal_key=(spec.goal_split, spec.goal_set),
+        prior_C=(priors or {}).get(spec.patient, {}).get(spec.target),
     )
     env.reset(spec.X_BP_start)
     return env
@@ -407,7 +431,8 @@ def training_d_split(dataset, manifest, sensing, tilt, cache_dir) -> float:
 def draw_trials(
     manifest, split, scenes, targets, config: NavigationConfig, tau, train=None
 ):
-    """TrialSpecs per target (module docstring), spread over the test patients.
+    """TrialSpecs per target (module docstring), spread over the patients of
+    ``split`` (``config.patients``: the test patients, or the training ones).
 
     With ``config.goals == "other"`` the goal graphs come from the training split
     ``train`` (test patient i: training patient i mod n_train); starts whose
@@ -415,7 +440,7 @@ def draw_trials(
     from sono_drake.graph.distance import batch_goal_distance
     from sono_drake.trajectories.paths import PathConfig, sample_start_poses
 
-    patients = manifest["splits"]["test"]["patients"]
+    patients = manifest["splits"][config.patients]["patients"]
     n_targets = len(manifest["targets"])
     paths = PathConfig(**manifest["config"]["paths"])
     specs = []
@@ -445,7 +470,7 @@ def draw_trials(
         for target in targets:
             organ = manifest["targets"].index(target)
             goal_set = p * n_targets + organ
-            goal_split, used_set = "test", goal_set
+            goal_split, used_set = config.patients, goal_set
             if config.goals == "other":
                 n_train = len(manifest["splits"]["train"]["patients"])
                 goal_split = "train"
@@ -503,20 +528,38 @@ class GroupTask:
 _CONTEXT: dict = {}
 
 
+def _context_key(task: GroupTask) -> tuple:
+    return (task.dataset, task.checkpoint, task.cache_dir, task.config.patients)
+
+
 def _context(task: GroupTask) -> dict:
-    """Manifest, splits, scenes and model for a task (cached per process)."""
+    """Manifest, splits, scenes (of the navigated patients: ``config.patients``)
+    and model for a task (cached per process)."""
     from sono_drake.data.store import DatasetSplit, dataset_sensing, read_manifest
 
-    key = (task.dataset, task.checkpoint, task.cache_dir)
+    key = _context_key(task)
     if key in _CONTEXT:
         return _CONTEXT[key]
     manifest = read_manifest(task.dataset)
     sensing = dataset_sensing(manifest)
     tilt = np.deg2rad(manifest["config"]["paths"]["max_tilt_deg"])
-    test = DatasetSplit(Path(task.dataset), "test")
-    splits = {"test": test, "train": DatasetSplit(Path(task.dataset), "train")}
-    patients = manifest["splits"]["test"]["patients"]
-    scenes = _load_scenes(patients, test, manifest, sensing, tilt, task.cache_dir)
+    splits = {
+        "test": DatasetSplit(Path(task.dataset), "test"),
+        "train": DatasetSplit(Path(task.dataset), "train"),
+    }
+    navigated = task.config.patients
+    patients = manifest["splits"][navigated]["patients"]
+    scenes = _load_scenes(
+        patients, splits[navigated], manifest, sensing, tilt, task.cache_dir
+    )
+    # The atlas prior per navigated patient; a training patient's own views are
+    # left out of its prior.
+    priors = {
+        pid: target_priors(
+            splits["train"], manifest, p if navigated == "train" else None
+        )
+        for p, pid in enumerate(patients)
+    }
     model = None
     if task.checkpoint is not None:
         from sono_drake.learning.checkpoint import load_checkpoint
@@ -531,6 +574,7 @@ def _context(task: GroupTask) -> dict:
                 "splits": splits,
                 "scenes": scenes,
                 "model": model,
+                "priors": priors,
             },
         )
     )
@@ -643,6 +687,7 @@ def run_group(task: GroupTask) -> dict:
             config.budget,
             rng,
             task.noise,
+            context["priors"],
         )
         for s in task.specs
     ]
@@ -775,16 +820,18 @@ def evaluate_navigation(
         progress,
     )
     context = _context(base)
-    key = (base.dataset, base.checkpoint, base.cache_dir)
+    key = _context_key(base)
     # One group per process shows its own trial bar; several, or Ray, one bar of
     # groups.
     inner_bars = progress and backend == "local" and (workers or 1) <= 1
-    test, scenes = context["splits"]["test"], context["scenes"]
+    navigated, scenes = context["splits"][config.patients], context["scenes"]
     specs = draw_trials(
-        manifest, test, scenes, targets, config, tau, context["splits"]["train"]
+        manifest, navigated, scenes, targets, config, tau, context["splits"]["train"]
     )
     if not specs:
-        raise NavigationEvalError("no usable start pose on the test patients")
+        raise NavigationEvalError(
+            f"no usable start pose on the {config.patients} patients"
+        )
     pictured = set()
     for target in targets:
         mine = [s.index for s in specs if s.target == target]
@@ -863,7 +910,7 @@ def evaluate_navigation(
             branches_out[task.planner] = output["branches"]
     result = sweep[f"{config.observation_noise[0]:g}"]
     seconds = time.perf_counter() - started
-    patients = manifest["splits"]["test"]["patients"]
+    patients = manifest["splits"][config.patients]["patients"]
     settings = {
         "navigation": config.to_dict(),
         "tau": tau,
@@ -872,7 +919,9 @@ def evaluate_navigation(
         "future": int(manifest["future"]),
         "checkpoint": None if checkpoint is None else str(checkpoint),
         "checkpoint_parameters": info.get("parameters"),
-        "test_patients": patients,
+        "patients_split": config.patients,
+        "test_patients": patients if config.patients == "test" else [],
+        "navigated_patients": patients,
         "trials_per_target": {t: sum(s.target == t for s in specs) for t in targets},
         "workers": workers,
         "backend": backend,
@@ -913,7 +962,8 @@ def _write_markdown(path, result, targets, config, settings, sweep=None) -> None
         "",
         f"{sum(settings['trials_per_target'].values())} trials "
         f"({', '.join(f'{t}: {n}' for t, n in settings['trials_per_target'].items())})"
-        f" on test patients {', '.join(settings['test_patients'])}; budget "
+        f" on {settings['patients_split']} patients "
+        f"{', '.join(settings['navigated_patients'])}; budget "
         f"{config.budget} actions; tau = {settings['tau']:.4f}; near: d0 <= "
         f"d_split = {settings['d_split_mm']:.1f} mm (median of the training "
         f"trajectories); planner: {config.planner.to_dict()}; "
@@ -924,6 +974,13 @@ def _write_markdown(path, result, targets, config, settings, sweep=None) -> None
         "held-out CT cases of the paper (own goals, exact observations).",
         "",
     ]
+    if settings["patients_split"] == "train":
+        lines += [
+            "**Training patients**: the model has seen these anatomies, so these "
+            "rates are optimistic. They are for choosing planner settings without "
+            "looking at the test patients; they are not the held-out table.",
+            "",
+        ]
     for target in targets:
         lines += [
             f"## {target}",

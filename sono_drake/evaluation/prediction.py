@@ -366,18 +366,27 @@ def _fmt(entry: dict, key: str) -> str:
     return f"{value:.1f} ± {se:.1f}" if se is not None else f"{value:.1f}"
 
 
+def finetune_summary(provenance: dict) -> str:
+    """The report's words for a checkpoint's rollout fine-tunes: " + a rollout
+    fine-tune of C chunks, S steps" per fine-tune, oldest first (each record keeps
+    the one it started from under "after")."""
+    chain, record = [], provenance.get("rollout_finetune")
+    while isinstance(record, dict) and len(chain) < 32:
+        chain.insert(0, record)
+        record = record.get("after")
+    return "".join(
+        f" + a rollout fine-tune of {r.get('chunks', '?')} chunks, "
+        f"{r.get('steps', '?')} steps"
+        for r in chain
+    )
+
+
 def _write_markdown(path, result, per_patient, targets, future, info, seconds) -> None:
     from sono_drake.atomic import atomic_write_text
 
     rows_n = [1, 3, 5, 10] + [future + k for k in (1, 3, 5, 10)]
     provenance = info.get("provenance", {})
-    finetune = provenance.get("rollout_finetune")
-    tuned = (
-        f" + a rollout fine-tune of {finetune.get('chunks', '?')} chunks, "
-        f"{finetune.get('steps', '?')} steps"
-        if isinstance(finetune, dict)
-        else ""
-    )
+    tuned = finetune_summary(provenance)
     lines = [
         "# Scene-graph prediction (paper Table I protocol)",
         "",

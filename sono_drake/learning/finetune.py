@@ -49,6 +49,7 @@ from sono_drake.learning.dataset import (
 )
 from sono_drake.learning.losses import world_model_loss
 from sono_drake.learning.rollout import advance, decode_graphs
+from sono_drake.planning.patient_setup import navigation_record
 
 SCHEDULES = ("constant", "cosine")
 
@@ -298,6 +299,13 @@ def finetune_rollout(
     }
     if earlier:  # a fine-tune of a fine-tune keeps the chain
         provenance["rollout_finetune"]["after"] = earlier
+    if isinstance(provenance.get("navigation"), dict):
+        # The training split's atlas priors (checkpoints trained before they
+        # were recorded gain them here).
+        provenance["navigation"] = {
+            **provenance["navigation"],
+            **navigation_record(manifest, dataset.split),
+        }
     out.mkdir(parents=True, exist_ok=True)
     _write_logs(out, rows, {"finetune_config": asdict(config), "from": checkpoint.name})
     save_checkpoint(

@@ -487,7 +487,7 @@ def train(
                 "final_train_loss": means[0],
                 "final_validation_loss": validation.get("total"),
                 # What a closed-loop trial on any label map needs of the dataset.
-                "navigation": navigation_record(manifest),
+                "navigation": navigation_record(manifest, dataset.split),
             }
             save_checkpoint(
                 out,

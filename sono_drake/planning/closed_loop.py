@@ -524,6 +524,7 @@ class ClosedLoopPlanner:
             skin=self.patient.scene.skin_model(),
             goal_key=("closed_loop", self.patient.target),
             scene=self.patient.scene,
+            prior_C=self.patient.prior_C,
         )
 
     def _planning_action(self, last_action: np.ndarray) -> np.ndarray:

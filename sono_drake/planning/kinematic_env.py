@@ -106,6 +106,8 @@ class KinematicEnv:
         history: H of the planner's history; budget: executed actions allowed;
         observe: optional (GraphBatch of one graph, rng) -> GraphBatch, the
             observation model applied to every observed graph (None: exact).
+        prior_C: the target's atlas prior position in C (m) for the planner's
+            fallback (``PlanningProblem.prior_C``); None: none.
     """
 
     def __init__(
@@ -118,6 +120,7 @@ class KinematicEnv:
         observe=None,
         rng: np.random.Generator | None = None,
         goal_key=None,
+        prior_C: np.ndarray | None = None,
     ):
         if budget < 1 or history < 1:
             raise ValueError("budget and history must be >= 1")
@@ -129,6 +132,7 @@ class KinematicEnv:
         self.observe = observe
         self.rng = np.random.default_rng(0) if rng is None else rng
         self.goal_key = goal_key
+        self.prior_C = None if prior_C is None else np.asarray(prior_C, float)
 
     # ---- state --------------------------------------------------------------------
     def reset(self, X_BP: np.ndarray) -> float:
@@ -202,6 +206,7 @@ class KinematicEnv:
             skin=self.scene.skin_model(),
             goal_key=self.goal_key,
             scene=self.scene,
+            prior_C=self.prior_C,
         )
 
     def path_B(self) -> np.ndarray:

@@ -12,6 +12,9 @@ the canonical-frame band):
 - the target's M views (``trajectories.views.find_target_views`` with the
   dataset's feasibility check), whose graphs are the goal set; their poses are kept
   only for the final position error: they never reach the planner;
+- the target's atlas prior (``target_priors``: the mean target-view position of
+  the dataset's training patients in C), which the checkpoint carries too, for
+  the planner's prior-guided fallback;
 - start poses (``draw_start_poses``): the dataset's start-region rule
   (``trajectories.paths.sample_start_poses``), minus starts whose observed graph
   already matches the goal set.
@@ -38,11 +41,19 @@ class PatientSetupError(SonoDrakeError, ValueError):
 NAVIGATION_KEYS = ("tau", "targets", "views", "paths", "canonical_band_mm")
 
 
-def navigation_record(manifest: dict) -> dict:
+def navigation_record(manifest: dict, train=None) -> dict:
     """The dataset settings a closed-loop trial needs, from a dataset manifest
-    (stored in every checkpoint's provenance by ``learning.train``)."""
+    (stored in every checkpoint's provenance by ``learning.train``); with the
+    training split ``train`` also its atlas priors (``target_priors``, as lists
+    in metres under "target_priors_C_m")."""
     config = manifest["config"]
+    priors = {} if train is None else target_priors(train, manifest)
     return {
+        **(
+            {"target_priors_C_m": {k: v.tolist() for k, v in priors.items()}}
+            if priors
+            else {}
+        ),
         "tau": float(manifest["tau"]["tau"]),
         "targets": list(manifest["targets"]),
         "views": dict(config["views"]),
@@ -52,6 +63,25 @@ def navigation_record(manifest: dict) -> dict:
         "test_patients": list(manifest["splits"]["test"]["patients"]),
         "train_patients": list(manifest["splits"]["train"]["patients"]),
     }
+
+
+def target_priors(train, manifest, leave_out: int | None = None) -> dict:
+    """{target: (3,) mean target-view position (m, frame C) of the TRAINING
+    patients}: the atlas prior of ``PlannerConfig.prior_radius_mm``.  Goal set g
+    of a split is patient g // n_targets, target g % n_targets; ``leave_out``:
+    a training patient index whose views do not count."""
+    targets = list(manifest["targets"])
+    mask = np.asarray(train.goal_mask, bool)
+    positions = np.asarray(train.goal_poses)[..., :3, 3]  # (G, M, 3)
+    priors = {}
+    for organ, target in enumerate(targets):
+        sets = np.arange(organ, len(mask), len(targets))
+        if leave_out is not None:
+            sets = sets[sets // len(targets) != leave_out]
+        views = positions[sets][mask[sets]]
+        if len(views):
+            priors[target] = views.mean(axis=0)
+    return priors
 
 
 def navigation_settings(info: dict) -> dict:
@@ -81,6 +111,9 @@ class PatientTarget:
     views_B: np.ndarray
     tau: float
     history: int
+    # The target's atlas prior in C (m; the checkpoint's "target_priors_C_m"),
+    # for PlannerConfig.prior_radius_mm; None when the checkpoint has none.
+    prior_C: np.ndarray | None = None
 
 
 def prepare_patient_target(
@@ -140,6 +173,11 @@ def prepare_patient_target(
         views_B=np.asarray(views.poses),
         tau=float(settings["tau"]),
         history=int(settings.get("history", 10)),
+        prior_C=(
+            np.asarray(settings["target_priors_C_m"][target], float)
+            if target in settings.get("target_priors_C_m", {})
+            else None
+        ),
     )
 
 

@@ -37,7 +37,10 @@ One planning iteration for many trials at once (``plan``):
    whose best state has the lowest predicted d_goal, cut after that state (so the
    robot moves toward the most goal-like imagined view); with
    ``fallback_tau_scale`` > 0 (off by default) the shortest path to a state with
-   d_goal <= fallback_tau_scale x tau comes first, cut after that state; a branch
+   d_goal <= fallback_tau_scale x tau comes first, cut after that state; with
+   ``prior_radius_mm`` > 0 and the probe farther than that from the trial's atlas
+   prior (``PlanningProblem.prior_C``), the branch that comes nearest the prior
+   comes next, cut after its nearest state; a branch
    without any valid state is never chosen unless all are empty, in which case the
    plan holds only the first candidate's first action.
 
@@ -116,6 +119,19 @@ class PlannerConfig:
     # 25/40 and 23/40 vs 24/40 and 25/40, navigation_rollout_finetune.md) and
     # costs ~5 ms per trial and chunk, so it is off by default.
     project_imagined: bool = False
+    # Extension (0 = off, the paper): an atlas prior for the fallback.  When no
+    # branch reaches the imagined goal test and the probe is farther than this
+    # from the trial's prior target position (``PlanningProblem.prior_C``: the
+    # mean target-view position of the TRAINING patients in the canonical frame),
+    # the fallback is the branch that comes nearest that position, cut after its
+    # nearest state, instead of the lowest-d_goal rule.  The model sees only
+    # relative poses, so this is knowledge it lacks; far from the goal its
+    # imagined d_goal carries little direction.  A trial without a prior (a
+    # checkpoint that records none) keeps the lowest-d_goal rule.  30 mm: about
+    # the prior's spread over the training patients; 15 / 30 / 50 measured level
+    # on the training patients, all above off
+    # (docs/results/navigation_atlas_prior.md).
+    prior_radius_mm: float = 30.0
     # Seeds the candidate noise (combined with the per-call seed).
     random_seed: int = 0
 
@@ -148,6 +164,10 @@ class PlannerConfig:
                 "PlannerConfig.fallback_tau_scale must be >= 0: "
                 f"{self.fallback_tau_scale}"
             )
+        if not (np.isfinite(self.prior_radius_mm) and self.prior_radius_mm >= 0):
+            raise ValueError(
+                f"PlannerConfig.prior_radius_mm must be >= 0: {self.prior_radius_mm}"
+            )
         if not self.nominal_step_mm > 0:
             raise ValueError(
                 f"PlannerConfig.nominal_step_mm must be > 0: {self.nominal_step_mm}"
@@ -156,12 +176,13 @@ class PlannerConfig:
     @classmethod
     def paper(cls, **overrides) -> PlannerConfig:
         """The paper's planner: no spread candidates mid-trial, imagined goal test
-        at tau itself (the defaults add both extensions)."""
+        at tau itself, no projection and no atlas prior."""
         return cls(
             **{
                 "spread_candidates": 0,
                 "imagined_tau_scale": 1.0,
                 "project_imagined": False,
+                "prior_radius_mm": 0.0,
                 **overrides,
             }
         )
@@ -251,6 +272,8 @@ class PlanningProblem:
     last_action: (6,) the last executed action, encoded; zeros at a trial's start.
     goal_key: any hashable naming the goal set (lets an imaginer cache its tokens).
     scene: the patient's true anatomy, for imaginers that sense it (the oracle).
+    prior_C: (3,) the target's atlas prior position in C (m), for the fallback with
+        ``PlannerConfig.prior_radius_mm`` > 0; None: no prior.
     """
 
     history_presence: np.ndarray
@@ -264,6 +287,7 @@ class PlanningProblem:
     skin: SkinModel
     goal_key: object = None
     scene: object = None
+    prior_C: np.ndarray | None = None
 
     @property
     def current_pose(self) -> np.ndarray:
@@ -276,7 +300,7 @@ class PlanningProblem:
         """The latest ``history`` of the observed (graph, X_CP) pairs, padded in
         front with the first one and masked as the training samples are (the
         first observation repeated while fewer than H were made).  ``fields``:
-        goals, last_action, skin, goal_key, scene."""
+        goals, last_action, skin, goal_key, scene, prior_C."""
         n = len(graphs)
         index = np.maximum(np.arange(n - history, n), 0)
         chosen = [graphs[i] for i in index]
@@ -668,8 +692,20 @@ def plan(
         live = live[keep_rows]
 
     near = config.fallback_tau_scale * tau
+    radius = config.prior_radius_mm * 1e-3
     return [
-        _select(problems[t], first, kept_poses, kept_d, kept_presence, ends, t, C, near)
+        _select(
+            problems[t],
+            first,
+            kept_poses,
+            kept_d,
+            kept_presence,
+            ends,
+            t,
+            C,
+            near,
+            radius,
+        )
         for t in range(T)
     ]
 
@@ -681,7 +717,16 @@ def _path_length(p0: np.ndarray, poses: np.ndarray) -> float:
 
 
 def _select(
-    problem, first, kept_poses, kept_d, kept_presence, ends, t, C, near=0.0
+    problem,
+    first,
+    kept_poses,
+    kept_d,
+    kept_presence,
+    ends,
+    t,
+    C,
+    near=0.0,
+    prior_radius=0.0,
 ) -> Plan:
     """Build the branches of trial t and choose (module docstring, step 4)."""
     N = problem.goals.presence.shape[1]
@@ -719,6 +764,13 @@ def _select(
             for j in nonempty
             if near > 0 and (branches[j].goal_distance <= near).any()
         }
+        prior = problem.prior_C
+        toward_prior = (
+            prior_radius > 0
+            and prior is not None
+            and bool(nonempty)
+            and np.linalg.norm(p0 - prior) > prior_radius
+        )
         if close:
             chosen = min(
                 close,
@@ -728,6 +780,13 @@ def _select(
                 ),
             )
             poses = branches[chosen].poses[: close[chosen] + 1]
+        elif toward_prior:
+            gaps = {
+                j: np.linalg.norm(branches[j].poses[:, :3, 3] - prior, axis=1)
+                for j in nonempty
+            }
+            chosen = min(nonempty, key=lambda j: gaps[j].min())
+            poses = branches[chosen].poses[: int(np.argmin(gaps[chosen])) + 1]
         elif nonempty:
             chosen = min(nonempty, key=lambda j: branches[j].goal_distance.min())
             best = int(np.argmin(branches[chosen].goal_distance))

@@ -137,3 +137,15 @@ def test_a_checkpoint_sensed_differently_is_refused_in_one_line(
     )
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 2 and len(err) == 1 and "depth_m" in err[0]
+
+
+def test_the_report_names_every_rollout_fine_tune_oldest_first():
+    from sono_drake.evaluation.prediction import finetune_summary
+
+    first = {"chunks": 4, "steps": 3000}
+    second = {"chunks": 3, "steps": 500, "after": first}
+    assert finetune_summary({"rollout_finetune": second}) == (
+        " + a rollout fine-tune of 4 chunks, 3000 steps"
+        " + a rollout fine-tune of 3 chunks, 500 steps"
+    )
+    assert finetune_summary({}) == ""

@@ -4,7 +4,9 @@ fine-tune on a tiny dataset is a complete, deterministic checkpoint."""
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
@@ -160,6 +162,17 @@ def test_a_fine_tune_is_a_complete_deterministic_checkpoint(
     assert len(record["final_chunk_losses"]) == 3
     # The base training's records are kept, for the planner and for provenance.
     assert info["provenance"]["navigation"] == base_info["provenance"]["navigation"]
+    # ... and they carry the training split's atlas priors (the planner's fallback).
+    from sono_drake.data.store import DatasetSplit, read_manifest
+    from sono_drake.planning.patient_setup import target_priors
+
+    expected = target_priors(
+        DatasetSplit(Path(tiny_dataset), "train"), read_manifest(tiny_dataset)
+    )
+    priors = info["provenance"]["navigation"]["target_priors_C_m"]
+    assert set(priors) == set(expected) and expected
+    for target, position in expected.items():
+        np.testing.assert_allclose(priors[target], position)
     assert info["normalization"] == base_info["normalization"]
     rows = json.loads((a / "finetune_log.json").read_text())["steps"]
     assert [r["step"] for r in rows] == [2, 4]

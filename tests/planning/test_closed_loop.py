@@ -78,7 +78,7 @@ class ScriptedPlanner:
         ]
 
 
-def make_loop(planner, **settings) -> ClosedLoopPlanner:
+def make_loop(planner, prior_C=None, **settings) -> ClosedLoopPlanner:
     patient = PatientTarget(
         scene=IdentityScene(),
         target="gallbladder",
@@ -86,6 +86,7 @@ def make_loop(planner, **settings) -> ClosedLoopPlanner:
         views_B=np.eye(4)[None],
         tau=0.05,
         history=3,
+        prior_C=prior_C,
     )
     defaults = dict(period=0.5, latency=0.5, settle_ticks=1)
     defaults.update(settings)
@@ -250,6 +251,14 @@ def test_history_keeps_the_latest_h_and_pads_with_the_first():
     np.testing.assert_array_equal(problem.history_poses[0], problem.history_poses[1])
     state, _ = run_ticks(loop, 7)
     assert len(state.history) == 3 and loop._problem(state).history_mask.all()
+
+
+def test_the_patient_atlas_prior_reaches_the_planner():
+    prior = np.array([0.01, 0.02, 0.03])
+    state, _ = run_ticks(make_loop(ScriptedPlanner(), prior_C=prior), 2)
+    problem = make_loop(ScriptedPlanner(), prior_C=prior)._problem(state)
+    np.testing.assert_array_equal(problem.prior_C, prior)
+    assert make_loop(ScriptedPlanner())._problem(state).prior_C is None
 
 
 def test_ticks_are_deterministic_and_never_mutate_the_state():

@@ -135,6 +135,27 @@ def test_end_to_end_on_a_tiny_dataset_and_model(tmp_path, capsys):
     first = json.loads((out / "navigation_trials.json").read_text())
     third = json.loads((bars / "navigation_trials.json").read_text())
     assert third == {k: first[k] for k in ("greedy", "random")}
+    # The training patients, for choosing planner settings (with the prior on).
+    train = tmp_path / "nav_train"
+    train_args = args[: args.index("--planner")] + ["--planner", "world_model"]
+    train_args += args[args.index("--budget") :] + ["--prior-radius-mm", "30"]
+    assert main(train_args + ["--out", str(train), "--patients", "train"]) == 0
+    settings = json.loads((train / "navigation_config.json").read_text())
+    manifest = json.loads((dataset / "manifest.json").read_text())
+    assert settings["navigated_patients"] == manifest["splits"]["train"]["patients"]
+    assert settings["test_patients"] == [] and settings["patients_split"] == "train"
+    assert settings["navigation"]["planner"]["prior_radius_mm"] == 30.0
+    trials = json.loads((train / "navigation_trials.json").read_text())
+    patients = {r["patient"] for r in trials["world_model"]["execute_1"]}
+    assert patients <= set(manifest["splits"]["train"]["patients"]) and patients
+    assert "**Training patients**" in (train / "navigation.md").read_text()
+
+
+def test_training_patients_with_other_goals_is_one_line_and_exit_2(tmp_path, capsys):
+    argv = ["eval-navigation", "--dataset", str(tmp_path), "--out", str(tmp_path)]
+    code = main(argv + ["--patients", "train", "--goals", "other"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and "test patients" in err[0]
 
 
 def test_planner_flags_override_the_planner_config():

@@ -5,7 +5,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from sono_drake.evaluation.navigation import TrialSpec, _record, summarize
+from sono_drake.evaluation.navigation import (
+    TrialSpec,
+    _record,
+    summarize,
+    target_priors,
+)
 
 
 def _trial(d0, success, actions, error):
@@ -104,3 +109,27 @@ def test_closed_loop_plans_active_trials_together_and_executes_h_steps():
     # First iteration: both trials' 16 branches in one call; then only trial 1's.
     assert imaginer.batch_sizes[0] == 16
     assert imaginer.batch_sizes[-1] <= 8
+
+
+def test_target_priors_average_the_training_views_of_each_target():
+    from types import SimpleNamespace
+
+    # Two patients x two targets (goal set g: patient g // 2, target g % 2), up to
+    # three views each; masked views do not count.
+    poses = np.repeat(np.eye(4)[None, None], 4, 0).repeat(3, 1)
+    poses[..., :3, 3] = np.arange(4 * 3 * 3, dtype=float).reshape(4, 3, 3)
+    mask = np.array([[1, 1, 0], [1, 1, 1], [1, 0, 0], [1, 1, 1]], bool)
+    train = SimpleNamespace(goal_poses=poses, goal_mask=mask)
+    priors = target_priors(train, {"targets": ["gallbladder", "pancreas"]})
+    positions = poses[..., :3, 3]
+    np.testing.assert_allclose(
+        priors["gallbladder"],
+        np.mean([positions[0, 0], positions[0, 1], positions[2, 0]], axis=0),
+    )
+    np.testing.assert_allclose(
+        priors["pancreas"], np.concatenate([positions[1], positions[3]]).mean(0)
+    )
+    # Leaving patient 1 out (goal sets 2 and 3): patient 0's views alone.
+    alone = target_priors(train, {"targets": ["gallbladder", "pancreas"]}, 1)
+    np.testing.assert_allclose(alone["gallbladder"], positions[0, :2].mean(0))
+    np.testing.assert_allclose(alone["pancreas"], positions[1].mean(0))

@@ -178,6 +178,8 @@ def test_the_paper_settings_switch_both_extensions_off():
     paper = PlannerConfig.paper(max_states=40)
     assert (paper.spread_candidates, paper.imagined_tau_scale) == (0, 1.0)
     assert paper.project_imagined is False
+    assert PlannerConfig.paper(prior_radius_mm=0.0).prior_radius_mm == 0.0
+    assert PlannerConfig.paper().prior_radius_mm == 0.0
     assert paper.max_states == 40 and paper.candidates == PlannerConfig().candidates
 
 
@@ -239,3 +241,33 @@ def test_fallback_tau_scale_takes_the_shortest_path_to_a_near_goal_state():
         np.testing.assert_array_equal(a.poses, b.poses)
     with pytest.raises(ValueError, match="fallback_tau_scale"):
         PlannerConfig(fallback_tau_scale=-1.0)
+
+
+def test_atlas_prior_steers_the_fallback_until_the_probe_is_near_it():
+    # d_goal falls toward +x (the default fallback follows branch 0), but the
+    # prior lies at -y: 20 mm away, so the fallback takes the -y branch (6) up
+    # to its state nearest the prior (4 steps = 18 mm, then 2 mm short).
+    config = replace(EXACT, max_states=12, prior_radius_mm=10.0)
+    imaginer = ScriptedImaginer(attractor=(0.03, 0.0))
+    prior = np.array([0.0, -0.02, 0.0])
+    problem = replace(start_problem(), prior_C=prior)
+    (result,) = plan([problem], imaginer, TAU, config)
+    assert result.status == PlanStatus.NO_GOAL_REACHED
+    assert result.chosen == 6 and len(result.poses) == 4
+    np.testing.assert_allclose(result.poses[-1][:3, 3], [0, -0.018, 0], atol=1e-12)
+    # Within the radius of the prior (or without a prior, or switched off) the
+    # lowest-d_goal rule is back: branch 0 up to its 7th state.
+    near = replace(problem, prior_C=np.array([0.0, -0.008, 0.0]))
+    for case, settings in [
+        (near, config),
+        (start_problem(), config),
+        (problem, replace(config, prior_radius_mm=0.0)),
+    ]:
+        (other,) = plan([case], imaginer, TAU, settings)
+        assert other.chosen == 0 and len(other.poses) == 7
+    # A goal-reaching branch still wins over the prior.
+    reaching = ScriptedImaginer(goal=lambda p: p[0] >= 0.02)
+    (goal,) = plan([problem], reaching, TAU, config)
+    assert goal.status == PlanStatus.GOAL_REACHED and goal.chosen == 0
+    with pytest.raises(ValueError, match="prior_radius_mm"):
+        PlannerConfig(prior_radius_mm=-1.0)
