@@ -24,3 +24,19 @@ def test_the_shipped_checkpoint_loads_and_fits_the_default_sensing():
     finetune = info["provenance"]["rollout_finetune"]
     assert finetune["chunks"] >= 2 and finetune["steps"] >= 1
     assert finetune["from_weights_sha256"] != info["weights_sha256"]
+
+
+def test_the_shipped_checkpoint_carries_the_atlas_priors_of_both_targets():
+    import numpy as np
+
+    _, info = load_checkpoint(shipped_checkpoint_dir())
+    navigation = info["provenance"]["navigation"]
+    priors = navigation["target_priors_C_m"]
+    assert set(priors) == set(navigation["targets"]) == {"gallbladder", "pancreas"}
+    # Positions in C (metres): anterior of the spine (y > 0), within the abdomen.
+    for position in priors.values():
+        position = np.asarray(position)
+        assert position.shape == (3,) and np.all(np.abs(position) < 0.3)
+        assert position[1] > 0.05
+    # The gallbladder lies on the patient's right of the pancreas (+x is right).
+    assert priors["gallbladder"][0] > priors["pancreas"][0]
