@@ -47,13 +47,7 @@ def navigation_record(manifest: dict, train=None) -> dict:
     training split ``train`` also its atlas priors (``target_priors``, as lists
     in metres under "target_priors_C_m")."""
     config = manifest["config"]
-    priors = {} if train is None else target_priors(train, manifest)
-    return {
-        **(
-            {"target_priors_C_m": {k: v.tolist() for k, v in priors.items()}}
-            if priors
-            else {}
-        ),
+    record = {
         "tau": float(manifest["tau"]["tau"]),
         "targets": list(manifest["targets"]),
         "views": dict(config["views"]),
@@ -63,6 +57,10 @@ def navigation_record(manifest: dict, train=None) -> dict:
         "test_patients": list(manifest["splits"]["test"]["patients"]),
         "train_patients": list(manifest["splits"]["train"]["patients"]),
     }
+    priors = {} if train is None else target_priors(train, manifest)
+    if priors:
+        record["target_priors_C_m"] = {k: v.tolist() for k, v in priors.items()}
+    return record
 
 
 def target_priors(train, manifest, leave_out: int | None = None) -> dict:

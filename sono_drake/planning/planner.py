@@ -691,20 +691,9 @@ def plan(
         state = imaginer.advance(state, keep_rows, prediction)
         live = live[keep_rows]
 
-    near = config.fallback_tau_scale * tau
-    radius = config.prior_radius_mm * 1e-3
     return [
         _select(
-            problems[t],
-            first,
-            kept_poses,
-            kept_d,
-            kept_presence,
-            ends,
-            t,
-            C,
-            near,
-            radius,
+            problems[t], first, kept_poses, kept_d, kept_presence, ends, t, config, tau
         )
         for t in range(T)
     ]
@@ -717,18 +706,12 @@ def _path_length(p0: np.ndarray, poses: np.ndarray) -> float:
 
 
 def _select(
-    problem,
-    first,
-    kept_poses,
-    kept_d,
-    kept_presence,
-    ends,
-    t,
-    C,
-    near=0.0,
-    prior_radius=0.0,
+    problem, first, kept_poses, kept_d, kept_presence, ends, t, config, tau
 ) -> Plan:
     """Build the branches of trial t and choose (module docstring, step 4)."""
+    C = config.candidates
+    near = config.fallback_tau_scale * tau
+    prior_radius = config.prior_radius_mm * 1e-3
     N = problem.goals.presence.shape[1]
     p0 = problem.current_pose[:3, 3]
     branches = []
