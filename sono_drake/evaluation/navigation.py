@@ -155,6 +155,11 @@ class NavigationConfig:
     def __post_init__(self) -> None:
         if self.trials < 1 or self.budget < 1:
             raise ValueError("NavigationConfig.trials and budget must be >= 1")
+        if self.pictures_per_target < 1:
+            raise ValueError(
+                "NavigationConfig.pictures_per_target must be >= 1 (navigation_"
+                f"paths.png draws them): {self.pictures_per_target}"
+            )
         if not self.execute or min(self.execute) < 1:
             raise ValueError(f"NavigationConfig.execute must be >= 1: {self.execute}")
         if self.goals not in ("own", "other"):

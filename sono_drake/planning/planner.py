@@ -42,7 +42,13 @@ One planning iteration for many trials at once (``plan``):
    prior (``PlanningProblem.prior_C``), the branch that comes nearest the prior
    comes next, cut after its nearest state; a branch
    without any valid state is never chosen unless all are empty, in which case the
-   plan holds only the first candidate's first action.
+   plan holds only the first candidate's first action.  Off by default (measured
+   worse), ``prior_progress_tau_scale`` lets the
+   lowest-d_goal rule win over the prior when that branch's best state improves
+   on the OBSERVED current d_goal by that many tau.  On by default,
+   ``prior_goal_radius_mm``: imagined states farther than that from the prior
+   are implausible goals (a match there does not count as reaching the goal, the
+   fallbacks ignore those states).
 
 Frames: the planner works in each patient's canonical frame C (the frame the
 dataset stores and the model sees); ``SkinModel`` maps to B for the skin checks.
@@ -132,6 +138,23 @@ class PlannerConfig:
     # on the training patients, all above off
     # (docs/results/navigation_atlas_prior.md).
     prior_radius_mm: float = 30.0
+    # Extension (0 = off): the atlas prior gives way to the lowest-d_goal rule
+    # when that branch's best imagined state improves on the OBSERVED d_goal of
+    # the current view by at least this x tau (the prior for where imagination
+    # carries no direction only).  Worse for the learned model at 0.1 / 0.3 / 1
+    # (its imagination promises progress the views do not bear out), so off
+    # (docs/results/navigation_imagined_goals.md).
+    prior_progress_tau_scale: float = 0.0
+    # Extension (0 = off, the paper): imagined states farther than this from the
+    # trial's atlas prior are implausible goals: a branch whose imagined goal
+    # match lies there does not count as reaching the goal, and the fallbacks
+    # look only at states within it (with none anywhere, the prior rule above).
+    # Every training patient's nearest target view lies within 32 mm of its
+    # leave-one-out prior; the learned model's failing trials followed imagined
+    # goals that receded as the probe moved, 70-220 mm from the prior.  90 mm
+    # (70 level, 45 / 60 / 120 lower) on the training patients
+    # (docs/results/navigation_imagined_goals.md).  No effect without a prior.
+    prior_goal_radius_mm: float = 90.0
     # Seeds the candidate noise (combined with the per-call seed).
     random_seed: int = 0
 
@@ -168,6 +191,21 @@ class PlannerConfig:
             raise ValueError(
                 f"PlannerConfig.prior_radius_mm must be >= 0: {self.prior_radius_mm}"
             )
+        if not (
+            np.isfinite(self.prior_progress_tau_scale)
+            and self.prior_progress_tau_scale >= 0
+        ):
+            raise ValueError(
+                "PlannerConfig.prior_progress_tau_scale must be >= 0: "
+                f"{self.prior_progress_tau_scale}"
+            )
+        if not (
+            np.isfinite(self.prior_goal_radius_mm) and self.prior_goal_radius_mm >= 0
+        ):
+            raise ValueError(
+                "PlannerConfig.prior_goal_radius_mm must be >= 0: "
+                f"{self.prior_goal_radius_mm}"
+            )
         if not self.nominal_step_mm > 0:
             raise ValueError(
                 f"PlannerConfig.nominal_step_mm must be > 0: {self.nominal_step_mm}"
@@ -176,13 +214,15 @@ class PlannerConfig:
     @classmethod
     def paper(cls, **overrides) -> PlannerConfig:
         """The paper's planner: no spread candidates mid-trial, imagined goal test
-        at tau itself, no projection and no atlas prior."""
+        at tau itself, no projection and no atlas prior (neither its fallback nor
+        its goal radius)."""
         return cls(
             **{
                 "spread_candidates": 0,
                 "imagined_tau_scale": 1.0,
                 "project_imagined": False,
                 "prior_radius_mm": 0.0,
+                "prior_goal_radius_mm": 0.0,
                 **overrides,
             }
         )
@@ -705,6 +745,20 @@ def _path_length(p0: np.ndarray, poses: np.ndarray) -> float:
     return float(np.linalg.norm(np.diff(points, axis=0), axis=1).sum())
 
 
+def _observed_goal_distance(problem: PlanningProblem) -> float:
+    """d_goal of the current (latest observed) graph of ``problem``."""
+    from sono_drake.graph.distance import batch_goal_distance
+
+    current = GraphBatch(
+        problem.history_presence[-1:],
+        problem.history_attributes[-1:],
+        problem.history_pair_features[-1:],
+        problem.history_relations[-1:],
+        schema=problem.goals.schema,
+    )
+    return float(batch_goal_distance(current, problem.goals)[0])
+
+
 def _select(
     problem, first, kept_poses, kept_d, kept_presence, ends, t, config, tau
 ) -> Plan:
@@ -731,7 +785,23 @@ def _select(
                 path_length_m=_path_length(p0, poses),
             )
         )
-    reaching = [j for j, br in enumerate(branches) if br.reached_goal]
+    prior = problem.prior_C
+    # d_goal where an imagined state may count as the goal (inf elsewhere).
+    goal_radius = config.prior_goal_radius_mm * 1e-3
+    if goal_radius > 0 and prior is not None:
+        plausible = [
+            np.linalg.norm(br.poses[:, :3, 3] - prior, axis=1) <= goal_radius
+            for br in branches
+        ]
+    else:
+        plausible = [np.ones(len(br.poses), bool) for br in branches]
+    scores = [
+        np.where(ok, br.goal_distance, np.inf)
+        for ok, br in zip(plausible, branches, strict=True)
+    ]
+    reaching = [
+        j for j, br in enumerate(branches) if br.reached_goal and plausible[j][-1]
+    ]
     if reaching:
         chosen = min(
             reaching,
@@ -743,17 +813,21 @@ def _select(
         nonempty = [j for j, br in enumerate(branches) if len(br.poses)]
         # Optional first fallback: the shortest path to a near-goal state.
         close = {
-            j: int(np.argmax(branches[j].goal_distance <= near))
+            j: int(np.argmax(scores[j] <= near))
             for j in nonempty
-            if near > 0 and (branches[j].goal_distance <= near).any()
+            if near > 0 and (scores[j] <= near).any()
         }
-        prior = problem.prior_C
-        toward_prior = (
-            prior_radius > 0
-            and prior is not None
-            and bool(nonempty)
+        scored = [j for j in nonempty if np.isfinite(scores[j]).any()]
+        far = (
+            prior is not None
+            and prior_radius > 0
             and np.linalg.norm(p0 - prior) > prior_radius
         )
+        toward_prior = prior is not None and bool(nonempty) and (far or not scored)
+        if toward_prior and scored and config.prior_progress_tau_scale > 0:
+            best_d = min(scores[j].min() for j in scored)
+            progress = _observed_goal_distance(problem) - best_d
+            toward_prior = progress < config.prior_progress_tau_scale * tau
         if close:
             chosen = min(
                 close,
@@ -770,9 +844,9 @@ def _select(
             }
             chosen = min(nonempty, key=lambda j: gaps[j].min())
             poses = branches[chosen].poses[: int(np.argmin(gaps[chosen])) + 1]
-        elif nonempty:
-            chosen = min(nonempty, key=lambda j: branches[j].goal_distance.min())
-            best = int(np.argmin(branches[chosen].goal_distance))
+        elif scored:
+            chosen = min(scored, key=lambda j: scores[j].min())
+            best = int(np.argmin(scores[chosen]))
             poses = branches[chosen].poses[: best + 1]
         else:
             chosen = 0

@@ -133,3 +133,19 @@ def test_target_priors_average_the_training_views_of_each_target():
     alone = target_priors(train, {"targets": ["gallbladder", "pancreas"]}, 1)
     np.testing.assert_allclose(alone["gallbladder"], positions[0, :2].mean(0))
     np.testing.assert_allclose(alone["pancreas"], positions[1].mean(0))
+
+
+@pytest.mark.parametrize(
+    "fields, message",
+    [
+        ({"pictures_per_target": 0}, "pictures_per_target"),
+        ({"execute": (0,)}, "execute"),
+        ({"patients": "train", "goals": "other"}, "goals 'other'"),
+        ({"observation_noise": (1.5,)}, "observation_noise"),
+    ],
+)
+def test_navigation_config_refuses_what_the_protocol_cannot_run(fields, message):
+    from sono_drake.evaluation.navigation import NavigationConfig
+
+    with pytest.raises(ValueError, match=message):
+        NavigationConfig(**fields)

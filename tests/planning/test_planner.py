@@ -271,3 +271,70 @@ def test_atlas_prior_steers_the_fallback_until_the_probe_is_near_it():
     assert goal.status == PlanStatus.GOAL_REACHED and goal.chosen == 0
     with pytest.raises(ValueError, match="prior_radius_mm"):
         PlannerConfig(prior_radius_mm=-1.0)
+
+
+def test_atlas_prior_gives_way_where_imagination_predicts_progress():
+    # The same scene as above, now with the current view observed (the scripted
+    # graph at the origin).  Branch 0's best imagined state improves on the
+    # observed d_goal by `progress`; the gate follows it when the gate's margin
+    # is below that progress and the prior when above.
+    from sono_drake.graph.distance import batch_goal_distance
+
+    imaginer = ScriptedImaginer(attractor=(0.03, 0.0))
+    here = imaginer._graph(np.zeros(3))
+    problem = replace(
+        start_problem(),
+        history_presence=np.repeat(here.presence, 3, 0),
+        history_attributes=np.repeat(here.attributes, 3, 0),
+        prior_C=np.array([0.0, -0.02, 0.0]),
+    )
+    best = imaginer._graph(np.array([0.0315, 0.0, 0.0]))  # branch 0, 7th state
+    progress = float(
+        batch_goal_distance(here, problem.goals)[0]
+        - batch_goal_distance(best, problem.goals)[0]
+    )
+    assert progress > 0
+    config = replace(EXACT, max_states=12, prior_radius_mm=10.0)
+    for margin, chosen, length in [
+        (0.0, 6, 4),  # gate off: the prior rule as before
+        (0.5 * progress / TAU, 0, 7),
+        (2.0 * progress / TAU, 6, 4),
+    ]:
+        settings = replace(config, prior_progress_tau_scale=margin)
+        (result,) = plan([problem], imaginer, TAU, settings)
+        assert result.status == PlanStatus.NO_GOAL_REACHED
+        assert (result.chosen, len(result.poses)) == (chosen, length)
+    with pytest.raises(ValueError, match="prior_progress_tau_scale"):
+        PlannerConfig(prior_progress_tau_scale=-0.1)
+
+
+def test_imagined_goals_far_from_the_prior_are_implausible():
+    # A goal where x >= 20 mm: branch 0 matches first (its 5th state, (22.5, 0)
+    # mm, 30.1 mm from a prior at (0, -20) mm).
+    goal = ScriptedImaginer(goal=lambda p: p[0] >= 0.02)
+    problem = replace(start_problem(), prior_C=np.array([0.0, -0.02, 0.0]))
+    config = replace(EXACT, max_states=12, prior_radius_mm=10.0)
+    (plain,) = plan([problem], goal, TAU, config)
+    assert plain.status == PlanStatus.GOAL_REACHED and plain.chosen == 0
+    (wide,) = plan([problem], goal, TAU, replace(config, prior_goal_radius_mm=31.0))
+    assert wide.status == PlanStatus.GOAL_REACHED and wide.chosen == 0
+    # At 29 mm the -45 deg diagonal (7) wins: its match at 7 steps, (22.3, -22.3)
+    # mm, lies 22.4 mm from the prior; at 20 mm no imagined goal is believed.
+    (longer,) = plan([problem], goal, TAU, replace(config, prior_goal_radius_mm=29.0))
+    assert longer.status == PlanStatus.GOAL_REACHED and longer.chosen == 7
+    assert len(longer.poses) == 7
+    (tight,) = plan([problem], goal, TAU, replace(config, prior_goal_radius_mm=20.0))
+    assert tight.status == PlanStatus.NO_GOAL_REACHED
+    assert tight.branches[0].end == BranchEnd.GOAL  # imagined, but not believed
+    assert tight.chosen == 6  # the probe is 20 mm from the prior: the prior rule
+    # Near the prior (8 mm), the lowest-d_goal fallback sees only states within
+    # 20 mm of it: branch 0 toward the attractor at +30 mm stops at x = 18 mm
+    # (4 steps; (22.5, 0) lies 23.9 mm from the prior) instead of 31.5 mm.
+    toward = ScriptedImaginer(attractor=(0.03, 0.0))
+    near = replace(problem, prior_C=np.array([0.0, -0.008, 0.0]))
+    (free,) = plan([near], toward, TAU, config)
+    assert (free.chosen, len(free.poses)) == (0, 7)
+    (held,) = plan([near], toward, TAU, replace(config, prior_goal_radius_mm=20.0))
+    assert (held.chosen, len(held.poses)) == (0, 4)
+    with pytest.raises(ValueError, match="prior_goal_radius_mm"):
+        PlannerConfig(prior_goal_radius_mm=-1.0)
