@@ -151,7 +151,8 @@ class PlannerConfig:
     # look only at states within it (with none anywhere, the prior rule above).
     # Every training patient's nearest target view lies within 32 mm of its
     # leave-one-out prior; the learned model's failing trials followed imagined
-    # goals that receded as the probe moved, 70-220 mm from the prior.  90 mm
+    # goals that receded as the probe moved, and ended a median 74 (pancreas)
+    # to 135 mm (gallbladder) from the prior.  90 mm
     # (70 level, 45 / 60 / 120 lower) on the training patients
     # (docs/results/navigation_imagined_goals.md).  No effect without a prior.
     prior_goal_radius_mm: float = 90.0
