@@ -169,6 +169,10 @@ class PlannerConfig:
             "sigma_rotation_deg",
             "skin_band_mm",
             "tilt_tolerance_deg",
+            "fallback_tau_scale",
+            "prior_radius_mm",
+            "prior_progress_tau_scale",
+            "prior_goal_radius_mm",
         ):
             value = getattr(self, name)
             if not np.isfinite(value) or value < 0:
@@ -182,30 +186,6 @@ class PlannerConfig:
             raise ValueError(
                 "PlannerConfig.imagined_tau_scale must be > 0: "
                 f"{self.imagined_tau_scale}"
-            )
-        if not (np.isfinite(self.fallback_tau_scale) and self.fallback_tau_scale >= 0):
-            raise ValueError(
-                "PlannerConfig.fallback_tau_scale must be >= 0: "
-                f"{self.fallback_tau_scale}"
-            )
-        if not (np.isfinite(self.prior_radius_mm) and self.prior_radius_mm >= 0):
-            raise ValueError(
-                f"PlannerConfig.prior_radius_mm must be >= 0: {self.prior_radius_mm}"
-            )
-        if not (
-            np.isfinite(self.prior_progress_tau_scale)
-            and self.prior_progress_tau_scale >= 0
-        ):
-            raise ValueError(
-                "PlannerConfig.prior_progress_tau_scale must be >= 0: "
-                f"{self.prior_progress_tau_scale}"
-            )
-        if not (
-            np.isfinite(self.prior_goal_radius_mm) and self.prior_goal_radius_mm >= 0
-        ):
-            raise ValueError(
-                "PlannerConfig.prior_goal_radius_mm must be >= 0: "
-                f"{self.prior_goal_radius_mm}"
             )
         if not self.nominal_step_mm > 0:
             raise ValueError(
@@ -789,19 +769,20 @@ def _select(
     prior = problem.prior_C
     # d_goal where an imagined state may count as the goal (inf elsewhere).
     goal_radius = config.prior_goal_radius_mm * 1e-3
+    scores = [br.goal_distance for br in branches]
     if goal_radius > 0 and prior is not None:
-        plausible = [
-            np.linalg.norm(br.poses[:, :3, 3] - prior, axis=1) <= goal_radius
+        scores = [
+            np.where(
+                np.linalg.norm(br.poses[:, :3, 3] - prior, axis=1) <= goal_radius,
+                br.goal_distance,
+                np.inf,
+            )
             for br in branches
         ]
-    else:
-        plausible = [np.ones(len(br.poses), bool) for br in branches]
-    scores = [
-        np.where(ok, br.goal_distance, np.inf)
-        for ok, br in zip(plausible, branches, strict=True)
-    ]
     reaching = [
-        j for j, br in enumerate(branches) if br.reached_goal and plausible[j][-1]
+        j
+        for j, br in enumerate(branches)
+        if br.reached_goal and np.isfinite(scores[j][-1])
     ]
     if reaching:
         chosen = min(
