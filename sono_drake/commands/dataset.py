@@ -41,7 +41,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--test-patients",
         type=int,
         default=4,
-        help="held-out test patients (default 4)",
+        help="held-out test patients, chosen by the seed (default 4)",
+    )
+    parser.add_argument(
+        "--test-patient-ids",
+        nargs="+",
+        default=None,
+        metavar="ID",
+        help="the held-out test patients by id instead (e.g. new patients kept "
+        "aside to validate planner settings); overrides --test-patients",
     )
     parser.add_argument(
         "--label-map",
@@ -91,6 +99,7 @@ def main(args: argparse.Namespace) -> int:
         config = DatasetConfig(
             targets=tuple(args.targets),
             test_patients=args.test_patients,
+            test_patient_ids=tuple(args.test_patient_ids or ()),
             seed=args.seed,
             paths=replace(PathConfig(), starts_per_patient=args.starts_per_patient),
             pictures=not args.no_pictures,

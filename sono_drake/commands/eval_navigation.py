@@ -123,11 +123,22 @@ def _add_planner_arguments(parser: argparse.ArgumentParser) -> None:
         group.add_argument(
             "--" + item.name.replace("_", "-"),
             dest=f"planner_{item.name}",
-            type=type(default),
+            type=_boolean if isinstance(default, bool) else type(default),
             default=None,
             metavar="VALUE",
             help=f"PlannerConfig.{item.name} (default {default})",
         )
+
+
+def _boolean(text: str) -> bool:
+    """true / false (also yes / no, on / off, 1 / 0) for a boolean flag's value
+    (``bool("False")`` would be True)."""
+    value = text.strip().lower()
+    if value in ("true", "yes", "on", "1"):
+        return True
+    if value in ("false", "no", "off", "0"):
+        return False
+    raise argparse.ArgumentTypeError(f"expected true or false, got {text!r}")
 
 
 def planner_config(args: argparse.Namespace):

@@ -81,6 +81,9 @@ class DatasetConfig:
     future: int = 10
     # Number of test patients (the rest train), chosen by the seed.
     test_patients: int = 4
+    # The test patients by id instead (a split fixed elsewhere, or new patients
+    # held out for validation); their number then sets test_patients.
+    test_patient_ids: tuple[str, ...] = ()
     seed: int = 0
     # Probe, graph schema and extraction thresholds: how every SG is sensed.
     sensing: SensingConfig = field(default_factory=SensingConfig)
@@ -108,6 +111,12 @@ class DatasetConfig:
     def __post_init__(self) -> None:
         if self.history < 1 or self.future < 1:
             raise ValueError("history and future must be >= 1")
+        if self.test_patient_ids:
+            ids = tuple(self.test_patient_ids)
+            if len(set(ids)) != len(ids):
+                raise ValueError(f"test patient ids repeat: {', '.join(ids)}")
+            object.__setattr__(self, "test_patient_ids", ids)
+            object.__setattr__(self, "test_patients", len(ids))
         if self.test_patients < 1:
             raise ValueError(
                 f"test_patients must be >= 1 (a held-out split), got "
@@ -130,6 +139,7 @@ class DatasetConfig:
     def to_dict(self) -> dict:
         data = asdict(self)
         data["targets"] = list(self.targets)
+        data["test_patient_ids"] = list(self.test_patient_ids)
         data["sensing"] = self.sensing.to_dict()
         return data
 
@@ -138,6 +148,7 @@ class DatasetConfig:
         data = self.to_dict()
         for key in (
             "test_patients",
+            "test_patient_ids",
             "tau_positive_percentile",
             "tau_max_false_match_rate",
             "relation_min_frequency",
@@ -651,15 +662,28 @@ def save_npz_deterministic(path: Path, arrays: dict) -> None:
 
 
 # ---- stage 2: the whole dataset ----------------------------------------------------
-def split_patients(patient_ids: list[str], test_patients: int, seed: int):
-    """Patient-disjoint split: (train ids, test ids), test chosen by the seed."""
+def split_patients(patient_ids: list[str], test_patients: int, seed: int, test_ids=()):
+    """Patient-disjoint split: (train ids, test ids), test chosen by the seed, or
+    ``test_ids`` when given (each must be among ``patient_ids``)."""
+    if test_ids:
+        missing = [p for p in test_ids if p not in patient_ids]
+        if missing:
+            raise DatasetError(
+                f"test patient {missing[0]} is not among the patients that yield "
+                f"data ({len(patient_ids)}: {', '.join(patient_ids[:6])}"
+                f"{', ...' if len(patient_ids) > 6 else ''})"
+            )
+        test_patients = len(test_ids)
     if test_patients >= len(patient_ids):
         raise DatasetError(
             f"--test-patients {test_patients} leaves no training patient "
             f"({len(patient_ids)} patients yield data)"
         )
-    order = np.random.default_rng(seed).permutation(len(patient_ids))
-    test = sorted(patient_ids[i] for i in order[:test_patients])
+    if test_ids:
+        test = sorted(test_ids)
+    else:
+        order = np.random.default_rng(seed).permutation(len(patient_ids))
+        test = sorted(patient_ids[i] for i in order[:test_patients])
     train = [p for p in patient_ids if p not in test]
     return train, test
 
@@ -716,6 +740,14 @@ def build_dataset(
 
     started = time.perf_counter()
     entries = discover_cohort(cohort_dir, label_map, ct_pattern)
+    known = [e.patient_id for e in entries]
+    unknown = [p for p in config.test_patient_ids if p not in known]
+    if unknown:  # before building anything
+        raise DatasetError(
+            f"test patient {unknown[0]} is not in the cohort "
+            f"({len(known)} patients: {', '.join(known[:6])}"
+            f"{', ...' if len(known) > 6 else ''})"
+        )
     if config.test_patients >= len(entries):
         raise DatasetError(
             f"--test-patients {config.test_patients} leaves no training patient "
@@ -771,7 +803,9 @@ def build_dataset(
             f"{config.test_patients} test patient(s) plus training "
             f"(first failure: {failed[0]['patient']}: {failed[0]['reason']})"
         )
-    train_ids, test_ids = split_patients(ids, config.test_patients, config.seed)
+    train_ids, test_ids = split_patients(
+        ids, config.test_patients, config.seed, config.test_patient_ids
+    )
     parts = {pid: dict(np.load(out_dir / "parts" / f"{pid}.npz")) for pid in ids}
 
     # tau from training patients only.

@@ -348,9 +348,10 @@ def run_planner_trials(
     Returns {trial index: [first plan's branch poses (n, 4, 4) in C]} for the
     trials in ``keep_branches`` (for pictures).
     """
-    from sono_drake.planning.planner import plan
+    from sono_drake.planning.planner import PlanFollower, plan
 
     kept: dict[int, list] = {}
+    followers = [PlanFollower(config.persist_actions) for _ in envs]
     iteration = 0
     while True:
         active = [i for i, env in enumerate(envs) if not env.done]
@@ -366,7 +367,8 @@ def run_planner_trials(
         for i, result in zip(active, plans, strict=True):
             if specs[i].index in keep_branches and specs[i].index not in kept:
                 kept[specs[i].index] = [b.poses for b in result.branches]
-            envs[i].execute_plan(result.actions, horizon)
+            actions = followers[i].choose(result)
+            followers[i].executed(envs[i].execute_plan(actions, horizon))
         iteration += 1
         if progress is not None:
             progress(sum(env.done for env in envs))

@@ -31,7 +31,10 @@ One tick every ``period`` seconds of simulated time:
 4. Deterministic latency: a plan computed from the inputs at t_k becomes active at
    t_k + ``latency`` (``latency`` = 0 activates it at once), however long the
    machine took; the wall time is recorded separately (``TickRecord``).  A new plan
-   is computed every ``execute_steps`` executed actions (the execution horizon h).
+   is computed every ``execute_steps`` executed actions (the execution horizon h);
+   with plan persistence (``PlannerConfig.persist_actions``) a released plan
+   replaces the goal plan being followed only as ``keeps_followed_plan`` allows
+   (``TickRecord.kept`` marks the plans set aside).
 5. Execution: the active plan (the chosen branch, imagined in C) is followed as
    relative steps in the probe frame, one per tick, as the kinematic environment
    executes them: the next target is the previous target composed with the
@@ -73,6 +76,7 @@ from sono_drake.planning.planner import (
     PlannerConfig,
     PlanningProblem,
     PlanStatus,
+    keeps_followed_plan,
     plan,
 )
 
@@ -262,6 +266,9 @@ class TickRecord:
     plan: LoopPlan | None
     error: str | None = None
     events: tuple = ()  # (level, message) lines for the log
+    # A plan released this tick was set aside: the followed plan goes on (plan
+    # persistence, PlannerConfig.persist_actions).
+    kept: bool = False
 
 
 class ClosedLoopPlanner:
@@ -417,8 +424,13 @@ class ClosedLoopPlanner:
         # Release a pending plan whose time has come.
         active, pending = state.active, state.pending
         since_plan = state.since_plan
+        kept = False
         if pending is not None and pending.release_time <= t + 1e-9:
-            active, pending, since_plan = pending, None, 0
+            if self._switches(active, pending, state.actions):
+                active = pending
+            else:
+                kept = True
+            pending, since_plan = None, 0
         # Plan every execute_steps actions (and whenever nothing is pending/active).
         planned, compute_ms, status, new_plan, error = False, None, "NONE", None, None
         failures = state.failures
@@ -444,10 +456,12 @@ class ClosedLoopPlanner:
                 failures += 1
                 events.append(("error", f"planner failed: {error}"))
             if new_plan is not None:
-                if new_plan.release_time <= t + 1e-9:
+                if new_plan.release_time > t + 1e-9:
+                    pending = new_plan
+                elif self._switches(active, new_plan, state.actions):
                     active, since_plan = new_plan, 0
                 else:
-                    pending = new_plan
+                    kept, since_plan = True, 0
         state = replace(
             state,
             tick=tick,
@@ -463,6 +477,7 @@ class ClosedLoopPlanner:
             status=status,
             plan=new_plan,
             error=error,
+            kept=kept,
         )
 
         def no_goal(**fields):
@@ -583,6 +598,22 @@ class ClosedLoopPlanner:
                 np.zeros((0, 4, 4)) if hold else np.asarray(result.actions, float)
             ),
             actions_at_plan=int(state.actions),
+        )
+
+    def _switches(self, active: LoopPlan | None, new: LoopPlan, actions: int) -> bool:
+        """Plan persistence (``PlannerConfig.persist_actions``): whether ``new``
+        replaces the ``active`` plan being followed, ``actions`` executed so far.
+        Both plans' steps count from when their inputs were read (latency)."""
+        if active is None:
+            return True
+        followed = actions - active.actions_at_plan
+        return not keeps_followed_plan(
+            active.status == PlanStatus.GOAL_REACHED,
+            len(active.actions) - followed,
+            followed,
+            new.status == PlanStatus.GOAL_REACHED,
+            len(new.actions) - (actions - new.actions_at_plan),
+            self.config.persist_actions,
         )
 
     def _next_target(

@@ -49,6 +49,10 @@ One planning iteration for many trials at once (``plan``):
    ``prior_goal_radius_mm``: imagined states farther than that from the prior
    are implausible goals (a match there does not count as reaching the goal, the
    fallbacks ignore those states).
+5. Plan persistence (``persist_actions``, on by default; between iterations, so
+   the caller keeps it: ``PlanFollower``, ``keeps_followed_plan``): a goal plan
+   is followed for up to that many executed actions unless a newer plan reaches
+   an imagined goal in fewer actions than it has left.
 
 Frames: the planner works in each patient's canonical frame C (the frame the
 dataset stores and the model sees); ``SkinModel`` maps to B for the skin checks.
@@ -156,6 +160,16 @@ class PlannerConfig:
     # (70 level, 45 / 60 / 120 lower) on the training patients
     # (docs/results/navigation_imagined_goals.md).  No effect without a prior.
     prior_goal_radius_mm: float = 90.0
+    # Extension (0 = off, the paper): plan persistence.  A goal-reaching plan is
+    # followed for up to this many executed actions: the plans made after it
+    # (every h executed actions, as without persistence) replace it only when
+    # they reach an imagined goal by fewer actions than it has left, or once it
+    # has run out or been followed this long.  At h = 1 each new plan's imagined
+    # goal tends to lie as far ahead as the last one's (the learned model's
+    # receding goals), and switching to it every step leaves the probe dithering.
+    # Held-out validation patients (a second synthetic cohort, neither training
+    # nor test; docs/results/navigation_plan_persistence.md): 10 measured best.
+    persist_actions: int = 10
     # Seeds the candidate noise (combined with the per-call seed).
     random_seed: int = 0
 
@@ -164,6 +178,10 @@ class PlannerConfig:
             raise ValueError(f"PlannerConfig.candidates >= 1: {self.candidates}")
         if self.max_states < 1:
             raise ValueError(f"PlannerConfig.max_states >= 1: {self.max_states}")
+        if self.persist_actions < 0:
+            raise ValueError(
+                f"PlannerConfig.persist_actions >= 0: {self.persist_actions}"
+            )
         for name in (
             "sigma_translation_mm",
             "sigma_rotation_deg",
@@ -195,8 +213,8 @@ class PlannerConfig:
     @classmethod
     def paper(cls, **overrides) -> PlannerConfig:
         """The paper's planner: no spread candidates mid-trial, imagined goal test
-        at tau itself, no projection and no atlas prior (neither its fallback nor
-        its goal radius)."""
+        at tau itself, no projection, no atlas prior (neither its fallback nor its
+        goal radius) and no plan persistence."""
         return cls(
             **{
                 "spread_candidates": 0,
@@ -204,6 +222,7 @@ class PlannerConfig:
                 "project_imagined": False,
                 "prior_radius_mm": 0.0,
                 "prior_goal_radius_mm": 0.0,
+                "persist_actions": 0,
                 **overrides,
             }
         )
@@ -365,6 +384,63 @@ class Plan:
     poses: np.ndarray
     # Relative actions (n, 4, 4) between consecutive poses, from the current pose.
     actions: np.ndarray = field(default_factory=lambda: np.zeros((0, 4, 4)))
+
+
+def keeps_followed_plan(
+    followed_goal: bool,
+    left: int,
+    followed: int,
+    new_goal: bool,
+    new_left: int,
+    limit: int,
+) -> bool:
+    """Plan persistence (``PlannerConfig.persist_actions`` = ``limit``): whether to
+    go on with the plan being followed rather than switch to a new plan.
+
+    Args:
+        followed_goal: the followed plan reached an imagined goal.
+        left: its actions not yet executed; followed: those already executed.
+        new_goal: the new plan reaches an imagined goal, in ``new_left`` actions.
+    """
+    if limit <= 0 or not followed_goal or left <= 0 or followed >= limit:
+        return False
+    return not (new_goal and new_left < left)
+
+
+@dataclass
+class PlanFollower:
+    """One trial's plan persistence between planning iterations: which planned
+    actions to execute (``choose``), told what was executed (``executed``)."""
+
+    limit: int
+    # The followed plan's actions not yet executed (n, 4, 4), and how many of it
+    # were executed.
+    actions: np.ndarray = field(default_factory=lambda: np.zeros((0, 4, 4)))
+    followed: int = 0
+    goal: bool = False
+    # Planning iterations whose plan was set aside for the followed one.
+    kept: int = 0
+
+    def choose(self, plan: Plan) -> np.ndarray:
+        """The relative actions to execute next: the followed plan's remaining
+        ones, or ``plan``'s (which is then followed)."""
+        new_goal = plan.status == PlanStatus.GOAL_REACHED
+        if keeps_followed_plan(
+            self.goal,
+            len(self.actions),
+            self.followed,
+            new_goal,
+            len(plan.actions),
+            self.limit,
+        ):
+            self.kept += 1
+            return self.actions
+        self.actions, self.followed, self.goal = plan.actions, 0, new_goal
+        return self.actions
+
+    def executed(self, count: int) -> None:
+        self.actions = self.actions[count:]
+        self.followed += count
 
 
 @dataclass

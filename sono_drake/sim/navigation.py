@@ -340,6 +340,8 @@ def summarize_navigation(traces: NavigationTraces, handles, setup, scenario) -> 
         "target": scenario.navigation.target,
         "actions": int(final_state[1]) if final_state is not None else 0,
         "plans": int(final_state[3]) if final_state is not None else 0,
+        # Plans set aside for the goal plan being followed (plan persistence).
+        "plans_set_aside": int(sum(r.kept for r in records)),
         "final_d_goal": (
             None
             if final_state is None or not np.isfinite(final_state[2])

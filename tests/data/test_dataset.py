@@ -190,6 +190,51 @@ def test_same_seed_gives_identical_arrays(small_cohort, small_dataset, tmp_path)
         assert (out / name).read_text() == (again / name).read_text()
 
 
+def test_test_patients_can_be_named(small_cohort, small_dataset, tmp_path):
+    from dataclasses import replace
+
+    from sono_drake.data.build import DatasetConfig, split_patients
+
+    ids = ["p0", "p1", "p2", "p3"]
+    assert split_patients(ids, 1, 0, ("p3", "p1")) == (["p0", "p2"], ["p1", "p3"])
+    with pytest.raises(DatasetError, match="p9"):
+        split_patients(ids, 1, 0, ("p9",))
+    with pytest.raises(ValueError, match="repeat"):
+        DatasetConfig(test_patient_ids=("p1", "p1"))
+    named = replace(SMALL_CONFIG, test_patient_ids=("p1", "p2"))
+    assert named.test_patients == 2
+    assert named.settings_hash() == SMALL_CONFIG.settings_hash()  # parts reused
+    # A name the cohort lacks fails before anything is built.
+    with pytest.raises(DatasetError, match="nobody"):
+        build_dataset(
+            small_cohort,
+            tmp_path / "none",
+            replace(SMALL_CONFIG, test_patient_ids=("nobody",)),
+            workers=1,
+            progress=False,
+        )
+    assert not (tmp_path / "none" / "parts").exists()
+    # The seed's split held out one patient; hold out another one by name (the
+    # rebuild reuses the part files).
+    out, _, cache = small_dataset
+    manifest = read_manifest(out)
+    seeded = manifest["splits"]["test"]["patients"]
+    other = manifest["splits"]["train"]["patients"][0]
+    copy = tmp_path / "named"
+    shutil.copytree(out, copy)
+    build_dataset(
+        small_cohort,
+        copy,
+        replace(SMALL_CONFIG, test_patient_ids=(other,)),
+        workers=1,
+        cache_dir=str(cache),
+        progress=False,
+    )
+    splits = read_manifest(copy)["splits"]
+    assert splits["test"]["patients"] == [other]
+    assert seeded[0] in splits["train"]["patients"]
+
+
 def test_interrupted_build_can_be_rerun(small_cohort, small_dataset, tmp_path):
     out, _, cache = small_dataset
     copy = tmp_path / "copy"

@@ -78,7 +78,9 @@ class ScriptedPlanner:
         ]
 
 
-def make_loop(planner, prior_C=None, **settings) -> ClosedLoopPlanner:
+def make_loop(planner, prior_C=None, config=None, **settings) -> ClosedLoopPlanner:
+    """Without plan persistence unless ``config`` says otherwise: most tests here
+    follow each new plan as it comes."""
     patient = PatientTarget(
         scene=IdentityScene(),
         target="gallbladder",
@@ -93,7 +95,7 @@ def make_loop(planner, prior_C=None, **settings) -> ClosedLoopPlanner:
     return ClosedLoopPlanner(
         patient,
         imaginer=None,
-        config=PlannerConfig(),
+        config=PlannerConfig(persist_actions=0) if config is None else config,
         settings=ClosedLoopSettings(**defaults),
         X_BP_start=np.eye(4),
         plan_function=planner,
@@ -325,3 +327,32 @@ def test_the_array_direction_stays_within_the_twist_range_of_the_start():
     # An asymmetric range: at most 30 deg one way.
     one_way = _limit_twist(inside, np.eye(4), -np.deg2rad(100), np.deg2rad(30))
     assert twist_angle(one_way, np.eye(4)) == pytest.approx(np.deg2rad(30.0))
+
+
+def test_plan_persistence_follows_a_goal_plan_until_a_shorter_one_comes():
+    planner = ScriptedPlanner(states=10)
+    loop = make_loop(planner, latency=0.0, config=PlannerConfig(persist_actions=3))
+    state, records = run_ticks(loop, 4)
+    # Plans at ticks 2 and 3 (9 and 8 actions left of the first, 10 new) were set
+    # aside; after 3 executed actions the plan of tick 4 took over.
+    assert [r.planned for r in records] == [True] * 4
+    assert [r.kept for r in records] == [False, True, True, False]
+    assert state.active.tick == 4 and state.active.actions_at_plan == 3
+    planner.states = 2  # shorter than the 9 left: taken at once
+    state, record = loop.tick(state, 2.5, inputs_at(state.segment.pose(2.5)[0, 3]))
+    assert not record.kept and state.active.tick == 5
+    # Without persistence every plan takes over.
+    plain = make_loop(ScriptedPlanner(states=10), latency=0.0)
+    state, records = run_ticks(plain, 4)
+    assert not any(r.kept for r in records) and state.active.tick == 4
+
+
+def test_plan_persistence_with_latency_compares_what_both_plans_have_left():
+    planner = ScriptedPlanner(states=10)
+    loop = make_loop(planner, latency=0.5, config=PlannerConfig(persist_actions=5))
+    state, records = run_ticks(loop, 4)
+    # Tick 1 plans (released at tick 2); the plans of ticks 2 and 3, released one
+    # tick later, have 9 left against the followed one's 9 and 8: set aside.
+    assert [r.kept for r in records] == [False, False, True, True]
+    assert state.active.tick == 1
+    assert state.segment.X_to[0, 3] == pytest.approx(3 * STEP)

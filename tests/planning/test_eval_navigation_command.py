@@ -177,6 +177,22 @@ def test_planner_flags_override_the_planner_config():
     assert unset == PlannerConfig()
 
 
+def test_boolean_planner_flags_read_true_and_false():
+    from sono_drake.commands.eval_navigation import planner_config
+
+    argv = ["eval-navigation", "--dataset", "d", "--out", "o"]
+    for text, value in (
+        ("false", False),
+        ("False", False),
+        ("0", False),
+        ("yes", True),
+    ):
+        args = build_parser(argv).parse_args(argv + ["--project-imagined", text])
+        assert planner_config(args).project_imagined is value
+    with pytest.raises(SystemExit):
+        build_parser(argv).parse_args(argv + ["--project-imagined", "maybe"])
+
+
 def test_a_bad_planner_flag_is_one_line_and_exit_2(tmp_path, capsys):
     argv = ["eval-navigation", "--dataset", str(tmp_path), "--out", str(tmp_path)]
     assert main(argv + ["--spread-candidates", "99", "--planner", "random"]) == 2

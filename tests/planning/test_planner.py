@@ -10,9 +10,12 @@ import torch
 
 from sono_drake.planning.planner import (
     BranchEnd,
+    Plan,
+    PlanFollower,
     PlannerConfig,
     PlanStatus,
     WorldModelImaginer,
+    keeps_followed_plan,
     plan,
 )
 from tests.planning.scripted import FlatSkin, ScriptedImaginer, start_problem
@@ -338,3 +341,54 @@ def test_imagined_goals_far_from_the_prior_are_implausible():
     assert (held.chosen, len(held.poses)) == (0, 4)
     with pytest.raises(ValueError, match="prior_goal_radius_mm"):
         PlannerConfig(prior_goal_radius_mm=-1.0)
+
+
+def test_a_followed_goal_plan_gives_way_only_to_a_shorter_goal_plan():
+    # (followed reached a goal, left, followed, new reaches a goal, new left, limit)
+    assert keeps_followed_plan(True, 5, 1, True, 5, 10)  # not shorter: keep
+    assert keeps_followed_plan(True, 5, 1, False, 3, 10)  # no goal: keep
+    assert not keeps_followed_plan(True, 5, 1, True, 4, 10)  # shorter: switch
+    assert not keeps_followed_plan(False, 5, 1, False, 9, 10)  # a fallback plan
+    assert not keeps_followed_plan(True, 0, 5, True, 9, 10)  # run out
+    assert not keeps_followed_plan(True, 5, 10, True, 9, 10)  # followed long enough
+    assert not keeps_followed_plan(True, 5, 1, True, 9, 0)  # persistence off
+    with pytest.raises(ValueError, match="persist_actions"):
+        PlannerConfig(persist_actions=-1)
+    assert PlannerConfig.paper().persist_actions == 0
+
+
+def _marked_plan(status: PlanStatus, mark: int, n: int) -> Plan:
+    """A plan of n relative actions whose x translations are mark, mark + 1, ..."""
+    actions = np.repeat(np.eye(4)[None], n, 0)
+    actions[:, 0, 3] = mark + np.arange(n)
+    return Plan(status=status, chosen=0, branches=[], poses=actions, actions=actions)
+
+
+def test_the_plan_follower_executes_what_is_left_of_the_followed_plan():
+    goal, none = PlanStatus.GOAL_REACHED, PlanStatus.NO_GOAL_REACHED
+    follower = PlanFollower(limit=4)
+    first = follower.choose(_marked_plan(goal, 100, 6))
+    assert first[0, 0, 3] == 100
+    follower.executed(1)
+    # A goal plan as long as what is left, and a plan without a goal: set aside.
+    assert follower.choose(_marked_plan(goal, 200, 5))[0, 0, 3] == 101
+    follower.executed(1)
+    assert follower.choose(_marked_plan(none, 300, 2))[0, 0, 3] == 102
+    follower.executed(1)
+    assert follower.kept == 2
+    # A shorter goal plan (2 < 3 left) takes over and is followed in turn.
+    assert follower.choose(_marked_plan(goal, 400, 2))[0, 0, 3] == 400
+    follower.executed(1)
+    assert follower.choose(_marked_plan(goal, 500, 8))[0, 0, 3] == 401
+    follower.executed(1)
+    # Run out: the next plan, whatever it is.
+    assert follower.choose(_marked_plan(none, 600, 3))[0, 0, 3] == 600
+    follower.executed(1)
+    # A fallback plan is not followed past the next plan.
+    assert follower.choose(_marked_plan(goal, 700, 9))[0, 0, 3] == 700
+    # Followed for the limit (4 actions): the next plan takes over.
+    for k in range(1, 4):
+        follower.executed(1)
+        assert follower.choose(_marked_plan(goal, 800, 9))[0, 0, 3] == 700 + k
+    follower.executed(1)
+    assert follower.choose(_marked_plan(goal, 900, 9))[0, 0, 3] == 900

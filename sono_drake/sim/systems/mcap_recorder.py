@@ -205,6 +205,7 @@ class McapRecorder(LeafSystem):
                 else float(record.time_s),
                 "compute_ms": record.compute_ms,
                 "status": record.status,
+                "kept_followed_plan": bool(record.kept),
                 "branches": len(plan.branch_paths_B) if plan else 0,
                 "reaching": 0 if plan is None else int(plan.status == "GOAL_REACHED"),
                 "chosen_length_mm": None if plan is None else 1e3 * plan.length_m,
