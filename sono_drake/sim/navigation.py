@@ -109,7 +109,7 @@ def prepare_navigation(
         navigation_settings,
         prepare_patient_target,
     )
-    from sono_drake.planning.planner import PlannerConfig, WorldModelImaginer
+    from sono_drake.planning.planner import WorldModelImaginer
     from sono_drake.sim.station import load_patient_volume
 
     nav = scenario.navigation
@@ -136,12 +136,7 @@ def prepare_navigation(
         if X_BP_start is None
         else np.asarray(X_BP_start, float)[None]
     )
-    overrides = {}
-    if nav.candidates:
-        overrides["candidates"] = nav.candidates
-    if nav.max_states:
-        overrides["max_states"] = nav.max_states
-    config = replace(PlannerConfig(random_seed=scenario.random_seed), **overrides)
+    config = planner_config_for(scenario)
     weights = folder / info.get("weights", "model.safetensors")
     return NavigationSetup(
         volume=volume,
@@ -158,6 +153,22 @@ def prepare_navigation(
         planner_config=config,
         start_candidates=candidates,
     )
+
+
+def planner_config_for(scenario):
+    """The PlannerConfig of a scenario: the defaults, seeded by the scenario, with
+    its navigation section's planner overrides."""
+    from sono_drake.planning.planner import PlannerConfig
+
+    nav = scenario.navigation
+    overrides = {}
+    if nav.candidates:
+        overrides["candidates"] = nav.candidates
+    if nav.max_states:
+        overrides["max_states"] = nav.max_states
+    if nav.persist_actions >= 0:
+        overrides["persist_actions"] = nav.persist_actions
+    return replace(PlannerConfig(random_seed=scenario.random_seed), **overrides)
 
 
 def start_candidates(scenario, patient, settings) -> np.ndarray:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -261,6 +262,19 @@ def test_scenario_text_overrides_fields():
     assert scenario.phantom.yaw_deg == -90.0  # kept from the file
     with pytest.raises(ValueError, match="unknown field"):
         load_scenario(NAVIGATION_FILE, "default", "{navigation: {targte: x}}")
+
+
+def test_the_scenario_sets_the_planners_persistence():
+    from sono_drake.planning.planner import PlannerConfig
+    from sono_drake.sim.navigation import planner_config_for
+
+    default = planner_config_for(fast_scenario())
+    assert default.persist_actions == PlannerConfig().persist_actions > 0
+    off = planner_config_for(fast_scenario(text="{navigation: {persist_actions: 0}}"))
+    assert off.persist_actions == 0
+    assert replace(off, persist_actions=default.persist_actions) == default
+    with pytest.raises(ValueError, match="persist_actions"):
+        fast_scenario(text="{navigation: {persist_actions: -2}}")
 
 
 def test_periods_must_be_multiples_of_the_plant_step():
