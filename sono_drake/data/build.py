@@ -666,26 +666,27 @@ def split_patients(patient_ids: list[str], test_patients: int, seed: int, test_i
     """Patient-disjoint split: (train ids, test ids), test chosen by the seed, or
     ``test_ids`` when given (each must be among ``patient_ids``)."""
     if test_ids:
-        missing = [p for p in test_ids if p not in patient_ids]
-        if missing:
-            raise DatasetError(
-                f"test patient {missing[0]} is not among the patients that yield "
-                f"data ({len(patient_ids)}: {', '.join(patient_ids[:6])}"
-                f"{', ...' if len(patient_ids) > 6 else ''})"
-            )
+        _check_named_patients(test_ids, patient_ids, "the patients that yield data")
         test_patients = len(test_ids)
     if test_patients >= len(patient_ids):
         raise DatasetError(
             f"--test-patients {test_patients} leaves no training patient "
             f"({len(patient_ids)} patients yield data)"
         )
-    if test_ids:
-        test = sorted(test_ids)
-    else:
-        order = np.random.default_rng(seed).permutation(len(patient_ids))
-        test = sorted(patient_ids[i] for i in order[:test_patients])
+    order = np.random.default_rng(seed).permutation(len(patient_ids))
+    test = sorted(test_ids or (patient_ids[i] for i in order[:test_patients]))
     train = [p for p in patient_ids if p not in test]
     return train, test
+
+
+def _check_named_patients(named, known: list[str], where: str) -> None:
+    """DatasetError (one line) for the first of ``named`` not in ``known``."""
+    unknown = [p for p in named if p not in known]
+    if unknown:
+        listed = ", ".join(known[:6]) + (", ..." if len(known) > 6 else "")
+        raise DatasetError(
+            f"test patient {unknown[0]} is not among {where} ({len(known)}: {listed})"
+        )
 
 
 def _safe_build_patient(task: PatientTask):
@@ -740,14 +741,9 @@ def build_dataset(
 
     started = time.perf_counter()
     entries = discover_cohort(cohort_dir, label_map, ct_pattern)
-    known = [e.patient_id for e in entries]
-    unknown = [p for p in config.test_patient_ids if p not in known]
-    if unknown:  # before building anything
-        raise DatasetError(
-            f"test patient {unknown[0]} is not in the cohort "
-            f"({len(known)} patients: {', '.join(known[:6])}"
-            f"{', ...' if len(known) > 6 else ''})"
-        )
+    _check_named_patients(  # before building anything
+        config.test_patient_ids, [e.patient_id for e in entries], "the cohort"
+    )
     if config.test_patients >= len(entries):
         raise DatasetError(
             f"--test-patients {config.test_patients} leaves no training patient "

@@ -426,10 +426,7 @@ class ClosedLoopPlanner:
         since_plan = state.since_plan
         kept = False
         if pending is not None and pending.release_time <= t + 1e-9:
-            if self._switches(active, pending, state.actions):
-                active = pending
-            else:
-                kept = True
+            active, kept = self._release(active, pending, state.actions)
             pending, since_plan = None, 0
         # Plan every execute_steps actions (and whenever nothing is pending/active).
         planned, compute_ms, status, new_plan, error = False, None, "NONE", None, None
@@ -458,10 +455,9 @@ class ClosedLoopPlanner:
             if new_plan is not None:
                 if new_plan.release_time > t + 1e-9:
                     pending = new_plan
-                elif self._switches(active, new_plan, state.actions):
-                    active, since_plan = new_plan, 0
                 else:
-                    kept, since_plan = True, 0
+                    active, kept = self._release(active, new_plan, state.actions)
+                    since_plan = 0
         state = replace(
             state,
             tick=tick,
@@ -600,14 +596,16 @@ class ClosedLoopPlanner:
             actions_at_plan=int(state.actions),
         )
 
-    def _switches(self, active: LoopPlan | None, new: LoopPlan, actions: int) -> bool:
-        """Plan persistence (``PlannerConfig.persist_actions``): whether ``new``
-        replaces the ``active`` plan being followed, ``actions`` executed so far.
-        Both plans' steps count from when their inputs were read (latency)."""
+    def _release(
+        self, active: LoopPlan | None, new: LoopPlan, actions: int
+    ) -> tuple[LoopPlan, bool]:
+        """(the plan to follow, whether ``new`` was set aside): plan persistence
+        (``PlannerConfig.persist_actions``) with ``actions`` executed so far.  Both
+        plans' steps count from when their inputs were read (latency)."""
         if active is None:
-            return True
+            return new, False
         followed = actions - active.actions_at_plan
-        return not keeps_followed_plan(
+        keep = keeps_followed_plan(
             active.status == PlanStatus.GOAL_REACHED,
             len(active.actions) - followed,
             followed,
@@ -615,6 +613,7 @@ class ClosedLoopPlanner:
             len(new.actions) - (actions - new.actions_at_plan),
             self.config.persist_actions,
         )
+        return (active, True) if keep else (new, False)
 
     def _next_target(
         self, active: LoopPlan | None, actions: int, X_from: np.ndarray
