@@ -21,6 +21,11 @@ Each planner keeps one imaginer over the repeats (as the evaluation and the clos
 loop do), so its goal tokens and packed weights are made once, outside the timing;
 each repeat runs every variant once, in turn.
 
+The bf16 goals assume a CPU with AMX (bf16 tile products); the first line says
+whether this one has it.  Without AMX, bf16 is emulated and slower than fp32, and
+the fp32 planner is about as fast as the naive loop: with H = K every chunk's
+history is all new predictions, so there is little to reuse but the goal tokens.
+
   OMP_NUM_THREADS=1 python scripts/bench_planner.py [--repeats 5]
 """
 
@@ -37,6 +42,7 @@ from sono_drake.data.samples import encode_actions
 from sono_drake.graph.anatomy_graph import GraphBatch
 from sono_drake.graph.schema import DEFAULT_SCHEMA
 from sono_drake.learning.config import model_config_for
+from sono_drake.learning.precision import cpu_has_amx
 from sono_drake.learning.world_model import WorldModel
 from sono_drake.planning.planner import (
     PlannerConfig,
@@ -176,6 +182,13 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(1)
     problem = make_problem(np.random.default_rng(0))
+    # bf16 pays only where the CPU multiplies bf16 natively (AMX); elsewhere it is
+    # emulated and several times slower than fp32.
+    amx = cpu_has_amx()
+    print(
+        f"CPU: {torch.backends.cpu.get_cpu_capability()}, AMX bf16: "
+        f"{'yes' if amx else 'no (bf16 is emulated here: expect it slower than fp32)'}"
+    )
 
     paper = make_model("paper")
     paper_bf16 = copy.deepcopy(paper).cast_weights_(torch.bfloat16)

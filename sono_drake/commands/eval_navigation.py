@@ -91,6 +91,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--budget", type=int, default=150, help="actions per trial")
     parser.add_argument(
+        "--tau",
+        type=float,
+        default=None,
+        help="goal-match threshold tau (default: the dataset manifest's); set the "
+        "model's dataset's tau when navigating a dataset built for validation",
+    )
+    parser.add_argument(
         "--workers",
         type=int,
         default=None,
@@ -189,6 +196,7 @@ def main(args: argparse.Namespace) -> int:
             goals=args.goals,
             patients=args.patients,
             observation_noise=tuple(dict.fromkeys(args.observation_noise)),
+            tau=args.tau,
             planner=planner,
         )
     except ValueError as error:

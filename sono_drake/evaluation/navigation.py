@@ -19,7 +19,8 @@ Definitions the paper leaves open, pinned here:
   patients' trajectories (their start waypoint to the nearest view of their goal
   set, the same measure), fixed before any trial runs; near: d0 <= d_split.
 - Goal poses never reach a planner: it gets the goal graphs (the patient's own goal
-  set for the target) and tau from the manifest; the poses are used for starts, d0
+  set for the target) and tau from the manifest (``NavigationConfig.tau``, when
+  set, replaces it); the poses are used for starts, d0
   and the final position error only.  The planner's atlas prior
   (``PlannerConfig.prior_radius_mm``) is the mean target-view position of the
   TRAINING patients (``planning.patient_setup.target_priors``).
@@ -42,8 +43,10 @@ Outputs (navigation.json last, so a failed run leaves nothing that looks
 complete): navigation.json (planner -> target -> "execute_<h>" -> "near" | "far" |
 "overall" -> {successes, trials, success_rate, actions_mean, actions_sd,
 final_error_mm_mean, final_error_mm_sd}; success_rate in %), navigation_trials.json
-(every trial), navigation_config.json (the resolved settings, planner config, tau,
-d_split), navigation.md (beside the paper's Table II), navigation_paths.png
+(every trial; a planner's trials also count their planning iterations and the plans
+set aside for a followed one: ``plans``, ``plans_set_aside``),
+navigation_config.json (the resolved settings, planner config, tau and where it
+came from, d_split), navigation.md (beside the paper's Table II), navigation_paths.png
 (executed paths and imagined branches on the skin map) and navigation_success.png
 (success rate vs d0 per planner).
 """
@@ -150,6 +153,11 @@ class NavigationConfig:
     # not models).  With "train" the atlas prior of each patient leaves out that
     # patient's own views.
     patients: str = "test"
+    # The goal-match threshold tau (d_goal <= tau is a match) for the observed and
+    # imagined tests; None = the dataset manifest's.  A dataset built with other
+    # patients (a validation split) derives its own tau: set the model's dataset's
+    # here to compare like with like.
+    tau: float | None = None
     planner: PlannerConfig = field(default_factory=PlannerConfig)
 
     def __post_init__(self) -> None:
@@ -182,6 +190,8 @@ class NavigationConfig:
                 "NavigationConfig.observation_noise levels must lie in [0, 1]: "
                 f"{self.observation_noise}"
             )
+        if self.tau is not None and not (np.isfinite(self.tau) and self.tau > 0):
+            raise ValueError(f"NavigationConfig.tau must be > 0: {self.tau}")
         unknown = [p for p in self.planners if p not in PLANNERS]
         if unknown or not self.planners:
             raise ValueError(
@@ -194,6 +204,11 @@ class NavigationConfig:
         data["planners"] = list(self.planners)
         data["observation_noise"] = list(self.observation_noise)
         return data
+
+
+def goal_tau(manifest: dict, config: NavigationConfig) -> float:
+    """The goal-match threshold of a run: the config's, else the manifest's."""
+    return float(manifest["tau"]["tau"]) if config.tau is None else float(config.tau)
 
 
 # ---- geometry -------------------------------------------------------------------
@@ -316,10 +331,12 @@ def _make_env(
     return env
 
 
-def _record(spec: TrialSpec, env, d_split_mm: float) -> dict:
+def _record(spec: TrialSpec, env, d_split_mm: float, follower=None) -> dict:
+    """One trial's outcome; with the planner's ``PlanFollower`` also its planning
+    iterations and how many of their plans were set aside (plan persistence)."""
     final = env.X_BP[:3, 3]
     error = np.linalg.norm(spec.X_BP_views[:, :3, 3] - final, axis=1).min()
-    return {
+    record = {
         "index": spec.index,
         "patient": spec.patient,
         "target": spec.target,
@@ -330,6 +347,10 @@ def _record(spec: TrialSpec, env, d_split_mm: float) -> dict:
         "final_error_mm": round(1e3 * float(error), 3),
         "final_goal_distance": round(float(env.goal_distances[-1]), 5),
     }
+    if follower is not None:
+        record["plans"] = follower.plans
+        record["plans_set_aside"] = follower.kept
+    return record
 
 
 def run_planner_trials(
@@ -342,11 +363,12 @@ def run_planner_trials(
     seed: int,
     keep_branches: set[int] = frozenset(),
     progress=None,
-) -> dict[int, list]:
+) -> tuple[dict[int, list], list]:
     """Plan-execute-replan every trial together until all are done.
 
     Returns {trial index: [first plan's branch poses (n, 4, 4) in C]} for the
-    trials in ``keep_branches`` (for pictures).
+    trials in ``keep_branches`` (for pictures), and each trial's ``PlanFollower``
+    (its counts of plans and of plans set aside).
     """
     from sono_drake.planning.planner import PlanFollower, plan
 
@@ -372,7 +394,7 @@ def run_planner_trials(
         iteration += 1
         if progress is not None:
             progress(sum(env.done for env in envs))
-    return kept
+    return kept, followers
 
 
 def run_policy_trials(envs: list, step, config: PlannerConfig, seed: int) -> None:
@@ -678,7 +700,7 @@ def run_group(task: GroupTask) -> dict:
         torch.set_num_threads(int(task.threads))
     context = _context(task)
     manifest, config = context["manifest"], task.config
-    tau = float(manifest["tau"]["tau"])
+    tau = goal_tau(manifest, config)
     history, future = int(manifest["history"]), int(manifest["future"])
     rng = np.random.default_rng(
         (config.seed, 15_485_863, task.horizon, int(round(1e6 * task.noise)))
@@ -716,13 +738,14 @@ def run_group(task: GroupTask) -> dict:
             task.progress_queue.put((group, done))
 
     kept: dict = {}
+    followers = [None] * len(envs)
     if task.planner in ("world_model", "oracle"):
         imaginer = (
             WorldModelImaginer(context["model"])
             if task.planner == "world_model"
             else OracleImaginer(future)
         )
-        kept = run_planner_trials(
+        kept, followers = run_planner_trials(
             task.specs,
             envs,
             imaginer,
@@ -739,7 +762,8 @@ def run_group(task: GroupTask) -> dict:
     update(len(envs))
     bar.close()
     records = [
-        _record(s, e, task.d_split_mm) for s, e in zip(task.specs, envs, strict=True)
+        _record(s, e, task.d_split_mm, f)
+        for s, e, f in zip(task.specs, envs, followers, strict=True)
     ]
     paths = {s.index: e.path_B() for s, e in zip(task.specs, envs, strict=True)}
     return {
@@ -809,7 +833,7 @@ def evaluate_navigation(
     if config.goals == "other" and not manifest["splits"]["train"]["patients"]:
         raise NavigationEvalError("--goals other needs training patients")
     out_dir = prepare_output_dir(out_dir, "output folder")
-    tau = float(manifest["tau"]["tau"])
+    tau = goal_tau(manifest, config)
     tilt = np.deg2rad(manifest["config"]["paths"]["max_tilt_deg"])
     d_split_mm = 1e3 * training_d_split(dataset, manifest, sensing, tilt, cache_dir)
     base = GroupTask(
@@ -921,6 +945,7 @@ def evaluate_navigation(
     settings = {
         "navigation": config.to_dict(),
         "tau": tau,
+        "tau_source": "manifest" if config.tau is None else "--tau",
         "d_split_mm": round(d_split_mm, 3),
         "history": int(manifest["history"]),
         "future": int(manifest["future"]),
@@ -971,7 +996,9 @@ def _write_markdown(path, result, targets, config, settings, sweep=None) -> None
         f"({', '.join(f'{t}: {n}' for t, n in settings['trials_per_target'].items())})"
         f" on {settings['patients_split']} patients "
         f"{', '.join(settings['navigated_patients'])}; budget "
-        f"{config.budget} actions; tau = {settings['tau']:.4f}; near: d0 <= "
+        f"{config.budget} actions; tau = {settings['tau']:.4f} "
+        f"({'the dataset manifest' if config.tau is None else 'set by --tau'}); "
+        "near: d0 <= "
         f"d_split = {settings['d_split_mm']:.1f} mm (median of the training "
         f"trajectories); planner: {config.planner.to_dict()}; "
         f"goals: {config.goals} (own: the test patient's target views; other: a "

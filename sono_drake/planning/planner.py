@@ -418,12 +418,15 @@ class PlanFollower:
     actions: np.ndarray = field(default_factory=lambda: np.zeros((0, 4, 4)))
     followed: int = 0
     goal: bool = False
-    # Planning iterations whose plan was set aside for the followed one.
+    # Planning iterations seen, and those whose plan was set aside for the
+    # followed one.
+    plans: int = 0
     kept: int = 0
 
     def choose(self, plan: Plan) -> np.ndarray:
         """The relative actions to execute next: the followed plan's remaining
         ones, or ``plan``'s (which is then followed)."""
+        self.plans += 1
         new_goal = plan.status == PlanStatus.GOAL_REACHED
         if keeps_followed_plan(
             self.goal,

@@ -116,6 +116,12 @@ def test_end_to_end_on_a_tiny_dataset_and_model(tmp_path, capsys):
                 assert entry["overall"]["trials"] == 2
     for name in ("navigation.md", "navigation_paths.png", "navigation_success.png"):
         assert (out / name).stat().st_size > 0
+    # The planners' trials count their plans (at least one each); the baselines'
+    # do not plan.
+    trials = json.loads((out / "navigation_trials.json").read_text())
+    for record in trials["world_model"]["execute_1"] + trials["oracle"]["execute_5"]:
+        assert 1 <= record["plans"] and 0 <= record["plans_set_aside"] < record["plans"]
+    assert all("plans" not in r for r in trials["greedy"]["execute_1"])
     # Same seed -> same trials, with one or two worker processes.
     again = tmp_path / "nav2"
     assert main(args + ["--out", str(again), "--workers", "2"]) == 0
@@ -139,9 +145,16 @@ def test_end_to_end_on_a_tiny_dataset_and_model(tmp_path, capsys):
     train = tmp_path / "nav_train"
     train_args = args[: args.index("--planner")] + ["--planner", "world_model"]
     train_args += args[args.index("--budget") :] + ["--prior-radius-mm", "30"]
+    train_args += ["--tau", "0.4"]  # not the manifest's
     assert main(train_args + ["--out", str(train), "--patients", "train"]) == 0
     settings = json.loads((train / "navigation_config.json").read_text())
     manifest = json.loads((dataset / "manifest.json").read_text())
+    assert manifest["tau"]["tau"] != 0.4
+    assert settings["tau"] == 0.4 and settings["tau_source"] == "--tau"
+    assert "tau = 0.4000 (set by --tau)" in (train / "navigation.md").read_text()
+    first_settings = json.loads((out / "navigation_config.json").read_text())
+    assert first_settings["tau"] == manifest["tau"]["tau"]
+    assert first_settings["tau_source"] == "manifest"
     assert settings["navigated_patients"] == manifest["splits"]["train"]["patients"]
     assert settings["test_patients"] == [] and settings["patients_split"] == "train"
     assert settings["navigation"]["planner"]["prior_radius_mm"] == 30.0
@@ -149,6 +162,14 @@ def test_end_to_end_on_a_tiny_dataset_and_model(tmp_path, capsys):
     patients = {r["patient"] for r in trials["world_model"]["execute_1"]}
     assert patients <= set(manifest["splits"]["train"]["patients"]) and patients
     assert "**Training patients**" in (train / "navigation.md").read_text()
+
+
+@pytest.mark.parametrize("tau", ["0", "-0.1", "nan"])
+def test_a_bad_tau_is_one_line_and_exit_2(tmp_path, capsys, tau):
+    argv = ["eval-navigation", "--dataset", str(tmp_path), "--out", str(tmp_path)]
+    code = main(argv + ["--tau", tau])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and "tau" in err[0]
 
 
 def test_training_patients_with_other_goals_is_one_line_and_exit_2(tmp_path, capsys):

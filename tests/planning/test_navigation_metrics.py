@@ -11,6 +11,7 @@ from sono_drake.evaluation.navigation import (
     summarize,
     target_priors,
 )
+from sono_drake.planning.planner import PlanFollower
 
 
 def _trial(d0, success, actions, error):
@@ -66,6 +67,10 @@ def test_final_error_is_the_distance_to_the_nearest_view_position():
     record = _record(spec, Finished(), d_split_mm=10.0)
     assert record["final_error_mm"] == pytest.approx(10.0)
     assert record["group"] == "far" and record["actions"] == 7
+    assert "plans" not in record  # a baseline's trial: no planner
+    follower = PlanFollower(10, plans=4, kept=3)
+    record = _record(spec, Finished(), d_split_mm=10.0, follower=follower)
+    assert (record["plans"], record["plans_set_aside"]) == (4, 3)
 
 
 class _CountingEnv:
@@ -104,11 +109,15 @@ def test_closed_loop_plans_active_trials_together_and_executes_h_steps():
     config = PlannerConfig(
         sigma_translation_mm=0.0, sigma_rotation_deg=0.0, max_states=12
     )
-    run_planner_trials(specs, envs, imaginer, 0.05, 5, config, seed=0)
+    _, followers = run_planner_trials(specs, envs, imaginer, 0.05, 5, config, seed=0)
     assert envs[0].chunks == [2] and envs[1].chunks == [5, 2]
     # First iteration: both trials' 16 branches in one call; then only trial 1's.
     assert imaginer.batch_sizes[0] == 16
     assert imaginer.batch_sizes[-1] <= 8
+    # One plan for trial 0, two for trial 1, whose second plan (2 actions to the
+    # goal) is no shorter than what the followed one has left (2): set aside.
+    assert [f.plans for f in followers] == [1, 2]
+    assert [f.kept for f in followers] == [0, 1]
 
 
 def test_target_priors_average_the_training_views_of_each_target():
