@@ -43,8 +43,9 @@ Outputs (navigation.json last, so a failed run leaves nothing that looks
 complete): navigation.json (planner -> target -> "execute_<h>" -> "near" | "far" |
 "overall" -> {successes, trials, success_rate, actions_mean, actions_sd,
 final_error_mm_mean, final_error_mm_sd}; success_rate in %), navigation_trials.json
-(every trial; a planner's trials also count their planning iterations and the plans
-set aside for a followed one: ``plans``, ``plans_set_aside``),
+(every trial; a planner's trials also count their planning iterations, those that
+reached an imagined goal and the plans set aside for a followed one: ``plans``,
+``goal_plans``, ``plans_set_aside``),
 navigation_config.json (the resolved settings, planner config, tau and where it
 came from, d_split), navigation.md (beside the paper's Table II), navigation_paths.png
 (executed paths and imagined branches on the skin map) and navigation_success.png
@@ -333,7 +334,8 @@ def _make_env(
 
 def _record(spec: TrialSpec, env, d_split_mm: float, follower=None) -> dict:
     """One trial's outcome; with the planner's ``PlanFollower`` also its planning
-    iterations and how many of their plans were set aside (plan persistence)."""
+    iterations, how many reached an imagined goal and how many of their plans
+    were set aside (plan persistence)."""
     final = env.X_BP[:3, 3]
     error = np.linalg.norm(spec.X_BP_views[:, :3, 3] - final, axis=1).min()
     record = {
@@ -349,6 +351,7 @@ def _record(spec: TrialSpec, env, d_split_mm: float, follower=None) -> dict:
     }
     if follower is not None:
         record["plans"] = follower.plans
+        record["goal_plans"] = follower.goal_plans
         record["plans_set_aside"] = follower.kept
     return record
 

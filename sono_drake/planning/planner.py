@@ -418,9 +418,10 @@ class PlanFollower:
     actions: np.ndarray = field(default_factory=lambda: np.zeros((0, 4, 4)))
     followed: int = 0
     goal: bool = False
-    # Planning iterations seen, and those whose plan was set aside for the
-    # followed one.
+    # Planning iterations seen, those whose plan reached an imagined goal, and
+    # those whose plan was set aside for the followed one.
     plans: int = 0
+    goal_plans: int = 0
     kept: int = 0
 
     def choose(self, plan: Plan) -> np.ndarray:
@@ -428,6 +429,7 @@ class PlanFollower:
         ones, or ``plan``'s (which is then followed)."""
         self.plans += 1
         new_goal = plan.status == PlanStatus.GOAL_REACHED
+        self.goal_plans += new_goal
         if keeps_followed_plan(
             self.goal,
             len(self.actions),

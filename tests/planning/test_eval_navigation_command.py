@@ -121,6 +121,7 @@ def test_end_to_end_on_a_tiny_dataset_and_model(tmp_path, capsys):
     trials = json.loads((out / "navigation_trials.json").read_text())
     for record in trials["world_model"]["execute_1"] + trials["oracle"]["execute_5"]:
         assert 1 <= record["plans"] and 0 <= record["plans_set_aside"] < record["plans"]
+        assert 0 <= record["goal_plans"] <= record["plans"]
     assert all("plans" not in r for r in trials["greedy"]["execute_1"])
     # Same seed -> same trials, with one or two worker processes.
     again = tmp_path / "nav2"

@@ -68,9 +68,10 @@ def test_final_error_is_the_distance_to_the_nearest_view_position():
     assert record["final_error_mm"] == pytest.approx(10.0)
     assert record["group"] == "far" and record["actions"] == 7
     assert "plans" not in record  # a baseline's trial: no planner
-    follower = PlanFollower(10, plans=4, kept=3)
+    follower = PlanFollower(10, plans=5, goal_plans=4, kept=3)
     record = _record(spec, Finished(), d_split_mm=10.0, follower=follower)
-    assert (record["plans"], record["plans_set_aside"]) == (4, 3)
+    counts = record["plans"], record["goal_plans"], record["plans_set_aside"]
+    assert counts == (5, 4, 3)
 
 
 class _CountingEnv:
@@ -117,6 +118,7 @@ def test_closed_loop_plans_active_trials_together_and_executes_h_steps():
     # One plan for trial 0, two for trial 1, whose second plan (2 actions to the
     # goal) is no shorter than what the followed one has left (2): set aside.
     assert [f.plans for f in followers] == [1, 2]
+    assert [f.goal_plans for f in followers] == [1, 2]  # every plan reaches it
     assert [f.kept for f in followers] == [0, 1]
 
 
