@@ -45,7 +45,9 @@ complete): navigation.json (planner -> target -> "execute_<h>" -> "near" | "far"
 final_error_mm_mean, final_error_mm_sd}; success_rate in %), navigation_trials.json
 (every trial; a planner's trials also count their planning iterations, those that
 reached an imagined goal and the plans set aside for a followed one: ``plans``,
-``goal_plans``, ``plans_set_aside``),
+``goal_plans``, ``plans_set_aside``; and how their imagined branches ended:
+``branch_ends``, "goal", "limit" or the failed check of ``planning.planner.
+INVALID_CHECKS`` -> count),
 navigation_config.json (the resolved settings, planner config, tau and where it
 came from, d_split), navigation.md (beside the paper's Table II), navigation_paths.png
 (executed paths and imagined branches on the skin map) and navigation_success.png
@@ -353,6 +355,7 @@ def _record(spec: TrialSpec, env, d_split_mm: float, follower=None) -> dict:
         record["plans"] = follower.plans
         record["goal_plans"] = follower.goal_plans
         record["plans_set_aside"] = follower.kept
+        record["branch_ends"] = dict(sorted(follower.branch_ends.items()))
     return record
 
 

@@ -133,7 +133,19 @@ PLANNER_TIMING_SCHEMA = _object(
             "enum": list(PLAN_STATUSES),
             "description": "planning outcome",
         },
+        "kept_followed_plan": {
+            "type": "boolean",
+            "description": "the plan released this tick was set aside for the goal "
+            "plan being followed (plan persistence)",
+        },
         "branches": {"type": "integer", "description": "imagined branches"},
+        "branch_ends": {
+            "type": "array",
+            "items": {"type": "string"},
+            "description": "how each branch ended: goal, limit, or the check its "
+            "next imagined state failed (non_finite, skin_band, window, tilt, "
+            "volume, empty; skin: an unnamed skin check)",
+        },
         "reaching": {
             "type": "integer",
             "description": "branches that reached a predicted goal match",

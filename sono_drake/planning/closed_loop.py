@@ -176,6 +176,9 @@ class LoopPlan:
     # counted when its inputs were read.
     actions: np.ndarray = field(default_factory=lambda: np.zeros((0, 4, 4)))
     actions_at_plan: int = 0
+    # How each branch ended: "goal", "limit" or the check an invalid one failed
+    # (``planning.planner.INVALID_CHECKS``).
+    branch_ends: tuple = ()
 
 
 @dataclass(frozen=True)
@@ -594,6 +597,7 @@ class ClosedLoopPlanner:
                 np.zeros((0, 4, 4)) if hold else np.asarray(result.actions, float)
             ),
             actions_at_plan=int(state.actions),
+            branch_ends=tuple(b.invalid_check or str(b.end) for b in result.branches),
         )
 
     def _release(

@@ -28,8 +28,9 @@ One planning iteration for many trials at once (``plan``):
    (``SkinModel.valid_poses``: the face centre more than ``skin_band_mm`` off the
    skin or outside the abdomen window, the beam tilted beyond the dataset's limit
    plus ``tilt_tolerance_deg``, the face centre outside the label map's volume; or
-   the predicted presence all empty; or a non-finite value), or at ``max_states``
-   predicted states.  Finished branches leave the batch.
+   the predicted presence all empty; or a non-finite value; the check that failed
+   is kept as ``Branch.invalid_check``), or at ``max_states`` predicted states.
+   Finished branches leave the batch.
 4. Selection: among the branches that reached the goal, the one with the shortest
    predicted translational path from the current position to its goal match (paper
    Eq. (shortest branch)); ties go to the lowest final d_goal.  When no branch
@@ -80,6 +81,13 @@ class BranchEnd(StrEnum):
     GOAL = "goal"  # ended at its first predicted goal match
     INVALID = "invalid"  # ended just before an invalid predicted state
     LIMIT = "limit"  # reached max_states
+
+
+# Why an imagined state is invalid (``Branch.invalid_check``): a non-finite value,
+# SkinModel's checks in the order they are made (off the skin band, outside the
+# abdomen window, beam tilted past the limit, outside the label map), no organ
+# predicted; "skin" for a skin model that does not name its checks.
+INVALID_CHECKS = ("non_finite", "skin_band", "window", "tilt", "volume", "empty")
 
 
 @dataclass(frozen=True)
@@ -257,25 +265,44 @@ class SkinModel:
         self, X_CP: np.ndarray, skin_band_m: float, tilt_tolerance_rad: float
     ) -> np.ndarray:
         """(n,) bool: on the skin band, in the window, within tilt and volume."""
+        failed = self._failed(X_CP, skin_band_m, tilt_tolerance_rad)
+        return ~np.any(list(failed.values()), axis=0)
+
+    def failed_check(
+        self, X_CP: np.ndarray, skin_band_m: float, tilt_tolerance_rad: float
+    ) -> str | None:
+        """The first of ``valid_poses``' checks that the pose X_CP (4, 4) fails
+        (an ``INVALID_CHECKS`` name), None when it passes them all."""
+        failed = self._failed(X_CP, skin_band_m, tilt_tolerance_rad)
+        return next((name for name, bad in failed.items() if bad[0]), None)
+
+    def _failed(self, X_CP, skin_band_m, tilt_tolerance_rad) -> dict:
+        """{check name: (n,) bool failed}, in the order of INVALID_CHECKS."""
         X_BP = self.to_B(np.asarray(X_CP, float).reshape(-1, 4, 4))
-        ok = np.isfinite(X_BP).all(axis=(1, 2))
-        X_BP = np.where(ok[:, None, None], X_BP, np.eye(4))
+        finite = np.isfinite(X_BP).all(axis=(1, 2))
+        X_BP = np.where(finite[:, None, None], X_BP, np.eye(4))
         p = X_BP[:, :3, 3]
         closest, normals, distance = self.surface.closest_points(p)
         theta, height = self.surface.point_to_param(closest)
-        ok &= distance <= skin_band_m
-        ok &= (theta >= self.region["theta"][0]) & (theta <= self.region["theta"][1])
-        ok &= (height >= self.region["height"][0]) & (
-            height <= self.region["height"][1]
+        (theta_lo, theta_hi), (height_lo, height_hi) = (
+            self.region["theta"],
+            self.region["height"],
         )
         cos_tilt = np.einsum("ni,ni->n", X_BP[:, :3, 2], -normals)
-        ok &= np.arccos(np.clip(cos_tilt, -1, 1)) <= self.max_tilt_rad + (
-            tilt_tolerance_rad
-        )
+        tilt = np.arccos(np.clip(cos_tilt, -1, 1))
+        failed = {
+            "non_finite": ~finite,
+            "skin_band": distance > skin_band_m,
+            "window": (theta < theta_lo)
+            | (theta > theta_hi)
+            | (height < height_lo)
+            | (height > height_hi),
+            "tilt": tilt > self.max_tilt_rad + tilt_tolerance_rad,
+        }
         if self.volume_bounds_B is not None:
             lo, hi = self.volume_bounds_B
-            ok &= ((p >= lo) & (p <= hi)).all(axis=1)
-        return ok
+            failed["volume"] = ~((p >= lo) & (p <= hi)).all(axis=1)
+        return failed
 
     def project(self, X_CP: np.ndarray) -> np.ndarray:
         """Poses X_CP (n, 4, 4) moved onto the skin constraint the dataset's poses
@@ -366,6 +393,8 @@ class Branch:
     end: BranchEnd
     # Translational path length from the current pose to the last kept state (m).
     path_length_m: float
+    # For an INVALID end: the check its next state failed (INVALID_CHECKS).
+    invalid_check: str | None = None
 
     @property
     def reached_goal(self) -> bool:
@@ -423,6 +452,9 @@ class PlanFollower:
     plans: int = 0
     goal_plans: int = 0
     kept: int = 0
+    # How the imagined branches of those plans ended: "goal", "limit", or the
+    # check an invalid one failed (INVALID_CHECKS) -> count.
+    branch_ends: dict = field(default_factory=dict)
 
     def choose(self, plan: Plan) -> np.ndarray:
         """The relative actions to execute next: the followed plan's remaining
@@ -430,6 +462,9 @@ class PlanFollower:
         self.plans += 1
         new_goal = plan.status == PlanStatus.GOAL_REACHED
         self.goal_plans += new_goal
+        for branch in plan.branches:
+            end = branch.invalid_check or str(branch.end)
+            self.branch_ends[end] = self.branch_ends.get(end, 0) + 1
         if keeps_followed_plan(
             self.goal,
             len(self.actions),
@@ -738,6 +773,7 @@ def plan(
     kept_d: list[list] = [[] for _ in range(n_branches)]
     kept_presence: list[list] = [[] for _ in range(n_branches)]
     ends: list[BranchEnd | None] = [None] * n_branches
+    checks: list[str | None] = [None] * n_branches
     counts = np.zeros(n_branches, int)
 
     live = np.arange(n_branches)  # branch ids of the batch rows
@@ -783,6 +819,15 @@ def plan(
         keep_rows = end == _LIVE
         for row in np.flatnonzero(~keep_rows):
             ends[live[row]] = _END_NAMES[end[row]]
+        for row in np.flatnonzero(end == _INVALID):
+            k = first_invalid[row]
+            checks[live[row]] = _invalid_check(
+                problems[trial[row]].skin,
+                prediction.poses[row, k],
+                finite[row, k],
+                band,
+                tilt_tolerance,
+            )
         if not keep_rows.any():
             break
         # A_next = X_{s+K-1}^-1 X_{s+K} (with K = 1, X_{s+K-1} is the chunk's start).
@@ -795,10 +840,30 @@ def plan(
 
     return [
         _select(
-            problems[t], first, kept_poses, kept_d, kept_presence, ends, t, config, tau
+            problems[t],
+            first,
+            kept_poses,
+            kept_d,
+            kept_presence,
+            (ends, checks),
+            t,
+            config,
+            tau,
         )
         for t in range(T)
     ]
+
+
+def _invalid_check(skin, X_CP, finite: bool, band, tilt_tolerance) -> str:
+    """Why the predicted state at X_CP ended its branch (INVALID_CHECKS)."""
+    if not finite:
+        return "non_finite"
+    named = getattr(skin, "failed_check", None)
+    if named is None:
+        return (
+            "empty" if skin.valid_poses(X_CP[None], band, tilt_tolerance)[0] else "skin"
+        )
+    return named(X_CP, band, tilt_tolerance) or "empty"
 
 
 def _path_length(p0: np.ndarray, poses: np.ndarray) -> float:
@@ -822,9 +887,10 @@ def _observed_goal_distance(problem: PlanningProblem) -> float:
 
 
 def _select(
-    problem, first, kept_poses, kept_d, kept_presence, ends, t, config, tau
+    problem, first, kept_poses, kept_d, kept_presence, ends_checks, t, config, tau
 ) -> Plan:
     """Build the branches of trial t and choose (module docstring, step 4)."""
+    ends, checks = ends_checks
     C = config.candidates
     near = config.fallback_tau_scale * tau
     prior_radius = config.prior_radius_mm * 1e-3
@@ -845,6 +911,7 @@ def _select(
                 presence=presence,
                 end=ends[b] or BranchEnd.LIMIT,
                 path_length_m=_path_length(p0, poses),
+                invalid_check=checks[b],
             )
         )
     prior = problem.prior_C

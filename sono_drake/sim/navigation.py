@@ -314,6 +314,16 @@ def _or_nan(value) -> float:
 
 
 # ---- summary ----------------------------------------------------------------------
+def _branch_ends(records) -> dict[str, int]:
+    """End name -> count over the branches of every plan computed in the loop."""
+    counts: dict[str, int] = {}
+    for record in records:
+        if record.planned and record.plan is not None:
+            for end in record.plan.branch_ends:
+                counts[end] = counts.get(end, 0) + 1
+    return dict(sorted(counts.items()))
+
+
 def summarize_navigation(traces: NavigationTraces, handles, setup, scenario) -> dict:
     """summary.json's content (module docstring)."""
     from sono_drake.control.hybrid_force_position import STATUS_INDEX, SafetyEvent
@@ -353,6 +363,9 @@ def summarize_navigation(traces: NavigationTraces, handles, setup, scenario) -> 
         "plans": int(final_state[3]) if final_state is not None else 0,
         # Plans set aside for the goal plan being followed (plan persistence).
         "plans_set_aside": int(sum(r.kept for r in records)),
+        # How the imagined branches of every plan ended ("goal", "limit" or the
+        # failed check, planning.planner.INVALID_CHECKS) -> count.
+        "branch_ends": _branch_ends(records),
         "final_d_goal": (
             None
             if final_state is None or not np.isfinite(final_state[2])

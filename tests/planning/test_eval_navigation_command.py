@@ -48,6 +48,7 @@ def test_end_to_end_on_a_tiny_dataset_and_model(tmp_path, capsys):
 
     from sono_drake.anatomy.synthetic import write_cohort
     from sono_drake.data.build import DatasetConfig, build_dataset
+    from sono_drake.planning.planner import INVALID_CHECKS
     from sono_drake.trajectories.paths import PathConfig
 
     cohort, dataset, cache = tmp_path / "c", tmp_path / "d", str(tmp_path / "s")
@@ -122,6 +123,9 @@ def test_end_to_end_on_a_tiny_dataset_and_model(tmp_path, capsys):
     for record in trials["world_model"]["execute_1"] + trials["oracle"]["execute_5"]:
         assert 1 <= record["plans"] and 0 <= record["plans_set_aside"] < record["plans"]
         assert 0 <= record["goal_plans"] <= record["plans"]
+        # Every plan's 8 branches ended one way or another.
+        assert sum(record["branch_ends"].values()) == 8 * record["plans"]
+        assert set(record["branch_ends"]) <= {"goal", "limit", *INVALID_CHECKS}
     assert all("plans" not in r for r in trials["greedy"]["execute_1"])
     # Same seed -> same trials, with one or two worker processes.
     again = tmp_path / "nav2"

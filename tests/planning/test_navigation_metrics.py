@@ -68,10 +68,12 @@ def test_final_error_is_the_distance_to_the_nearest_view_position():
     assert record["final_error_mm"] == pytest.approx(10.0)
     assert record["group"] == "far" and record["actions"] == 7
     assert "plans" not in record  # a baseline's trial: no planner
-    follower = PlanFollower(10, plans=5, goal_plans=4, kept=3)
+    ends = {"skin_band": 30, "goal": 10}
+    follower = PlanFollower(10, plans=5, goal_plans=4, kept=3, branch_ends=ends)
     record = _record(spec, Finished(), d_split_mm=10.0, follower=follower)
     counts = record["plans"], record["goal_plans"], record["plans_set_aside"]
     assert counts == (5, 4, 3)
+    assert record["branch_ends"] == {"goal": 10, "skin_band": 30}
 
 
 class _CountingEnv:

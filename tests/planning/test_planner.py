@@ -82,6 +82,70 @@ def test_invalid_states_end_branches_just_before_them():
         assert result.branches[j].end == BranchEnd.INVALID
         assert len(result.branches[j].poses) == 2
     assert result.branches[0].end == BranchEnd.LIMIT
+    # Why: the wall is the skin's (a skin model that does not name its checks),
+    # nothing present is "empty"; branches that did not end invalid have none.
+    assert result.branches[2].invalid_check == "skin"
+    assert result.branches[4].invalid_check == "empty"
+    assert result.branches[0].invalid_check is None
+    # A trial's follower tallies every plan's branch ends: +x and the two -y
+    # diagonal / -y branches run to the limit (0, 6, 7), the three toward +y meet
+    # the wall (1, 2, 3: the -x +y diagonal meets it at the same step as the
+    # empty region), the -x ones find nothing present (4, 5).
+    follower = PlanFollower(10)
+    follower.choose(result)
+    follower.choose(result)
+    assert follower.branch_ends == {"limit": 6, "skin": 6, "empty": 4}
+
+
+class _PlaneSurface:
+    """The skin z = 0 of B, outward normal +z; (theta, height) = (x, y)."""
+
+    def closest_points(self, p):
+        closest = p * np.array([1.0, 1.0, 0.0])
+        normals = np.repeat([[0.0, 0.0, 1.0]], len(p), 0)
+        return closest, normals, np.abs(p[:, 2])
+
+    def point_to_param(self, points):
+        return points[:, 0], points[:, 1]
+
+
+def test_skin_model_names_the_check_a_pose_fails():
+    from sono_drake.imaging.poses import rotation_matrix_from_vector
+    from sono_drake.planning.planner import SkinModel
+
+    skin = SkinModel(
+        X_CB=np.eye(4),
+        surface=_PlaneSurface(),
+        region={"theta": (-0.1, 0.1), "height": (-0.1, 0.1)},
+        max_tilt_rad=np.deg2rad(30.0),
+        volume_bounds_B=np.array([[-0.05, -0.05, -0.2], [0.05, 0.05, 0.2]]),
+    )
+
+    def pose(x=0.0, y=0.0, z=0.0, tilt_deg=0.0):
+        X = np.eye(4)  # beam z_P along -z: into the body
+        X[:3, :3] = rotation_matrix_from_vector(
+            [np.deg2rad(tilt_deg), 0.0, 0.0]
+        ) @ np.diag([1.0, -1.0, -1.0])
+        X[:3, 3] = [x, y, z]
+        return X
+
+    cases = {
+        None: pose(),
+        "skin_band": pose(z=0.02),  # 20 mm off the skin, band 10 mm
+        "window": pose(x=0.2),
+        "tilt": pose(tilt_deg=40.0),  # limit 30 + tolerance 5
+        "volume": pose(x=0.08),  # inside the window, outside the label map
+        "non_finite": np.full((4, 4), np.nan),
+    }
+    band, tolerance = 0.01, np.deg2rad(5.0)
+    for expected, X in cases.items():
+        assert skin.failed_check(X, band, tolerance) == expected
+    valid = skin.valid_poses(np.stack(list(cases.values())), band, tolerance)
+    np.testing.assert_array_equal(valid, [True] + [False] * 5)
+    # Checks come in order: a pose off the band AND outside the window is
+    # reported off the band; within the tilt tolerance it is valid.
+    assert skin.failed_check(pose(x=0.2, z=0.02), band, tolerance) == "skin_band"
+    assert skin.failed_check(pose(tilt_deg=33.0), band, tolerance) is None
 
 
 def test_finished_branches_leave_the_batch():

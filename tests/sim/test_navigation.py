@@ -108,6 +108,12 @@ def test_run_writes_its_outputs_and_summary(default_run):
     assert summary["force"]["scanning_mean_n"] == pytest.approx(6.0, abs=1.0)
     assert summary["planner"]["compute_ms_median"] > 0
     assert not summary["safety"]["safety_stop"]
+    # Every plan's 8 branches ended one of the named ways.
+    from sono_drake.planning.planner import INVALID_CHECKS
+
+    ends = summary["branch_ends"]
+    assert summary["plans"] >= 1 and sum(ends.values()) == 8 * summary["plans"]
+    assert set(ends) <= {"goal", "limit", *INVALID_CHECKS}
 
 
 def test_mcap_has_the_topics_schemas_and_monotone_times(default_run):
@@ -130,7 +136,11 @@ def test_mcap_has_the_topics_schemas_and_monotone_times(default_run):
                 decoded += 1
             else:
                 assert channel.message_encoding == "json"
-                assert isinstance(json.loads(message.data), dict)
+                data = json.loads(message.data)
+                assert isinstance(data, dict)
+                if channel.topic == "/planner/timing":
+                    assert len(data["branch_ends"]) == data["branches"]
+                    assert data["reaching"] == data["branch_ends"].count("goal")
     assert schemas == EXPECTED_TOPICS
     for topic, stamps in times.items():
         assert all(b >= a for a, b in zip(stamps, stamps[1:], strict=False)), topic

@@ -207,7 +207,8 @@ class McapRecorder(LeafSystem):
                 "status": record.status,
                 "kept_followed_plan": bool(record.kept),
                 "branches": len(plan.branch_paths_B) if plan else 0,
-                "reaching": 0 if plan is None else int(plan.status == "GOAL_REACHED"),
+                "branch_ends": list(plan.branch_ends) if plan else [],
+                "reaching": 0 if plan is None else plan.branch_ends.count("goal"),
                 "chosen_length_mm": None if plan is None else 1e3 * plan.length_m,
             },
         )
