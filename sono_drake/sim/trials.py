@@ -226,6 +226,10 @@ def summarize_trials(rows: list[dict]) -> dict:
         r["compute_ms_median"] for r in done if r["compute_ms_median"] is not None
     ]
     latency_max = [r["compute_ms_max"] for r in done if r["compute_ms_max"] is not None]
+    ends: dict[str, int] = {}
+    for r in done:
+        for end, count in r.get("branch_ends", {}).items():
+            ends[end] = ends.get(end, 0) + count
     return {
         "trials": len(rows),
         "completed": len(done),
@@ -254,6 +258,9 @@ def summarize_trials(rows: list[dict]) -> dict:
             if done
             else None
         ),
+        # How the imagined branches of every plan ended ("goal", "limit" or the
+        # failed validity check) -> count, summed over the trials.
+        "branch_ends": dict(sorted(ends.items())),
     }
 
 
@@ -289,6 +296,10 @@ def trial_row(spec: TrialSpec, result) -> dict:
         real_time_factor_excluding_planner=timing["real_time_factor_excluding_planner"],
         simulated_s=timing["simulated_s"],
         wall_s=timing["wall_s"],
+        plans=int(result.get("plans", 0)),
+        plans_set_aside=int(result.get("plans_set_aside", 0)),
+        # A trial folder reused from before branch ends were counted has none.
+        branch_ends=dict(result.get("branch_ends", {})),
     )
     return row
 
@@ -401,6 +412,15 @@ def trials_markdown(result: dict) -> str:
             f"{_cell(s['real_time_factor_median'], '.2f')} "
             f"({_cell(s['real_time_factor_excluding_planner_median'], '.2f')}) |"
         )
+    lines += ["", "Imagined branches, how they ended (% of all plans' branches):", ""]
+    for name, s in result["summary"].items():
+        ends = s.get("branch_ends") or {}
+        total = sum(ends.values())
+        shares = ", ".join(
+            f"{end} {100 * count / total:.1f}"
+            for end, count in sorted(ends.items(), key=lambda item: -item[1])
+        )
+        lines.append(f"- {name}: {shares or 'n/a'} ({total} branches)")
     lines += [
         "",
         "| trial | target | patient | start | outcome | actions | final error mm | "

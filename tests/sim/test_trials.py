@@ -53,6 +53,13 @@ def test_a_tiny_trial_run_writes_tables_and_resumes(tmp_path, phantom_cache):
     assert all(r["actions"] <= 2 for r in rows)
     table = (tmp_path / "trials.md").read_text()
     assert "| overall |" in table and "14/19" in table
+    # Each trial's branch ends (8 per plan) and their sum over the trials.
+    for r in rows:
+        assert r["plans"] >= 1
+        assert sum(r["branch_ends"].values()) == 8 * r["plans"]
+    overall = result["summary"]["overall"]["branch_ends"]
+    assert sum(overall.values()) == 8 * sum(r["plans"] for r in rows)
+    assert "- overall: " in table and f"({sum(overall.values())} branches)" in table
     stored = json.loads((tmp_path / "trials.json").read_text())
     assert stored["trials"] == rows
     stamps = {
