@@ -336,8 +336,8 @@ def _make_env(
 
 def _record(spec: TrialSpec, env, d_split_mm: float, follower=None) -> dict:
     """One trial's outcome; with the planner's ``PlanFollower`` also its planning
-    iterations, how many reached an imagined goal and how many of their plans
-    were set aside (plan persistence)."""
+    iterations, how many reached an imagined goal, how many of their plans were
+    set aside (plan persistence) and how their imagined branches ended."""
     final = env.X_BP[:3, 3]
     error = np.linalg.norm(spec.X_BP_views[:, :3, 3] - final, axis=1).min()
     record = {
@@ -374,7 +374,7 @@ def run_planner_trials(
 
     Returns {trial index: [first plan's branch poses (n, 4, 4) in C]} for the
     trials in ``keep_branches`` (for pictures), and each trial's ``PlanFollower``
-    (its counts of plans and of plans set aside).
+    (its counts of plans, goal plans, plans set aside and branch ends).
     """
     from sono_drake.planning.planner import PlanFollower, plan
 

@@ -597,7 +597,7 @@ class ClosedLoopPlanner:
                 np.zeros((0, 4, 4)) if hold else np.asarray(result.actions, float)
             ),
             actions_at_plan=int(state.actions),
-            branch_ends=tuple(b.invalid_check or str(b.end) for b in result.branches),
+            branch_ends=tuple(b.end_name for b in result.branches),
         )
 
     def _release(

@@ -61,6 +61,7 @@ dataset stores and the model sees); ``SkinModel`` maps to B for the skin checks.
 
 from __future__ import annotations
 
+from collections import Counter
 from dataclasses import asdict, dataclass, field
 from enum import StrEnum
 
@@ -400,6 +401,11 @@ class Branch:
     def reached_goal(self) -> bool:
         return self.end == BranchEnd.GOAL
 
+    @property
+    def end_name(self) -> str:
+        """ "goal", "limit", or the check that ended an invalid branch."""
+        return self.invalid_check or str(self.end)
+
 
 @dataclass
 class Plan:
@@ -454,7 +460,7 @@ class PlanFollower:
     kept: int = 0
     # How the imagined branches of those plans ended: "goal", "limit", or the
     # check an invalid one failed (INVALID_CHECKS) -> count.
-    branch_ends: dict = field(default_factory=dict)
+    branch_ends: Counter = field(default_factory=Counter)
 
     def choose(self, plan: Plan) -> np.ndarray:
         """The relative actions to execute next: the followed plan's remaining
@@ -462,9 +468,7 @@ class PlanFollower:
         self.plans += 1
         new_goal = plan.status == PlanStatus.GOAL_REACHED
         self.goal_plans += new_goal
-        for branch in plan.branches:
-            end = branch.invalid_check or str(branch.end)
-            self.branch_ends[end] = self.branch_ends.get(end, 0) + 1
+        self.branch_ends.update(branch.end_name for branch in plan.branches)
         if keeps_followed_plan(
             self.goal,
             len(self.actions),
@@ -845,7 +849,8 @@ def plan(
             kept_poses,
             kept_d,
             kept_presence,
-            (ends, checks),
+            ends,
+            checks,
             t,
             config,
             tau,
@@ -887,10 +892,9 @@ def _observed_goal_distance(problem: PlanningProblem) -> float:
 
 
 def _select(
-    problem, first, kept_poses, kept_d, kept_presence, ends_checks, t, config, tau
+    problem, first, kept_poses, kept_d, kept_presence, ends, checks, t, config, tau
 ) -> Plan:
     """Build the branches of trial t and choose (module docstring, step 4)."""
-    ends, checks = ends_checks
     C = config.candidates
     near = config.fallback_tau_scale * tau
     prior_radius = config.prior_radius_mm * 1e-3

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import sys
 import time
+from collections import Counter
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -316,11 +317,12 @@ def _or_nan(value) -> float:
 # ---- summary ----------------------------------------------------------------------
 def _branch_ends(records) -> dict[str, int]:
     """End name -> count over the branches of every plan computed in the loop."""
-    counts: dict[str, int] = {}
-    for record in records:
-        if record.planned and record.plan is not None:
-            for end in record.plan.branch_ends:
-                counts[end] = counts.get(end, 0) + 1
+    counts = Counter(
+        end
+        for record in records
+        if record.planned and record.plan is not None
+        for end in record.plan.branch_ends
+    )
     return dict(sorted(counts.items()))
 
 

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import json
 import math
+from collections import Counter
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -226,10 +227,7 @@ def summarize_trials(rows: list[dict]) -> dict:
         r["compute_ms_median"] for r in done if r["compute_ms_median"] is not None
     ]
     latency_max = [r["compute_ms_max"] for r in done if r["compute_ms_max"] is not None]
-    ends: dict[str, int] = {}
-    for r in done:
-        for end, count in r.get("branch_ends", {}).items():
-            ends[end] = ends.get(end, 0) + count
+    ends = sum((Counter(r.get("branch_ends", {})) for r in done), Counter())
     return {
         "trials": len(rows),
         "completed": len(done),
@@ -414,7 +412,7 @@ def trials_markdown(result: dict) -> str:
         )
     lines += ["", "Imagined branches, how they ended (% of all plans' branches):", ""]
     for name, s in result["summary"].items():
-        ends = s.get("branch_ends") or {}
+        ends = s["branch_ends"]
         total = sum(ends.values())
         shares = ", ".join(
             f"{end} {100 * count / total:.1f}"
