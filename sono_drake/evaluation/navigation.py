@@ -379,7 +379,10 @@ def run_planner_trials(
     from sono_drake.planning.planner import PlanFollower, plan
 
     kept: dict[int, list] = {}
-    followers = [PlanFollower(config.persist_actions) for _ in envs]
+    followers = [
+        PlanFollower(config.persist_actions, config.persist_fallback_actions)
+        for _ in envs
+    ]
     iteration = 0
     while True:
         active = [i for i, env in enumerate(envs) if not env.done]

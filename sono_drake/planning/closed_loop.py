@@ -616,6 +616,7 @@ class ClosedLoopPlanner:
             new.status == PlanStatus.GOAL_REACHED,
             len(new.actions) - (actions - new.actions_at_plan),
             self.config.persist_actions,
+            self.config.persist_fallback_actions,
         )
         return (active, True) if keep else (new, False)
 

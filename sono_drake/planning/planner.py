@@ -12,7 +12,9 @@ One planning iteration for many trials at once (``plan``):
    centre (angles 2 pi c / C from the probe's lateral axis projected onto the
    plane), plus the same noise.  Extension (``spread_candidates`` S > 0; 0 is the
    paper): mid-trial the last S of the C candidates are such spread translations
-   (S directions) instead of the last action, so a plan can turn.  The noise comes
+   (S directions) instead of the last action, so a plan can turn; optionally
+   (``turn_candidates``, off) some more are the last action turned about one probe
+   axis by ``turn_deg``.  The noise comes
    from one numpy Generator seeded by ``random_seed`` and the call's ``seed``, so a
    plan is deterministic for a seed.
 2. Rollout: each candidate is an independent branch rolled out in K-step chunks;
@@ -53,7 +55,9 @@ One planning iteration for many trials at once (``plan``):
 5. Plan persistence (``persist_actions``, on by default; between iterations, so
    the caller keeps it: ``PlanFollower``, ``keeps_followed_plan``): a goal plan
    is followed for up to that many executed actions unless a newer plan reaches
-   an imagined goal in fewer actions than it has left.
+   an imagined goal in fewer actions than it has left; with
+   ``persist_fallback_actions`` a fallback plan (NO_GOAL_REACHED) is followed for
+   up to that many unless a newer plan reaches an imagined goal.
 
 Frames: the planner works in each patient's canonical frame C (the frame the
 dataset stores and the model sees); ``SkinModel`` maps to B for the skin checks.
@@ -116,6 +120,16 @@ class PlannerConfig:
     # 4 (half of C) measured best on the test patients
     # (docs/results/navigation_planner_tuning.md).
     spread_candidates: int = 4
+    # Extension (0 = off, the paper): mid-trial, this many further candidates
+    # (just before the spread ones) are the last action turned by turn_deg about
+    # one probe axis, in the order +z, -z (twist about the beam), +x, -x, +y, -y
+    # (tilts), plus the noise: a view is its position AND its beam's tilt and
+    # twist, and the noise alone turns the probe by little.  Validation cohort,
+    # h = 1: 2 at 5 deg 146 of 160, at 10 deg 140, against 144 off: level, so off
+    # (docs/results/navigation_fallback_persistence.md).
+    turn_candidates: int = 0
+    # The turn of each turn candidate (deg).
+    turn_deg: float = 5.0
     # Extension (1 = the paper): an imagined state matches the goal when its
     # d_goal <= imagined_tau_scale * tau (tau: the observed-match threshold).
     # 0.5: the learned model imagines goal matches that the observation then
@@ -179,6 +193,14 @@ class PlannerConfig:
     # Held-out validation patients (a second synthetic cohort, neither training
     # nor test; docs/results/navigation_plan_persistence.md): 10 measured best.
     persist_actions: int = 10
+    # Extension (0 = off, the paper): fallback persistence.  A plan that reaches no
+    # imagined goal (the fallback) is followed for up to this many executed
+    # actions unless a newer plan reaches an imagined goal: at h = 1 each fallback
+    # otherwise lasts one action, and successive fallbacks need not point the same
+    # way.  Validation cohort, h = 1, two seeds (320 trials): 3 measured best
+    # (294 successes; 2: 291, 6 on one seed only: 147 of 160; off: 276)
+    # (docs/results/navigation_fallback_persistence.md).
+    persist_fallback_actions: int = 3
     # Seeds the candidate noise (combined with the per-call seed).
     random_seed: int = 0
 
@@ -191,6 +213,11 @@ class PlannerConfig:
             raise ValueError(
                 f"PlannerConfig.persist_actions >= 0: {self.persist_actions}"
             )
+        if self.persist_fallback_actions < 0:
+            raise ValueError(
+                "PlannerConfig.persist_fallback_actions >= 0: "
+                f"{self.persist_fallback_actions}"
+            )
         for name in (
             "sigma_translation_mm",
             "sigma_rotation_deg",
@@ -200,6 +227,7 @@ class PlannerConfig:
             "prior_radius_mm",
             "prior_progress_tau_scale",
             "prior_goal_radius_mm",
+            "turn_deg",
         ):
             value = getattr(self, name)
             if not np.isfinite(value) or value < 0:
@@ -208,6 +236,11 @@ class PlannerConfig:
             raise ValueError(
                 "PlannerConfig.spread_candidates must lie in [0, candidates]: "
                 f"{self.spread_candidates}"
+            )
+        if not 0 <= self.turn_candidates <= self.candidates - self.spread_candidates:
+            raise ValueError(
+                "PlannerConfig.turn_candidates must lie in [0, candidates - "
+                f"spread_candidates]: {self.turn_candidates}"
             )
         if not (np.isfinite(self.imagined_tau_scale) and self.imagined_tau_scale > 0):
             raise ValueError(
@@ -232,6 +265,7 @@ class PlannerConfig:
                 "prior_radius_mm": 0.0,
                 "prior_goal_radius_mm": 0.0,
                 "persist_actions": 0,
+                "persist_fallback_actions": 0,
                 **overrides,
             }
         )
@@ -428,16 +462,22 @@ def keeps_followed_plan(
     new_goal: bool,
     new_left: int,
     limit: int,
+    fallback_limit: int = 0,
 ) -> bool:
-    """Plan persistence (``PlannerConfig.persist_actions`` = ``limit``): whether to
-    go on with the plan being followed rather than switch to a new plan.
+    """Plan persistence (``PlannerConfig.persist_actions`` = ``limit``,
+    ``persist_fallback_actions`` = ``fallback_limit``): whether to go on with the
+    plan being followed rather than switch to a new plan.
 
     Args:
         followed_goal: the followed plan reached an imagined goal.
         left: its actions not yet executed; followed: those already executed.
         new_goal: the new plan reaches an imagined goal, in ``new_left`` actions.
     """
-    if limit <= 0 or not followed_goal or left <= 0 or followed >= limit:
+    if left <= 0:
+        return False
+    if not followed_goal:
+        return followed < fallback_limit and not new_goal
+    if followed >= limit:
         return False
     return not (new_goal and new_left < left)
 
@@ -448,6 +488,7 @@ class PlanFollower:
     actions to execute (``choose``), told what was executed (``executed``)."""
 
     limit: int
+    fallback_limit: int = 0
     # The followed plan's actions not yet executed (n, 4, 4), and how many of it
     # were executed.
     actions: np.ndarray = field(default_factory=lambda: np.zeros((0, 4, 4)))
@@ -476,6 +517,7 @@ class PlanFollower:
             new_goal,
             len(plan.actions),
             self.limit,
+            self.fallback_limit,
         ):
             self.kept += 1
             return self.actions
@@ -736,6 +778,15 @@ def candidate_actions(
         directions = problem.skin.tangent_directions(problem.current_pose, spread)
         base[C - spread :] = 0.0
         base[C - spread :, :3] = config.nominal_step_mm * directions
+    turn = 0 if spread == C else config.turn_candidates
+    if turn:
+        # Turn c about axis (z, z, x, x, y, y, ...)[c], sign (+, -, +, -, ...)[c].
+        turns = np.zeros((turn, 6))
+        turns[np.arange(turn), 3 + np.resize([2, 2, 0, 0, 1, 1], turn)] = np.deg2rad(
+            config.turn_deg
+        ) * np.resize([1.0, -1.0], turn)
+        rows = slice(C - spread - turn, C - spread)
+        base[rows] = encode_actions(decode_actions(base[rows]) @ decode_actions(turns))
     return base + noise
 
 

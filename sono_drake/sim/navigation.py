@@ -167,8 +167,9 @@ def planner_config_for(scenario):
         overrides["candidates"] = nav.candidates
     if nav.max_states:
         overrides["max_states"] = nav.max_states
-    if nav.persist_actions >= 0:
-        overrides["persist_actions"] = nav.persist_actions
+    for name in ("persist_actions", "persist_fallback_actions"):
+        if getattr(nav, name) >= 0:
+            overrides[name] = getattr(nav, name)
     return replace(PlannerConfig(random_seed=scenario.random_seed), **overrides)
 
 

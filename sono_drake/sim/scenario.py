@@ -360,6 +360,9 @@ class NavigationConfig:
     max_states: int = 0
     # Plan persistence (PlannerConfig.persist_actions): -1 = its default, 0 = off.
     persist_actions: int = -1
+    # Fallback persistence (PlannerConfig.persist_fallback_actions): -1 = its
+    # default, 0 = off.
+    persist_fallback_actions: int = -1
     # Torch threads of the planner (1: deterministic and one core).
     torch_threads: int = 1
     # Simulated seconds the trial goes on after it ends (goal, no goal, safety).
@@ -393,11 +396,12 @@ class NavigationConfig:
             )
         if self.candidates < 0 or self.max_states < 0 or self.torch_threads < 0:
             raise ValueError("candidates, max_states, torch_threads must be >= 0")
-        if self.persist_actions < -1:
-            raise ValueError(
-                "persist_actions must be >= 0, or -1 for the planner's default, "
-                f"got {self.persist_actions}"
-            )
+        for name in ("persist_actions", "persist_fallback_actions"):
+            if getattr(self, name) < -1:
+                raise ValueError(
+                    f"{name} must be >= 0, or -1 for the planner's default, "
+                    f"got {getattr(self, name)}"
+                )
         _check_range(self, "hold_after_end", 0.0, 60.0)
 
     @property

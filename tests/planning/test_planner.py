@@ -219,6 +219,27 @@ def test_spread_candidates_let_a_plan_turn_around():
     np.testing.assert_allclose(turning.poses[-1][:3, 3], [-0.0135, 0, 0], atol=1e-12)
 
 
+def test_turn_candidates_turn_the_last_action_about_the_probe_axes():
+    # Last action: 4.5 mm along +x.  With 2 spread and 4 turn candidates, 0..1
+    # follow it, 2..5 are it turned by +10, -10 deg about z and +10, -10 deg
+    # about x (a rotation after the step: the translation stays), 6..7 spread.
+    last = np.array([4.5, 0.0, 0.0, 0.0, 0.0, 0.0])
+    config = replace(EXACT, spread_candidates=2, turn_candidates=4, turn_deg=10.0)
+    (result,) = plan([start_problem(last_action=last)], ScriptedImaginer(), TAU, config)
+    first = np.stack([b.first_action for b in result.branches])
+    np.testing.assert_allclose(first[:2], np.repeat(last[None], 2, 0))
+    np.testing.assert_allclose(first[2:6, :3], np.repeat(last[None, :3], 4, 0))
+    a = np.deg2rad(10.0)
+    np.testing.assert_allclose(
+        first[2:6, 3:], [[0, 0, a], [0, 0, -a], [a, 0, 0], [-a, 0, 0]], atol=1e-12
+    )
+    np.testing.assert_allclose(first[6:, :2], [[4.5, 0], [-4.5, 0]], atol=1e-12)
+    # At a trial's start (no last action) every candidate is spread, none turned.
+    (start,) = plan([start_problem()], ScriptedImaginer(), TAU, config)
+    first = np.stack([b.first_action for b in start.branches])
+    np.testing.assert_allclose(first[:, 3:], 0.0, atol=1e-12)
+
+
 def test_imagined_tau_scale_loosens_the_imagined_goal_test():
     # Every scripted "far" state has 0 < d_goal; with tau scaled up past it, each
     # branch matches at its first predicted state.
@@ -234,7 +255,13 @@ def test_imagined_tau_scale_loosens_the_imagined_goal_test():
 
 @pytest.mark.parametrize(
     "field, value",
-    [("spread_candidates", 9), ("spread_candidates", -1), ("imagined_tau_scale", 0)],
+    [
+        ("spread_candidates", 9),
+        ("spread_candidates", -1),
+        ("imagined_tau_scale", 0),
+        ("turn_candidates", 5),
+        ("turn_deg", -1.0),
+    ],
 )
 def test_bad_planner_settings_raise(field, value):
     with pytest.raises(ValueError, match=field):
@@ -419,6 +446,30 @@ def test_a_followed_goal_plan_gives_way_only_to_a_shorter_goal_plan():
     with pytest.raises(ValueError, match="persist_actions"):
         PlannerConfig(persist_actions=-1)
     assert PlannerConfig.paper().persist_actions == 0
+
+
+def test_a_followed_fallback_plan_gives_way_to_any_goal_plan():
+    # (followed reached a goal, left, followed, new reaches a goal, new left,
+    # limit, fallback limit)
+    assert keeps_followed_plan(False, 5, 1, False, 9, 10, 3)  # no goal: keep
+    assert not keeps_followed_plan(False, 5, 1, True, 9, 10, 3)  # a goal: switch
+    assert not keeps_followed_plan(False, 5, 3, False, 9, 10, 3)  # long enough
+    assert not keeps_followed_plan(False, 0, 1, False, 9, 10, 3)  # run out
+    assert not keeps_followed_plan(False, 5, 1, False, 9, 10, 0)  # off
+    # The goal-plan rule is the fallback limit's own business.
+    assert not keeps_followed_plan(True, 5, 10, False, 9, 10, 20)
+    follower = PlanFollower(limit=10, fallback_limit=2)
+    none, goal = PlanStatus.NO_GOAL_REACHED, PlanStatus.GOAL_REACHED
+    # Three fallback plans in a row: the first is followed for 2 actions, then the
+    # third takes over; a goal plan takes over from a fallback at once.
+    sequence = [(none, 100, 100), (none, 200, 101), (none, 300, 300), (goal, 400, 400)]
+    for status, mark, executed in sequence:
+        assert follower.choose(_marked_plan(status, mark, 5))[0, 0, 3] == executed
+        follower.executed(1)
+    assert follower.kept == 1
+    with pytest.raises(ValueError, match="persist_fallback_actions"):
+        PlannerConfig(persist_fallback_actions=-1)
+    assert PlannerConfig.paper(persist_actions=10).persist_fallback_actions == 0
 
 
 def _marked_plan(status: PlanStatus, mark: int, n: int) -> Plan:

@@ -285,6 +285,16 @@ def test_the_scenario_sets_the_planners_persistence():
     assert replace(off, persist_actions=default.persist_actions) == default
     with pytest.raises(ValueError, match="persist_actions"):
         fast_scenario(text="{navigation: {persist_actions: -2}}")
+    fallback = planner_config_for(
+        fast_scenario(text="{navigation: {persist_fallback_actions: 7}}")
+    )
+    assert fallback.persist_fallback_actions == 7
+    assert (
+        replace(fallback, persist_fallback_actions=default.persist_fallback_actions)
+        == default
+    )
+    with pytest.raises(ValueError, match="persist_fallback_actions"):
+        fast_scenario(text="{navigation: {persist_fallback_actions: -2}}")
 
 
 def test_periods_must_be_multiples_of_the_plant_step():
