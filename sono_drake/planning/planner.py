@@ -209,15 +209,9 @@ class PlannerConfig:
             raise ValueError(f"PlannerConfig.candidates >= 1: {self.candidates}")
         if self.max_states < 1:
             raise ValueError(f"PlannerConfig.max_states >= 1: {self.max_states}")
-        if self.persist_actions < 0:
-            raise ValueError(
-                f"PlannerConfig.persist_actions >= 0: {self.persist_actions}"
-            )
-        if self.persist_fallback_actions < 0:
-            raise ValueError(
-                "PlannerConfig.persist_fallback_actions >= 0: "
-                f"{self.persist_fallback_actions}"
-            )
+        for name in ("persist_actions", "persist_fallback_actions"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"PlannerConfig.{name} >= 0: {getattr(self, name)}")
         for name in (
             "sigma_translation_mm",
             "sigma_rotation_deg",
