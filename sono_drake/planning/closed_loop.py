@@ -100,6 +100,14 @@ TERMINAL_MODES = (
 )
 
 
+# The most the array direction may turn about the probe axis from the start pose's
+# (rad): short of half a turn, where ``twist_angle`` wraps.  The dataset's expert
+# trajectories turn the probe up to 177 deg from their start (20 % of them beyond
+# 100 deg, the earlier bound, at which the phantom trials' failing pancreas trials
+# sat; docs/results/phantom_trials_wrist_room_20.md).
+MAX_TWIST_RAD = math.radians(175.0)
+
+
 @dataclass(frozen=True)
 class ClosedLoopSettings:
     """Timing and rules of the closed loop (module docstring)."""
@@ -128,8 +136,9 @@ class ClosedLoopSettings:
     # The array direction may turn about the probe axis from the start pose's
     # within [low, high] (rad): the arm's last joint turns with it and its range is
     # finite (a plan that keeps turning the probe winds the wrist into its limit).
-    # The navigation diagram sets it from the start posture's last joint.
-    twist_range_rad: tuple[float, float] = (-math.radians(100.0), math.radians(100.0))
+    # The navigation diagram sets it from the start posture's last joint, within
+    # +-MAX_TWIST_RAD.
+    twist_range_rad: tuple[float, float] = (-MAX_TWIST_RAD, MAX_TWIST_RAD)
     # Seeds the planner's candidate noise (with the tick).
     random_seed: int = 0
 

@@ -547,10 +547,18 @@ START_JOINT_MARGIN = 0.3
 def _reachable_start(controlled: ControlledStation, scenario: Scenario, setup):
     """(X_BP, q) of the ``navigation.start_index``-th start candidate of ``setup``
     the arm reaches with the probe hovering ``scan_path.hover_height`` above it,
-    at least START_JOINT_MARGIN from every joint limit (an explicit ``start_q``
-    is the only candidate)."""
+    at least START_JOINT_MARGIN from every joint limit.  With
+    ``navigation.start_posture`` "roomiest" (the default) the posture is the one
+    with the most room to turn the probe about its axis (``_roomiest_wrist``) and
+    a start needs ``navigation.start_twist_room_deg`` of it either way.  An
+    explicit ``start_q`` is the only candidate, and only its joint margin is
+    required."""
     X_WB = controlled.station.X_WB.GetAsMatrix4()
-    wanted = 0 if scenario.navigation.start_q else scenario.navigation.start_index
+    nav = scenario.navigation
+    explicit = bool(nav.start_q)
+    wanted = 0 if explicit else nav.start_index
+    roomiest = nav.start_posture == "roomiest"
+    room = 0.0 if explicit or not roomiest else np.deg2rad(nav.start_twist_room_deg)
     reachable = 0
     error = None
     for X_BP in setup.start_candidates:
@@ -563,16 +571,91 @@ def _reachable_start(controlled: ControlledStation, scenario: Scenario, setup):
         except ValueError as exc:
             error = error or exc
             continue
+        if roomiest:
+            q = _roomiest_wrist(controlled, RigidTransform(X_WP), q)
         if controlled.joint_margin(q) < START_JOINT_MARGIN:
             continue  # reachable, but with no room to move
+        if room > 0 and twist_room(controlled, q) < room:
+            continue  # the probe could barely turn about its axis one way
         if reachable == wanted:
             return np.asarray(X_BP), q
         reachable += 1
     raise ValueError(
         f"only {reachable} of {len(setup.start_candidates)} start candidates are in "
-        f"the arm's reach; navigation.start_index {wanted} is out of range"
-        + (f" ({error})" if error else "")
+        f"the arm's reach with room to move; navigation.start_index {wanted} is "
+        "out of range" + (f" ({error})" if error else "")
     )
+
+
+def wrist_flipped(q: np.ndarray) -> np.ndarray:
+    """The iiwa's other wrist solution for the same probe pose.
+
+    Joints 5, 6 and 7 of the LBR iiwa meet at one point (a spherical wrist), and
+    Rz(a) Ry(b) Rz(c) = Rz(a + pi) Ry(-b) Rz(c + pi): turning joints 5 and 7 by half
+    a turn each (toward the middle of their ranges) and mirroring joint 6 puts the
+    flange where q put it.  The two postures differ in where the last joint sits
+    in its range, so in how far the probe can turn about its axis.
+    """
+    flipped = np.array(q, float)
+    for i in (4, 6):
+        flipped[i] += -np.pi if flipped[i] > 0 else np.pi
+    flipped[5] = -flipped[5]
+    return flipped
+
+
+def twist_room(controlled: ControlledStation, q: np.ndarray) -> float:
+    """How far (rad) the probe can turn about its axis from q in its tighter
+    direction (``_twist_range``)."""
+    low, high = _twist_range(controlled, q)
+    return min(-low, high)
+
+
+# Elbow (joint 3) angles tried per wrist posture by _roomiest_wrist.
+ELBOW_SEEDS = 5
+
+
+def _roomiest_wrist(
+    controlled: ControlledStation, X_WP: RigidTransform, q: np.ndarray
+) -> np.ndarray:
+    """The posture reaching X_WP that leaves the probe the most room to turn about
+    its axis (``twist_room``) at least START_JOINT_MARGIN from every limit: q, or
+    the IK from q's flipped wrist (``wrist_flipped``) or from either with the
+    elbow swung (joint 3) over its range, whichever turns farthest (ties: q;
+    deterministic).
+
+    A navigation trial turns the probe about its axis as the plan asks, within the
+    last joint's range (``ClosedLoopSettings.twist_range_rad``); a start posture
+    with the last joint near a limit leaves the planner a few degrees one way, and
+    the target view may lie the other way.
+    """
+    lower = controlled.limits.position_lower + 0.15
+    upper = controlled.limits.position_upper - 0.15
+    frame = controlled.controller_plant.GetFrameByName(PROBE_FRAME)
+    seeds = []
+    for base in (wrist_flipped(q), q):
+        seeds.append(base)
+        for elbow in np.linspace(-2.4, 2.4, ELBOW_SEEDS):
+            swung = base.copy()
+            swung[2] = elbow
+            seeds.append(swung)
+    best, best_room = q, twist_room(controlled, q) + 1e-6
+    for seed in seeds:
+        try:
+            other = solve_probe_ik(
+                controlled.controller_plant,
+                frame,
+                X_WP,
+                np.clip(seed, lower, upper),
+                controlled.limits,
+            )
+        except ValueError:
+            continue
+        if controlled.joint_margin(other) < START_JOINT_MARGIN:
+            continue
+        room = twist_room(controlled, other)
+        if room > best_room:
+            best, best_room = other, room + 1e-6
+    return best
 
 
 def add_mcap_recorder(builder, handles: NavigationDiagram, log, setup, scenario):
@@ -661,8 +744,9 @@ TWIST_JOINT_MARGIN = 0.35
 def _twist_range(controlled: ControlledStation, q: np.ndarray) -> tuple[float, float]:
     """The probe's twist about its axis from the start pose that keeps the last
     joint TWIST_JOINT_MARGIN inside its limits (the twist follows the last joint
-    one to one; its sign from the forward kinematics at q), within +-100 deg."""
-    from sono_drake.planning.closed_loop import twist_angle
+    one to one; its sign from the forward kinematics at q), within
+    +-``closed_loop.MAX_TWIST_RAD``."""
+    from sono_drake.planning.closed_loop import MAX_TWIST_RAD, twist_angle
 
     delta = 1e-3
     turned = np.array(q, float)
@@ -672,5 +756,4 @@ def _twist_range(controlled: ControlledStation, q: np.ndarray) -> tuple[float, f
     lower = controlled.limits.position_lower[6] + TWIST_JOINT_MARGIN - q[6]
     upper = controlled.limits.position_upper[6] - TWIST_JOINT_MARGIN - q[6]
     low, high = sorted((sign * lower, sign * upper))
-    bound = np.deg2rad(100.0)
-    return (float(max(low, -bound)), float(min(high, bound)))
+    return (float(max(low, -MAX_TWIST_RAD)), float(min(high, MAX_TWIST_RAD)))

@@ -323,6 +323,16 @@ class NavigationConfig:
     start_q: list[float] = field(default_factory=list)
     start_seed: int = 0
     start_index: int = 0
+    # The arm's start posture (sim/diagram.py, _reachable_start).  "roomiest": of
+    # the IK's posture, its flipped wrist and elbow variants, the one that lets the
+    # probe turn farthest about its axis (the last joint's room); a drawn start
+    # from which it turns less than start_twist_room_deg either way is skipped.
+    # "first": the IK's first posture, no room required (the earlier rule: 12 of
+    # the 13 failing seed-0 phantom trials spent most of their scanning time at
+    # the end of a twist range of 7-38 deg;
+    # docs/results/phantom_trials_wrist_room_20.md).
+    start_posture: str = "roomiest"
+    start_twist_room_deg: float = 45.0
     # Imaging rate (Hz) of the observer: its period must be an exact multiple of the
     # plant step (20 Hz = 25 steps of 2 ms).
     imaging_rate_hz: float = 20.0
@@ -377,6 +387,12 @@ class NavigationConfig:
             raise ValueError(f"start_q must be 5 numbers or empty, got {self.start_q}")
         if self.start_index < 0:
             raise ValueError(f"start_index must be >= 0, got {self.start_index}")
+        if self.start_posture not in ("roomiest", "first"):
+            raise ValueError(
+                "start_posture must be 'roomiest' or 'first', got "
+                f"{self.start_posture!r}"
+            )
+        _check_range(self, "start_twist_room_deg", 0.0, 100.0)
         _check_range(self, "imaging_rate_hz", 1.0, 100.0)
         _check_range(self, "planner_period", 0.05, 10.0)
         _check_range(self, "latency", -1.0, 60.0)

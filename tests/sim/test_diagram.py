@@ -4,12 +4,20 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from pydrake.math import RigidTransform
 from pydrake.multibody.plant import ContactModel, DiscreteContactApproximation
 from pydrake.systems.analysis import Simulator
 from pydrake.systems.framework import DiagramBuilder
 
 from sono_drake.control.hybrid_force_position import STATUS_FIELDS, Mode
-from sono_drake.sim.diagram import build_controlled_station, build_scan_diagram
+from sono_drake.sim.diagram import (
+    START_JOINT_MARGIN,
+    _roomiest_wrist,
+    build_controlled_station,
+    build_scan_diagram,
+    twist_room,
+    wrist_flipped,
+)
 from sono_drake.sim.scenario import (
     ForceTorqueSensorConfig,
     ScanPathConfig,
@@ -123,6 +131,47 @@ def test_start_configuration_puts_the_probe_above_the_skin(small_scan):
     p_start, R_start = small_scan.path.start_pose()
     np.testing.assert_allclose(X_WP.translation(), p_start, atol=1e-4)
     np.testing.assert_allclose(X_WP.rotation().matrix(), R_start, atol=1e-3)
+
+
+def test_the_flipped_wrist_puts_the_probe_at_the_same_pose(small_scan):
+    controlled = small_scan.controlled
+    q = np.array(small_scan.q_initial)
+    for last in (-2.6, -0.4, 1.2, 2.7):
+        q[6] = last
+        flipped = wrist_flipped(q)
+        np.testing.assert_allclose(
+            controlled.probe_pose_W(flipped), controlled.probe_pose_W(q), atol=1e-9
+        )
+        # Half a turn of joints 5 and 7 toward the middle of their ranges.
+        assert abs(flipped[6] - last) == pytest.approx(np.pi)
+        assert abs(flipped[6]) < np.pi
+        assert flipped[5] == -q[5]
+
+
+def test_a_start_posture_with_the_last_joint_near_its_limit_gets_room_to_turn(
+    small_scan,
+):
+    controlled = small_scan.controlled
+    upper = controlled.limits.position_upper[6]
+    q = np.array(small_scan.q_initial)
+    q[6] = upper - 0.45  # 0.1 rad of twist left one way past the 0.35 rad margin
+    assert twist_room(controlled, q) == pytest.approx(0.1, abs=1e-6)
+    X_WP = controlled.probe_pose_W(q)
+    roomy = _roomiest_wrist(controlled, RigidTransform(X_WP), q)
+    # The same probe pose (the IK's tolerance: 1 mm, 0.01 rad) ...
+    X = controlled.probe_pose_W(roomy)
+    assert np.linalg.norm(X[:3, 3] - X_WP[:3, 3]) < 1e-3
+    assert np.abs(X[:3, :3] - X_WP[:3, :3]).max() < 2e-2
+    # ... clear of every limit, with the last joint's room both ways.
+    assert controlled.joint_margin(roomy) >= START_JOINT_MARGIN
+    assert twist_room(controlled, roomy) >= np.deg2rad(45.0)
+    # A posture with the last joint mid-range turns as far as its range allows
+    # (175 - 20 deg either way: no other posture turns farther): it is kept.
+    q[6] = 0.0
+    expected = min(upper, -controlled.limits.position_lower[6]) - 0.35
+    assert twist_room(controlled, q) == pytest.approx(expected)
+    X_WP = RigidTransform(controlled.probe_pose_W(q))
+    np.testing.assert_array_equal(_roomiest_wrist(controlled, X_WP, q), q)
 
 
 @pytest.mark.parametrize("path,name", NAMED, ids=[n for _, n in NAMED])

@@ -297,6 +297,47 @@ def test_the_scenario_sets_the_planners_persistence():
         fast_scenario(text="{navigation: {persist_fallback_actions: -2}}")
 
 
+def test_the_start_posture_leaves_the_probe_room_to_turn(setup, phantom_cache):
+    from pydrake.math import RigidTransform
+    from pydrake.systems.framework import DiagramBuilder
+
+    from sono_drake.sim.diagram import (
+        START_JOINT_MARGIN,
+        _reachable_start,
+        build_controlled_station,
+        twist_room,
+    )
+
+    controlled = build_controlled_station(
+        DiagramBuilder(), fast_scenario(), cache_dir=phantom_cache, volume=setup.volume
+    )
+    X_WB = controlled.station.X_WB.GetAsMatrix4()
+    first = fast_scenario(text="{navigation: {start_posture: first}}")
+    hover = first.scan_path.hover_height
+    for scenario in (first, fast_scenario()):
+        X_BP, q = _reachable_start(controlled, scenario, setup)
+        # The probe hovers above the start pose, clear of every joint limit.
+        X_WP = X_WB @ X_BP
+        X_WP[:3, 3] -= hover * X_WP[:3, 2]
+        X = controlled.probe_pose_W(q)
+        assert np.linalg.norm(X[:3, 3] - X_WP[:3, 3]) < 1e-3
+        assert controlled.joint_margin(q) >= START_JOINT_MARGIN
+        if scenario is first:
+            # The earlier rule: the IK's first posture for the first reachable start.
+            X_first, q_first = X_BP, q
+            np.testing.assert_array_equal(
+                q,
+                controlled.solve_configuration(
+                    RigidTransform(X_WP), scenario.robot.posture_seed
+                ),
+            )
+    # The default posture turns the probe at least 45 deg either way, and no less
+    # than the first posture does from the same start.
+    assert twist_room(controlled, q) >= np.deg2rad(45.0) - 1e-9
+    if np.allclose(X_BP, X_first):
+        assert twist_room(controlled, q) >= twist_room(controlled, q_first) - 1e-9
+
+
 def test_periods_must_be_multiples_of_the_plant_step():
     with pytest.raises(ValueError, match="exact multiple"):
         load_scenario(

@@ -141,3 +141,24 @@ def test_the_legacy_plant_is_only_in_its_named_scenario():
         scenario = load_scenario(path, name)
         tamsi = scenario.plant_config.discrete_contact_approximation == "tamsi"
         assert tamsi == (name == "scan_legacy_tamsi"), name
+
+
+def test_start_posture_fields_are_read_and_checked(tmp_path):
+    path = _write(
+        tmp_path,
+        "s:\n  navigation: {target: pancreas, start_posture: first, "
+        "start_twist_room_deg: 30}\n"
+        "t:\n  navigation: {target: pancreas, start_posture: widest}\n"
+        "u:\n  navigation: {target: pancreas, start_twist_room_deg: 120}\n",
+    )
+    nav = load_scenario(path, "s").navigation
+    assert (nav.start_posture, nav.start_twist_room_deg) == ("first", 30.0)
+    defaults = Scenario().navigation
+    assert (defaults.start_posture, defaults.start_twist_room_deg) == (
+        "roomiest",
+        45.0,
+    )
+    with pytest.raises(ValueError, match="start_posture must be"):
+        load_scenario(path, "t")
+    with pytest.raises(ValueError, match="start_twist_room_deg"):
+        load_scenario(path, "u")

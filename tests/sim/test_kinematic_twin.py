@@ -1,0 +1,62 @@
+"""scripts/kinematic_twin.py: the twist trace it reads from a trial's MCAP log."""
+
+from __future__ import annotations
+
+import importlib.util
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from sono_drake.imaging.poses import rotation_matrix_from_vector
+from sono_drake.logs.mcap_io import McapLog
+
+SCRIPT = Path(__file__).resolve().parents[2] / "scripts" / "kinematic_twin.py"
+
+
+@pytest.fixture(scope="module")
+def twin():
+    spec = importlib.util.spec_from_file_location("kinematic_twin", SCRIPT)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def _tilted_base() -> np.ndarray:
+    X = np.eye(4)
+    X[:3, :3] = rotation_matrix_from_vector(np.array([0.4, -0.2, 0.1]))
+    X[:3, 3] = [0.5, 0.1, 0.3]
+    return X
+
+
+def test_the_twist_trace_is_the_turn_about_the_probe_axis_after_the_start(
+    twin, tmp_path
+):
+    base = _tilted_base()
+    times = np.arange(0.0, 10.0, 0.05)
+    # Still until 2 s, then +30 deg by 4 s, held to 6 s, then down to -10 deg by
+    # 8.5 s, held; the probe also slides (translation does not count).  No sample
+    # falls exactly 1 deg from an end.
+    twist = np.interp(times, [0, 2, 4, 6, 8.5, 10], [0, 0, 30, 30, -10, -10])
+    path = tmp_path / "log.mcap"
+    with McapLog(path) as log:
+        for t, angle in zip(times, twist, strict=True):
+            X = base.copy()
+            X[:3, :3] = base[:3, :3] @ rotation_matrix_from_vector(
+                np.array([0.0, 0.0, np.deg2rad(angle)])
+            )
+            X[:3, 3] += [0.01 * t, 0.0, 0.0]
+            log.pose("/probe/pose_desired", float(t), "world", X)
+    low, high, share = twin.twist_trace(path)
+    assert low == pytest.approx(-10.0, abs=1e-6)
+    assert high == pytest.approx(30.0, abs=1e-6)
+    after = twist[times > 2.0]
+    expected = np.mean((np.abs(after - 30) < 1) | (np.abs(after + 10) < 1))
+    assert share == pytest.approx(expected)
+    assert 0.4 < share < 0.5  # held at an end for 3.5 of the 8 s
+
+
+def test_no_log_no_trace_and_no_trials_is_an_error(twin, tmp_path, capsys):
+    assert twin.twist_trace(tmp_path / "missing.mcap") is None
+    assert twin.main([str(tmp_path)]) == 2
+    assert "no trial folders" in capsys.readouterr().err
