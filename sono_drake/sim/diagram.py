@@ -564,15 +564,14 @@ def _reachable_start(controlled: ControlledStation, scenario: Scenario, setup):
     for X_BP in setup.start_candidates:
         X_WP = X_WB @ X_BP
         X_WP[:3, 3] -= scenario.scan_path.hover_height * X_WP[:3, 2]
+        X_WP = RigidTransform(X_WP)
         try:
-            q = controlled.solve_configuration(
-                RigidTransform(X_WP), scenario.robot.posture_seed
-            )
+            q = controlled.solve_configuration(X_WP, scenario.robot.posture_seed)
         except ValueError as exc:
             error = error or exc
             continue
         if roomiest:
-            q = _roomiest_wrist(controlled, RigidTransform(X_WP), q)
+            q = _roomiest_wrist(controlled, X_WP, q)
         if controlled.joint_margin(q) < START_JOINT_MARGIN:
             continue  # reachable, but with no room to move
         if room > 0 and twist_room(controlled, q) < room:
@@ -631,9 +630,8 @@ def _roomiest_wrist(
     lower = controlled.limits.position_lower + 0.15
     upper = controlled.limits.position_upper - 0.15
     frame = controlled.controller_plant.GetFrameByName(PROBE_FRAME)
-    seeds = []
+    seeds = [wrist_flipped(q)]  # (q itself is already a solution)
     for base in (wrist_flipped(q), q):
-        seeds.append(base)
         for elbow in np.linspace(-2.4, 2.4, ELBOW_SEEDS):
             swung = base.copy()
             swung[2] = elbow
