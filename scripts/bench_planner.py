@@ -22,9 +22,11 @@ loop do), so its goal tokens and packed weights are made once, outside the timin
 each repeat runs every variant once, in turn.
 
 The bf16 goals assume a CPU with AMX (bf16 tile products); the first line says
-whether this one has it.  Without AMX, bf16 is emulated and slower than fp32, and
-the fp32 planner is about as fast as the naive loop: with H = K every chunk's
-history is all new predictions, so there is little to reuse but the goal tokens.
+whether this one has it.  Without AMX or AVX512-BF16, bf16 is emulated and slower
+than fp32; with AVX512-BF16 alone (native bf16 dot products) bf16 weights measured
+about half the fp32 planner's time (paper preset).  The fp32 planner is about as
+fast as the naive loop: with H = K every chunk's history is all new predictions,
+so there is little to reuse but the goal tokens.
 
   OMP_NUM_THREADS=1 python scripts/bench_planner.py [--repeats 5]
 """
@@ -42,7 +44,7 @@ from sono_drake.data.samples import encode_actions
 from sono_drake.graph.anatomy_graph import GraphBatch
 from sono_drake.graph.schema import DEFAULT_SCHEMA
 from sono_drake.learning.config import model_config_for
-from sono_drake.learning.precision import cpu_has_amx
+from sono_drake.learning.precision import cpu_has_amx, cpu_has_avx512_bf16
 from sono_drake.learning.world_model import WorldModel
 from sono_drake.planning.planner import (
     PlannerConfig,
@@ -185,10 +187,13 @@ def main() -> None:
     # bf16 pays only where the CPU multiplies bf16 natively (AMX); elsewhere it is
     # emulated and several times slower than fp32.
     amx = cpu_has_amx()
-    print(
-        f"CPU: {torch.backends.cpu.get_cpu_capability()}, AMX bf16: "
-        f"{'yes' if amx else 'no (bf16 is emulated here: expect it slower than fp32)'}"
-    )
+    if amx:
+        bf16 = "yes"
+    elif cpu_has_avx512_bf16():
+        bf16 = "no, but AVX512-BF16 (native bf16 dot products: compare the rows)"
+    else:
+        bf16 = "no (bf16 is emulated here: expect it slower than fp32)"
+    print(f"CPU: {torch.backends.cpu.get_cpu_capability()}, AMX bf16: {bf16}")
 
     paper = make_model("paper")
     paper_bf16 = copy.deepcopy(paper).cast_weights_(torch.bfloat16)

@@ -24,6 +24,8 @@ Choosing planner settings: --patients train navigates the TRAINING patients
 instead (same protocol; each patient's atlas prior leaves its own views out), so
 settings can be compared without looking at the test patients.  Its rates are
 optimistic (the model has seen those anatomies); only the test run is the table.
+--prior-shift-mm D displaces each trial's atlas prior by D mm (an atypical anatomy,
+whose target lies D mm from where the training patients' lie), on any patients.
 
 --backend ray [--ray-address ADDR] runs the groups on a Ray cluster
 (docs/scaling.md); navigation.json is the same as on the local pool.
@@ -88,6 +90,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="P",
         help="perception-noise levels; the first fills navigation.json, several "
         "give a sweep (e.g. 0 0.1 0.2; default 0)",
+    )
+    parser.add_argument(
+        "--prior-shift-mm",
+        type=float,
+        default=0.0,
+        metavar="MM",
+        help="stress test for an atypical anatomy: displace every trial's atlas "
+        "prior this far (mm) in a seeded direction of the coronal plane, as if "
+        "the patient's target lay that far from the training patients' "
+        "(default 0: the protocol)",
     )
     parser.add_argument("--budget", type=int, default=150, help="actions per trial")
     parser.add_argument(
@@ -197,6 +209,7 @@ def main(args: argparse.Namespace) -> int:
             patients=args.patients,
             observation_noise=tuple(dict.fromkeys(args.observation_noise)),
             tau=args.tau,
+            prior_shift_mm=args.prior_shift_mm,
             planner=planner,
         )
     except ValueError as error:

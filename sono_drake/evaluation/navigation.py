@@ -43,8 +43,10 @@ Outputs (navigation.json last, so a failed run leaves nothing that looks
 complete): navigation.json (planner -> target -> "execute_<h>" -> "near" | "far" |
 "overall" -> {successes, trials, success_rate, actions_mean, actions_sd,
 final_error_mm_mean, final_error_mm_sd}; success_rate in %), navigation_trials.json
-(every trial; a planner's trials also count their planning iterations, those that
-reached an imagined goal and the plans set aside for a followed one: ``plans``,
+(every trial, with its lowest observed d_goal and how far from a target view it
+was seen: ``best_goal_distance``, ``best_view_error_mm``; a planner's trials also
+count their planning iterations, those that reached an imagined goal and the
+plans set aside for a followed one: ``plans``,
 ``goal_plans``, ``plans_set_aside``; and how their imagined branches ended:
 ``branch_ends``, "goal", "limit" or the failed check of ``planning.planner.
 INVALID_CHECKS`` -> count),
@@ -64,7 +66,7 @@ import numpy as np
 
 from sono_drake.errors import SonoDrakeError
 from sono_drake.planning.patient_setup import target_priors
-from sono_drake.planning.planner import PlannerConfig
+from sono_drake.planning.planner import PlannerConfig, best_observed_view
 
 TARGETS = ("gallbladder", "pancreas")
 PLANNERS = ("world_model", "oracle", "greedy", "random")
@@ -161,6 +163,11 @@ class NavigationConfig:
     # patients (a validation split) derives its own tau: set the model's dataset's
     # here to compare like with like.
     tau: float | None = None
+    # Stress test for an atypical anatomy (0 = the protocol): every trial's atlas
+    # prior is displaced this far (mm) in a direction of C's coronal (x-z) plane
+    # drawn from the seed and the trial index (``shifted_prior``), as if the
+    # patient's target lay that far from the training patients' targets.
+    prior_shift_mm: float = 0.0
     planner: PlannerConfig = field(default_factory=PlannerConfig)
 
     def __post_init__(self) -> None:
@@ -192,6 +199,10 @@ class NavigationConfig:
             raise ValueError(
                 "NavigationConfig.observation_noise levels must lie in [0, 1]: "
                 f"{self.observation_noise}"
+            )
+        if not (np.isfinite(self.prior_shift_mm) and self.prior_shift_mm >= 0):
+            raise ValueError(
+                f"NavigationConfig.prior_shift_mm must be >= 0: {self.prior_shift_mm}"
             )
         if self.tau is not None and not (np.isfinite(self.tau) and self.tau > 0):
             raise ValueError(f"NavigationConfig.tau must be > 0: {self.tau}")
@@ -313,11 +324,35 @@ def _goal_batch(split, goal_set: int, schema):
     return _GOAL_BATCHES[key]
 
 
+def shifted_prior(prior_C, shift_mm: float, seed: int, index: int):
+    """The atlas prior displaced ``shift_mm`` in C's coronal (x-z: right-left,
+    superior-inferior) plane, in a direction drawn from (seed, trial index) alone
+    (``NavigationConfig.prior_shift_mm``); unchanged at 0 or without a prior."""
+    if prior_C is None or shift_mm <= 0:
+        return prior_C
+    angle = np.random.default_rng((seed, 104_729, index)).uniform(0.0, 2 * np.pi)
+    direction = np.array([np.cos(angle), 0.0, np.sin(angle)])
+    return np.asarray(prior_C, float) + 1e-3 * shift_mm * direction
+
+
 def _make_env(
-    spec: TrialSpec, scenes, splits, schema, tau, history, budget, rng, P, priors=None
+    spec: TrialSpec,
+    scenes,
+    splits,
+    schema,
+    tau,
+    history,
+    budget,
+    rng,
+    P,
+    priors=None,
+    prior_shift_mm=0.0,
+    seed=0,
 ):
     from sono_drake.planning.kinematic_env import KinematicEnv
     from sono_drake.planning.observation_noise import observation_model
+
+    prior_C = (priors or {}).get(spec.patient, {}).get(spec.target)
 
     env = KinematicEnv(
         scenes[spec.patient],
@@ -328,10 +363,17 @@ def _make_env(
         observe=observation_model(P),
         rng=rng,
         goal_key=(spec.goal_split, spec.goal_set),
-        prior_C=(priors or {}).get(spec.patient, {}).get(spec.target),
+        prior_C=shifted_prior(prior_C, prior_shift_mm, seed, spec.index),
     )
     env.reset(spec.X_BP_start)
     return env
+
+
+def _best_view_error(spec: TrialSpec, env) -> float:
+    """Distance (m) from the trial's best observed view to the nearest target view
+    (the latest of equal d_goal, as the planner's evidence)."""
+    where, _ = best_observed_view(env.goal_distances, env.poses_B)  # frame B
+    return float(np.linalg.norm(spec.X_BP_views[:, :3, 3] - where, axis=1).min())
 
 
 def _record(spec: TrialSpec, env, d_split_mm: float, follower=None) -> dict:
@@ -350,6 +392,10 @@ def _record(spec: TrialSpec, env, d_split_mm: float, follower=None) -> dict:
         "actions": int(env.actions),
         "final_error_mm": round(1e3 * float(error), 3),
         "final_goal_distance": round(float(env.goal_distances[-1]), 5),
+        # The lowest observed d_goal of the trial and the distance from where it
+        # was seen to the nearest target view (the planner's evidence).
+        "best_goal_distance": round(float(min(env.goal_distances)), 5),
+        "best_view_error_mm": round(1e3 * _best_view_error(spec, env), 3),
     }
     if follower is not None:
         record["plans"] = follower.plans
@@ -726,6 +772,8 @@ def run_group(task: GroupTask) -> dict:
             rng,
             task.noise,
             context["priors"],
+            config.prior_shift_mm,
+            config.seed,
         )
         for s in task.specs
     ]
@@ -1017,6 +1065,13 @@ def _write_markdown(path, result, targets, config, settings, sweep=None) -> None
         "held-out CT cases of the paper (own goals, exact observations).",
         "",
     ]
+    if config.prior_shift_mm > 0:
+        lines += [
+            f"**Stress test**: every trial's atlas prior displaced "
+            f"{config.prior_shift_mm:g} mm (`--prior-shift-mm`), as for an anatomy "
+            "whose target lies that far from the training patients'.",
+            "",
+        ]
     if settings["patients_split"] == "train":
         lines += [
             "**Training patients**: the model has seen these anatomies, so these "

@@ -1,11 +1,16 @@
 """Numeric precision: bf16 where the hardware makes it pay, fp32 elsewhere.
 
 - Training: bf16 autocast on GPUs and on CPUs with AMX (``select_precision``).
-- Inference: a copy of the model with its network weights converted to bf16 ONCE
-  (``inference_model``), on AMX CPUs and GPUs; autocast would re-cast every weight
-  on every call and is slower than fp32 at planner batch sizes.  Elsewhere the
-  fp32 model is used unchanged (bf16 is emulated and slow on CPUs without AMX).
-  scripts/bench_world_model.py measures both and the deviation from fp32.
+- Inference: ``inference_model`` gives a copy of the model with its network
+  weights converted to bf16 ONCE, on AMX CPUs and GPUs; autocast would re-cast
+  every weight on every call and is slower than fp32 at planner batch sizes.
+  Elsewhere the fp32 model is used unchanged (bf16 is emulated and slow on CPUs
+  with neither AMX nor AVX512-BF16; with AVX512-BF16 alone, bf16 weights measured
+  0.35x the naive loop against 0.86x for fp32 with the paper preset,
+  scripts/bench_planner.py).  The navigation evaluation and the Drake loop plan
+  with the checkpoint's fp32 weights on every CPU, so their figures do not
+  depend on the CPU's bf16 support.  scripts/bench_world_model.py measures both
+  precisions and the deviation from fp32.
 """
 
 from __future__ import annotations
@@ -32,6 +37,17 @@ def cpu_has_amx() -> bool:
     try:
         with open("/proc/cpuinfo") as f:
             return "amx_bf16" in f.read()
+    except OSError:
+        return False
+
+
+def cpu_has_avx512_bf16() -> bool:
+    """True when this CPU has AVX512-BF16 (native bf16 dot products, without AMX
+    tiles: e.g. AMD Zen 4 / 5, Intel Cooper Lake).  Reported by the benchmarks;
+    the inference rule below still keys on AMX."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            return "avx512_bf16" in f.read()
     except OSError:
         return False
 

@@ -23,7 +23,9 @@ One tick every ``period`` seconds of simulated time:
    samples' padding), the last executed action is the measured relative motion
    since the previous entry.  An observed goal match (d_goal <= tau) ->
    GOAL_REACHED (hold; terminal).  ``budget`` executed actions without a match ->
-   NO_GOAL (hold; terminal).  A tick without acoustic contact adds nothing and holds
+   NO_GOAL (hold; terminal).  The lowest observed d_goal so far and where it was
+   seen are the planner's evidence (``PlannerConfig.evidence_tau_scale``).  A tick
+   without acoustic contact adds nothing and holds
    (the controller's force loop restores contact); it counts as an idle tick.
    The measured pose is first projected onto the skin constraint (the dataset's:
    face centre on the skin, beam within the tilt limit), since the probe origin
@@ -233,6 +235,10 @@ class LoopState:
     since_plan: int = 0
     segment: Segment | None = None
     d_goal: float | None = None
+    # The lowest observed d_goal so far and where it was observed (X_CP position
+    # in C): the planner's evidence (PlanningProblem.evidence_C / evidence_d).
+    best_d_goal: float = math.inf
+    best_view_C: np.ndarray | None = None
     # Sim time of the terminal mode's start (None while running).
     end_time: float | None = None
     # Ticks at which plans were computed: their count.
@@ -411,6 +417,9 @@ class ClosedLoopPlanner:
             state = replace(state, history=history, last_action=last_action)
         d_goal = float(batch_goal_distance(inputs.graph, self.patient.goals)[0])
         state = replace(state, d_goal=d_goal)
+        if d_goal <= state.best_d_goal:  # the latest of equals, as the evaluation
+            X_CP = self.patient.scene.X_CB @ inputs.X_BP
+            state = replace(state, best_d_goal=d_goal, best_view_C=X_CP[:3, 3].copy())
         if d_goal <= self.patient.tau:
             events.append(("info", f"goal view observed: d_goal {d_goal:.3f}"))
             return record(
@@ -548,6 +557,8 @@ class ClosedLoopPlanner:
             goal_key=("closed_loop", self.patient.target),
             scene=self.patient.scene,
             prior_C=self.patient.prior_C,
+            evidence_C=state.best_view_C,
+            evidence_d=state.best_d_goal,
         )
 
     def _planning_action(self, last_action: np.ndarray) -> np.ndarray:

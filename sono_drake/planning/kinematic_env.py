@@ -23,7 +23,7 @@ import numpy as np
 from sono_drake.data.samples import encode_actions
 from sono_drake.graph.anatomy_graph import GraphBatch
 from sono_drake.graph.distance import batch_goal_distance
-from sono_drake.planning.planner import PlanningProblem, SkinModel
+from sono_drake.planning.planner import PlanningProblem, SkinModel, best_observed_view
 
 
 class PatientScene:
@@ -197,9 +197,11 @@ class KinematicEnv:
     def problem(self) -> PlanningProblem:
         """The planner's input (module docstring); poses in C."""
         X_CB = self.scene.X_CB
+        poses_C = [X_CB @ X for X in self.poses_B]
+        evidence_C, evidence_d = best_observed_view(self.goal_distances, poses_C)
         return PlanningProblem.from_history(
             self.graphs,
-            [X_CB @ X for X in self.poses_B],
+            poses_C,
             self.history,
             goals=self.goals,
             last_action=self.last_action.copy(),
@@ -207,6 +209,8 @@ class KinematicEnv:
             goal_key=self.goal_key,
             scene=self.scene,
             prior_C=self.prior_C,
+            evidence_C=evidence_C,
+            evidence_d=evidence_d,
         )
 
     def path_B(self) -> np.ndarray:

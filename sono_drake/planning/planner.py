@@ -51,7 +51,11 @@ One planning iteration for many trials at once (``plan``):
    on the OBSERVED current d_goal by that many tau.  On by default,
    ``prior_goal_radius_mm``: imagined states farther than that from the prior
    are implausible goals (a match there does not count as reaching the goal, the
-   fallbacks ignore those states).
+   fallbacks ignore those states).  Off by default (measured level),
+   ``evidence_tau_scale``: once
+   an observed view has nearly matched the goal (``PlanningProblem.evidence_C``),
+   both prior rules centre on that view instead of the atlas prior
+   (``prior_centre``).
 5. Plan persistence (``persist_actions``, on by default; between iterations, so
    the caller keeps it: ``PlanFollower``, ``keeps_followed_plan``): a goal plan
    is followed for up to that many executed actions unless a newer plan reaches
@@ -183,6 +187,21 @@ class PlannerConfig:
     # (70 level, 45 / 60 / 120 lower) on the training patients
     # (docs/results/navigation_imagined_goals.md).  No effect without a prior.
     prior_goal_radius_mm: float = 90.0
+    # Extension (0 = off, the default and the paper): observed evidence re-centres
+    # the prior.  Once an OBSERVED view has nearly matched the goal graphs
+    # (observed d_goal <= this x tau; ``PlanningProblem.evidence_C``: where the
+    # best such view was seen), the prior rules above (the fallback's pull and the
+    # goal radius) centre on that view instead of the atlas prior: meant for an
+    # atypical anatomy whose target views lie beyond the goal radius from the
+    # atlas prior (patient_004's gallbladder, navigation_imagined_goals.md).  The
+    # training trajectories' views with d_goal <= 1.5 tau lie within 8 mm
+    # (median) / 47 mm (99th percentile) of a target view
+    # (scripts/evidence_threshold.py).  On the validation cohort 1.5 measured
+    # level (293 against 294 of 320 trials at h = 1, two seeds) and level with
+    # every atlas prior displaced 110 mm (``--prior-shift-mm 110``: 139 against
+    # 139 of 160); 3 measured worse (145 and 135 of 160).  So off
+    # (docs/results/navigation_evidence.md).
+    evidence_tau_scale: float = 0.0
     # Extension (0 = off, the paper): plan persistence.  A goal-reaching plan is
     # followed for up to this many executed actions: the plans made after it
     # (every h executed actions, as without persistence) replace it only when
@@ -221,6 +240,7 @@ class PlannerConfig:
             "prior_radius_mm",
             "prior_progress_tau_scale",
             "prior_goal_radius_mm",
+            "evidence_tau_scale",
             "turn_deg",
         ):
             value = getattr(self, name)
@@ -250,7 +270,8 @@ class PlannerConfig:
     def paper(cls, **overrides) -> PlannerConfig:
         """The paper's planner: no spread candidates mid-trial, imagined goal test
         at tau itself, no projection, no atlas prior (neither its fallback nor its
-        goal radius) and no plan persistence."""
+        goal radius, nor the observed evidence that re-centres it) and no plan
+        persistence."""
         return cls(
             **{
                 "spread_candidates": 0,
@@ -258,6 +279,7 @@ class PlannerConfig:
                 "project_imagined": False,
                 "prior_radius_mm": 0.0,
                 "prior_goal_radius_mm": 0.0,
+                "evidence_tau_scale": 0.0,
                 "persist_actions": 0,
                 "persist_fallback_actions": 0,
                 **overrides,
@@ -370,6 +392,10 @@ class PlanningProblem:
     scene: the patient's true anatomy, for imaginers that sense it (the oracle).
     prior_C: (3,) the target's atlas prior position in C (m), for the fallback with
         ``PlannerConfig.prior_radius_mm`` > 0; None: no prior.
+    evidence_C, evidence_d: the position in C (3,) and the observed d_goal of the
+        trial's best OBSERVED view so far (lowest d_goal); with
+        ``PlannerConfig.evidence_tau_scale`` > 0 and evidence_d <= that x tau it
+        replaces prior_C as the prior rules' centre.  None / inf: none yet.
     """
 
     history_presence: np.ndarray
@@ -384,6 +410,8 @@ class PlanningProblem:
     goal_key: object = None
     scene: object = None
     prior_C: np.ndarray | None = None
+    evidence_C: np.ndarray | None = None
+    evidence_d: float = float("inf")
 
     @property
     def current_pose(self) -> np.ndarray:
@@ -396,7 +424,8 @@ class PlanningProblem:
         """The latest ``history`` of the observed (graph, X_CP) pairs, padded in
         front with the first one and masked as the training samples are (the
         first observation repeated while fewer than H were made).  ``fields``:
-        goals, last_action, skin, goal_key, scene, prior_C."""
+        goals, last_action, skin, goal_key, scene, prior_C, evidence_C,
+        evidence_d (``best_observed_view`` gives the last two)."""
         n = len(graphs)
         index = np.maximum(np.arange(n - history, n), 0)
         chosen = [graphs[i] for i in index]
@@ -409,6 +438,32 @@ class PlanningProblem:
             history_mask=np.arange(n - history, n) >= 0,
             **fields,
         )
+
+
+def best_observed_view(goal_distances, poses_C) -> tuple[np.ndarray | None, float]:
+    """(position in C (3,), observed d_goal) of the lowest observed d_goal so far
+    (the latest of equals); (None, inf) before any observation.  The
+    ``PlanningProblem.evidence_C`` / ``evidence_d`` of a trial's history."""
+    d = np.asarray(goal_distances, float)
+    if not len(d):
+        return None, float("inf")
+    best = len(d) - 1 - int(np.argmin(d[::-1]))
+    return np.asarray(poses_C[best], float)[:3, 3].copy(), float(d[best])
+
+
+def prior_centre(problem: PlanningProblem, config: PlannerConfig, tau: float):
+    """Where the prior rules centre (``PlannerConfig.evidence_tau_scale``): the
+    best observed view once it nearly matched the goal, else the atlas prior
+    (None without one: then no prior rule acts, evidence or not)."""
+    if problem.prior_C is None:
+        return None
+    if (
+        config.evidence_tau_scale > 0
+        and problem.evidence_C is not None
+        and problem.evidence_d <= config.evidence_tau_scale * tau
+    ):
+        return np.asarray(problem.evidence_C, float)
+    return np.asarray(problem.prior_C, float)
 
 
 @dataclass
@@ -963,7 +1018,7 @@ def _select(
                 invalid_check=checks[b],
             )
         )
-    prior = problem.prior_C
+    prior = prior_centre(problem, config, tau)
     # d_goal where an imagined state may count as the goal (inf elsewhere).
     goal_radius = config.prior_goal_radius_mm * 1e-3
     scores = [br.goal_distance for br in branches]

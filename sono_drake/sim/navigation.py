@@ -170,6 +170,8 @@ def planner_config_for(scenario):
     for name in ("persist_actions", "persist_fallback_actions"):
         if getattr(nav, name) >= 0:
             overrides[name] = getattr(nav, name)
+    if nav.evidence_tau_scale >= 0:
+        overrides["evidence_tau_scale"] = nav.evidence_tau_scale
     return replace(PlannerConfig(random_seed=scenario.random_seed), **overrides)
 
 

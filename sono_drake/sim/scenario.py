@@ -373,6 +373,9 @@ class NavigationConfig:
     # Fallback persistence (PlannerConfig.persist_fallback_actions): -1 = its
     # default, 0 = off.
     persist_fallback_actions: int = -1
+    # Observed evidence re-centring the prior (PlannerConfig.evidence_tau_scale):
+    # -1 = its default, 0 = off.
+    evidence_tau_scale: float = -1.0
     # Torch threads of the planner (1: deterministic and one core).
     torch_threads: int = 1
     # Simulated seconds the trial goes on after it ends (goal, no goal, safety).
@@ -418,6 +421,13 @@ class NavigationConfig:
                     f"{name} must be >= 0, or -1 for the planner's default, "
                     f"got {getattr(self, name)}"
                 )
+        if not (
+            self.evidence_tau_scale == -1.0 or 0.0 <= self.evidence_tau_scale <= 10.0
+        ):
+            raise ValueError(
+                "evidence_tau_scale must lie in [0, 10], or be -1 for the planner's "
+                f"default, got {self.evidence_tau_scale}"
+            )
         _check_range(self, "hold_after_end", 0.0, 60.0)
 
     @property

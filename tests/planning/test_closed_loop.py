@@ -49,9 +49,11 @@ class ScriptedPlanner:
     states: int = 6
     fail: bool = False
     calls: int = 0
+    problems: list | None = None  # the last call's
 
     def __call__(self, problems, imaginer, tau, config, seed=0):
         self.calls += 1
+        self.problems = problems
         if self.fail:
             raise RuntimeError("scripted planner failure")
         X0 = problems[0].current_pose
@@ -185,6 +187,26 @@ def test_observed_goal_match_ends_the_trial_and_holds():
     # Later ticks change nothing but the counter.
     later, _ = loop.tick(state, t + 0.5, inputs_at(0.02))
     assert later.mode == PlannerMode.GOAL_REACHED and later.actions == state.actions
+
+
+def test_the_best_observed_view_is_the_planners_evidence():
+    from sono_drake.graph.distance import batch_goal_distance
+
+    near = goal_graphs()
+    near.presence[0, 2] = 1.0  # the goal's organs and one more: near, no match
+    d_near, d_far = (
+        float(batch_goal_distance(g, goal_graphs())[0]) for g in (near, far_graph())
+    )
+    assert 0.05 < d_near < d_far  # tau 0.05 < near < far
+    planner = ScriptedPlanner(states=20)
+    loop = make_loop(planner, latency=0.0)
+    state = loop.initial_state()
+    for k, (x, graph) in enumerate([(0.0, None), (0.004, near), (0.009, None)]):
+        state, _ = loop.tick(state, 0.5 * (k + 1), inputs_at(x, graph=graph))
+    assert state.best_d_goal == pytest.approx(d_near)
+    (problem,) = planner.problems  # planned at the third tick
+    assert problem.evidence_d == pytest.approx(d_near)
+    np.testing.assert_allclose(problem.evidence_C, [0.004, 0.0, 0.0])
 
 
 def test_budget_ends_in_no_goal():

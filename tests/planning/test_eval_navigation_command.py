@@ -151,6 +151,7 @@ def test_end_to_end_on_a_tiny_dataset_and_model(tmp_path, capsys):
     train_args = args[: args.index("--planner")] + ["--planner", "world_model"]
     train_args += args[args.index("--budget") :] + ["--prior-radius-mm", "30"]
     train_args += ["--tau", "0.4"]  # not the manifest's
+    train_args += ["--prior-shift-mm", "50"]  # the atypical-anatomy stress test
     assert main(train_args + ["--out", str(train), "--patients", "train"]) == 0
     settings = json.loads((train / "navigation_config.json").read_text())
     manifest = json.loads((dataset / "manifest.json").read_text())
@@ -163,7 +164,13 @@ def test_end_to_end_on_a_tiny_dataset_and_model(tmp_path, capsys):
     assert settings["navigated_patients"] == manifest["splits"]["train"]["patients"]
     assert settings["test_patients"] == [] and settings["patients_split"] == "train"
     assert settings["navigation"]["planner"]["prior_radius_mm"] == 30.0
+    assert settings["navigation"]["prior_shift_mm"] == 50.0
+    assert first_settings["navigation"]["prior_shift_mm"] == 0.0
+    assert "**Stress test**" in (train / "navigation.md").read_text()
     trials = json.loads((train / "navigation_trials.json").read_text())
+    for record in trials["world_model"]["execute_1"]:
+        assert record["best_goal_distance"] <= record["final_goal_distance"]
+        assert record["best_view_error_mm"] >= 0.0
     patients = {r["patient"] for r in trials["world_model"]["execute_1"]}
     assert patients <= set(manifest["splits"]["train"]["patients"]) and patients
     assert "**Training patients**" in (train / "navigation.md").read_text()

@@ -113,3 +113,8 @@ def test_problem_history_is_padded_like_the_training_samples(scene):
     np.testing.assert_allclose(problem.history_poses[-1], X_CB @ env.X_BP)
     executed = np.linalg.inv(env.poses_B[-2]) @ env.poses_B[-1]
     np.testing.assert_allclose(decode_actions(problem.last_action), executed, atol=1e-9)
+    # The evidence: the goal is the start's own graph, so the start view (d_goal
+    # 0) is the best observed one, in C.
+    assert env.goal_distances[0] == 0.0 < min(env.goal_distances[1:])
+    assert problem.evidence_d == 0.0
+    np.testing.assert_allclose(problem.evidence_C, (X_CB @ env.poses_B[0])[:3, 3])

@@ -60,12 +60,21 @@ def test_final_error_is_the_distance_to_the_nearest_view_position():
         X_BP = np.eye(4)
         success = True
         actions = 7
-        goal_distances = [0.01]
+        goal_distances = [0.3, 0.2, 0.2, 0.01]
+        poses_B = np.repeat(np.eye(4)[None], 4, 0)
 
     Finished.X_BP = np.eye(4)
     Finished.X_BP[:3, 3] = [0.0, 0.02, 0.0]  # 10 mm from the third view
+    Finished.poses_B[:, :3, 3] = [[0.2, 0, 0], [0.07, 0, 0], [0.09, 0, 0], [0, 0.02, 0]]
     record = _record(spec, Finished(), d_split_mm=10.0)
     assert record["final_error_mm"] == pytest.approx(10.0)
+    assert record["best_goal_distance"] == pytest.approx(0.01)
+    assert record["best_view_error_mm"] == pytest.approx(10.0)
+    # Equal lowest d_goal: the latest counts (40 mm from the second view, not 20).
+    Finished.goal_distances = [0.3, 0.2, 0.2, 0.25]
+    record = _record(spec, Finished(), d_split_mm=10.0)
+    assert record["best_goal_distance"] == pytest.approx(0.2)
+    assert record["best_view_error_mm"] == pytest.approx(40.0)
     assert record["group"] == "far" and record["actions"] == 7
     assert "plans" not in record  # a baseline's trial: no planner
     ends = {"skin_band": 30, "goal": 10}
@@ -155,6 +164,7 @@ def test_target_priors_average_the_training_views_of_each_target():
         ({"execute": (0,)}, "execute"),
         ({"patients": "train", "goals": "other"}, "goals 'other'"),
         ({"observation_noise": (1.5,)}, "observation_noise"),
+        ({"prior_shift_mm": -1.0}, "prior_shift_mm"),
     ],
 )
 def test_navigation_config_refuses_what_the_protocol_cannot_run(fields, message):
@@ -162,3 +172,19 @@ def test_navigation_config_refuses_what_the_protocol_cannot_run(fields, message)
 
     with pytest.raises(ValueError, match=message):
         NavigationConfig(**fields)
+
+
+def test_a_shifted_prior_moves_its_distance_in_the_coronal_plane():
+    from sono_drake.evaluation.navigation import shifted_prior
+
+    prior = np.array([0.05, 0.1, -0.02])
+    moved = [shifted_prior(prior, 110.0, 0, index) for index in range(20)]
+    for m in moved:
+        assert np.linalg.norm(m - prior) == pytest.approx(0.11)
+        assert m[1] == pytest.approx(prior[1])  # anterior height kept
+    # Seeded per trial: the same (seed, trial) the same direction, others differ.
+    np.testing.assert_array_equal(moved[3], shifted_prior(prior, 110.0, 0, 3))
+    assert len({tuple(np.round(m, 6)) for m in moved}) == 20
+    assert not np.allclose(shifted_prior(prior, 110.0, 1, 3), moved[3])
+    assert shifted_prior(prior, 0.0, 0, 3) is prior
+    assert shifted_prior(None, 110.0, 0, 3) is None

@@ -15,6 +15,7 @@ from sono_drake.planning.planner import (
     PlannerConfig,
     PlanStatus,
     WorldModelImaginer,
+    best_observed_view,
     keeps_followed_plan,
     plan,
 )
@@ -432,6 +433,65 @@ def test_imagined_goals_far_from_the_prior_are_implausible():
     assert (held.chosen, len(held.poses)) == (0, 4)
     with pytest.raises(ValueError, match="prior_goal_radius_mm"):
         PlannerConfig(prior_goal_radius_mm=-1.0)
+
+
+def test_a_nearly_matching_observed_view_recentres_the_prior_rules():
+    # The goal radius scene above: a goal where x >= 20 mm, a prior at (0, -20)
+    # mm and a 20-mm goal radius, which believes no imagined goal.  An observed
+    # view at (22, 0) mm that nearly matched the goal (d_goal 1.2 tau) is
+    # evidence that the target lies there: the radius centres on it, and branch
+    # 0's match at (22.5, 0) mm counts again.
+    goal = ScriptedImaginer(goal=lambda p: p[0] >= 0.02)
+    seen = np.array([0.022, 0.0, 0.0])
+    problem = replace(start_problem(), prior_C=np.array([0.0, -0.02, 0.0]))
+    config = replace(
+        EXACT, max_states=12, prior_radius_mm=10.0, prior_goal_radius_mm=20.0
+    )
+    with_evidence = replace(problem, evidence_C=seen, evidence_d=1.2 * TAU)
+    for settings, evidence, status in [
+        (config, with_evidence, PlanStatus.NO_GOAL_REACHED),  # scale 0: off
+        (
+            replace(config, evidence_tau_scale=1.5),
+            with_evidence,
+            PlanStatus.GOAL_REACHED,
+        ),
+        (
+            replace(config, evidence_tau_scale=1.0),
+            with_evidence,
+            PlanStatus.NO_GOAL_REACHED,
+        ),
+        (replace(config, evidence_tau_scale=1.5), problem, PlanStatus.NO_GOAL_REACHED),
+    ]:
+        (result,) = plan([evidence], goal, TAU, settings)
+        assert result.status == status
+    (recentred,) = plan(
+        [with_evidence], goal, TAU, replace(config, evidence_tau_scale=1.5)
+    )
+    assert recentred.chosen == 0 and len(recentred.poses) == 5
+    # The fallback's pull goes to the evidence too: no goal anywhere, the probe
+    # 22 mm from the evidence (> prior_radius 10 mm): the branch nearest it, +x,
+    # cut after its nearest state (5 steps of 4.5 mm: 22.5 mm).
+    nowhere = ScriptedImaginer(attractor=(-0.05, 0.0))
+    (pulled,) = plan(
+        [with_evidence], nowhere, TAU, replace(config, evidence_tau_scale=1.5)
+    )
+    assert pulled.status == PlanStatus.NO_GOAL_REACHED
+    assert (pulled.chosen, len(pulled.poses)) == (0, 5)
+    # Without an atlas prior no prior rule acts, evidence or not (the paper's).
+    free = replace(with_evidence, prior_C=None)
+    (unpulled,) = plan([free], nowhere, TAU, replace(config, evidence_tau_scale=1.5))
+    assert unpulled.chosen == 4  # -x, toward the attractor: the lowest-d_goal rule
+    with pytest.raises(ValueError, match="evidence_tau_scale"):
+        PlannerConfig(evidence_tau_scale=-1.0)
+
+
+def test_best_observed_view_is_the_latest_lowest_d_goal():
+    poses = np.repeat(np.eye(4)[None], 4, 0)
+    poses[:, 0, 3] = [0.0, 0.01, 0.02, 0.03]
+    position, d = best_observed_view([0.9, 0.4, 0.7, 0.4], poses)
+    np.testing.assert_array_equal(position, [0.03, 0.0, 0.0])
+    assert d == 0.4
+    assert best_observed_view([], []) == (None, float("inf"))
 
 
 def test_a_followed_goal_plan_gives_way_only_to_a_shorter_goal_plan():

@@ -2,24 +2,17 @@
 
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
-
 import numpy as np
 import pytest
 
 from sono_drake.imaging.poses import rotation_matrix_from_vector
 from sono_drake.logs.mcap_io import McapLog
-
-SCRIPT = Path(__file__).resolve().parents[2] / "scripts" / "kinematic_twin.py"
+from tests.scripts import load_script
 
 
 @pytest.fixture(scope="module")
 def twin():
-    spec = importlib.util.spec_from_file_location("kinematic_twin", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_script("kinematic_twin")
 
 
 def _tilted_base() -> np.ndarray:

@@ -295,6 +295,14 @@ def test_the_scenario_sets_the_planners_persistence():
     )
     with pytest.raises(ValueError, match="persist_fallback_actions"):
         fast_scenario(text="{navigation: {persist_fallback_actions: -2}}")
+    assert default.evidence_tau_scale == PlannerConfig().evidence_tau_scale
+    on = planner_config_for(
+        fast_scenario(text="{navigation: {evidence_tau_scale: 1.5}}")
+    )
+    assert on.evidence_tau_scale == 1.5
+    assert replace(on, evidence_tau_scale=default.evidence_tau_scale) == default
+    with pytest.raises(ValueError, match="evidence_tau_scale"):
+        fast_scenario(text="{navigation: {evidence_tau_scale: -0.5}}")
 
 
 def test_the_start_posture_leaves_the_probe_room_to_turn(setup, phantom_cache):
