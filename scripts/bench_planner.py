@@ -24,7 +24,7 @@ each repeat runs every variant once, in turn.
 The bf16 goals assume a CPU with AMX (bf16 tile products); the first line says
 whether this one has it.  Without AMX or AVX512-BF16, bf16 is emulated and slower
 than fp32; with AVX512-BF16 alone (native bf16 dot products) bf16 weights measured
-about half the fp32 planner's time (paper preset).  The fp32 planner is about as
+0.41-0.44x the fp32 planner's time (paper preset).  The fp32 planner is about as
 fast as the naive loop: with H = K every chunk's history is all new predictions,
 so there is little to reuse but the goal tokens.
 

@@ -6,7 +6,7 @@
   every weight on every call and is slower than fp32 at planner batch sizes.
   Elsewhere the fp32 model is used unchanged (bf16 is emulated and slow on CPUs
   with neither AMX nor AVX512-BF16; with AVX512-BF16 alone, bf16 weights measured
-  0.35x the naive loop against 0.86x for fp32 with the paper preset,
+  0.35-0.45x the naive loop against 0.86-1.01x for fp32 with the paper preset,
   scripts/bench_planner.py).  The navigation evaluation and the Drake loop plan
   with the checkpoint's fp32 weights on every CPU, so their figures do not
   depend on the CPU's bf16 support.  scripts/bench_world_model.py measures both
