@@ -199,7 +199,8 @@ class PlannerConfig:
     # (scripts/evidence_threshold.py).  On the validation cohort 1.5 measured
     # level (293 against 294 of 320 trials at h = 1, two seeds) and level with
     # every atlas prior displaced 110 mm (``--prior-shift-mm 110``: 139 against
-    # 139 of 160); 3 measured worse (145 and 135 of 160).  So off
+    # 139 of 160); 3 measured worse (145 and 135 of 160).  So off; run once on
+    # the test patients afterwards, 1.5 lost 8 trials of 240 at h = 1
     # (docs/results/navigation_evidence.md).
     evidence_tau_scale: float = 0.0
     # Extension (0 = off, the paper): plan persistence.  A goal-reaching plan is
