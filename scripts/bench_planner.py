@@ -44,7 +44,7 @@ from sono_drake.data.samples import encode_actions
 from sono_drake.graph.anatomy_graph import GraphBatch
 from sono_drake.graph.schema import DEFAULT_SCHEMA
 from sono_drake.learning.config import model_config_for
-from sono_drake.learning.precision import cpu_has_amx, cpu_has_avx512_bf16
+from sono_drake.learning.precision import bf16_support
 from sono_drake.learning.world_model import WorldModel
 from sono_drake.planning.planner import (
     PlannerConfig,
@@ -184,16 +184,9 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(1)
     problem = make_problem(np.random.default_rng(0))
-    # bf16 pays only where the CPU multiplies bf16 natively (AMX); elsewhere it is
-    # emulated and several times slower than fp32.
-    amx = cpu_has_amx()
-    if amx:
-        bf16 = "yes"
-    elif cpu_has_avx512_bf16():
-        bf16 = "no, but AVX512-BF16 (native bf16 dot products: compare the rows)"
-    else:
-        bf16 = "no (bf16 is emulated here: expect it slower than fp32)"
-    print(f"CPU: {torch.backends.cpu.get_cpu_capability()}, AMX bf16: {bf16}")
+    # bf16 pays only where the CPU multiplies bf16 natively (AMX, AVX512-BF16);
+    # elsewhere it is emulated and several times slower than fp32.
+    print(f"CPU: {torch.backends.cpu.get_cpu_capability()}, bf16: {bf16_support()}")
 
     paper = make_model("paper")
     paper_bf16 = copy.deepcopy(paper).cast_weights_(torch.bfloat16)

@@ -31,7 +31,7 @@ from sono_drake.learning.config import LossConfig, model_config_for
 from sono_drake.learning.dataset import model_batch
 from sono_drake.learning.fast_predict import FastPredictor
 from sono_drake.learning.losses import world_model_loss
-from sono_drake.learning.precision import cpu_has_amx, cpu_has_avx512_bf16
+from sono_drake.learning.precision import bf16_support
 from sono_drake.learning.random_batch import random_batch
 from sono_drake.learning.world_model import WorldModel, relative_poses
 
@@ -162,20 +162,9 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=30)
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
-    amx = cpu_has_amx()
     print(
-        f"torch {torch.__version__}, {args.threads} thread(s), CPU "
-        f"{'with' if amx else 'without'} AMX"
-        + (
-            ""
-            if amx
-            else (
-                " but with AVX512-BF16 (native bf16 dot products; the planner keeps"
-                " fp32 without AMX)"
-                if cpu_has_avx512_bf16()
-                else " (bf16 emulated: the planner keeps fp32 here)"
-            )
-        )
+        f"torch {torch.__version__}, {args.threads} thread(s), CPU bf16: "
+        f"{bf16_support()} (the planner keeps fp32 without AMX)"
     )
     for preset in args.presets:
         parameters = make_model(preset).num_parameters()

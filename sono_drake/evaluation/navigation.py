@@ -369,19 +369,16 @@ def _make_env(
     return env
 
 
-def _best_view_error(spec: TrialSpec, env) -> float:
-    """Distance (m) from the trial's best observed view to the nearest target view
-    (the latest of equal d_goal, as the planner's evidence)."""
-    where, _ = best_observed_view(env.goal_distances, env.poses_B)  # frame B
-    return float(np.linalg.norm(spec.X_BP_views[:, :3, 3] - where, axis=1).min())
-
-
 def _record(spec: TrialSpec, env, d_split_mm: float, follower=None) -> dict:
     """One trial's outcome; with the planner's ``PlanFollower`` also its planning
     iterations, how many reached an imagined goal, how many of their plans were
     set aside (plan persistence) and how their imagined branches ended."""
-    final = env.X_BP[:3, 3]
-    error = np.linalg.norm(spec.X_BP_views[:, :3, 3] - final, axis=1).min()
+    views = spec.X_BP_views[:, :3, 3]
+    error = np.linalg.norm(views - env.X_BP[:3, 3], axis=1).min()
+    # The best observed view (the latest of equal d_goal, as the planner's
+    # evidence), in B like the views.
+    best_B, best_d = best_observed_view(env.goal_distances, env.poses_B)
+    best_error = np.linalg.norm(views - best_B, axis=1).min()
     record = {
         "index": spec.index,
         "patient": spec.patient,
@@ -392,10 +389,8 @@ def _record(spec: TrialSpec, env, d_split_mm: float, follower=None) -> dict:
         "actions": int(env.actions),
         "final_error_mm": round(1e3 * float(error), 3),
         "final_goal_distance": round(float(env.goal_distances[-1]), 5),
-        # The lowest observed d_goal of the trial and the distance from where it
-        # was seen to the nearest target view (the planner's evidence).
-        "best_goal_distance": round(float(min(env.goal_distances)), 5),
-        "best_view_error_mm": round(1e3 * _best_view_error(spec, env), 3),
+        "best_goal_distance": round(best_d, 5),
+        "best_view_error_mm": round(1e3 * float(best_error), 3),
     }
     if follower is not None:
         record["plans"] = follower.plans

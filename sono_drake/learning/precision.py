@@ -16,6 +16,7 @@
 from __future__ import annotations
 
 import copy
+import functools
 
 import torch
 
@@ -26,6 +27,19 @@ class PrecisionError(SonoDrakeError, ValueError):
     """An unknown precision setting (one line)."""
 
 
+@functools.cache
+def _cpu_flags() -> frozenset[str]:
+    """The CPU's feature flags from /proc/cpuinfo (empty where it cannot be read)."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("flags"):
+                    return frozenset(line.split(":", 1)[1].split())
+    except OSError:
+        pass
+    return frozenset()
+
+
 def cpu_has_amx() -> bool:
     """True when this CPU has AMX tiles with bf16 (detected at run time)."""
     probe = getattr(torch.cpu, "_is_amx_tile_supported", None)
@@ -34,22 +48,18 @@ def cpu_has_amx() -> bool:
             return bool(probe())
         except RuntimeError:
             pass
-    try:
-        with open("/proc/cpuinfo") as f:
-            return "amx_bf16" in f.read()
-    except OSError:
-        return False
+    return "amx_bf16" in _cpu_flags()
 
 
-def cpu_has_avx512_bf16() -> bool:
-    """True when this CPU has AVX512-BF16 (native bf16 dot products, without AMX
-    tiles: e.g. AMD Zen 4 / 5, Intel Cooper Lake).  Reported by the benchmarks;
-    the inference rule below still keys on AMX."""
-    try:
-        with open("/proc/cpuinfo") as f:
-            return "avx512_bf16" in f.read()
-    except OSError:
-        return False
+def bf16_support() -> str:
+    """One phrase for the benchmarks: how this CPU multiplies bf16.  AVX512-BF16
+    without AMX (e.g. AMD Zen 4 / 5, Intel Cooper Lake) has native bf16 dot
+    products; the inference rule below still keys on AMX."""
+    if cpu_has_amx():
+        return "AMX bf16 tiles"
+    if "avx512_bf16" in _cpu_flags():
+        return "AVX512-BF16 without AMX (native bf16 dot products: compare the rows)"
+    return "no AMX, no AVX512-BF16 (bf16 is emulated: expect it slower than fp32)"
 
 
 def select_precision(device: torch.device, requested: str = "auto") -> tuple[str, str]:

@@ -167,11 +167,10 @@ def planner_config_for(scenario):
         overrides["candidates"] = nav.candidates
     if nav.max_states:
         overrides["max_states"] = nav.max_states
-    for name in ("persist_actions", "persist_fallback_actions"):
+    # -1 = the planner's default (the scenario checks every other value).
+    for name in ("persist_actions", "persist_fallback_actions", "evidence_tau_scale"):
         if getattr(nav, name) >= 0:
             overrides[name] = getattr(nav, name)
-    if nav.evidence_tau_scale >= 0:
-        overrides["evidence_tau_scale"] = nav.evidence_tau_scale
     return replace(PlannerConfig(random_seed=scenario.random_seed), **overrides)
 
 

@@ -212,6 +212,18 @@ def test_inference_model_uses_bf16_weights_only_with_amx(monkeypatch):
     assert model.dtype == torch.float32  # the original is untouched
 
 
+def test_bf16_support_names_amx_avx512_bf16_or_emulation(monkeypatch):
+    from sono_drake.learning import precision
+
+    monkeypatch.setattr(precision, "cpu_has_amx", lambda: False)
+    monkeypatch.setattr(precision, "_cpu_flags", lambda: frozenset({"avx512_bf16"}))
+    assert "AVX512-BF16 without AMX" in precision.bf16_support()
+    monkeypatch.setattr(precision, "_cpu_flags", lambda: frozenset({"avx2"}))
+    assert "emulated" in precision.bf16_support()
+    monkeypatch.setattr(precision, "cpu_has_amx", lambda: True)
+    assert precision.bf16_support() == "AMX bf16 tiles"
+
+
 def test_a_sample_without_goals_or_past_history_gives_finite_outputs():
     # The action token is never masked, so attention always has a key.
     model = make_model()
