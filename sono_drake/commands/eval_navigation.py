@@ -101,6 +101,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "the patient's target lay that far from the training patients' "
         "(default 0: the protocol)",
     )
+    parser.add_argument(
+        "--prior",
+        choices=("atlas", "retrieval", "auto"),
+        default="atlas",
+        help="target prior of the planner's prior rules: atlas = the training "
+        "patients' mean target-view position; retrieval = where training views "
+        "that look like the trial's goal graphs were seen; auto = atlas unless "
+        "the retrieved prior lies beyond the default goal radius (90 mm) from it "
+        "(sono_drake/planning/prior_bank.py; default atlas)",
+    )
     parser.add_argument("--budget", type=int, default=150, help="actions per trial")
     parser.add_argument(
         "--tau",
@@ -210,6 +220,7 @@ def main(args: argparse.Namespace) -> int:
             observation_noise=tuple(dict.fromkeys(args.observation_noise)),
             tau=args.tau,
             prior_shift_mm=args.prior_shift_mm,
+            prior=args.prior,
             planner=planner,
         )
     except ValueError as error:

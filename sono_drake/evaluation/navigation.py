@@ -23,7 +23,9 @@ Definitions the paper leaves open, pinned here:
   set, replaces it); the poses are used for starts, d0
   and the final position error only.  The planner's atlas prior
   (``PlannerConfig.prior_radius_mm``) is the mean target-view position of the
-  TRAINING patients (``planning.patient_setup.target_priors``).
+  TRAINING patients (``planning.patient_setup.target_priors``); ``prior``
+  "retrieval" / "auto" takes it from the goal graphs and the training waypoints
+  instead (``planning.prior_bank``).
 - ``patients = "train"`` runs the same protocol on the training patients, to choose
   planner settings without the test patients; each one's prior then leaves its own
   views out.
@@ -31,8 +33,12 @@ Definitions the paper leaves open, pinned here:
   executed actions; the world-model and oracle planners plan, execute ``h`` planned
   steps (1, 5 or 10), observe and replan; success = an observed goal match, checked
   after every executed step.  All active trials of one (planner, h) are planned
-  together in one batch.  Greedy and random walk act per step (``planning.
-  baselines``).
+  together in one batch, each with its own streams of candidate and observation
+  noise (seeded by the run's seed and the trial's index): what a trial draws
+  does not depend on which other trials run beside it, so two settings can be
+  compared trial by trial.  (The batched model calls may still round a row
+  differently when the batch has another size.)  Greedy and random walk act
+  per step (``planning.baselines``).
 - Metrics per target, horizon and group (near, far, overall): successes / trials,
   success rate (% of trials), actions to goal (executed actions until the first
   observed match; mean and population sd over successes), final position error
@@ -67,6 +73,7 @@ import numpy as np
 from sono_drake.errors import SonoDrakeError
 from sono_drake.planning.patient_setup import target_priors
 from sono_drake.planning.planner import PlannerConfig, best_observed_view
+from sono_drake.planning.prior_bank import PRIORS
 
 TARGETS = ("gallbladder", "pancreas")
 PLANNERS = ("world_model", "oracle", "greedy", "random")
@@ -168,6 +175,13 @@ class NavigationConfig:
     # drawn from the seed and the trial index (``shifted_prior``), as if the
     # patient's target lay that far from the training patients' targets.
     prior_shift_mm: float = 0.0
+    # The target prior of the planner's prior rules: "atlas" (the training
+    # patients' mean target-view position, one per target), "retrieval" (per
+    # goal set: where training views that look like the goal graphs were seen)
+    # or "auto": the atlas prior unless the retrieved one lies beyond the default
+    # goal radius from it (``planning.prior_bank``).  Measured no better than
+    # the atlas prior (docs/results/navigation_retrieval_prior.md).
+    prior: str = "atlas"
     planner: PlannerConfig = field(default_factory=PlannerConfig)
 
     def __post_init__(self) -> None:
@@ -203,6 +217,10 @@ class NavigationConfig:
         if not (np.isfinite(self.prior_shift_mm) and self.prior_shift_mm >= 0):
             raise ValueError(
                 f"NavigationConfig.prior_shift_mm must be >= 0: {self.prior_shift_mm}"
+            )
+        if self.prior not in PRIORS:
+            raise ValueError(
+                f"NavigationConfig.prior must be one of {PRIORS}: {self.prior!r}"
             )
         if self.tau is not None and not (np.isfinite(self.tau) and self.tau > 0):
             raise ValueError(f"NavigationConfig.tau must be > 0: {self.tau}")
@@ -324,6 +342,23 @@ def _goal_batch(split, goal_set: int, schema):
     return _GOAL_BATCHES[key]
 
 
+_RETRIEVED: dict = {}
+
+
+def _trial_prior(mode, atlas_C, bank, goals):
+    """(prior, source) of a trial (``choose_prior``; one retrieval per bank and
+    goal batch: every trial of a goal set shares its goal batch object)."""
+    from sono_drake.planning.prior_bank import choose_prior
+
+    key = (mode, id(bank), id(goals), None if atlas_C is None else tuple(atlas_C))
+    entry = _RETRIEVED.get(key)
+    # The entry holds its bank and goals, so their ids cannot be reused meanwhile.
+    if entry is None or entry[0] is not bank or entry[1] is not goals:
+        entry = (bank, goals, choose_prior(mode, atlas_C, bank, goals))
+        _RETRIEVED[key] = entry
+    return entry[2]
+
+
 def shifted_prior(prior_C, shift_mm: float, seed: int, index: int):
     """The atlas prior displaced ``shift_mm`` in C's coronal (x-z: right-left,
     superior-inferior) plane, in a direction drawn from (seed, trial index) alone
@@ -348,15 +383,24 @@ def _make_env(
     priors=None,
     prior_shift_mm=0.0,
     seed=0,
+    banks=None,
+    prior_mode="atlas",
 ):
+    """A trial's environment, reset to its start.  ``priors``: {patient: {target:
+    atlas prior}}; ``banks``: {patient: PriorBank} of the retrieval prior;
+    ``prior_mode``: ``NavigationConfig.prior`` (``planning.prior_bank.
+    choose_prior``)."""
     from sono_drake.planning.kinematic_env import KinematicEnv
     from sono_drake.planning.observation_noise import observation_model
 
-    prior_C = (priors or {}).get(spec.patient, {}).get(spec.target)
+    goals = _goal_batch(splits[spec.goal_split], spec.goal_set, schema)
+    atlas_C = (priors or {}).get(spec.patient, {}).get(spec.target)
+    bank = (banks or {}).get(spec.patient)
+    prior_C, source = _trial_prior(prior_mode, atlas_C, bank, goals)
 
     env = KinematicEnv(
         scenes[spec.patient],
-        _goal_batch(splits[spec.goal_split], spec.goal_set, schema),
+        goals,
         tau,
         history,
         budget=budget,
@@ -364,7 +408,10 @@ def _make_env(
         rng=rng,
         goal_key=(spec.goal_split, spec.goal_set),
         prior_C=shifted_prior(prior_C, prior_shift_mm, seed, spec.index),
+        noise_key=spec.index,
     )
+    # Which prior the trial got (for its record).
+    env.prior_source = source
     env.reset(spec.X_BP_start)
     return env
 
@@ -392,6 +439,14 @@ def _record(spec: TrialSpec, env, d_split_mm: float, follower=None) -> dict:
         "best_goal_distance": round(best_d, 5),
         "best_view_error_mm": round(1e3 * float(best_error), 3),
     }
+    record["prior_source"] = getattr(env, "prior_source", "none")
+    if env.prior_C is not None:
+        # How far the trial's prior (atlas or retrieval, shifted or not) lay from
+        # the nearest target view.
+        X_BC = np.linalg.inv(env.scene.X_CB)
+        prior_B = X_BC[:3, :3] @ env.prior_C + X_BC[:3, 3]
+        prior_error = np.linalg.norm(views - prior_B, axis=1).min()
+        record["prior_error_mm"] = round(1e3 * float(prior_error), 3)
     if follower is not None:
         record["plans"] = follower.plans
         record["goal_plans"] = follower.goal_plans
@@ -460,6 +515,26 @@ def default_checkpoint() -> Path | None:
     """The shipped checkpoint (models/checkpoints/small) when it exists."""
     path = Path(__file__).resolve().parents[2] / "models" / "checkpoints" / "small"
     return path if (path / "model.json").exists() else None
+
+
+def _prior_banks(patients, navigated, train, manifest, sensing) -> dict:
+    """{patient: PriorBank} of the retrieval prior, from the training split (the
+    manifest's own tau picks its waypoints); a navigated training patient's bank
+    leaves its own waypoints out."""
+    from sono_drake.planning.prior_bank import PriorBankError, build_prior_bank
+
+    tau = float(manifest["tau"]["tau"])
+    schema = sensing.schema
+    try:
+        if navigated == "test":
+            bank = build_prior_bank(train, tau, schema)
+            return {pid: bank for pid in patients}
+        return {
+            pid: build_prior_bank(train, tau, schema, leave_out=p)
+            for p, pid in enumerate(patients)
+        }
+    except PriorBankError as error:
+        raise NavigationEvalError(f"retrieval prior: {error}") from None
 
 
 def _load_scenes(patients, split, manifest, sensing, tilt, cache_dir):
@@ -639,6 +714,9 @@ def _context(task: GroupTask) -> dict:
         )
         for p, pid in enumerate(patients)
     }
+    banks = None
+    if task.config.prior != "atlas":
+        banks = _prior_banks(patients, navigated, splits["train"], manifest, sensing)
     model = None
     if task.checkpoint is not None:
         from sono_drake.learning.checkpoint import load_checkpoint
@@ -654,6 +732,7 @@ def _context(task: GroupTask) -> dict:
                 "scenes": scenes,
                 "model": model,
                 "priors": priors,
+                "banks": banks,
             },
         )
     )
@@ -752,9 +831,10 @@ def run_group(task: GroupTask) -> dict:
     manifest, config = context["manifest"], task.config
     tau = goal_tau(manifest, config)
     history, future = int(manifest["history"]), int(manifest["future"])
-    rng = np.random.default_rng(
-        (config.seed, 15_485_863, task.horizon, int(round(1e6 * task.noise)))
-    )
+    # Every trial draws its observation noise (and, through its noise key, its
+    # planner's candidate noise) from its own stream: a trial's outcome does not
+    # depend on the other trials run beside it.
+    stream = (config.seed, 15_485_863, task.horizon, int(round(1e6 * task.noise)))
     envs = [
         _make_env(
             s,
@@ -764,11 +844,13 @@ def run_group(task: GroupTask) -> dict:
             tau,
             history,
             config.budget,
-            rng,
+            np.random.default_rng((*stream, s.index)),
             task.noise,
             context["priors"],
             config.prior_shift_mm,
             config.seed,
+            context["banks"],
+            config.prior,
         )
         for s in task.specs
     ]

@@ -50,6 +50,7 @@ from sono_drake.learning.dataset import (
 from sono_drake.learning.losses import world_model_loss
 from sono_drake.learning.rollout import advance, decode_graphs
 from sono_drake.planning.patient_setup import navigation_record
+from sono_drake.planning.prior_bank import write_checkpoint_bank
 
 SCHEDULES = ("constant", "cosine")
 
@@ -317,6 +318,8 @@ def finetune_rollout(
         provenance,
         info.get("train_config"),
     )
+    # The retrieval prior's bank (planning/prior_bank.py) for the Drake loop.
+    write_checkpoint_bank(out, dataset.split, manifest)
     print(
         "final chunk losses "
         + ", ".join(f"{rows[-1][f'chunk_{c + 1}']:.4f}" for c in range(config.chunks))

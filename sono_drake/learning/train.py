@@ -68,6 +68,7 @@ from sono_drake.learning.losses import relation_pos_weight_for, world_model_loss
 from sono_drake.learning.precision import select_precision
 from sono_drake.learning.world_model import WorldModel
 from sono_drake.planning.patient_setup import navigation_record
+from sono_drake.planning.prior_bank import write_checkpoint_bank
 
 STATE_FORMAT = "sono_drake.train_state/1"
 
@@ -498,6 +499,8 @@ def train(
                 provenance,
                 train_config=config.to_dict(),
             )
+            # The retrieval prior's bank (planning/prior_bank.py) for the Drake loop.
+            write_checkpoint_bank(out, dataset.split, manifest)
             tensors = {
                 f"model.{k}": v.detach().cpu().contiguous()
                 for k, v in model.state_dict().items()

@@ -108,6 +108,8 @@ class KinematicEnv:
             observation model applied to every observed graph (None: exact).
         prior_C: the target's atlas prior position in C (m) for the planner's
             fallback (``PlanningProblem.prior_C``); None: none.
+        noise_key: the trial's own stream of candidate noise
+            (``PlanningProblem.noise_key``); None: the planning call's.
     """
 
     def __init__(
@@ -121,6 +123,7 @@ class KinematicEnv:
         rng: np.random.Generator | None = None,
         goal_key=None,
         prior_C: np.ndarray | None = None,
+        noise_key: int | None = None,
     ):
         if budget < 1 or history < 1:
             raise ValueError("budget and history must be >= 1")
@@ -133,6 +136,7 @@ class KinematicEnv:
         self.rng = np.random.default_rng(0) if rng is None else rng
         self.goal_key = goal_key
         self.prior_C = None if prior_C is None else np.asarray(prior_C, float)
+        self.noise_key = noise_key
 
     # ---- state --------------------------------------------------------------------
     def reset(self, X_BP: np.ndarray) -> float:
@@ -209,6 +213,7 @@ class KinematicEnv:
             goal_key=self.goal_key,
             scene=self.scene,
             prior_C=self.prior_C,
+            noise_key=self.noise_key,
             evidence_C=evidence_C,
             evidence_d=evidence_d,
         )

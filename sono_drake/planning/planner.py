@@ -15,8 +15,10 @@ One planning iteration for many trials at once (``plan``):
    (S directions) instead of the last action, so a plan can turn; optionally
    (``turn_candidates``, off) some more are the last action turned about one probe
    axis by ``turn_deg``.  The noise comes
-   from one numpy Generator seeded by ``random_seed`` and the call's ``seed``, so a
-   plan is deterministic for a seed.
+   from one numpy Generator seeded by ``random_seed`` and the call's ``seed`` (a
+   problem with a ``noise_key`` draws from its own, seeded by the key too, so
+   its candidates do not depend on the other trials planned with it), so a plan
+   is deterministic for a seed.
 2. Rollout: each candidate is an independent branch rolled out in K-step chunks;
    every chunk of every live branch of every trial goes through the imaginer (the
    world model, ``WorldModelImaginer``, or a perfect stand-in) in ONE batched call.
@@ -397,6 +399,10 @@ class PlanningProblem:
         trial's best OBSERVED view so far (lowest d_goal); with
         ``PlannerConfig.evidence_tau_scale`` > 0 and evidence_d <= that x tau it
         replaces prior_C as the prior rules' centre.  None / inf: none yet.
+    noise_key: a non-negative int naming the trial's own stream of candidate
+        noise: its candidates then come from ``numpy.random.default_rng(
+        [random_seed, seed, noise_key])``, whatever else is planned in the same
+        call.  None: the call's shared stream, drawn in the order of the problems.
     """
 
     history_presence: np.ndarray
@@ -413,6 +419,7 @@ class PlanningProblem:
     prior_C: np.ndarray | None = None
     evidence_C: np.ndarray | None = None
     evidence_d: float = float("inf")
+    noise_key: int | None = None
 
     @property
     def current_pose(self) -> np.ndarray:
@@ -425,7 +432,7 @@ class PlanningProblem:
         """The latest ``history`` of the observed (graph, X_CP) pairs, padded in
         front with the first one and masked as the training samples are (the
         first observation repeated while fewer than H were made).  ``fields``:
-        goals, last_action, skin, goal_key, scene, prior_C, evidence_C,
+        goals, last_action, skin, goal_key, scene, prior_C, noise_key, evidence_C,
         evidence_d (``best_observed_view`` gives the last two)."""
         n = len(graphs)
         index = np.maximum(np.arange(n - history, n), 0)
@@ -867,7 +874,18 @@ def plan(
         return []
     rng = np.random.default_rng([config.random_seed, seed])
     T, C = len(problems), config.candidates
-    first = np.concatenate([candidate_actions(p, config, rng) for p in problems])
+    first = np.concatenate(
+        [
+            candidate_actions(
+                p,
+                config,
+                rng
+                if p.noise_key is None
+                else np.random.default_rng([config.random_seed, seed, p.noise_key]),
+            )
+            for p in problems
+        ]
+    )
     branch_trial = np.repeat(np.arange(T), C)
     n_branches = T * C
     band = config.skin_band_mm * 1e-3

@@ -57,6 +57,8 @@ class NavigationSetup:
     # Start poses X_BP (n, 4, 4) in order of preference; the diagram starts from
     # the navigation.start_index-th the arm reaches (NavigationDiagram.X_BP_start).
     start_candidates: np.ndarray
+    # Where the planner's prior came from (``trial_prior``).
+    prior_source: str = "atlas"
 
 
 _MODEL_CACHE: dict = {}
@@ -132,6 +134,8 @@ def prepare_navigation(
         )
     except PatientSetupError as error:
         raise NavigationError(str(error)) from None
+    prior_C, prior_source = trial_prior(nav.prior, folder, sensing, patient)
+    patient = replace(patient, prior_C=prior_C)
     candidates = (
         start_candidates(scenario, patient, settings)
         if X_BP_start is None
@@ -153,7 +157,39 @@ def prepare_navigation(
         ),
         planner_config=config,
         start_candidates=candidates,
+        prior_source=prior_source,
     )
+
+
+def trial_prior(mode: str, folder: Path, sensing, patient):
+    """(prior in C or None, source) of the scenario's ``navigation.prior`` (planning/
+    prior_bank.py ``choose_prior``): the checkpoint's atlas prior, or the retrieval
+    prior from the checkpoint's bank.  "auto" without a bank keeps the atlas prior
+    (source "atlas (no prior bank)").
+
+    Raises:
+        NavigationError: "retrieval" and no readable bank, or an unreadable one.
+    """
+    from sono_drake.planning.prior_bank import (
+        BANK_FILE,
+        PriorBank,
+        PriorBankError,
+        choose_prior,
+    )
+
+    if mode == "atlas":
+        return patient.prior_C, "atlas" if patient.prior_C is not None else "none"
+    path = folder / BANK_FILE
+    if mode == "auto" and not path.exists():
+        return patient.prior_C, "atlas (no prior bank)"
+    try:
+        bank = PriorBank.load(path, sensing.schema)
+    except PriorBankError as error:
+        raise NavigationError(
+            f"navigation.prior {mode}: {error}; write one with `python "
+            "scripts/prior_bank.py DATASET CHECKPOINT` or use prior: atlas"
+        ) from None
+    return choose_prior(mode, patient.prior_C, bank, patient.goals)
 
 
 def planner_config_for(scenario):
@@ -431,6 +467,13 @@ def summarize_navigation(traces: NavigationTraces, handles, setup, scenario) -> 
         "checkpoint": {
             "path": str(setup.checkpoint_dir),
             "weights_sha256": setup.checkpoint_sha256,
+        },
+        "prior": {
+            "mode": scenario.navigation.prior,
+            "source": setup.prior_source,
+            "C_m": None
+            if setup.patient.prior_C is None
+            else np.round(setup.patient.prior_C, 6).tolist(),
         },
         "X_BP_start": np.round(handles.X_BP_start, 9).tolist(),
         "X_BP_final": None if X_BP_final is None else np.round(X_BP_final, 9).tolist(),

@@ -376,6 +376,12 @@ class NavigationConfig:
     # Observed evidence re-centring the prior (PlannerConfig.evidence_tau_scale):
     # -1 = its default, 0 = off.
     evidence_tau_scale: float = -1.0
+    # The target prior of the planner's prior rules: "atlas" (the checkpoint's
+    # mean target-view position of the training patients), "retrieval" (where
+    # training views that look like the goal graphs were seen: the checkpoint's
+    # prior_bank.npz) or "auto": the atlas prior unless the retrieved one lies
+    # beyond the default goal radius from it (planning/prior_bank.py).
+    prior: str = "atlas"
     # Torch threads of the planner (1: deterministic and one core).
     torch_threads: int = 1
     # Simulated seconds the trial goes on after it ends (goal, no goal, safety).
@@ -427,6 +433,10 @@ class NavigationConfig:
             raise ValueError(
                 "evidence_tau_scale must lie in [0, 10], or be -1 for the planner's "
                 f"default, got {self.evidence_tau_scale}"
+            )
+        if self.prior not in ("atlas", "retrieval", "auto"):
+            raise ValueError(
+                f"prior must be 'atlas', 'retrieval' or 'auto', got {self.prior!r}"
             )
         _check_range(self, "hold_after_end", 0.0, 60.0)
 

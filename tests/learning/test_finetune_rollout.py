@@ -173,6 +173,17 @@ def test_a_fine_tune_is_a_complete_deterministic_checkpoint(
     assert set(priors) == set(expected) and expected
     for target, position in expected.items():
         np.testing.assert_allclose(priors[target], position)
+    # The retrieval prior's bank, from the same training split.
+    from sono_drake.planning.prior_bank import PriorBank, build_prior_bank
+
+    manifest = read_manifest(tiny_dataset)
+    bank = PriorBank.load(a / "prior_bank.npz", model.schema)
+    built = build_prior_bank(
+        DatasetSplit(Path(tiny_dataset), "train"),
+        manifest["tau"]["tau"],
+        model.schema,
+    )
+    np.testing.assert_array_equal(bank.positions_C, built.positions_C)
     assert info["normalization"] == base_info["normalization"]
     rows = json.loads((a / "finetune_log.json").read_text())["steps"]
     assert [r["step"] for r in rows] == [2, 4]

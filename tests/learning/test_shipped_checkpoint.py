@@ -40,3 +40,17 @@ def test_the_shipped_checkpoint_carries_the_atlas_priors_of_both_targets():
         assert position[1] > 0.05
     # The gallbladder lies on the patient's right of the pancreas (+x is right).
     assert priors["gallbladder"][0] > priors["pancreas"][0]
+
+
+def test_the_shipped_checkpoint_carries_a_small_prior_bank():
+    import numpy as np
+
+    from sono_drake.planning.prior_bank import BANK_FILE, PriorBank
+
+    folder = shipped_checkpoint_dir()
+    assert (folder / BANK_FILE).stat().st_size <= 2 * 2**20
+    model, _ = load_checkpoint(folder)
+    bank = PriorBank.load(folder / BANK_FILE, model.schema)
+    assert 0 < len(bank) <= bank.config.size
+    # Face centres in C (metres), within the abdomen's reach.
+    assert np.all(np.abs(bank.positions_C) < 0.4)

@@ -5,9 +5,12 @@ from __future__ import annotations
 import json
 import re
 
+import numpy as np
 import pytest
 
 from sono_drake.cli import build_parser, main
+from sono_drake.graph.schema import DEFAULT_SCHEMA
+from tests.scripts import load_script
 
 DASHED = re.compile(r"^--[a-z0-9]+(-[a-z0-9]+)*$")
 
@@ -152,6 +155,7 @@ def test_end_to_end_on_a_tiny_dataset_and_model(tmp_path, capsys):
     train_args += args[args.index("--budget") :] + ["--prior-radius-mm", "30"]
     train_args += ["--tau", "0.4"]  # not the manifest's
     train_args += ["--prior-shift-mm", "50"]  # the atypical-anatomy stress test
+    train_args += ["--prior", "retrieval"]  # from the checkpoint's goal graphs
     assert main(train_args + ["--out", str(train), "--patients", "train"]) == 0
     settings = json.loads((train / "navigation_config.json").read_text())
     manifest = json.loads((dataset / "manifest.json").read_text())
@@ -166,11 +170,26 @@ def test_end_to_end_on_a_tiny_dataset_and_model(tmp_path, capsys):
     assert settings["navigation"]["planner"]["prior_radius_mm"] == 30.0
     assert settings["navigation"]["prior_shift_mm"] == 50.0
     assert first_settings["navigation"]["prior_shift_mm"] == 0.0
+    assert settings["navigation"]["prior"] == "retrieval"
+    assert first_settings["navigation"]["prior"] == "atlas"
+    # Training wrote the Drake loop's bank of the retrieval prior; the script
+    # rewrites it for the same dataset (the same numbers) and prints the priors.
+    from sono_drake.planning.prior_bank import PriorBank
+
+    written = PriorBank.load(model / "prior_bank.npz", DEFAULT_SCHEMA)
+    capsys.readouterr()
+    assert load_script("prior_bank").main([str(dataset), str(model)]) == 0
+    printed = capsys.readouterr().out
+    assert "waypoints ->" in printed and "retrieval prior" in printed
+    again = PriorBank.load(model / "prior_bank.npz", DEFAULT_SCHEMA)
+    np.testing.assert_array_equal(again.positions_C, written.positions_C)
     assert "**Stress test**" in (train / "navigation.md").read_text()
     trials = json.loads((train / "navigation_trials.json").read_text())
     for record in trials["world_model"]["execute_1"]:
         assert record["best_goal_distance"] <= record["final_goal_distance"]
         assert record["best_view_error_mm"] >= 0.0
+        assert record["prior_error_mm"] >= 0.0
+        assert record["prior_source"] == "retrieval"
     patients = {r["patient"] for r in trials["world_model"]["execute_1"]}
     assert patients <= set(manifest["splits"]["train"]["patients"]) and patients
     assert "**Training patients**" in (train / "navigation.md").read_text()
@@ -256,3 +275,8 @@ def test_the_trial_bar_sums_the_latest_count_of_every_group():
     assert progress._bar.n == 7  # 4 + 3: counts replace, they do not add up
     with _TrialProgress(7, enabled=False) as queue:
         assert queue is None
+
+
+def test_the_prior_bank_script_refuses_a_folder_without_a_checkpoint(tmp_path, capsys):
+    assert load_script("prior_bank").main([str(tmp_path), str(tmp_path)]) == 2
+    assert "not a checkpoint" in capsys.readouterr().out

@@ -100,7 +100,9 @@ def test_problem_history_is_padded_like_the_training_samples(scene):
     shifted = PatientScene(
         scene.volume, scene.surface, scene.extractor, X_CB, TILT_LIMIT
     )
-    env = KinematicEnv(shifted, scene.sense(start[None]), tau=-1.0, history=4)
+    env = KinematicEnv(
+        shifted, scene.sense(start[None]), tau=-1.0, history=4, noise_key=17
+    )
     env.reset(start)
     step = decode_actions(np.array([4.0, 0, 0, 0, 0, 0]))
     env.step(step)
@@ -118,3 +120,5 @@ def test_problem_history_is_padded_like_the_training_samples(scene):
     assert env.goal_distances[0] == 0.0 < min(env.goal_distances[1:])
     assert problem.evidence_d == 0.0
     np.testing.assert_allclose(problem.evidence_C, (X_CB @ env.poses_B[0])[:3, 3])
+    # The trial's own stream of candidate noise reaches the planner.
+    assert problem.noise_key == 17

@@ -182,6 +182,53 @@ def test_same_seed_same_plan_and_noise_follows_the_last_action():
     assert np.abs(first.mean(0)[:3] - last[:3]).max() < 3 * config.sigma_translation_mm
 
 
+def test_a_noise_key_gives_a_trial_candidates_of_its_own():
+    config = PlannerConfig.paper(max_states=6)
+    last = np.array([4.0, 0.0, 0.0, 0.0, 0.0, 0.0])
+
+    def first_actions(problems):
+        plans = plan(problems, ScriptedImaginer(), TAU, config, seed=3)
+        return [np.stack([b.first_action for b in p.branches]) for p in plans]
+
+    keyed = [replace(start_problem(last_action=last), noise_key=k) for k in (5, 9)]
+    alone = first_actions([keyed[1]])[0]
+    # With a key: the same candidates alone or after another trial.
+    np.testing.assert_array_equal(first_actions(keyed)[1], alone)
+    # A different key, different noise; without keys the second trial of a call
+    # draws after the first, so its candidates depend on what else is planned.
+    assert not np.allclose(first_actions(keyed)[0], alone)
+    shared = [start_problem(last_action=last)] * 2
+    assert not np.allclose(first_actions(shared)[1], first_actions(shared[:1])[0])
+
+
+def test_a_trials_imagination_does_not_depend_on_the_trials_beside_it():
+    # With its noise key a trial gets the same plan alone and beside others, up
+    # to float rounding: a batch of another size may round the model's products
+    # differently (here by < 1e-6 m), where other candidates would move a branch
+    # by millimetres.
+    from sono_drake.graph.schema import DEFAULT_SCHEMA
+    from sono_drake.learning.config import model_config_for
+    from sono_drake.learning.world_model import WorldModel
+
+    torch.manual_seed(0)
+    config = model_config_for("tiny", DEFAULT_SCHEMA, 10, history=3, future=3, goals=1)
+    model = WorldModel(config, DEFAULT_SCHEMA, list(range(10)))
+    settings = replace(PlannerConfig(max_states=9), skin_band_mm=1e9)
+    last = np.array([4.0, 1.0, 0.0, 0.0, 0.0, 0.02])
+    problems = [
+        replace(start_problem(last_action=last * (k + 1)), noise_key=k)
+        for k in range(5)
+    ]
+    together = plan(problems, WorldModelImaginer(model), -1.0, settings, seed=2)
+    for k in (0, 3):
+        (alone,) = plan(
+            [problems[k]], WorldModelImaginer(model), -1.0, settings, seed=2
+        )
+        for x, y in zip(together[k].branches, alone.branches, strict=True):
+            np.testing.assert_allclose(x.poses, y.poses, rtol=0, atol=1e-5)
+            np.testing.assert_allclose(x.goal_distance, y.goal_distance, atol=1e-5)
+
+
 def test_world_model_imaginer_runs_one_batched_call_per_chunk():
     from sono_drake.graph.schema import DEFAULT_SCHEMA
     from sono_drake.learning.config import model_config_for

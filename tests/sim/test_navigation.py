@@ -305,6 +305,47 @@ def test_the_scenario_sets_the_planners_persistence():
         fast_scenario(text="{navigation: {evidence_tau_scale: -0.5}}")
 
 
+def test_the_retrieval_prior_comes_from_the_checkpoints_bank(
+    setup, phantom_cache, tmp_path
+):
+    from sono_drake.planning.prior_bank import BANK_FILE, PriorBank, PriorBankConfig
+    from sono_drake.sim.navigation import NavigationError, prepare_navigation
+
+    assert fast_scenario().navigation.prior == "atlas"
+    with pytest.raises(ValueError, match="prior"):
+        fast_scenario(text="{navigation: {prior: nearest}}")
+    folder = tmp_path / "checkpoint"
+    folder.mkdir()
+    for item in setup.checkpoint_dir.iterdir():
+        if item.name != BANK_FILE:
+            (folder / item.name).symlink_to(item)
+
+    def prepared(mode):
+        text = f"{{navigation: {{checkpoint: '{folder}', prior: {mode}}}}}"
+        return prepare_navigation(
+            fast_scenario(text=text), cache_dir=phantom_cache, volume=setup.volume
+        )
+
+    with pytest.raises(NavigationError, match="scripts/prior_bank.py"):
+        prepared("retrieval")
+    # Without a bank "auto" keeps the atlas prior, and says so.
+    kept = prepared("auto")
+    assert kept.prior_source == "atlas (no prior bank)"
+    atlas = prepared("atlas").patient.prior_C
+    np.testing.assert_array_equal(kept.patient.prior_C, atlas)
+    # A bank of the patient's own goal graphs, seen at a known place beyond the
+    # switch distance from the atlas prior: "auto" and "retrieval" take it.
+    goals = setup.patient.goals
+    place = atlas + np.array([0.0, 0.0, 0.15])
+    PriorBank(
+        goals, np.tile(place, (len(goals), 1)), PriorBankConfig(neighbours=2)
+    ).save(folder / BANK_FILE)
+    for mode in ("retrieval", "auto"):
+        retrieved = prepared(mode)
+        assert retrieved.prior_source == "retrieval"
+        np.testing.assert_allclose(retrieved.patient.prior_C, place)
+
+
 def test_the_start_posture_leaves_the_probe_room_to_turn(setup, phantom_cache):
     from pydrake.math import RigidTransform
     from pydrake.systems.framework import DiagramBuilder

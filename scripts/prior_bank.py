@@ -1,0 +1,90 @@
+"""Add the retrieval prior's bank to a checkpoint trained before it was written.
+
+The Drake loop's retrieval prior (scenario ``navigation.prior: retrieval``,
+sono_drake/planning/prior_bank.py) reads ``prior_bank.npz`` beside the
+checkpoint's model.json.  ``sono-drake train`` and ``finetune`` write it; for an
+older checkpoint this script builds it from the dataset the checkpoint was
+trained on (its training patients and tau must match the checkpoint's record) and
+prints where each target's atlas and retrieval priors lie for the dataset's test
+patients (mm, frame C), with the distance of each to the nearest target view.
+
+  python scripts/prior_bank.py out/dataset models/checkpoints/small
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("dataset", type=Path, help="the checkpoint's dataset folder")
+    parser.add_argument("checkpoint", type=Path, help="checkpoint folder")
+    args = parser.parse_args(argv)
+
+    from sono_drake.data.store import DatasetSplit, dataset_sensing, read_manifest
+    from sono_drake.errors import SonoDrakeError
+    from sono_drake.graph.anatomy_graph import GraphBatch
+    from sono_drake.planning.patient_setup import target_priors
+    from sono_drake.planning.prior_bank import BANK_FILE, GRAPH_KEYS, build_prior_bank
+
+    info_path = args.checkpoint / "model.json"
+    if not info_path.is_file():
+        print(f"error: {args.checkpoint} is not a checkpoint (no model.json)")
+        return 2
+    try:
+        manifest = read_manifest(args.dataset)
+        train = DatasetSplit(args.dataset, "train")
+        test = DatasetSplit(args.dataset, "test")
+    except (OSError, SonoDrakeError) as error:
+        print(f"error: {args.dataset}: {error}")
+        return 2
+    record = (json.loads(info_path.read_text()).get("provenance") or {}).get(
+        "navigation", {}
+    )
+    mine = list(manifest["splits"]["train"]["patients"])
+    if record.get("train_patients") not in (None, mine) or (
+        "tau" in record and abs(float(record["tau"]) - manifest["tau"]["tau"]) > 1e-9
+    ):
+        print(
+            f"error: {args.checkpoint} was not trained on {args.dataset} (its "
+            "training patients or tau differ)"
+        )
+        return 2
+    schema = dataset_sensing(manifest).schema
+    bank = build_prior_bank(train, float(manifest["tau"]["tau"]), schema)
+    path = bank.save(args.checkpoint / BANK_FILE)
+    print(f"{len(bank)} waypoints -> {path} ({path.stat().st_size / 1e6:.2f} MB)")
+
+    targets = list(manifest["targets"])
+    atlas = target_priors(train, manifest)
+    patients = manifest["splits"]["test"]["patients"]
+    print("test patient | target | atlas prior: error | retrieval prior: error (mm)")
+    for g in range(len(test.goal_mask)):
+        mask = np.asarray(test.goal_mask[g], bool)
+        if not mask.any():
+            continue
+        goals = GraphBatch(
+            *[np.asarray(getattr(test, f"goal_{k}")[g])[mask] for k in GRAPH_KEYS],
+            schema=schema,
+        )
+        views = np.asarray(test.goal_poses[g])[mask][:, :3, 3]
+        target = targets[g % len(targets)]
+        row = [patients[g // len(targets)], target]
+        for prior in (atlas.get(target), bank.prior(goals)):
+            if prior is None:
+                row.append("-")
+                continue
+            error = 1e3 * np.linalg.norm(views - prior, axis=1).min()
+            row.append(f"{np.round(1e3 * prior).astype(int).tolist()}: {error:.1f}")
+        print(" | ".join(row))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
