@@ -123,7 +123,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--workers",
         type=int,
         default=None,
-        help="processes over (planner, horizon, noise) groups (default 1; with "
+        help="processes over (planner, horizon, noise) groups; with more workers "
+        "than groups each group's trials are split among them (default 1; with "
         "--backend ray: all the cluster's CPUs)",
     )
     parser.add_argument("--seed", type=int, default=0, help="seed (default 0)")

@@ -659,7 +659,8 @@ def draw_trials(
 
 @dataclass
 class GroupTask:
-    """One (planner, horizon, noise level) over every trial: a unit of work."""
+    """One (planner, horizon, noise level) over its trials: a unit of work (a
+    group split over workers, ``split_groups``, is several, one per ``part``)."""
 
     planner: str
     horizon: int
@@ -676,6 +677,42 @@ class GroupTask:
     # Local pool with several workers: a multiprocessing queue that receives
     # (group, trials done) as trials finish, for the driver's one trial bar.
     progress_queue: object = None
+    # Which share of its group's trials this task holds (``split_groups``).
+    part: int = 0
+
+
+def split_groups(tasks: list[GroupTask], workers: int | None) -> list[GroupTask]:
+    """With more workers than groups, each group's trials split into
+    workers // groups interleaved shares (part k: trials k, k + n, ...), so a run
+    of one horizon uses every worker.  Every trial draws from its own noise
+    streams, so where it runs does not change its draws; only the batched model
+    calls see other batch sizes (identical records in our runs, see
+    docs/results/navigation_retrieval_prior.md)."""
+    if not workers or workers <= len(tasks):
+        return tasks
+    parts = workers // len(tasks)
+    split = []
+    for task in tasks:
+        n = max(1, min(parts, len(task.specs)))
+        split += [replace(task, specs=task.specs[k::n], part=k) for k in range(n)]
+    return split
+
+
+def merge_parts(tasks: list[GroupTask], outputs: list[dict]) -> list[tuple]:
+    """[(task, output)] with one entry per group: the parts' records in trial
+    order, their paths and branches together."""
+    merged: dict = {}
+    for task, output in zip(tasks, outputs, strict=True):
+        key = (task.planner, task.horizon, task.noise)
+        if key not in merged:
+            merged[key] = (task, {"records": [], "paths": {}, "branches": {}})
+        whole = merged[key][1]
+        whole["records"] += output["records"]
+        whole["paths"].update(output["paths"])
+        whole["branches"].update(output["branches"])
+    for _, whole in merged.values():
+        whole["records"].sort(key=lambda record: record["index"])
+    return list(merged.values())
 
 
 # Per process: what a GroupTask needs, loaded once (dataset path, checkpoint).
@@ -861,7 +898,7 @@ def run_group(task: GroupTask) -> dict:
         disable=not task.progress,
     )
 
-    group = (task.planner, task.horizon, task.noise)
+    group = (task.planner, task.horizon, task.noise, task.part)
     reported = [0]
 
     def update(done):
@@ -922,7 +959,9 @@ def evaluate_navigation(
     """Run the protocol (module docstring); writes the outputs, returns the JSON.
 
     ``workers`` > 1 runs the (planner, horizon, noise) groups in that many
-    processes (each loads the scenes and the model once); results are identical.
+    processes (each loads the scenes and the model once; with fewer groups than
+    workers each group's trials are split, ``split_groups``); results are
+    identical.
     ``backend="ray"`` runs the groups on a Ray cluster (``sono_drake.parallel``;
     ``workers`` None: all its CPUs): the test scenes, the goal graphs and the
     model loaded here travel through the object store once per worker, so the
@@ -1024,8 +1063,10 @@ def evaluate_navigation(
                         progress=inner_bars,
                     )
                 )
+    tasks = split_groups(tasks, workers)
     trial_bar = progress and backend == "local" and not inner_bars
-    with _TrialProgress(len(tasks) * len(specs), enabled=trial_bar) as queue:
+    total = sum(len(t.specs) for t in tasks)
+    with _TrialProgress(total, enabled=trial_bar) as queue:
         if queue is not None:
             tasks = [replace(t, progress_queue=queue) for t in tasks]
         outputs = map_with_progress(
@@ -1056,7 +1097,7 @@ def evaluate_navigation(
     trials_out: dict = {}
     paths_out: dict = {}
     branches_out: dict = {}
-    for task, output in zip(tasks, outputs, strict=True):
+    for task, output in merge_parts(tasks, outputs):
         planned = task.planner in ("world_model", "oracle")
         table = sweep.setdefault(f"{task.noise:g}", {}).setdefault(
             task.planner, {t: {} for t in targets}

@@ -136,6 +136,20 @@ def test_end_to_end_on_a_tiny_dataset_and_model(tmp_path, capsys):
     assert json.loads((again / "navigation_trials.json").read_text()) == json.loads(
         (out / "navigation_trials.json").read_text()
     )
+    # One group over two workers: its trials split in two, the same records
+    # (the oracle imagines without the model, so no batch can round otherwise).
+    split = tmp_path / "nav_split"
+    oracle_only = args[: args.index("--execute")] + ["--execute", "1"]
+    oracle_only += ["--planner", "oracle"] + args[args.index("--budget") :]
+    assert main(oracle_only + ["--out", str(split), "--workers", "2"]) == 0
+    assert (
+        json.loads((split / "navigation_trials.json").read_text())["oracle"][
+            "execute_1"
+        ]
+        == json.loads((out / "navigation_trials.json").read_text())["oracle"][
+            "execute_1"
+        ]
+    )
     # Two worker processes with the progress bar on: one bar of finished trials
     # over every group (2 groups x 4 trials), the same trials.
     bars = tmp_path / "nav3"

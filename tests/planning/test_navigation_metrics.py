@@ -62,6 +62,7 @@ def test_final_error_is_the_distance_to_the_nearest_view_position():
         actions = 7
         goal_distances = [0.3, 0.2, 0.2, 0.01]
         poses_B = np.repeat(np.eye(4)[None], 4, 0)
+        prior_C = None
 
     Finished.X_BP = np.eye(4)
     Finished.X_BP[:3, 3] = [0.0, 0.02, 0.0]  # 10 mm from the third view
@@ -70,6 +71,17 @@ def test_final_error_is_the_distance_to_the_nearest_view_position():
     assert record["final_error_mm"] == pytest.approx(10.0)
     assert record["best_goal_distance"] == pytest.approx(0.01)
     assert record["best_view_error_mm"] == pytest.approx(10.0)
+    assert record["prior_source"] == "none" and "prior_error_mm" not in record
+    # A prior in C, C shifted 10 mm along x from B: 20 mm from the second view.
+    with_prior = Finished()
+    with_prior.prior_C = np.array([0.08, 0.0, 0.0])
+    X_CB = np.eye(4)
+    X_CB[0, 3] = 0.01
+    with_prior.scene = type("Scene", (), {"X_CB": X_CB})()
+    with_prior.prior_source = "atlas"
+    record = _record(spec, with_prior, d_split_mm=10.0)
+    assert record["prior_source"] == "atlas"
+    assert record["prior_error_mm"] == pytest.approx(20.0)
     # Equal lowest d_goal: the latest counts (40 mm from the second view, not 20).
     Finished.goal_distances = [0.3, 0.2, 0.2, 0.25]
     record = _record(spec, Finished(), d_split_mm=10.0)
@@ -188,3 +200,54 @@ def test_a_shifted_prior_moves_its_distance_in_the_coronal_plane():
     assert not np.allclose(shifted_prior(prior, 110.0, 1, 3), moved[3])
     assert shifted_prior(prior, 0.0, 0, 3) is prior
     assert shifted_prior(None, 110.0, 0, 3) is None
+
+
+def test_a_group_splits_over_spare_workers_and_merges_back_in_trial_order():
+    from types import SimpleNamespace
+
+    from sono_drake.evaluation.navigation import (
+        GroupTask,
+        NavigationConfig,
+        merge_parts,
+        split_groups,
+    )
+
+    specs = [SimpleNamespace(index=i) for i in range(5)]
+    task = GroupTask(
+        "oracle",
+        1,
+        0.0,
+        "d",
+        None,
+        None,
+        1,
+        NavigationConfig(),
+        specs,
+        100.0,
+        frozenset({0, 3}),
+    )
+    assert split_groups([task], 1) == [task]
+    assert split_groups([task, task], 2) == [task, task]
+    parts = split_groups([task], 2)
+    assert [[s.index for s in p.specs] for p in parts] == [[0, 2, 4], [1, 3]]
+    assert [p.part for p in parts] == [0, 1]
+    # More workers than trials: one trial each.
+    assert len(split_groups([replace_specs(task, specs[:2])], 8)) == 2
+    outputs = [
+        {
+            "records": [{"index": s.index} for s in p.specs],
+            "paths": {s.index: s.index for s in p.specs if s.index in p.pictured},
+            "branches": {},
+        }
+        for p in parts
+    ]
+    ((first, whole),) = merge_parts(parts, outputs)
+    assert first is parts[0]
+    assert [r["index"] for r in whole["records"]] == [0, 1, 2, 3, 4]
+    assert whole["paths"] == {0: 0, 3: 3}
+
+
+def replace_specs(task, specs):
+    from dataclasses import replace
+
+    return replace(task, specs=specs)
