@@ -26,7 +26,8 @@ Measured (docs/results/navigation_retrieval_prior.md): the retrieved prior lies
 nearer the target views than the atlas prior on every split (validation cohort
 10.7 against 18.4 mm on average, test patients 9.8 against 26.6 mm, patient_004's
 gallbladder 5 against 110 mm), but no trial rate gains from it: retrieval
-everywhere reached 288 of 320 validation trials against the atlas prior's 294;
+everywhere reached 288 of 320 validation trials against the atlas prior's 294
+(the atlas prior itself draws 288 on other noise streams);
 "auto" changes only patient_004's gallbladder, whose trials reach 16 of 30 at
 h = 1 (atlas: 15; h = 5: 12 and 12) with a prior 5 mm from its views: they fail
 on the probe's orientation, not on where to go.  So the atlas prior stays the
