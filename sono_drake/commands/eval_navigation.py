@@ -40,6 +40,7 @@ from sono_drake.commands import (
     backend_workers,
     check_backend_arguments,
 )
+from sono_drake.planning.prior_bank import PRIORS
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -103,7 +104,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--prior",
-        choices=("atlas", "retrieval", "auto"),
+        choices=PRIORS,
         default="atlas",
         help="target prior of the planner's prior rules: atlas = the training "
         "patients' mean target-view position; retrieval = where training views "

@@ -356,6 +356,9 @@ def train(
         say(f"resuming {out} after epoch {epoch_done} of {config.epochs}")
     if main_process:
         out.mkdir(parents=True, exist_ok=True)
+        # The retrieval prior's bank (planning/prior_bank.py) for the Drake loop:
+        # the training split's alone, so once per run.
+        write_checkpoint_bank(out, dataset.split, manifest)
     network = model
     if world > 1:
         network = torch.nn.parallel.DistributedDataParallel(
@@ -499,8 +502,6 @@ def train(
                 provenance,
                 train_config=config.to_dict(),
             )
-            # The retrieval prior's bank (planning/prior_bank.py) for the Drake loop.
-            write_checkpoint_bank(out, dataset.split, manifest)
             tensors = {
                 f"model.{k}": v.detach().cpu().contiguous()
                 for k, v in model.state_dict().items()

@@ -50,12 +50,17 @@ from __future__ import annotations
 import json
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from sono_drake.atomic import atomic_write
 from sono_drake.errors import SonoDrakeError
-from sono_drake.graph.anatomy_graph import GraphBatch
+
+# GraphBatch is imported where graphs are made, so the scenario and the CLI read
+# PRIORS without loading the graph code.
+if TYPE_CHECKING:
+    from sono_drake.graph.anatomy_graph import GraphBatch
 
 BANK_FILE = "prior_bank.npz"
 GRAPH_KEYS = ("presence", "attributes", "pair_features", "relations")
@@ -112,7 +117,7 @@ class PriorBank:
     def __len__(self) -> int:
         return len(self.graphs)
 
-    def prior(self, goals: GraphBatch) -> np.ndarray:
+    def prior(self, goals) -> np.ndarray:
         """(3,) the retrieval prior of a goal set (module docstring), in C (m).
         Ties in distance go to the earlier waypoint."""
         from sono_drake.graph.distance import batch_goal_distance
@@ -157,6 +162,8 @@ class PriorBank:
                 positions = data["positions_C"]
         except (OSError, KeyError, ValueError) as error:
             raise PriorBankError(f"{path} is not a prior bank: {error}") from None
+        from sono_drake.graph.anatomy_graph import GraphBatch
+
         if list(meta.get("nodes", [])) != list(schema.node_names):
             raise PriorBankError(
                 f"{path}: its graphs have nodes {meta.get('nodes')}, the model's "
@@ -180,6 +187,8 @@ def build_prior_bank(
     Raises:
         PriorBankError: no waypoint qualifies.
     """
+    from sono_drake.graph.anatomy_graph import GraphBatch
+
     rows = np.asarray(split.trajectories, np.int64)
     d_goal = np.asarray(split.goal_distance, float)
     keep = d_goal <= config.tau_scale * tau
@@ -205,7 +214,7 @@ def build_prior_bank(
     return PriorBank(graphs, positions, config)
 
 
-def _stored(graphs: GraphBatch) -> dict:
+def _stored(graphs) -> dict:
     """The bank's storage types (module docstring)."""
     return {
         "presence": np.rint(graphs.presence).astype(np.uint8),

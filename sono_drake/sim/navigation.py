@@ -178,7 +178,7 @@ def trial_prior(mode: str, folder: Path, sensing, patient):
     )
 
     if mode == "atlas":
-        return patient.prior_C, "atlas" if patient.prior_C is not None else "none"
+        return choose_prior(mode, patient.prior_C, None, patient.goals)
     path = folder / BANK_FILE
     if mode == "auto" and not path.exists():
         return patient.prior_C, "atlas (no prior bank)"

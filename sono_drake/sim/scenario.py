@@ -31,6 +31,7 @@ from pydrake.multibody.plant import MultibodyPlantConfig
 from pydrake.systems.analysis import SimulatorConfig
 
 from sono_drake.control.hybrid_force_position import HybridForcePositionConfig
+from sono_drake.planning.prior_bank import PRIORS
 from sono_drake.sim.phantom_mesh import PhantomMeshConfig
 
 # The folders holding the shipped scenario files and models: the repository's
@@ -434,10 +435,8 @@ class NavigationConfig:
                 "evidence_tau_scale must lie in [0, 10], or be -1 for the planner's "
                 f"default, got {self.evidence_tau_scale}"
             )
-        if self.prior not in ("atlas", "retrieval", "auto"):
-            raise ValueError(
-                f"prior must be 'atlas', 'retrieval' or 'auto', got {self.prior!r}"
-            )
+        if self.prior not in PRIORS:
+            raise ValueError(f"prior must be one of {PRIORS}, got {self.prior!r}")
         _check_range(self, "hold_after_end", 0.0, 60.0)
 
     @property
