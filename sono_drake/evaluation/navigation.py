@@ -43,12 +43,23 @@ Definitions the paper leaves open, pinned here:
   success rate (% of trials), actions to goal (executed actions until the first
   observed match; mean and population sd over successes), final position error
   (the minimum distance from the final face centre to the target's view positions,
-  mm; mean and sd over successes).
+  mm; mean and sd over successes); beyond the paper, the mean d0 of the successes
+  (actions grow with it, so this is what a comparison of actions needs), the
+  executed face-centre path (``path_mm``: the sum of the executed steps' lengths;
+  mean and sd over successes) and SPL (success weighted by path length, Anderson et
+  al. 2018: the mean over all trials of success x d0 / max(path, d0), in %).
+- Reference paths: the dataset's own trajectories on the navigated patients, ended
+  at their first waypoint within tau (``reference_paths``): the actions and final
+  position error of following a path built with the hidden view pose.  Their
+  final position error is the floor the goal test leaves: a trial ends at its
+  first observed match, and along these paths that comes on average this far
+  from the view.
 
 Outputs (navigation.json last, so a failed run leaves nothing that looks
 complete): navigation.json (planner -> target -> "execute_<h>" -> "near" | "far" |
 "overall" -> {successes, trials, success_rate, actions_mean, actions_sd,
-final_error_mm_mean, final_error_mm_sd}; success_rate in %), navigation_trials.json
+final_error_mm_mean, final_error_mm_sd, d0_mm_mean, path_mm_mean, path_mm_sd, spl};
+success_rate and spl in %), navigation_trials.json
 (every trial, with its lowest observed d_goal and how far from a target view it
 was seen: ``best_goal_distance``, ``best_view_error_mm``; a planner's trials also
 count their planning iterations, those that reached an imagined goal and the
@@ -57,7 +68,7 @@ plans set aside for a followed one: ``plans``,
 ``branch_ends``, "goal", "limit" or the failed check of ``planning.planner.
 INVALID_CHECKS`` -> count),
 navigation_config.json (the resolved settings, planner config, tau and where it
-came from, d_split), navigation.md (beside the paper's Table II), navigation_paths.png
+came from, d_split, ``reference_paths``), navigation.md (beside the paper's Table II), navigation_paths.png
 (executed paths and imagined branches on the skin map) and navigation_success.png
 (success rate vs d0 per planner).
 """
@@ -86,6 +97,10 @@ METRICS = (
     "actions_sd",
     "final_error_mm_mean",
     "final_error_mm_sd",
+    "d0_mm_mean",
+    "path_mm_mean",
+    "path_mm_sd",
+    "spl",
 )
 
 # Paper Table II (held-out CT cases): target -> h -> group ->
@@ -286,6 +301,9 @@ def summarize(records: list[dict], d_split_mm: float) -> dict:
         won = [r for r in chosen if r["success"]]
         actions = np.array([r["actions"] for r in won], float)
         errors = np.array([r["final_error_mm"] for r in won], float)
+        d0 = np.array([r["d0_mm"] for r in won], float)
+        has_paths = all("path_mm" in r for r in chosen)
+        paths = np.array([r["path_mm"] for r in won] if has_paths else [], float)
 
         def stat(values, fn):
             return round(float(fn(values)), 3) if len(values) else None
@@ -300,6 +318,87 @@ def summarize(records: list[dict], d_split_mm: float) -> dict:
             "actions_sd": stat(actions, np.std),
             "final_error_mm_mean": stat(errors, np.mean),
             "final_error_mm_sd": stat(errors, np.std),
+            "d0_mm_mean": stat(d0, np.mean),
+            "path_mm_mean": stat(paths, np.mean),
+            "path_mm_sd": stat(paths, np.std),
+            "spl": _spl(chosen) if chosen and has_paths else None,
+        }
+    return out
+
+
+def _spl(records: list[dict]) -> float:
+    """Success weighted by path length (Anderson et al. 2018, "On evaluation of
+    embodied navigation agents"), in %: the mean over ALL trials of
+    success x d0 / max(path, d0).  1 per trial that succeeds along a path no
+    longer than d0, less for a detour, 0 for a failure."""
+    weights = [
+        (r["d0_mm"] / max(r["path_mm"], r["d0_mm"]) if r["d0_mm"] > 0 else 1.0)
+        if r["success"]
+        else 0.0
+        for r in records
+    ]
+    return round(100.0 * float(np.mean(weights)), 2)
+
+
+def reference_paths(split, targets, target_names, scenes, patients, tau) -> dict:
+    """What the dataset's own trajectories on the navigated patients score.
+
+    Each trajectory runs from a start drawn with the trials' start rule to a hidden
+    target view, built knowing the view's pose.  Its first waypoint whose d_goal is
+    <= tau is where a trial along it would end: ``actions`` = steps to it, the
+    final position error = its distance to the nearest view of the goal set,
+    ``path_mm`` = the face-centre path up to it, d0 = the start's surface-path
+    distance to the nearest view (the trials' measure).  A trajectory with no
+    waypoint within tau (a looser --tau than the dataset's can change that) is
+    counted and left out of the statistics.  Returns target -> {paths, reached,
+    d0_mm_mean, actions_mean, actions_sd, final_error_mm_mean, final_error_mm_sd,
+    path_mm_mean, path_mm_sd}; targets without trajectories are absent.
+    """
+    rows = np.asarray(split.trajectories)
+    out = {}
+    for target in targets:
+        organ = target_names.index(target)
+        d0, actions, errors, paths, total = [], [], [], [], 0
+        for p, pid in enumerate(patients):
+            mine = rows[(rows[:, 2] == p) & (rows[:, 3] == organ)]
+            if not len(mine) or pid not in scenes:
+                continue
+            X_BC = np.linalg.inv(np.asarray(split.patient_X_CB[p]))
+            for first, length, *_, goal in mine:
+                total += 1
+                d = np.asarray(split.goal_distance[first : first + length])
+                hit = np.flatnonzero(d <= tau)
+                if not len(hit):
+                    continue
+                poses_B = X_BC @ np.asarray(split.poses[first : first + hit[0] + 1])
+                views_B = X_BC @ np.asarray(split.goal_poses[goal])[
+                    np.asarray(split.goal_mask[goal], bool)
+                ]
+                positions = poses_B[:, :3, 3]
+                d0.append(
+                    start_distances(scenes[pid].surface, poses_B[:1], views_B)[0]
+                )
+                actions.append(int(hit[0]))
+                errors.append(
+                    np.linalg.norm(views_B[:, :3, 3] - positions[-1], axis=1).min()
+                )
+                paths.append(_path_length(poses_B))
+        if not total:
+            continue
+
+        def stat(values, fn, scale=1.0):
+            return round(float(fn(np.asarray(values) * scale)), 3) if values else None
+
+        out[target] = {
+            "paths": total,
+            "reached": len(actions),
+            "d0_mm_mean": stat(d0, np.mean, 1e3),
+            "actions_mean": stat(actions, np.mean),
+            "actions_sd": stat(actions, np.std),
+            "final_error_mm_mean": stat(errors, np.mean, 1e3),
+            "final_error_mm_sd": stat(errors, np.std, 1e3),
+            "path_mm_mean": stat(paths, np.mean, 1e3),
+            "path_mm_sd": stat(paths, np.std, 1e3),
         }
     return out
 
@@ -416,6 +515,12 @@ def _make_env(
     return env
 
 
+def _path_length(poses) -> float:
+    """Length (m) of the polyline through the poses' positions."""
+    positions = np.asarray(poses)[:, :3, 3]
+    return float(np.linalg.norm(np.diff(positions, axis=0), axis=1).sum())
+
+
 def _record(spec: TrialSpec, env, d_split_mm: float, follower=None) -> dict:
     """One trial's outcome; with the planner's ``PlanFollower`` also its planning
     iterations, how many reached an imagined goal, how many of their plans were
@@ -435,6 +540,8 @@ def _record(spec: TrialSpec, env, d_split_mm: float, follower=None) -> dict:
         "success": bool(env.success),
         "actions": int(env.actions),
         "final_error_mm": round(1e3 * float(error), 3),
+        # The executed face-centre path (sum of the steps' lengths, mm).
+        "path_mm": round(1e3 * float(_path_length(env.poses_B)), 3),
         "final_goal_distance": round(float(env.goal_distances[-1]), 5),
         "best_goal_distance": round(best_d, 5),
         "best_view_error_mm": round(1e3 * float(best_error), 3),
@@ -1130,6 +1237,9 @@ def evaluate_navigation(
         "test_patients": patients if config.patients == "test" else [],
         "navigated_patients": patients,
         "trials_per_target": {t: sum(s.target == t for s in specs) for t in targets},
+        "reference_paths": reference_paths(
+            navigated, targets, list(manifest["targets"]), scenes, patients, tau
+        ),
         "workers": workers,
         "backend": backend,
         "seconds": round(seconds, 1),
@@ -1157,6 +1267,10 @@ def evaluate_navigation(
 
 
 # ---- reports --------------------------------------------------------------------
+def _cell(value) -> str:
+    return "-" if value is None else f"{value:.1f}"
+
+
 def _cell_mean_sd(mean, sd) -> str:
     return "-" if mean is None else f"{mean:.2f} ± {sd:.2f}"
 
@@ -1179,8 +1293,15 @@ def _write_markdown(path, result, targets, config, settings, sweep=None) -> None
         f"goals: {config.goals} (own: the test patient's target views; other: a "
         f"training patient's); observation noise P = "
         f"{config.observation_noise[0]:g}; {settings['seconds']:.0f} s. Actions and "
-        "final position error: mean ± sd over successful trials. Paper rows: "
-        "held-out CT cases of the paper (own goals, exact observations).",
+        "final position error: mean ± sd over successful trials; d0: the mean start "
+        "distance of the successful trials (actions grow with it); SPL: success "
+        "weighted by path length, % (each success counts d0 / max(path, d0), a "
+        "failure 0). Paper rows: held-out CT cases of the paper (own goals, exact "
+        "observations); the paper gives no d0 or paths. Reference rows: the "
+        "dataset's own trajectories on these patients (built knowing the view "
+        "pose), ended at their first waypoint within tau: what following a "
+        "reference path would score, the floor of the final position error that "
+        "the goal test leaves.",
         "",
     ]
     if config.prior_shift_mm > 0:
@@ -1202,9 +1323,24 @@ def _write_markdown(path, result, targets, config, settings, sweep=None) -> None
             f"## {target}",
             "",
             "| planner | h | group | successes / trials | success rate (%) | "
-            "actions to goal | final position error (mm) |",
-            "|---|---|---|---|---|---|---|",
+            "actions to goal | final position error (mm) | d0 (mm) | path (mm) | "
+            "SPL (%) |",
+            "|---|---|---|---|---|---|---|---|---|---|",
         ]
+        reference = settings.get("reference_paths", {}).get(target)
+        if reference:
+            actions = _cell_mean_sd(reference["actions_mean"], reference["actions_sd"])
+            error = _cell_mean_sd(
+                reference["final_error_mm_mean"], reference["final_error_mm_sd"]
+            )
+            path_cell = _cell_mean_sd(
+                reference["path_mm_mean"], reference["path_mm_sd"]
+            )
+            lines.append(
+                f"| reference path | - | overall | {reference['reached']}/"
+                f"{reference['paths']} | - | {actions} | {error} | "
+                f"{_cell(reference['d0_mm_mean'])} | {path_cell} | - |"
+            )
         for h in config.execute:
             for planner_name in result:
                 entry = result[planner_name][target].get(f"execute_{h}")
@@ -1219,9 +1355,12 @@ def _write_markdown(path, result, targets, config, settings, sweep=None) -> None
                     rate = (
                         "-" if e["success_rate"] is None else f"{e['success_rate']:.2f}"
                     )
+                    path_cell = _cell_mean_sd(e["path_mm_mean"], e["path_mm_sd"])
                     lines.append(
                         f"| {planner_name} | {h} | {group} | {e['successes']}/"
-                        f"{e['trials']} | {rate} | {actions} | {error} |"
+                        f"{e['trials']} | {rate} | {actions} | {error} | "
+                        f"{_cell(e['d0_mm_mean'])} | {path_cell} | "
+                        f"{_cell(e['spl'])} |"
                     )
             paper = PAPER_TABLE_II.get(target, {}).get(h)
             if paper:
@@ -1229,7 +1368,7 @@ def _write_markdown(path, result, targets, config, settings, sweep=None) -> None
                     n, total, rate, am, asd, em, esd = paper[group]
                     lines.append(
                         f"| paper | {h} | {group} | {n}/{total} | {rate:.2f} | "
-                        f"{am:.2f} ± {asd:.2f} | {em:.2f} ± {esd:.2f} |"
+                        f"{am:.2f} ± {asd:.2f} | {em:.2f} ± {esd:.2f} | - | - | - |"
                     )
         lines.append("")
     if sweep and len(sweep) > 1:

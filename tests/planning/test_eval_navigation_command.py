@@ -120,6 +120,17 @@ def test_end_to_end_on_a_tiny_dataset_and_model(tmp_path, capsys):
                 assert entry["overall"]["trials"] == 2
     for name in ("navigation.md", "navigation_paths.png", "navigation_success.png"):
         assert (out / name).stat().st_size > 0
+    # Beside the paper's metrics: paths, SPL and the dataset's reference paths
+    # (one row per target, counting every test trajectory of that target).
+    assert 0.0 <= result["random"]["pancreas"]["execute_1"]["overall"]["spl"] <= 100
+    reference = json.loads((out / "navigation_config.json").read_text())[
+        "reference_paths"
+    ]
+    test_rows = np.load(dataset / "test" / "trajectories.npy")
+    for organ, target in enumerate(("gallbladder", "pancreas")):
+        assert reference[target]["paths"] == int((test_rows[:, 3] == organ).sum())
+        assert 0 < reference[target]["reached"] <= reference[target]["paths"]
+    assert (out / "navigation.md").read_text().count("| reference path |") == 2
     # The planners' trials count their plans (at least one each); the baselines'
     # do not plan.
     trials = json.loads((out / "navigation_trials.json").read_text())
@@ -130,6 +141,8 @@ def test_end_to_end_on_a_tiny_dataset_and_model(tmp_path, capsys):
         assert sum(record["branch_ends"].values()) == 8 * record["plans"]
         assert set(record["branch_ends"]) <= {"goal", "limit", *INVALID_CHECKS}
     assert all("plans" not in r for r in trials["greedy"]["execute_1"])
+    for record in trials["random"]["execute_1"]:  # every move is a nominal step
+        assert record["path_mm"] > 0 and record["actions"] > 0
     # Same seed -> same trials, with one or two worker processes.
     again = tmp_path / "nav2"
     assert main(args + ["--out", str(again), "--workers", "2"]) == 0

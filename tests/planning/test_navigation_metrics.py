@@ -44,6 +44,79 @@ def test_groups_rates_and_statistics_over_successes():
     assert overall["actions_sd"] == pytest.approx(sd, abs=1e-3)
 
 
+def test_path_length_statistics_and_spl():
+    records = [
+        dict(_trial(10.0, True, 5, 1.0), path_mm=20.0),  # a detour: counts 0.5
+        dict(_trial(30.0, True, 6, 1.0), path_mm=15.0),  # shorter than d0: 1
+        dict(_trial(35.0, False, 150, 9.0), path_mm=400.0),  # a failure: 0
+        dict(_trial(40.0, True, 9, 1.0), path_mm=40.0),  # exactly d0: 1
+    ]
+    overall = summarize(records, d_split_mm=20.0)["overall"]
+    assert overall["spl"] == pytest.approx(100 * (0.5 + 1 + 0 + 1) / 4)
+    assert overall["path_mm_mean"] == pytest.approx(25.0)  # successes only
+    assert overall["path_mm_sd"] == pytest.approx(np.std([20.0, 15.0, 40.0]), 1e-3)
+    assert overall["d0_mm_mean"] == pytest.approx(80 / 3, abs=1e-3)
+    far = summarize(records, d_split_mm=20.0)["far"]
+    assert far["spl"] == pytest.approx(100 * 2 / 3, abs=0.01)
+    # Records written before paths were recorded: no path statistics, no SPL.
+    old = summarize([_trial(10.0, True, 5, 1.0)], d_split_mm=20.0)["overall"]
+    assert old["spl"] is None and old["path_mm_mean"] is None
+    assert old["d0_mm_mean"] == 10.0
+
+
+def test_reference_paths_end_at_the_first_waypoint_within_tau(monkeypatch):
+    from types import SimpleNamespace
+
+    from sono_drake.evaluation import navigation
+
+    # Euclidean d0 instead of the skin path (tested with the skin elsewhere).
+    monkeypatch.setattr(
+        navigation,
+        "start_distances",
+        lambda surface, starts, views: np.linalg.norm(
+            views[None, :, :3, 3] - starts[:, None, :3, 3], axis=2
+        ).min(axis=1),
+    )
+    # One patient (C = B shifted 1 m along z), two trajectories of goal set 0
+    # (gallbladder) and one of goal set 1 (pancreas) that never comes within tau.
+    x = np.array([0.0, 0.01, 0.02, 0.03, 0.04, 0.0, 0.01, 0.02, 0.0, 0.01])
+    poses = np.repeat(np.eye(4)[None], len(x), 0)
+    poses[:, 0, 3], poses[:, 2, 3] = x, 1.0
+    goal_poses = np.repeat(np.eye(4)[None, None], 2, 0).repeat(2, 1)
+    goal_poses[0, 0, :3, 3] = [0.045, 0.0, 1.0]  # the nearest gallbladder view
+    goal_poses[0, 1, :3, 3] = [0.5, 0.0, 1.0]
+    goal_poses[1, 0, :3, 3] = [-0.5, 0.0, 1.0]
+    X_CB = np.eye(4)
+    X_CB[2, 3] = 1.0
+    split = SimpleNamespace(
+        trajectories=np.array(
+            [[0, 5, 0, 0, 0, 0, 0], [5, 3, 0, 0, 1, 1, 0], [8, 2, 0, 1, 0, 2, 1]]
+        ),
+        goal_distance=np.array([0.9, 0.5, 0.2, 0.1, 0.0, 0.7, 0.6, 0.25, 0.9, 0.8]),
+        poses=poses,
+        goal_poses=goal_poses,
+        goal_mask=np.array([[True, True], [True, False]]),
+        patient_X_CB=X_CB[None],
+    )
+    names = ["gallbladder", "pancreas"]
+    scenes = {"p0": SimpleNamespace(surface=None)}
+    reference = navigation.reference_paths(
+        split, names, names, scenes, ["p0"], tau=0.3
+    )
+    gall = reference["gallbladder"]
+    # First matches: waypoint 2 (x = 20 mm) and waypoint 2 of the second (20 mm).
+    assert (gall["paths"], gall["reached"]) == (2, 2)
+    assert gall["actions_mean"] == 2.0 and gall["actions_sd"] == 0.0
+    assert gall["final_error_mm_mean"] == pytest.approx(25.0)
+    assert gall["path_mm_mean"] == pytest.approx(20.0)
+    assert gall["d0_mm_mean"] == pytest.approx(45.0)
+    pancreas = reference["pancreas"]
+    assert (pancreas["paths"], pancreas["reached"]) == (1, 0)
+    assert pancreas["actions_mean"] is None
+    # A patient without a scene (not navigated) adds nothing.
+    assert navigation.reference_paths(split, names, names, {}, ["p0"], 0.3) == {}
+
+
 def test_a_group_without_successes_has_no_statistics():
     result = summarize([_trial(50.0, False, 150, 9.0)], d_split_mm=20.0)
     assert result["near"]["trials"] == 0 and result["near"]["success_rate"] is None
@@ -69,6 +142,8 @@ def test_final_error_is_the_distance_to_the_nearest_view_position():
     Finished.poses_B[:, :3, 3] = [[0.2, 0, 0], [0.07, 0, 0], [0.09, 0, 0], [0, 0.02, 0]]
     record = _record(spec, Finished(), d_split_mm=10.0)
     assert record["final_error_mm"] == pytest.approx(10.0)
+    # The executed path: 130 + 20 + sqrt(90^2 + 20^2) mm.
+    assert record["path_mm"] == pytest.approx(150 + np.hypot(90, 20), abs=1e-3)
     assert record["best_goal_distance"] == pytest.approx(0.01)
     assert record["best_view_error_mm"] == pytest.approx(10.0)
     assert record["prior_source"] == "none" and "prior_error_mm" not in record
