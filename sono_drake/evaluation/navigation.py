@@ -60,17 +60,20 @@ complete): navigation.json (planner -> target -> "execute_<h>" -> "near" | "far"
 "overall" -> {successes, trials, success_rate, actions_mean, actions_sd,
 final_error_mm_mean, final_error_mm_sd, d0_mm_mean, path_mm_mean, path_mm_sd, spl};
 success_rate and spl in %), navigation_trials.json
-(every trial, with its lowest observed d_goal and how far from a target view it
-was seen: ``best_goal_distance``, ``best_view_error_mm``; a planner's trials also
+(every trial, with its executed path ``path_mm``, its lowest observed d_goal and
+how far from a target view it was seen: ``best_goal_distance``,
+``best_view_error_mm``; a planner's trials also
 count their planning iterations, those that reached an imagined goal and the
 plans set aside for a followed one: ``plans``,
 ``goal_plans``, ``plans_set_aside``; and how their imagined branches ended:
 ``branch_ends``, "goal", "limit" or the failed check of ``planning.planner.
 INVALID_CHECKS`` -> count),
 navigation_config.json (the resolved settings, planner config, tau and where it
-came from, d_split, ``reference_paths``), navigation.md (beside the paper's Table II), navigation_paths.png
-(executed paths and imagined branches on the skin map) and navigation_success.png
-(success rate vs d0 per planner).
+came from, d_split, ``reference_paths``), navigation.md (beside the paper's
+Table II), navigation_paths.png (executed paths and imagined branches on the skin
+map), navigation_success.png (success rate vs d0 per planner) and
+navigation_efficiency.png (the successes' executed path vs d0, beside the
+reference paths).
 """
 
 from __future__ import annotations
@@ -340,6 +343,46 @@ def _spl(records: list[dict]) -> float:
     return round(100.0 * float(np.mean(weights)), 2)
 
 
+def reference_rows(split, targets, target_names, scenes, patients, tau) -> dict:
+    """Per-trajectory values behind ``reference_paths``: target -> {"paths": number
+    of trajectories, "d0", "actions", "errors", "path": one entry per trajectory
+    that reaches tau (metres, steps)}."""
+    rows = np.asarray(split.trajectories)
+    out = {}
+    for target in targets:
+        organ = target_names.index(target)
+        values = {"paths": 0, "d0": [], "actions": [], "errors": [], "path": []}
+        for p, pid in enumerate(patients):
+            mine = rows[(rows[:, 2] == p) & (rows[:, 3] == organ)]
+            if not len(mine) or pid not in scenes:
+                continue
+            X_BC = np.linalg.inv(np.asarray(split.patient_X_CB[p]))
+            for first, length, *_, goal in mine:
+                values["paths"] += 1
+                d = np.asarray(split.goal_distance[first : first + length])
+                hit = np.flatnonzero(d <= tau)
+                if not len(hit):
+                    continue
+                poses_B = X_BC @ np.asarray(split.poses[first : first + hit[0] + 1])
+                views_B = (
+                    X_BC
+                    @ np.asarray(split.goal_poses[goal])[
+                        np.asarray(split.goal_mask[goal], bool)
+                    ]
+                )
+                values["d0"].append(
+                    start_distances(scenes[pid].surface, poses_B[:1], views_B)[0]
+                )
+                values["actions"].append(int(hit[0]))
+                values["errors"].append(
+                    np.linalg.norm(views_B[:, :3, 3] - poses_B[-1, :3, 3], axis=1).min()
+                )
+                values["path"].append(_path_length(poses_B))
+        if values["paths"]:
+            out[target] = values
+    return out
+
+
 def reference_paths(split, targets, target_names, scenes, patients, tau) -> dict:
     """What the dataset's own trajectories on the navigated patients score.
 
@@ -354,53 +397,31 @@ def reference_paths(split, targets, target_names, scenes, patients, tau) -> dict
     d0_mm_mean, actions_mean, actions_sd, final_error_mm_mean, final_error_mm_sd,
     path_mm_mean, path_mm_sd}; targets without trajectories are absent.
     """
-    rows = np.asarray(split.trajectories)
-    out = {}
-    for target in targets:
-        organ = target_names.index(target)
-        d0, actions, errors, paths, total = [], [], [], [], 0
-        for p, pid in enumerate(patients):
-            mine = rows[(rows[:, 2] == p) & (rows[:, 3] == organ)]
-            if not len(mine) or pid not in scenes:
-                continue
-            X_BC = np.linalg.inv(np.asarray(split.patient_X_CB[p]))
-            for first, length, *_, goal in mine:
-                total += 1
-                d = np.asarray(split.goal_distance[first : first + length])
-                hit = np.flatnonzero(d <= tau)
-                if not len(hit):
-                    continue
-                poses_B = X_BC @ np.asarray(split.poses[first : first + hit[0] + 1])
-                views_B = X_BC @ np.asarray(split.goal_poses[goal])[
-                    np.asarray(split.goal_mask[goal], bool)
-                ]
-                positions = poses_B[:, :3, 3]
-                d0.append(
-                    start_distances(scenes[pid].surface, poses_B[:1], views_B)[0]
-                )
-                actions.append(int(hit[0]))
-                errors.append(
-                    np.linalg.norm(views_B[:, :3, 3] - positions[-1], axis=1).min()
-                )
-                paths.append(_path_length(poses_B))
-        if not total:
-            continue
+    return summarize_reference(
+        reference_rows(split, targets, target_names, scenes, patients, tau)
+    )
 
-        def stat(values, fn, scale=1.0):
-            return round(float(fn(np.asarray(values) * scale)), 3) if values else None
 
-        out[target] = {
-            "paths": total,
-            "reached": len(actions),
-            "d0_mm_mean": stat(d0, np.mean, 1e3),
-            "actions_mean": stat(actions, np.mean),
-            "actions_sd": stat(actions, np.std),
-            "final_error_mm_mean": stat(errors, np.mean, 1e3),
-            "final_error_mm_sd": stat(errors, np.std, 1e3),
-            "path_mm_mean": stat(paths, np.mean, 1e3),
-            "path_mm_sd": stat(paths, np.std, 1e3),
+def summarize_reference(rows: dict) -> dict:
+    """``reference_paths``' statistics from ``reference_rows``' values."""
+
+    def stat(values, fn, scale=1.0):
+        return round(float(fn(np.asarray(values) * scale)), 3) if values else None
+
+    return {
+        target: {
+            "paths": v["paths"],
+            "reached": len(v["actions"]),
+            "d0_mm_mean": stat(v["d0"], np.mean, 1e3),
+            "actions_mean": stat(v["actions"], np.mean),
+            "actions_sd": stat(v["actions"], np.std),
+            "final_error_mm_mean": stat(v["errors"], np.mean, 1e3),
+            "final_error_mm_sd": stat(v["errors"], np.std, 1e3),
+            "path_mm_mean": stat(v["path"], np.mean, 1e3),
+            "path_mm_sd": stat(v["path"], np.std, 1e3),
         }
-    return out
+        for target, v in rows.items()
+    }
 
 
 # ---- trials ---------------------------------------------------------------------
@@ -1222,8 +1243,11 @@ def evaluate_navigation(
             paths_out[task.planner] = output["paths"]
             branches_out[task.planner] = output["branches"]
     result = sweep[f"{config.observation_noise[0]:g}"]
-    seconds = time.perf_counter() - started
     patients = manifest["splits"][config.patients]["patients"]
+    reference = reference_rows(
+        navigated, targets, list(manifest["targets"]), scenes, patients, tau
+    )
+    seconds = time.perf_counter() - started
     settings = {
         "navigation": config.to_dict(),
         "tau": tau,
@@ -1237,9 +1261,7 @@ def evaluate_navigation(
         "test_patients": patients if config.patients == "test" else [],
         "navigated_patients": patients,
         "trials_per_target": {t: sum(s.target == t for s in specs) for t in targets},
-        "reference_paths": reference_paths(
-            navigated, targets, list(manifest["targets"]), scenes, patients, tau
-        ),
+        "reference_paths": summarize_reference(reference),
         "workers": workers,
         "backend": backend,
         "seconds": round(seconds, 1),
@@ -1261,6 +1283,9 @@ def evaluate_navigation(
     )
     _write_success_plot(
         out_dir / "navigation_success.png", trials_out, targets, d_split_mm
+    )
+    _write_efficiency_plot(
+        out_dir / "navigation_efficiency.png", trials_out, targets, reference
     )
     atomic_write_json(out_dir / "navigation.json", result)
     return result
@@ -1532,6 +1557,55 @@ def _write_success_plot(path, trials_out, targets, d_split_mm):
         ax.set_xlabel("d0 (mm)")
         ax.set_ylabel("success (%)")
         ax.set_ylim(-5, 105)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=6)
+    fig.tight_layout()
+    try:
+        atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=90, format="png"))
+    finally:
+        plt.close(fig)
+
+
+def _write_efficiency_plot(path, trials_out, targets, reference):
+    """Executed path vs d0 of every successful trial (each planner's shortest
+    horizon) beside the reference paths; on the diagonal a path is as long as d0."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from sono_drake.atomic import atomic_write
+
+    fig, axes = plt.subplots(1, len(targets), figsize=(5 * len(targets), 4.2))
+    axes = np.atleast_1d(axes)
+    for ax, target in zip(axes, targets, strict=True):
+        top = 1.0
+        rows = reference.get(target)
+        if rows and rows["d0"]:
+            d0, length = 1e3 * np.array(rows["d0"]), 1e3 * np.array(rows["path"])
+            ax.scatter(d0, length, s=6, c="#bbbbbb", label="reference paths")
+            top = max(top, d0.max(), length.max())
+        for planner_name, by_h in trials_out.items():
+            key = min(by_h, key=lambda k: int(k.split("_")[1]))
+            won = [r for r in by_h[key] if r["target"] == target and r["success"]]
+            if not won:
+                continue
+            d0 = np.array([r["d0_mm"] for r in won])
+            length = np.array([r["path_mm"] for r in won])
+            ratio = np.median(length / np.maximum(d0, 1e-9))
+            ax.scatter(
+                d0,
+                length,
+                s=9,
+                label=f"{planner_name} {key} (median path / d0 {ratio:.2f})",
+            )
+            top = max(top, d0.max(), length.max())
+        ax.plot([0, top], [0, top], color="#666666", lw=0.8, ls="--")
+        ax.set_xlim(0, 1.05 * top)
+        ax.set_ylim(0, 1.05 * top)
+        ax.set_title(f"{target}: executed path of the successes vs d0", fontsize=10)
+        ax.set_xlabel("d0 (mm)")
+        ax.set_ylabel("path to the first match (mm)")
         ax.grid(alpha=0.3)
         ax.legend(fontsize=6)
     fig.tight_layout()

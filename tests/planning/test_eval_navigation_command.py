@@ -118,7 +118,8 @@ def test_end_to_end_on_a_tiny_dataset_and_model(tmp_path, capsys):
                 entry = result[planner][target][f"execute_{h}"]
                 assert set(entry) == {"near", "far", "overall"}
                 assert entry["overall"]["trials"] == 2
-    for name in ("navigation.md", "navigation_paths.png", "navigation_success.png"):
+    pictures = ("navigation_paths.png", "navigation_success.png")
+    for name in ("navigation.md", *pictures, "navigation_efficiency.png"):
         assert (out / name).stat().st_size > 0
     # Beside the paper's metrics: paths, SPL and the dataset's reference paths
     # (one row per target, counting every test trajectory of that target).

@@ -100,9 +100,7 @@ def test_reference_paths_end_at_the_first_waypoint_within_tau(monkeypatch):
     )
     names = ["gallbladder", "pancreas"]
     scenes = {"p0": SimpleNamespace(surface=None)}
-    reference = navigation.reference_paths(
-        split, names, names, scenes, ["p0"], tau=0.3
-    )
+    reference = navigation.reference_paths(split, names, names, scenes, ["p0"], tau=0.3)
     gall = reference["gallbladder"]
     # First matches: waypoint 2 (x = 20 mm) and waypoint 2 of the second (20 mm).
     assert (gall["paths"], gall["reached"]) == (2, 2)
