@@ -1323,10 +1323,10 @@ def _write_markdown(path, result, targets, config, settings, sweep=None) -> None
         "weighted by path length, % (each success counts d0 / max(path, d0), a "
         "failure 0). Paper rows: held-out CT cases of the paper (own goals, exact "
         "observations); the paper gives no d0 or paths. Reference rows: the "
-        "dataset's own trajectories on these patients (built knowing the view "
-        "pose), ended at their first waypoint within tau: what following a "
-        "reference path would score, the floor of the final position error that "
-        "the goal test leaves.",
+        "dataset's own trajectories on these patients to their own target views "
+        "(built knowing the view pose), ended at their first waypoint within "
+        "tau: what following a reference path would score, the floor of the "
+        "final position error that the goal test leaves.",
         "",
     ]
     if config.prior_shift_mm > 0:
