@@ -8,8 +8,10 @@ actions; success only on an observed goal match; near / far split at the median 
 of the training trajectories.
 
 Writes DIR/navigation.json, DIR/navigation_trials.json, DIR/navigation_config.json,
-DIR/navigation.md (beside the paper's Table II), DIR/navigation_paths.png and
-DIR/navigation_success.png.  --checkpoint defaults to the shipped
+DIR/navigation.md (beside the paper's Table II, with the successes' mean d0, their
+executed path, SPL and the dataset's own reference paths), DIR/navigation_paths.png,
+DIR/navigation_success.png and DIR/navigation_efficiency.png (executed path vs
+d0).  --checkpoint defaults to the shipped
 models/checkpoints/small when it exists.  Example:
 
   sono-drake eval-navigation --dataset out/dataset --out out/navigation \\
