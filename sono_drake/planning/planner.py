@@ -132,7 +132,10 @@ class PlannerConfig:
     # (tilts), plus the noise: a view is its position AND its beam's tilt and
     # twist, and the noise alone turns the probe by little.  Validation cohort,
     # h = 1: 2 at 5 deg 146 of 160, at 10 deg 140, against 144 off: level, so off
-    # (docs/results/navigation_fallback_persistence.md).
+    # (docs/results/navigation_fallback_persistence.md).  With per-trial noise
+    # streams, two seeds: 2 at 5 deg 293 of 320 against 288 (11 trials won, 6
+    # lost), within the draw-to-draw spread, so still off
+    # (docs/results/navigation_path_efficiency.md).
     turn_candidates: int = 0
     # The turn of each turn candidate (deg).
     turn_deg: float = 5.0
