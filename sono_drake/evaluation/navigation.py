@@ -357,27 +357,35 @@ def reference_rows(split, targets, target_names, scenes, patients, tau) -> dict:
             if not len(mine) or pid not in scenes:
                 continue
             X_BC = np.linalg.inv(np.asarray(split.patient_X_CB[p]))
-            for first, length, *_, goal in mine:
-                values["paths"] += 1
-                d = np.asarray(split.goal_distance[first : first + length])
-                hit = np.flatnonzero(d <= tau)
-                if not len(hit):
-                    continue
-                poses_B = X_BC @ np.asarray(split.poses[first : first + hit[0] + 1])
+            values["paths"] += len(mine)
+            for goal in np.unique(mine[:, 6]):
                 views_B = (
                     X_BC
                     @ np.asarray(split.goal_poses[goal])[
                         np.asarray(split.goal_mask[goal], bool)
                     ]
                 )
-                values["d0"].append(
-                    start_distances(scenes[pid].surface, poses_B[:1], views_B)[0]
-                )
-                values["actions"].append(int(hit[0]))
-                values["errors"].append(
-                    np.linalg.norm(views_B[:, :3, 3] - poses_B[-1, :3, 3], axis=1).min()
-                )
-                values["path"].append(_path_length(poses_B))
+                starts_B = []
+                for first, length in mine[mine[:, 6] == goal][:, :2]:
+                    d = np.asarray(split.goal_distance[first : first + length])
+                    hit = np.flatnonzero(d <= tau)
+                    if not len(hit):
+                        continue
+                    poses_B = X_BC @ np.asarray(split.poses[first : first + hit[0] + 1])
+                    starts_B.append(poses_B[0])
+                    values["actions"].append(int(hit[0]))
+                    values["errors"].append(
+                        np.linalg.norm(
+                            views_B[:, :3, 3] - poses_B[-1, :3, 3], axis=1
+                        ).min()
+                    )
+                    values["path"].append(_path_length(poses_B))
+                if starts_B:  # one skin-path computation per goal set
+                    values["d0"].extend(
+                        start_distances(
+                            scenes[pid].surface, np.stack(starts_B), views_B
+                        )
+                    )
         if values["paths"]:
             out[target] = values
     return out
@@ -1607,7 +1615,8 @@ def _write_efficiency_plot(path, trials_out, targets, reference):
         ax.set_xlabel("d0 (mm)")
         ax.set_ylabel("path to the first match (mm)")
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=6)
+        if ax.get_legend_handles_labels()[0]:  # nothing succeeded: no legend
+            ax.legend(fontsize=6)
     fig.tight_layout()
     try:
         atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=90, format="png"))
