@@ -1430,13 +1430,24 @@ def _write_markdown(path, result, targets, config, settings, sweep=None) -> None
     atomic_write_text(path, "\n".join(lines) + "\n")
 
 
+def _save_figure(fig, path) -> None:
+    """Write a figure as PNG atomically and close it."""
+    import matplotlib.pyplot as plt
+
+    from sono_drake.atomic import atomic_write
+
+    fig.tight_layout()
+    try:
+        atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=90, format="png"))
+    finally:
+        plt.close(fig)
+
+
 def _write_noise_plot(path, sweep, targets, config) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-
-    from sono_drake.atomic import atomic_write
 
     levels = list(sweep)
     fig, axes = plt.subplots(1, len(targets), figsize=(5 * len(targets), 3.6))
@@ -1462,11 +1473,7 @@ def _write_noise_plot(path, sweep, targets, config) -> None:
         ax.set_ylim(-5, 105)
         ax.grid(alpha=0.3)
         ax.legend(fontsize=6)
-    fig.tight_layout()
-    try:
-        atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=90, format="png"))
-    finally:
-        plt.close(fig)
+    _save_figure(fig, path)
 
 
 def _skin_map(scene, points_B):
@@ -1481,8 +1488,6 @@ def _write_paths_plot(path, specs, scenes, paths_out, branches_out, pictured):
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-
-    from sono_drake.atomic import atomic_write
 
     chosen = [s for s in specs if s.index in pictured]
     planners = [p for p in paths_out if paths_out[p]]
@@ -1523,11 +1528,7 @@ def _write_paths_plot(path, specs, scenes, paths_out, branches_out, pictured):
         "(green)",
         fontsize=9,
     )
-    fig.tight_layout()
-    try:
-        atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=90, format="png"))
-    finally:
-        plt.close(fig)
+    _save_figure(fig, path)
 
 
 def _write_success_plot(path, trials_out, targets, d_split_mm):
@@ -1535,8 +1536,6 @@ def _write_success_plot(path, trials_out, targets, d_split_mm):
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-
-    from sono_drake.atomic import atomic_write
 
     fig, axes = plt.subplots(1, len(targets), figsize=(5 * len(targets), 3.6))
     axes = np.atleast_1d(axes)
@@ -1567,11 +1566,7 @@ def _write_success_plot(path, trials_out, targets, d_split_mm):
         ax.set_ylim(-5, 105)
         ax.grid(alpha=0.3)
         ax.legend(fontsize=6)
-    fig.tight_layout()
-    try:
-        atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=90, format="png"))
-    finally:
-        plt.close(fig)
+    _save_figure(fig, path)
 
 
 def _write_efficiency_plot(path, trials_out, targets, reference):
@@ -1581,8 +1576,6 @@ def _write_efficiency_plot(path, trials_out, targets, reference):
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-
-    from sono_drake.atomic import atomic_write
 
     fig, axes = plt.subplots(1, len(targets), figsize=(5 * len(targets), 4.2))
     axes = np.atleast_1d(axes)
@@ -1617,8 +1610,4 @@ def _write_efficiency_plot(path, trials_out, targets, reference):
         ax.grid(alpha=0.3)
         if ax.get_legend_handles_labels()[0]:  # nothing succeeded: no legend
             ax.legend(fontsize=6)
-    fig.tight_layout()
-    try:
-        atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=90, format="png"))
-    finally:
-        plt.close(fig)
+    _save_figure(fig, path)
