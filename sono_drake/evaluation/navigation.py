@@ -49,7 +49,7 @@ Definitions the paper leaves open, pinned here:
   mean and sd over successes) and SPL (success weighted by path length, Anderson et
   al. 2018: the mean over all trials of success x d0 / max(path, d0), in %).
 - Reference paths: the dataset's own trajectories on the navigated patients, ended
-  at their first waypoint within tau (``reference_paths``): the actions and final
+  at their first waypoint within tau (``reference_rows``): the actions and final
   position error of following a path built with the hidden view pose.  Their
   final position error is the floor the goal test leaves: a trial ends at its
   first observed match, and along these paths that comes on average this far
@@ -308,25 +308,28 @@ def summarize(records: list[dict], d_split_mm: float) -> dict:
         has_paths = all("path_mm" in r for r in chosen)
         paths = np.array([r["path_mm"] for r in won] if has_paths else [], float)
 
-        def stat(values, fn):
-            return round(float(fn(values)), 3) if len(values) else None
-
         out[group] = {
             "successes": len(won),
             "trials": len(chosen),
             "success_rate": round(100.0 * len(won) / len(chosen), 2)
             if chosen
             else None,
-            "actions_mean": stat(actions, np.mean),
-            "actions_sd": stat(actions, np.std),
-            "final_error_mm_mean": stat(errors, np.mean),
-            "final_error_mm_sd": stat(errors, np.std),
-            "d0_mm_mean": stat(d0, np.mean),
-            "path_mm_mean": stat(paths, np.mean),
-            "path_mm_sd": stat(paths, np.std),
+            "actions_mean": _stat(actions, np.mean),
+            "actions_sd": _stat(actions, np.std),
+            "final_error_mm_mean": _stat(errors, np.mean),
+            "final_error_mm_sd": _stat(errors, np.std),
+            "d0_mm_mean": _stat(d0, np.mean),
+            "path_mm_mean": _stat(paths, np.mean),
+            "path_mm_sd": _stat(paths, np.std),
             "spl": _spl(chosen) if chosen and has_paths else None,
         }
     return out
+
+
+def _stat(values, fn, scale=1.0):
+    """fn of the values (times scale) to 3 decimals; None when there are none."""
+    values = np.asarray(values, float)
+    return round(float(fn(values * scale)), 3) if len(values) else None
 
 
 def _spl(records: list[dict]) -> float:
@@ -344,9 +347,19 @@ def _spl(records: list[dict]) -> float:
 
 
 def reference_rows(split, targets, target_names, scenes, patients, tau) -> dict:
-    """Per-trajectory values behind ``reference_paths``: target -> {"paths": number
-    of trajectories, "d0", "actions", "errors", "path": one entry per trajectory
-    that reaches tau (metres, steps)}."""
+    """What the dataset's own trajectories on the navigated patients do, per
+    trajectory.
+
+    Each trajectory runs from a start drawn with the trials' start rule to a hidden
+    target view, built knowing the view's pose.  Its first waypoint whose d_goal is
+    <= tau is where a trial along it would end: ``actions`` = steps to it,
+    ``errors`` = its distance to the nearest view of the goal set (m), ``path`` =
+    the face-centre path up to it (m), ``d0`` = the start's surface-path distance
+    to the nearest view (m; the trials' measure).  A trajectory with no waypoint
+    within tau (a looser --tau than the dataset's can change that) counts in
+    ``paths`` and has no entry.  Returns target -> {"paths", "d0", "actions",
+    "errors", "path"}; targets without trajectories are absent.
+    """
     rows = np.asarray(split.trajectories)
     out = {}
     for target in targets:
@@ -391,42 +404,21 @@ def reference_rows(split, targets, target_names, scenes, patients, tau) -> dict:
     return out
 
 
-def reference_paths(split, targets, target_names, scenes, patients, tau) -> dict:
-    """What the dataset's own trajectories on the navigated patients score.
-
-    Each trajectory runs from a start drawn with the trials' start rule to a hidden
-    target view, built knowing the view's pose.  Its first waypoint whose d_goal is
-    <= tau is where a trial along it would end: ``actions`` = steps to it, the
-    final position error = its distance to the nearest view of the goal set,
-    ``path_mm`` = the face-centre path up to it, d0 = the start's surface-path
-    distance to the nearest view (the trials' measure).  A trajectory with no
-    waypoint within tau (a looser --tau than the dataset's can change that) is
-    counted and left out of the statistics.  Returns target -> {paths, reached,
-    d0_mm_mean, actions_mean, actions_sd, final_error_mm_mean, final_error_mm_sd,
-    path_mm_mean, path_mm_sd}; targets without trajectories are absent.
-    """
-    return summarize_reference(
-        reference_rows(split, targets, target_names, scenes, patients, tau)
-    )
-
-
 def summarize_reference(rows: dict) -> dict:
-    """``reference_paths``' statistics from ``reference_rows``' values."""
-
-    def stat(values, fn, scale=1.0):
-        return round(float(fn(np.asarray(values) * scale)), 3) if values else None
-
+    """``reference_rows`` -> target -> {paths, reached, d0_mm_mean, actions_mean,
+    actions_sd, final_error_mm_mean, final_error_mm_sd, path_mm_mean, path_mm_sd}
+    (navigation_config.json's ``reference_paths``)."""
     return {
         target: {
             "paths": v["paths"],
             "reached": len(v["actions"]),
-            "d0_mm_mean": stat(v["d0"], np.mean, 1e3),
-            "actions_mean": stat(v["actions"], np.mean),
-            "actions_sd": stat(v["actions"], np.std),
-            "final_error_mm_mean": stat(v["errors"], np.mean, 1e3),
-            "final_error_mm_sd": stat(v["errors"], np.std, 1e3),
-            "path_mm_mean": stat(v["path"], np.mean, 1e3),
-            "path_mm_sd": stat(v["path"], np.std, 1e3),
+            "d0_mm_mean": _stat(v["d0"], np.mean, 1e3),
+            "actions_mean": _stat(v["actions"], np.mean),
+            "actions_sd": _stat(v["actions"], np.std),
+            "final_error_mm_mean": _stat(v["errors"], np.mean, 1e3),
+            "final_error_mm_sd": _stat(v["errors"], np.std, 1e3),
+            "path_mm_mean": _stat(v["path"], np.mean, 1e3),
+            "path_mm_sd": _stat(v["path"], np.std, 1e3),
         }
         for target, v in rows.items()
     }

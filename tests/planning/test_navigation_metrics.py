@@ -100,7 +100,9 @@ def test_reference_paths_end_at_the_first_waypoint_within_tau(monkeypatch):
     )
     names = ["gallbladder", "pancreas"]
     scenes = {"p0": SimpleNamespace(surface=None)}
-    reference = navigation.reference_paths(split, names, names, scenes, ["p0"], tau=0.3)
+    reference = navigation.summarize_reference(
+        navigation.reference_rows(split, names, names, scenes, ["p0"], tau=0.3)
+    )
     gall = reference["gallbladder"]
     # First matches: waypoint 2 (x = 20 mm) and waypoint 2 of the second (20 mm).
     assert (gall["paths"], gall["reached"]) == (2, 2)
@@ -112,7 +114,7 @@ def test_reference_paths_end_at_the_first_waypoint_within_tau(monkeypatch):
     assert (pancreas["paths"], pancreas["reached"]) == (1, 0)
     assert pancreas["actions_mean"] is None
     # A patient without a scene (not navigated) adds nothing.
-    assert navigation.reference_paths(split, names, names, {}, ["p0"], 0.3) == {}
+    assert navigation.reference_rows(split, names, names, {}, ["p0"], 0.3) == {}
 
 
 def test_a_group_without_successes_has_no_statistics():
