@@ -16,7 +16,8 @@ DIR gets one folder per trial (summary.json, log.mcap, traces.png,
 scenario.yaml; --replay adds replay.html), then trials.md (the tables) and
 trials.json (every trial and the summaries: successes, actions to goal, final
 position error, contact force mean/max, % of scanning time in the force band,
-planner latency, safety stops, real-time factor), written last.  Re-running with
+planner latency, safety stops, real-time factor; the successes' d0 and executed
+path, and SPL), written last.  Re-running with
 the same arguments reuses finished trials (resumable).  A trial that fails is
 reported with its reason and the rest go on.  Each trial takes about a minute or
 two of one core; --workers runs trials in parallel processes, --backend ray

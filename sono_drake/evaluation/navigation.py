@@ -321,7 +321,7 @@ def summarize(records: list[dict], d_split_mm: float) -> dict:
             "d0_mm_mean": _stat(d0, np.mean),
             "path_mm_mean": _stat(paths, np.mean),
             "path_mm_sd": _stat(paths, np.std),
-            "spl": _spl(chosen) if chosen and has_paths else None,
+            "spl": spl_percent(chosen) if chosen and has_paths else None,
         }
     return out
 
@@ -332,7 +332,7 @@ def _stat(values, fn, scale=1.0):
     return round(float(fn(values * scale)), 3) if len(values) else None
 
 
-def _spl(records: list[dict]) -> float:
+def spl_percent(records: list[dict]) -> float:
     """Success weighted by path length (Anderson et al. 2018, "On evaluation of
     embodied navigation agents"), in %: the mean over ALL trials of
     success x d0 / max(path, d0).  1 per trial that succeeds along a path no
@@ -392,7 +392,7 @@ def reference_rows(split, targets, target_names, scenes, patients, tau) -> dict:
                             views_B[:, :3, 3] - poses_B[-1, :3, 3], axis=1
                         ).min()
                     )
-                    values["path"].append(_path_length(poses_B))
+                    values["path"].append(executed_path_length(poses_B))
                 if starts_B:  # one skin-path computation per goal set
                     values["d0"].extend(
                         start_distances(
@@ -536,7 +536,7 @@ def _make_env(
     return env
 
 
-def _path_length(poses) -> float:
+def executed_path_length(poses) -> float:
     """Length (m) of the polyline through the poses' positions."""
     positions = np.asarray(poses)[:, :3, 3]
     return float(np.linalg.norm(np.diff(positions, axis=0), axis=1).sum())
@@ -562,7 +562,7 @@ def _record(spec: TrialSpec, env, d_split_mm: float, follower=None) -> dict:
         "actions": int(env.actions),
         "final_error_mm": round(1e3 * float(error), 3),
         # The executed face-centre path (sum of the steps' lengths, mm).
-        "path_mm": round(1e3 * float(_path_length(env.poses_B)), 3),
+        "path_mm": round(1e3 * float(executed_path_length(env.poses_B)), 3),
         "final_goal_distance": round(float(env.goal_distances[-1]), 5),
         "best_goal_distance": round(best_d, 5),
         "best_view_error_mm": round(1e3 * float(best_error), 3),
@@ -580,6 +580,10 @@ def _record(spec: TrialSpec, env, d_split_mm: float, follower=None) -> dict:
         record["goal_plans"] = follower.goal_plans
         record["plans_set_aside"] = follower.kept
         record["branch_ends"] = dict(sorted(follower.branch_ends.items()))
+        search = follower.search
+        if search is not None and search.searches:
+            record["local_searches"] = search.searches
+            record["local_actions"] = search.spent
     return record
 
 
@@ -600,26 +604,48 @@ def run_planner_trials(
     trials in ``keep_branches`` (for pictures), and each trial's ``PlanFollower``
     (its counts of plans, goal plans, plans set aside and branch ends).
     """
+    from sono_drake.planning.local_search import LocalSearch
     from sono_drake.planning.planner import PlanFollower, plan
 
     kept: dict[int, list] = {}
     followers = [
-        PlanFollower(config.persist_actions, config.persist_fallback_actions)
-        for _ in envs
+        PlanFollower(
+            config.persist_actions,
+            config.persist_fallback_actions,
+            # The poll order from the trial's own stream (seed, trial index).
+            search=LocalSearch.from_config(
+                config, tau, np.random.default_rng((seed, 7_919, spec.index))
+            ),
+        )
+        for spec in specs
     ]
     iteration = 0
     while True:
         active = [i for i, env in enumerate(envs) if not env.done]
         if not active:
             break
-        plans = plan(
-            [envs[i].problem() for i in active],
-            imaginer,
-            tau,
-            config,
-            seed=seed * 100_003 + iteration,
+        planned = []
+        for i in active:
+            env, follower = envs[i], followers[i]
+            action = None
+            if follower.search is not None:
+                action = follower.local_action(env.X_BP, env.goal_distances[-1])
+            if action is None:
+                planned.append(i)
+            else:
+                env.step(action)
+        plans = (
+            plan(
+                [envs[i].problem() for i in planned],
+                imaginer,
+                tau,
+                config,
+                seed=seed * 100_003 + iteration,
+            )
+            if planned
+            else []
         )
-        for i, result in zip(active, plans, strict=True):
+        for i, result in zip(planned, plans, strict=True):
             if specs[i].index in keep_branches and specs[i].index not in kept:
                 kept[specs[i].index] = [b.poses for b in result.branches]
             actions = followers[i].choose(result)

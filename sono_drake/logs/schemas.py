@@ -138,6 +138,11 @@ PLANNER_TIMING_SCHEMA = _object(
             "description": "the plan released this tick was set aside for the goal "
             "plan being followed (plan persistence)",
         },
+        "local_move": {
+            "type": "boolean",
+            "description": "this tick's move was the local search's (polling the "
+            "neighbours of the best view near an observed near-match)",
+        },
         "branches": {"type": "integer", "description": "imagined branches"},
         "branch_ends": {
             "type": "array",

@@ -53,10 +53,17 @@ One tick every ``period`` seconds of simulated time:
    exception holds the probe too; ``max_planner_failures`` in a row -> NO_GOAL;
    ``max_idle_ticks`` in a row without a move (every plan already reached) ->
    NO_GOAL.
+7. Local search (``PlannerConfig.local_tau_scale``, ``planning.local_search``):
+   after the goal and budget checks, each tick first asks the trial's search for
+   a move from the measured pose with its observed d_goal; while it gives one,
+   that move is executed (one action, within the same step and twist limits) and
+   the plans (active and pending) are dropped; when it hands back, planning goes
+   on from there.  ``TickRecord.local`` marks its moves.
 """
 
 from __future__ import annotations
 
+import copy
 import math
 import time
 from dataclasses import dataclass, field, replace
@@ -72,6 +79,7 @@ from sono_drake.imaging.poses import (
     rotation_matrix_from_vector,
     rotation_vector_from_matrix,
 )
+from sono_drake.planning.local_search import LocalSearch
 from sono_drake.planning.patient_setup import PatientTarget
 from sono_drake.planning.planner import (
     Plan,
@@ -247,6 +255,9 @@ class LoopState:
     safety_events: int = 0
     # Ticks in a row without a move (no plan, or every plan already reached).
     idle_ticks: int = 0
+    # The local search (``planning.local_search.LocalSearch``; None: off).  It is
+    # mutable: a tick that consults it copies it first.
+    search: object = None
 
     @property
     def terminal(self) -> bool:
@@ -287,6 +298,8 @@ class TickRecord:
     # A plan released this tick was set aside: the followed plan goes on (plan
     # persistence, PlannerConfig.persist_actions).
     kept: bool = False
+    # This tick's move was the local search's (PlannerConfig.local_tau_scale).
+    local: bool = False
 
 
 class ClosedLoopPlanner:
@@ -319,7 +332,9 @@ class ClosedLoopPlanner:
     # ---- the state ----------------------------------------------------------------
     def initial_state(self) -> LoopState:
         X = self.X_BP_start
-        return LoopState(segment=Segment(X, X, 0.0, 0.0))
+        rng = np.random.default_rng((self.settings.random_seed, 7_919))
+        search = LocalSearch.from_config(self.config, self.patient.tau, rng)
+        return LoopState(segment=Segment(X, X, 0.0, 0.0), search=search)
 
     def desired_pose_B(self, state: LoopState, t: float) -> np.ndarray:
         return state.segment.pose(t)
@@ -442,6 +457,14 @@ class ClosedLoopPlanner:
                     end_time=t,
                 )
             )
+        if state.search is not None:
+            search = copy.deepcopy(state.search)
+            action = search.next_action(inputs.X_BP, d_goal)
+            state = replace(state, search=search)
+            if action is not None:
+                return record(
+                    self._local_move(state, t, tick, inputs, action), local=True
+                )
         # Release a pending plan whose time has come.
         active, pending = state.active, state.pending
         since_plan = state.since_plan
@@ -530,6 +553,26 @@ class ClosedLoopPlanner:
                 since_plan=state.since_plan + 1,
             )
         return record(state, **planning)
+
+    def _local_move(self, state, t, tick, inputs, action) -> LoopState:
+        """Execute the local search's action from the measured pose; the plans
+        (active and pending) started elsewhere and are dropped."""
+        s = self.settings
+        start = state.segment.pose(t)
+        target = self.patient.scene.project(inputs.X_BP @ action)[0]
+        target = _limit_step(start, target, s.max_step_m, s.max_step_rad)
+        target = _limit_twist(target, self.X_BP_start, *s.twist_range_rad)
+        return replace(
+            state,
+            tick=tick,
+            mode=PlannerMode.EXECUTING,
+            active=None,
+            pending=None,
+            since_plan=0,
+            segment=Segment(start, target, t, s.period),
+            idle_ticks=0,
+            actions=state.actions + 1,
+        )
 
     # ---- helpers ------------------------------------------------------------------
     def _entry(self, inputs: TickInputs) -> HistoryEntry:

@@ -64,6 +64,11 @@ One planning iteration for many trials at once (``plan``):
    an imagined goal in fewer actions than it has left; with
    ``persist_fallback_actions`` a fallback plan (NO_GOAL_REACHED) is followed for
    up to that many unless a newer plan reaches an imagined goal.
+6. Local search (``local_tau_scale``, on by default; the caller holds it too:
+   ``PlanFollower.local_action``, ``planning.local_search``): once an OBSERVED
+   view's d_goal is within that many tau, the probe polls the best view's
+   neighbours by looking instead of following imagined plans, and planning
+   resumes from the best view at a local minimum.
 
 Frames: the planner works in each patient's canonical frame C (the frame the
 dataset stores and the model sees); ``SkinModel`` maps to B for the skin checks.
@@ -226,6 +231,20 @@ class PlannerConfig:
     # (294 successes; 2: 291, 6 on one seed only: 147 of 160; off: 276)
     # (docs/results/navigation_fallback_persistence.md).
     persist_fallback_actions: int = 3
+    # Extension (0 = off, the paper): local search (``planning.local_search``).
+    # Once an OBSERVED view has d_goal <= this x tau, the probe polls that view's
+    # neighbours by looking (a compass search on the observed d_goal) instead of
+    # following imagined plans, and the planner resumes from the search's best
+    # view.  Failing trials often saw a view within a little of tau and walked
+    # away.  Validation cohort, h = 1, two seeds (320 trials): 1.5 reached 300,
+    # 2.0 302 with more actions (pancreas 47.4 / 43.3 against 41.8 / 39.7), off
+    # 288 (docs/results/navigation_local_search.md).
+    local_tau_scale: float = 1.5
+    # The search's first translation (mm) and rotation (deg) per poll; halved once.
+    local_step_mm: float = 4.5
+    local_turn_deg: float = 4.0
+    # Executed actions of all of a trial's local searches together.
+    local_actions: int = 40
     # Seeds the candidate noise (combined with the per-call seed).
     random_seed: int = 0
 
@@ -234,7 +253,7 @@ class PlannerConfig:
             raise ValueError(f"PlannerConfig.candidates >= 1: {self.candidates}")
         if self.max_states < 1:
             raise ValueError(f"PlannerConfig.max_states >= 1: {self.max_states}")
-        for name in ("persist_actions", "persist_fallback_actions"):
+        for name in ("persist_actions", "persist_fallback_actions", "local_actions"):
             if getattr(self, name) < 0:
                 raise ValueError(f"PlannerConfig.{name} >= 0: {getattr(self, name)}")
         for name in (
@@ -248,6 +267,9 @@ class PlannerConfig:
             "prior_goal_radius_mm",
             "evidence_tau_scale",
             "turn_deg",
+            "local_tau_scale",
+            "local_step_mm",
+            "local_turn_deg",
         ):
             value = getattr(self, name)
             if not np.isfinite(value) or value < 0:
@@ -276,8 +298,8 @@ class PlannerConfig:
     def paper(cls, **overrides) -> PlannerConfig:
         """The paper's planner: no spread candidates mid-trial, imagined goal test
         at tau itself, no projection, no atlas prior (neither its fallback nor its
-        goal radius, nor the observed evidence that re-centres it) and no plan
-        persistence."""
+        goal radius, nor the observed evidence that re-centres it), no plan
+        persistence and no local search."""
         return cls(
             **{
                 "spread_candidates": 0,
@@ -288,6 +310,7 @@ class PlannerConfig:
                 "evidence_tau_scale": 0.0,
                 "persist_actions": 0,
                 "persist_fallback_actions": 0,
+                "local_tau_scale": 0.0,
                 **overrides,
             }
         )
@@ -562,6 +585,8 @@ class PlanFollower:
     # How the imagined branches of those plans ended: "goal", "limit", or the
     # check an invalid one failed (INVALID_CHECKS) -> count.
     branch_ends: Counter = field(default_factory=Counter)
+    # The trial's local search (``planning.local_search.LocalSearch``); None: none.
+    search: object = None
 
     def choose(self, plan: Plan) -> np.ndarray:
         """The relative actions to execute next: the followed plan's remaining
@@ -587,6 +612,17 @@ class PlanFollower:
     def executed(self, count: int) -> None:
         self.actions = self.actions[count:]
         self.followed += count
+
+    def local_action(self, X: np.ndarray, d_goal: float) -> np.ndarray | None:
+        """The local search's next action (4, 4) from pose X with its observed
+        d_goal (``planning.local_search``), or None: plan (and ``choose``).  A
+        local move forgets the followed plan, which started elsewhere."""
+        if self.search is None:
+            return None
+        action = self.search.next_action(X, d_goal)
+        if action is not None:
+            self.actions, self.followed, self.goal = np.zeros((0, 4, 4)), 0, False
+        return action
 
 
 @dataclass

@@ -204,7 +204,12 @@ def planner_config_for(scenario):
     if nav.max_states:
         overrides["max_states"] = nav.max_states
     # -1 = the planner's default (the scenario checks every other value).
-    for name in ("persist_actions", "persist_fallback_actions", "evidence_tau_scale"):
+    for name in (
+        "persist_actions",
+        "persist_fallback_actions",
+        "evidence_tau_scale",
+        "local_tau_scale",
+    ):
         if getattr(nav, name) >= 0:
             overrides[name] = getattr(nav, name)
     return replace(PlannerConfig(random_seed=scenario.random_seed), **overrides)
@@ -364,9 +369,40 @@ def _branch_ends(records) -> dict[str, int]:
     return dict(sorted(counts.items()))
 
 
+SCANNING_OR_ENDED = ("planning", "executing", "goal_reached", "no_goal", "safety_stop")
+
+
+def tick_sample_indices(trace_times: np.ndarray, tick_times) -> np.ndarray:
+    """Index of the last trace sample at or before each tick time (the first
+    sample for a tick before it)."""
+    index = np.searchsorted(np.asarray(trace_times), np.asarray(tick_times), "right")
+    return np.clip(index - 1, 0, max(len(trace_times) - 1, 0))
+
+
+def scan_path_mm(traces: NavigationTraces, handles, records, scene) -> float | None:
+    """The probe's face-centre path (mm) through its poses at the planner ticks,
+    from the trial's first tick (PLANNING) to the tick that ended it, each
+    projected onto the skin as the loop reads it (None before the trial started).
+    The 5-ms trace itself jitters under force control; a tick is one action."""
+    from sono_drake.evaluation.navigation import executed_path_length
+
+    times = []
+    for record in records:
+        if record.mode in SCANNING_OR_ENDED:
+            times.append(record.time_s)
+            if record.mode not in ("planning", "executing"):
+                break
+    if not times or not len(traces.times):
+        return None
+    index = tick_sample_indices(traces.times, times)
+    poses = np.stack([_probe_pose_B(handles, traces.state[i, :7]) for i in index])
+    return 1e3 * executed_path_length(scene.project(poses))
+
+
 def summarize_navigation(traces: NavigationTraces, handles, setup, scenario) -> dict:
     """summary.json's content (module docstring)."""
     from sono_drake.control.hybrid_force_position import STATUS_INDEX, SafetyEvent
+    from sono_drake.evaluation.navigation import start_distances
     from sono_drake.planning.patient_setup import final_position_error_mm
     from sono_drake.sim.run import true_normal_force
     from sono_drake.sim.systems.world_model_planner import MODE_ORDER
@@ -389,6 +425,7 @@ def summarize_navigation(traces: NavigationTraces, handles, setup, scenario) -> 
     X_BP_final = _probe_pose_B(handles, traces.state[-1, :7]) if len(t) else None
     latched = int(traces.status[-1, STATUS_INDEX["safety_events"]]) if len(t) else 0
     statuses = [r.status for r in records if r.planned]
+    path_mm = scan_path_mm(traces, handles, records, setup.patient.scene)
     events = [
         {"time_s": round(r.time_s, 4), "level": level, "message": message}
         for r in records
@@ -403,6 +440,8 @@ def summarize_navigation(traces: NavigationTraces, handles, setup, scenario) -> 
         "plans": int(final_state[3]) if final_state is not None else 0,
         # Plans set aside for the goal plan being followed (plan persistence).
         "plans_set_aside": int(sum(r.kept for r in records)),
+        # Actions the local search executed (PlannerConfig.local_tau_scale).
+        "local_actions": int(sum(r.local for r in records)),
         # How the imagined branches of every plan ended ("goal", "limit" or the
         # failed check, planning.planner.INVALID_CHECKS) -> count.
         "branch_ends": _branch_ends(records),
@@ -420,6 +459,20 @@ def summarize_navigation(traces: NavigationTraces, handles, setup, scenario) -> 
         "start_position_error_mm": round(
             final_position_error_mm(setup.patient, handles.X_BP_start), 3
         ),
+        # The surface-path distance from the start to the nearest target view
+        # (the kinematic evaluation's d0) and the executed path (scan_path_mm).
+        "d0_mm": round(
+            1e3
+            * float(
+                start_distances(
+                    setup.patient.scene.surface,
+                    handles.X_BP_start,
+                    setup.patient.views_B,
+                )[0]
+            ),
+            3,
+        ),
+        "path_mm": path_mm if path_mm is None else round(path_mm, 3),
         "end_time_s": next(
             (
                 r.time_s

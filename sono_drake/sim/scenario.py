@@ -377,6 +377,9 @@ class NavigationConfig:
     # Observed evidence re-centring the prior (PlannerConfig.evidence_tau_scale):
     # -1 = its default, 0 = off.
     evidence_tau_scale: float = -1.0
+    # Local search near an observed near-match (PlannerConfig.local_tau_scale):
+    # -1 = its default, 0 = off.
+    local_tau_scale: float = -1.0
     # The target prior of the planner's prior rules: "atlas" (the checkpoint's
     # mean target-view position of the training patients), "retrieval" (where
     # training views that look like the goal graphs were seen: the checkpoint's
@@ -434,6 +437,11 @@ class NavigationConfig:
             raise ValueError(
                 "evidence_tau_scale must lie in [0, 10], or be -1 for the planner's "
                 f"default, got {self.evidence_tau_scale}"
+            )
+        if not (self.local_tau_scale == -1.0 or 0.0 <= self.local_tau_scale <= 10.0):
+            raise ValueError(
+                "local_tau_scale must lie in [0, 10], or be -1 for the planner's "
+                f"default, got {self.local_tau_scale}"
             )
         if self.prior not in PRIORS:
             raise ValueError(f"prior must be one of {PRIORS}, got {self.prior!r}")

@@ -218,6 +218,8 @@ def _mean_sd(values) -> tuple[float | None, float | None]:
 
 def summarize_trials(rows: list[dict]) -> dict:
     """Per-group summary of trial rows."""
+    from sono_drake.evaluation.navigation import spl_percent
+
     done = [r for r in rows if not r.get("failed")]
     wins = [r for r in done if r["success"]]
     actions = _mean_sd([r["actions"] for r in wins])
@@ -228,6 +230,7 @@ def summarize_trials(rows: list[dict]) -> dict:
     ]
     latency_max = [r["compute_ms_max"] for r in done if r["compute_ms_max"] is not None]
     ends = sum((Counter(r.get("branch_ends", {})) for r in done), Counter())
+    measured = [r for r in done if r.get("path_mm") is not None and r.get("d0_mm")]
     return {
         "trials": len(rows),
         "completed": len(done),
@@ -238,6 +241,12 @@ def summarize_trials(rows: list[dict]) -> dict:
         "actions_sd": actions[1],
         "final_error_mm_mean": error[0],
         "final_error_mm_sd": error[1],
+        "d0_mm_mean": _mean_sd([r.get("d0_mm") for r in wins])[0],
+        "path_mm_mean": _mean_sd([r.get("path_mm") for r in wins])[0],
+        # Success weighted by path length over the trials with a measured path
+        # (evaluation.navigation: Anderson et al. 2018), %.
+        "spl": spl_percent(measured) if measured else None,
+        "local_actions_mean": _mean_sd([r.get("local_actions") for r in done])[0],
         "force_mean_n": _mean_sd([r["force_mean_n"] for r in done])[0],
         "force_max_n": max(
             (r["force_max_n"] for r in done if r["force_max_n"] is not None),
@@ -296,6 +305,10 @@ def trial_row(spec: TrialSpec, result) -> dict:
         wall_s=timing["wall_s"],
         plans=int(result.get("plans", 0)),
         plans_set_aside=int(result.get("plans_set_aside", 0)),
+        local_actions=int(result.get("local_actions", 0)),
+        # A trial folder reused from before paths were measured has none.
+        d0_mm=result.get("d0_mm"),
+        path_mm=result.get("path_mm"),
         # A trial folder reused from before branch ends were counted has none.
         branch_ends=dict(result.get("branch_ends", {})),
     )
@@ -409,6 +422,19 @@ def trials_markdown(result: dict) -> str:
             f"{_cell(s['planner_latency_ms_max'], '.0f')} | {s['safety_stops']} | "
             f"{_cell(s['real_time_factor_median'], '.2f')} "
             f"({_cell(s['real_time_factor_excluding_planner_median'], '.2f')}) |"
+        )
+    lines += [
+        "",
+        "Paths (successes; SPL: success weighted by path length over all trials):",
+        "",
+        "| group | d0 mm | path mm | SPL % | local-search actions per trial |",
+        "|---|---|---|---|---|",
+    ]
+    for name, s in result["summary"].items():
+        lines.append(
+            f"| {name} | {_cell(s.get('d0_mm_mean'))} | "
+            f"{_cell(s.get('path_mm_mean'))} | {_cell(s.get('spl'))} | "
+            f"{_cell(s.get('local_actions_mean'))} |"
         )
     lines += ["", "Imagined branches, how they ended (% of all plans' branches):", ""]
     for name, s in result["summary"].items():

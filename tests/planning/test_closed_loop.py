@@ -378,3 +378,67 @@ def test_plan_persistence_with_latency_compares_what_both_plans_have_left():
     assert [r.kept for r in records] == [False, False, True, True]
     assert state.active.tick == 1
     assert state.segment.X_to[0, 3] == pytest.approx(3 * STEP)
+
+
+def _very_far_graph() -> GraphBatch:
+    g = GraphBatch.empty(1, DEFAULT_SCHEMA)
+    g.presence[0, 2:] = 1.0  # d_goal 1.0 against goal_graphs (far_graph: 0.43)
+    return g
+
+
+def _local_loop(planner):
+    # tau = 0.05: a search starts at an observed d_goal <= 0.5.
+    config = PlannerConfig(persist_actions=0, local_tau_scale=10.0)
+    return make_loop(planner, config=config, latency=0.0)
+
+
+def _tick_at_desired(loop, state, t, graph):
+    """One tick with the probe exactly at the desired pose (full pose)."""
+    inputs = TickInputs(
+        coupled=True,
+        graph=graph,
+        X_BP=state.segment.pose(t),
+        in_contact=True,
+        safety_events=0,
+    )
+    return loop.tick(state, t, inputs)
+
+
+def test_local_search_moves_poll_the_best_view_and_drop_the_plans():
+    from sono_drake.planning.local_search import poll_moves
+
+    planner = ScriptedPlanner(states=10)
+    loop = _local_loop(planner)
+    state = loop.initial_state()
+    for k in range(1, 4):  # far from the goal: plans are followed
+        state, record = _tick_at_desired(loop, state, 0.5 * k, _very_far_graph())
+        assert not record.local
+    assert state.active is not None and planner.calls == 3
+    base = state.segment.pose(2.0)
+    state, record = _tick_at_desired(loop, state, 2.0, far_graph())
+    assert record.local and not record.planned
+    assert state.active is None and state.pending is None
+    assert state.mode == PlannerMode.EXECUTING and state.actions == 4
+    moves = poll_moves(4.5, 4.0)  # PlannerConfig's local_step_mm / local_turn_deg
+    assert any(np.allclose(state.segment.X_to, base @ M, atol=1e-12) for M in moves)
+    # The same view everywhere: 10 full and 10 halved polls find nothing better,
+    # the probe returns to the base, and the planner plans again from there.
+    local_moves = 1
+    for k in range(5, 80):
+        state, record = _tick_at_desired(loop, state, 0.5 * k, far_graph())
+        if not record.local:
+            break
+        local_moves += 1
+    assert record.planned and planner.calls == 4
+    assert 21 <= local_moves <= 60
+    np.testing.assert_allclose(planner.problems[0].current_pose, base, atol=1e-12)
+    assert state.search.searches == 1 and not state.search.active
+
+
+def test_a_tick_with_a_local_search_leaves_its_input_state_unchanged():
+    loop = _local_loop(ScriptedPlanner())
+    state, _ = _tick_at_desired(loop, loop.initial_state(), 0.5, far_graph())
+    a, _ = _tick_at_desired(loop, state, 1.0, far_graph())
+    b, _ = _tick_at_desired(loop, state, 1.0, far_graph())  # the same state again
+    np.testing.assert_array_equal(a.segment.X_to, b.segment.X_to)
+    assert a.search.spent == b.search.spent == state.search.spent + 1

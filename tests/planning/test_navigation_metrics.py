@@ -206,7 +206,10 @@ def test_closed_loop_plans_active_trials_together_and_executes_h_steps():
     ]
     imaginer = ScriptedImaginer(goal=lambda p: p[0] >= 0.03)  # 7 steps along +x
     config = PlannerConfig(
-        sigma_translation_mm=0.0, sigma_rotation_deg=0.0, max_states=12
+        sigma_translation_mm=0.0,
+        sigma_rotation_deg=0.0,
+        max_states=12,
+        local_tau_scale=0.0,  # these envs observe no d_goal
     )
     _, followers = run_planner_trials(specs, envs, imaginer, 0.05, 5, config, seed=0)
     assert envs[0].chunks == [2] and envs[1].chunks == [5, 2]
@@ -326,3 +329,79 @@ def replace_specs(task, specs):
     from dataclasses import replace
 
     return replace(task, specs=specs)
+
+
+class _BowlEnv(_CountingEnv):
+    """Observed d_goal = 10 per m from a target position; success at <= 0.02."""
+
+    def __init__(self, start_x, target=(0.02, 0.0, 0.0)):
+        super().__init__(needed=150)
+        self.target = np.asarray(target)
+        self.poses = [np.eye(4)]
+        self.poses[0][0, 3] = start_x
+        self.goal_distances = [self._d(self.poses[0])]
+
+    def _d(self, X):
+        return 10.0 * float(np.linalg.norm(X[:3, 3] - self.target))
+
+    @property
+    def X_BP(self):
+        return self.poses[-1]
+
+    @property
+    def done(self):
+        return self.goal_distances[-1] <= 0.02 or self.actions >= self.needed
+
+    def step(self, A):
+        self.poses.append(self.poses[-1] @ A)
+        self.goal_distances.append(self._d(self.poses[-1]))
+        self.actions += 1
+
+
+def test_trials_near_a_match_search_locally_and_the_others_plan():
+    from sono_drake.evaluation.navigation import run_planner_trials
+    from sono_drake.planning.planner import PlannerConfig
+    from tests.planning.scripted import ScriptedImaginer
+
+    # tau 0.02, local_tau_scale 10: a search starts at d_goal <= 0.2, so at
+    # 10 mm from the target (trial 0) but not at 120 mm (trial 1).
+    envs = [_BowlEnv(0.03), _BowlEnv(0.14)]
+    views = np.eye(4)[None]
+    specs = [
+        TrialSpec(i, "p", 0, "gallbladder", 0, np.eye(4), views, 0.0) for i in (0, 1)
+    ]
+    imaginer = ScriptedImaginer(goal=lambda p: False)
+    config = PlannerConfig(
+        sigma_translation_mm=0.0,
+        sigma_rotation_deg=0.0,
+        max_states=6,
+        local_tau_scale=10.0,
+        local_step_mm=5.0,
+    )
+    _, followers = run_planner_trials(specs, envs, imaginer, 0.02, 1, config, seed=0)
+    # Trial 0 never planned: its search walked 5-mm polls down the bowl to the
+    # match (d_goal 0 at 20 mm) before the budget of local actions ran out.
+    assert followers[0].plans == 0 and envs[0].goal_distances[-1] <= 0.02
+    assert followers[0].search.searches == 1
+    assert followers[0].search.spent == envs[0].actions <= 40
+    # Trial 1 planned from the start; its first iteration planned 8 branches only.
+    assert followers[1].plans >= 1 and imaginer.batch_sizes[0] == 8
+    record = _record(specs[0], _finished(envs[0]), 10.0, follower=followers[0])
+    assert record["local_searches"] == 1
+    assert record["local_actions"] == envs[0].actions
+
+
+def _finished(env):
+    """A record's view of a _BowlEnv trial."""
+    return type(
+        "Finished",
+        (),
+        {
+            "X_BP": env.X_BP,
+            "success": env.goal_distances[-1] <= 0.02,
+            "actions": env.actions,
+            "goal_distances": env.goal_distances,
+            "poses_B": np.stack(env.poses),
+            "prior_C": None,
+        },
+    )()

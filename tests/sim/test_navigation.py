@@ -303,6 +303,14 @@ def test_the_scenario_sets_the_planners_persistence():
     assert replace(on, evidence_tau_scale=default.evidence_tau_scale) == default
     with pytest.raises(ValueError, match="evidence_tau_scale"):
         fast_scenario(text="{navigation: {evidence_tau_scale: -0.5}}")
+    assert default.local_tau_scale == PlannerConfig().local_tau_scale
+    local = planner_config_for(
+        fast_scenario(text="{navigation: {local_tau_scale: 0.0}}")
+    )
+    assert local.local_tau_scale == 0.0
+    assert replace(local, local_tau_scale=default.local_tau_scale) == default
+    with pytest.raises(ValueError, match="local_tau_scale"):
+        fast_scenario(text="{navigation: {local_tau_scale: 11.0}}")
 
 
 def test_the_retrieval_prior_comes_from_the_checkpoints_bank(

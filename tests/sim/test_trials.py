@@ -57,6 +57,11 @@ def test_a_tiny_trial_run_writes_tables_and_resumes(tmp_path, phantom_cache):
     for r in rows:
         assert r["plans"] >= 1
         assert sum(r["branch_ends"].values()) == 8 * r["plans"]
+    # The start's surface distance to the nearest view, and a path of at most
+    # one dataset step (5 mm) per action plus the probe's tracking slack.
+    for r in rows:
+        assert r["d0_mm"] > 0 and 0 <= r["path_mm"] <= 5.0 * r["actions"] + 5.0
+    assert "| overall |" in table.split("Paths (successes")[1]
     overall = result["summary"]["overall"]["branch_ends"]
     assert sum(overall.values()) == 8 * sum(r["plans"] for r in rows)
     assert "- overall: " in table and f"({sum(overall.values())} branches)" in table
@@ -94,3 +99,52 @@ def test_trial_tasks_travel_to_worker_processes():
     assert scenario.patient.index == 10 and scenario.navigation.start_index == 1
     assert scenario.patient.spacing_mm == 3.0  # the base's own fields survive
     assert scenario.plant_config.time_step == base().plant_config.time_step
+
+
+def _row(success, d0, path, local=0):
+    return dict(
+        failed=False,
+        success=success,
+        actions=10,
+        final_position_error_mm=5.0,
+        in_band_fraction=1.0,
+        compute_ms_median=1.0,
+        compute_ms_max=2.0,
+        force_mean_n=6.0,
+        force_max_n=6.5,
+        safety_stop=False,
+        real_time_factor=1.0,
+        real_time_factor_excluding_planner=1.1,
+        d0_mm=d0,
+        path_mm=path,
+        local_actions=local,
+    )
+
+
+def test_trial_summary_paths_and_spl():
+    from sono_drake.sim.trials import summarize_trials
+
+    rows = [
+        _row(True, 100.0, 200.0, local=4),  # a detour: 0.5
+        _row(True, 50.0, 40.0),  # shorter than d0: 1
+        _row(False, 80.0, 300.0, local=2),  # a failure: 0
+        {"failed": True, "success": False},  # not run: not counted
+    ]
+    summary = summarize_trials(rows)
+    assert summary["spl"] == pytest.approx(100 * 1.5 / 3, abs=0.01)
+    assert summary["d0_mm_mean"] == pytest.approx(75.0)  # successes only
+    assert summary["path_mm_mean"] == pytest.approx(120.0)
+    assert summary["local_actions_mean"] == pytest.approx(2.0)
+    # Rows from before paths were measured: no SPL.
+    old = [dict(_row(True, None, None), d0_mm=None, path_mm=None)]
+    assert summarize_trials(old)["spl"] is None
+
+
+def test_tick_samples_are_the_last_trace_sample_at_or_before_each_tick():
+    import numpy as np
+
+    from sono_drake.sim.navigation import tick_sample_indices
+
+    trace = np.arange(0.0, 1.0001, 0.25)  # 0, .25, .5, .75, 1
+    index = tick_sample_indices(trace, [-0.1, 0.0, 0.3, 0.5, 2.0])
+    assert index.tolist() == [0, 0, 1, 2, 4]

@@ -206,6 +206,7 @@ class McapRecorder(LeafSystem):
                 "compute_ms": record.compute_ms,
                 "status": record.status,
                 "kept_followed_plan": bool(record.kept),
+                "local_move": bool(record.local),
                 "branches": len(plan.branch_paths_B) if plan else 0,
                 "branch_ends": list(plan.branch_ends) if plan else [],
                 "reaching": 0 if plan is None else plan.branch_ends.count("goal"),
