@@ -29,6 +29,10 @@ optimistic (the model has seen those anatomies); only the test run is the table.
 --prior-shift-mm D displaces each trial's atlas prior by D mm (an atypical anatomy,
 whose target lies D mm from where the training patients' lie), on any patients.
 
+Every PlannerConfig field has its flag (--persist-actions, --local-tau-scale, ...;
+listed below): --local-tau-scale 0 switches off the local search near an observed
+near-match (sono_drake/planning/local_search.py), --local-actions bounds it.
+
 --backend ray [--ray-address ADDR] runs the groups on a Ray cluster
 (docs/scaling.md); navigation.json is the same as on the local pool.
 """

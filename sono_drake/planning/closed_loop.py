@@ -58,7 +58,12 @@ One tick every ``period`` seconds of simulated time:
    a move from the measured pose with its observed d_goal; while it gives one,
    that move is executed (one action, within the same step and twist limits) and
    the plans (active and pending) are dropped; when it hands back, planning goes
-   on from there.  ``TickRecord.local`` marks its moves.
+   on from there.  ``TickRecord.local`` marks its moves.  The search reasons in
+   measured poses, but its relative move is applied to the desired pose, as a
+   plan's steps are: the measured pose sits a steady few mm off the desired one
+   (the probe pressed into the phantom along a tilted beam, the tracking lag),
+   and re-anchoring each command at the measured pose would add that offset
+   every tick, drifting the probe away from the view being polled.
 """
 
 from __future__ import annotations
@@ -462,9 +467,7 @@ class ClosedLoopPlanner:
             action = search.next_action(inputs.X_BP, d_goal)
             state = replace(state, search=search)
             if action is not None:
-                return record(
-                    self._local_move(state, t, tick, inputs, action), local=True
-                )
+                return record(self._local_move(state, t, tick, action), local=True)
         # Release a pending plan whose time has come.
         active, pending = state.active, state.pending
         since_plan = state.since_plan
@@ -554,12 +557,13 @@ class ClosedLoopPlanner:
             )
         return record(state, **planning)
 
-    def _local_move(self, state, t, tick, inputs, action) -> LoopState:
-        """Execute the local search's action from the measured pose; the plans
-        (active and pending) started elsewhere and are dropped."""
+    def _local_move(self, state, t, tick, action) -> LoopState:
+        """Execute the local search's action (a move from the measured pose)
+        from the desired pose (item 7 of the module docstring); the plans (active
+        and pending) started elsewhere and are dropped."""
         s = self.settings
         start = state.segment.pose(t)
-        target = self.patient.scene.project(inputs.X_BP @ action)[0]
+        target = self.patient.scene.project(start @ action)[0]
         target = _limit_step(start, target, s.max_step_m, s.max_step_rad)
         target = _limit_twist(target, self.X_BP_start, *s.twist_range_rad)
         return replace(

@@ -392,12 +392,14 @@ def _local_loop(planner):
     return make_loop(planner, config=config, latency=0.0)
 
 
-def _tick_at_desired(loop, state, t, graph):
-    """One tick with the probe exactly at the desired pose (full pose)."""
+def _tick_at_desired(loop, state, t, graph, offset=None):
+    """One tick with the probe exactly at the desired pose (full pose), or at
+    ``offset`` @ the desired pose."""
+    X = state.segment.pose(t)
     inputs = TickInputs(
         coupled=True,
         graph=graph,
-        X_BP=state.segment.pose(t),
+        X_BP=X if offset is None else offset @ X,
         in_contact=True,
         safety_events=0,
     )
@@ -442,3 +444,39 @@ def test_a_tick_with_a_local_search_leaves_its_input_state_unchanged():
     b, _ = _tick_at_desired(loop, state, 1.0, far_graph())  # the same state again
     np.testing.assert_array_equal(a.segment.X_to, b.segment.X_to)
     assert a.search.spent == b.search.spent == state.search.spent + 1
+
+
+def test_local_search_with_a_steady_tracking_offset_returns_to_the_measured_base():
+    # The measured probe sits a steady 3 mm off the desired pose (pressed into the
+    # phantom along a tilted beam).  The search's moves are made in measured poses
+    # and applied to the desired one, so the offset does not add up: the probe
+    # ends where it observed the base view, and the planner plans from there.
+    offset = np.eye(4)
+    offset[:3, 3] = [0.003, -0.001, 0.0]
+
+    planner = ScriptedPlanner(states=10)
+    loop = _local_loop(planner)
+    state = loop.initial_state()
+    for k in range(1, 4):
+        state, record = _tick_at_desired(
+            loop, state, 0.5 * k, _very_far_graph(), offset
+        )
+    base_measured = offset @ state.segment.pose(2.0)
+    state, record = _tick_at_desired(loop, state, 2.0, far_graph(), offset)
+    assert record.local
+    local_moves = 1
+    drift = []
+    for k in range(5, 80):
+        state, record = _tick_at_desired(loop, state, 0.5 * k, far_graph(), offset)
+        if not record.local:
+            break
+        local_moves += 1
+        measured = offset @ state.segment.pose(0.5 * k)
+        drift.append(np.linalg.norm(measured[:3, 3] - base_measured[:3, 3]))
+    assert record.planned and 21 <= local_moves <= 60
+    # Every polled pose lies within one poll move (4.5 mm, plus the rotation's
+    # lever) of the base, never a tick's offset further per move.
+    assert max(drift) < 0.0055
+    np.testing.assert_allclose(
+        planner.problems[0].current_pose, base_measured, atol=1e-9
+    )
