@@ -531,8 +531,8 @@ class ClosedLoopPlanner:
 
         if failures >= s.max_planner_failures:
             return no_goal()
-        target = self._next_target(active, state.actions, state.segment.pose(t))
-        if target is None:
+        step = self._next_step(active, state.actions)
+        if step is None:
             idle = state.idle_ticks + 1
             if idle >= s.max_idle_ticks:
                 events.append(("warning", f"no plan moved the probe for {idle} ticks"))
@@ -544,38 +544,33 @@ class ClosedLoopPlanner:
                 segment=self._hold_segment(state, t),
             )
         else:
-            start = state.segment.pose(t)
-            target = _limit_step(start, target, s.max_step_m, s.max_step_rad)
-            target = _limit_twist(target, self.X_BP_start, *s.twist_range_rad)
-            state = replace(
-                state,
-                mode=PlannerMode.EXECUTING,
-                segment=Segment(start, target, t, s.period),
-                idle_ticks=0,
-                actions=state.actions + 1,
-                since_plan=state.since_plan + 1,
-            )
+            state = self._execute(state, t, step, since_plan=state.since_plan + 1)
         return record(state, **planning)
 
     def _local_move(self, state, t, tick, action) -> LoopState:
         """Execute the local search's action (a move from the measured pose)
         from the desired pose (item 7 of the module docstring); the plans (active
         and pending) started elsewhere and are dropped."""
+        return self._execute(
+            state, t, action, tick=tick, active=None, pending=None, since_plan=0
+        )
+
+    def _execute(self, state, t, step: np.ndarray, **changes) -> LoopState:
+        """Move the desired pose by the relative ``step`` over one period: its
+        target is the previous target composed with the step, projected onto the
+        skin, within the step and twist limits (items 5 and 7)."""
         s = self.settings
         start = state.segment.pose(t)
-        target = self.patient.scene.project(start @ action)[0]
+        target = self.patient.scene.project(start @ step)[0]
         target = _limit_step(start, target, s.max_step_m, s.max_step_rad)
         target = _limit_twist(target, self.X_BP_start, *s.twist_range_rad)
         return replace(
             state,
-            tick=tick,
             mode=PlannerMode.EXECUTING,
-            active=None,
-            pending=None,
-            since_plan=0,
             segment=Segment(start, target, t, s.period),
             idle_ticks=0,
             actions=state.actions + 1,
+            **changes,
         )
 
     # ---- helpers ------------------------------------------------------------------
@@ -687,21 +682,19 @@ class ClosedLoopPlanner:
         )
         return (active, True) if keep else (new, False)
 
-    def _next_target(
-        self, active: LoopPlan | None, actions: int, X_from: np.ndarray
-    ) -> np.ndarray | None:
-        """The next target on the skin: the active plan's next relative step
-        applied to the previous target (None when there is no plan or it has no
-        step left).  The plan's steps are counted from when its inputs were read:
-        steps the probe executed while the plan was being made (its latency) used
-        up that many of its steps, so a plan released one period late goes on with
-        its second step."""
+    def _next_step(self, active: LoopPlan | None, actions: int) -> np.ndarray | None:
+        """The active plan's next relative step, which ``_execute`` applies to the
+        previous target (None when there is no plan or it has no step left).  The
+        plan's steps are counted from when its inputs were read: steps the probe
+        executed while the plan was being made (its latency) used up that many of
+        its steps, so a plan released one period late goes on with its second
+        step."""
         if active is None:
             return None
         index = actions - active.actions_at_plan
         if index >= len(active.actions):
             return None
-        return self.patient.scene.project(X_from @ active.actions[index])[0]
+        return active.actions[index]
 
 
 def _limit_step(X_from, X_to, max_m: float, max_rad: float) -> np.ndarray:
