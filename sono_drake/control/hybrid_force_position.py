@@ -25,8 +25,11 @@ The law, per control period dt, with n = z_P (the probe axis, into the body):
     HOLD      f = K_t (p_anchor - p_WP) - D_t v          (all three axes)
   where f_meas = -(f_probe . n) is the measured normal force (the environment
   pushes the probe back along -n) and v_n = n . v.
-- Torques: tau = J^T F + N^T (K_q (q_post - q) - D_q v) + tau_guard - tau_g, where
-  N^T = I - J^T (J J^T + lambda^2 I)^-1 J keeps the posture term out of the task,
+- Torques: tau = J^T F + N^T (K_q (q_post - q) - D_q v + tau_avoid) + tau_guard
+  - tau_g, where N^T = I - J^T (J J^T + lambda^2 I)^-1 J keeps the posture term out
+  of the task, tau_avoid pushes each joint within ``limit_avoidance_distance`` of a
+  limit back toward the middle of its range (a spring of
+  ``limit_avoidance_stiffness``; through N^T it turns only the arm's self-motion),
   tau_guard pushes joints out of the soft zone near their limits, tau_g is the
   gravity generalized force (Drake's CalcGravityGeneralizedForces, so subtracting it
   compensates gravity), and every torque is clipped to the actuator limit.
@@ -202,6 +205,43 @@ class HybridForcePositionConfig:
     )
     # Posture target (rad); empty = the configuration at the first control step.
     posture: list[float] = field(default_factory=list)
+    # Joint-limit avoidance in the null space (distance 0 = off): within this
+    # distance (rad) of a limit a spring (limit_avoidance_stiffness, N m/rad per
+    # joint) adds to the posture term, pushing the joint back toward the middle
+    # of its range.  Projected like the posture term, it turns only the arm's
+    # self-motion (the probe pose is the task's), long before the safety guard's
+    # soft zone, whose push does fight the task.  The posture spring alone holds
+    # the START posture: over a long scan the wrist (joint 5, or 7) drifts into
+    # its soft zone although a posture with 10-25 deg of room reaches the same
+    # probe pose.  Joints 1-5 take the guard's 100 N m/rad, joint 6 half of it,
+    # joint 7 the guard's 5 (its inertia is tiny); at a fifth of these the
+    # posture spring's pull along the self-motion outweighed the push two to one
+    # and joint 5 stayed in its zone (docs/station.md, "Joint-limit avoidance").
+    limit_avoidance_distance: float = 0.5
+    limit_avoidance_stiffness: list[float] = field(
+        default_factory=lambda: [100.0, 100.0, 100.0, 100.0, 100.0, 50.0, 5.0]
+    )
+    # The push fades linearly to zero as the fastest joint nears this fraction of
+    # its speed limit, so the self-motion it drives stays slow.
+    limit_avoidance_speed_fraction: float = 0.2
+    # Largest push on one joint (N m).  Uncapped, joint 5 held 5-9 deg from its
+    # limit got 35-40 N m, and the self-motion it started raced joints 1 and 3
+    # past their velocity trip (2 of 20 phantom trials); with the cap both
+    # reach their goal.
+    limit_avoidance_max_torque: float = 10.0
+    # Time constant (s) of the push's low-pass filter.  A start posture already
+    # inside the distance would otherwise step the torque, and the light last
+    # joint, which the projected push reaches too, rang against the rotational
+    # stiffness past its velocity trip within 0.5 s (4 of 20 phantom trials,
+    # with the push stepping and not fading).
+    limit_avoidance_time_constant: float = 0.2
+    # While a joint lies within the distance, the posture target follows the
+    # arm (it is the current posture), so the posture spring does not pull the
+    # arm back toward the limit; once every joint is out, the spring holds the
+    # posture there.  Without it the start posture's pull along the self-motion
+    # (about 10 N m) matched the capped push and joint 5 stayed in its zone
+    # (seed-0 trial 13: 51 % of the scan; 0 % with it).
+    limit_avoidance_posture_follow: bool = True
     # Damping of the null-space pseudo-inverse (J J^T + lambda^2 I).
     nullspace_damping: float = 0.01
     # Reference ramp: time constant (s) and speed caps (m/s, rad/s).
@@ -226,6 +266,11 @@ class HybridForcePositionConfig:
         _non_negative(self, "rotational_stiffness", "rotational_damping")
         _vector(self, "posture_stiffness", NUM_JOINTS, minimum=0.0)
         _vector(self, "posture_damping", NUM_JOINTS, minimum=0.0)
+        _non_negative(self, "limit_avoidance_distance")
+        _positive(self, "limit_avoidance_speed_fraction")
+        _positive(self, "limit_avoidance_time_constant")
+        _vector(self, "limit_avoidance_stiffness", NUM_JOINTS, minimum=0.0)
+        _positive(self, "limit_avoidance_max_torque")
         if self.posture:
             _vector(self, "posture", NUM_JOINTS)
         if self.control_period > 0.01:
@@ -279,8 +324,9 @@ class StateLayout:
     force_limit_count = 22
     q_posture = slice(23, 30)
     torque = slice(30, 37)
-    status = slice(37, 37 + len(STATUS_FIELDS))
-    size = 37 + len(STATUS_FIELDS)
+    avoid_push = slice(37, 44)  # low-passed joint-limit avoidance push (N m)
+    status = slice(44, 44 + len(STATUS_FIELDS))
+    size = 44 + len(STATUS_FIELDS)
 
 
 # ---- small rotation helpers (Python floats: cheaper than numpy at this size) -----
@@ -353,6 +399,24 @@ class HybridForcePositionLaw:
             zip(self._soft_lower.tolist(), self._soft_upper.tolist(), strict=True)
         )
         self._lambda2_I = (config.nullspace_damping**2) * np.eye(6)
+        reach = float(config.limit_avoidance_distance)
+        self._avoid = (
+            list(
+                zip(
+                    (limits.position_lower + reach).tolist(),
+                    (limits.position_upper - reach).tolist(),
+                    [float(k) for k in config.limit_avoidance_stiffness],
+                    strict=True,
+                )
+            )
+            if reach > 0
+            else None
+        )
+        self._avoid_cap = float(config.limit_avoidance_max_torque)
+        self._avoid_alpha = min(1.0, self._dt / config.limit_avoidance_time_constant)
+        self._avoid_speed = (
+            config.limit_avoidance_speed_fraction * limits.velocity
+        ).tolist()
         self._alpha = min(1.0, self._dt / config.reference_time_constant)
         self._F = np.zeros(6)  # commanded wrench [m; f] at P, in W
 
@@ -381,6 +445,35 @@ class HybridForcePositionLaw:
         x[L.torque] = np.clip(-tau_gravity, -self.limits.torque, self.limits.torque)
         x[L.status.start + STATUS_INDEX["mode"]] = Mode.APPROACH
         return x
+
+    def _limit_avoidance(self, x: np.ndarray, q_list: list, v_list: list) -> np.ndarray:
+        """The joint-limit avoidance's push (7,), low-passed from the state's
+        ``avoid_push``.  Each joint within ``limit_avoidance_distance`` of a limit
+        springs back (at most ``limit_avoidance_max_torque``); the whole push
+        fades as the fastest joint nears ``limit_avoidance_speed_fraction`` of its
+        speed limit; the result is filtered with ``limit_avoidance_time_constant``
+        (a start posture already inside the distance would otherwise step the
+        torque, and the light last joint, which the projected push also reaches,
+        rings at ~140 rad/s against the rotational stiffness past its velocity
+        trip)."""
+        cap = self._avoid_cap
+        push = [
+            min(k * (lower - q_i), cap)
+            if q_i < lower
+            else (max(-k * (q_i - upper), -cap) if q_i > upper else 0.0)
+            for q_i, (lower, upper, k) in zip(q_list, self._avoid, strict=True)
+        ]
+        filtered = x[StateLayout.avoid_push]
+        if any(push):
+            speed = max(
+                abs(v_i) / limit
+                for v_i, limit in zip(v_list, self._avoid_speed, strict=True)
+            )
+            scale = max(0.0, 1.0 - speed)
+            push = [scale * p for p in push]
+        elif not filtered.any():
+            return filtered
+        return filtered + self._avoid_alpha * (np.asarray(push) - filtered)
 
     def step(
         self,
@@ -595,6 +688,17 @@ class HybridForcePositionLaw:
         )
         A = J_WP @ JT + self._lambda2_I
         tau = JT @ (F - np.linalg.solve(A, J_WP @ tau_0)) + tau_0
+        if self._avoid is not None:
+            # Through the posture term's projector: only the self-motion turns.
+            push = self._limit_avoidance(x, q_list, v_list)
+            x_next[L.avoid_push] = push
+            if cfg.limit_avoidance_posture_follow and any(
+                q_i < lower or q_i > upper
+                for q_i, (lower, upper, _) in zip(q_list, self._avoid, strict=True)
+            ):
+                x_next[L.q_posture] = q
+            if push.any():
+                tau += push - JT @ np.linalg.solve(A, J_WP @ push)
         # The guard is zero unless a joint is in a soft zone: test that first.
         if any(
             q_i < lower or q_i > upper

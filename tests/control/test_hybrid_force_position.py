@@ -194,9 +194,11 @@ def test_torques_are_clipped_at_the_actuator_limits():
 
 
 def test_joint_in_the_soft_limit_zone_is_pushed_out():
-    free = Setup()
+    # The guard alone: the null-space limit avoidance (tested below) off.
+    config = HybridForcePositionConfig(limit_avoidance_distance=0.0)
+    free = Setup(config)
     x_free = free.step()
-    guarded = Setup()
+    guarded = Setup(config)
     depth = 0.03
     guarded.q = free.q.copy()
     guarded.q[3] = LIMITS.position_lower[3] + free.config.safety.joint_limit_margin
@@ -213,12 +215,14 @@ def test_joint_in_the_soft_limit_zone_is_pushed_out():
 
 def _inside_lower_zone(joint: int, depth: float, **safety) -> tuple[Setup, Setup]:
     """(free, guarded): the same arm with joint ``joint`` at ``depth`` inside its
-    lower soft zone; the free law's zone is too thin to contain it."""
-    guarded = Setup(HybridForcePositionConfig(safety=SafetyConfig(**safety)))
+    lower soft zone; the free law's zone is too thin to contain it.  The guard
+    alone: the null-space limit avoidance is off in both."""
+    off = {"limit_avoidance_distance": 0.0}
+    guarded = Setup(HybridForcePositionConfig(safety=SafetyConfig(**safety), **off))
     margin = guarded.config.safety.joint_limit_margin
     guarded.q[joint] = LIMITS.position_lower[joint] + margin - depth
     thin = SafetyConfig(**{**safety, "joint_limit_margin": 1e-9})
-    free = Setup(HybridForcePositionConfig(safety=thin))
+    free = Setup(HybridForcePositionConfig(safety=thin, **off))
     free.q = guarded.q.copy()
     for s in (free, guarded):
         s.tau_g = np.zeros(7)  # no gravity: torques stay far from their limits
@@ -272,6 +276,122 @@ def test_the_guard_gains_are_one_per_joint():
         SafetyConfig(joint_limit_stiffness=[1.0] * 6)
     with pytest.raises(ValueError, match="joint_limit_damping"):
         SafetyConfig(joint_limit_damping=[1.0] * 6 + [-1.0])
+
+
+def _near_limit(joint: int, room: float, **config) -> Setup:
+    """In contact at the force target, posture = q, with joint ``joint`` at
+    ``room`` (rad) below its upper limit.  The avoidance's low-pass filter is one
+    control period and the push uncapped unless the config says otherwise."""
+    config.setdefault("limit_avoidance_time_constant", 0.002)
+    config.setdefault("limit_avoidance_max_torque", 1e3)  # uncapped unless asked
+    s = Setup(HybridForcePositionConfig(**config))
+    s.q[joint] = LIMITS.position_upper[joint] - room
+    s.x = s.law.initial_state(s.q, s.p, s.R, s.tau_g)
+    s.x[L.mode] = Mode.CONTACT
+    s.x[L.f_ref] = 6.0
+    return s
+
+
+def _avoidance_torque(joint: int, room: float, steps: int = 1, **config) -> np.ndarray:
+    """Torque of the law with avoidance minus without, after ``steps`` periods."""
+    on = _near_limit(joint, room, **config)
+    off = _near_limit(joint, room, **{**config, "limit_avoidance_distance": 0.0})
+    x_on, x_off = on.x, off.x
+    for _ in range(steps):
+        x_on, x_off = on.step(f_meas=6.0, x=x_on), off.step(f_meas=6.0, x=x_off)
+    return x_on[L.torque] - x_off[L.torque]
+
+
+def test_limit_avoidance_pushes_a_joint_from_its_limit_in_the_null_space_only():
+    joint, room = 4, 0.2
+    s = _near_limit(joint, room)
+    cfg = s.config
+    delta = _avoidance_torque(joint, room)
+    # Hand-derived: the spring on that joint alone, through N^T = I - J^T (J J^T +
+    # lambda^2 I)^-1 J (the posture term's projection).
+    spring = np.zeros(7)
+    spring[joint] = -cfg.limit_avoidance_stiffness[joint] * (
+        cfg.limit_avoidance_distance - room
+    )
+    A = s.J @ s.J.T + cfg.nullspace_damping**2 * np.eye(6)
+    expected = spring - s.J.T @ np.linalg.solve(A, s.J @ spring)
+    np.testing.assert_allclose(delta, expected, rtol=1e-9, atol=1e-12)
+    assert delta[joint] < -0.5  # away from the upper limit
+    # No task wrench: the J^T-explained part of the difference is ~0.
+    wrench = np.linalg.lstsq(s.J.T, delta, rcond=None)[0]
+    assert np.linalg.norm(s.J.T @ wrench) < 1e-3 * np.linalg.norm(delta)
+    # It acts before the guard: no JOINT_LIMIT event at this distance.
+    flags = int(_status(s.step(f_meas=6.0), "safety_flags"))
+    assert not flags & SafetyEvent.JOINT_LIMIT
+
+
+def test_limit_avoidance_is_zero_beyond_its_distance_and_grows_inside_it():
+    far = HybridForcePositionConfig().limit_avoidance_distance + 0.05
+    for joint in range(7):
+        np.testing.assert_array_equal(_avoidance_torque(joint, far), np.zeros(7))
+    pushes = [_avoidance_torque(5, room)[5] for room in (0.4, 0.3, 0.2)]
+    # Linear in the depth inside the distance: 0.1, 0.2, 0.3 rad deep.
+    np.testing.assert_allclose(np.array(pushes) / pushes[0], [1.0, 2.0, 3.0], rtol=1e-9)
+
+
+def test_limit_avoidance_rises_through_its_low_pass_filter():
+    # A posture already inside the distance: the push rises as 1 - (1 - a)^n,
+    # a = dt / time constant, instead of stepping (the last joint rings if it
+    # steps).
+    tau_f = 0.02
+    full = _avoidance_torque(4, 0.2)
+    alpha = HybridForcePositionConfig().control_period / tau_f
+    for steps in (1, 5, 40):
+        part = _avoidance_torque(4, 0.2, steps, limit_avoidance_time_constant=tau_f)
+        np.testing.assert_allclose(part, (1 - (1 - alpha) ** steps) * full, rtol=1e-9)
+
+
+def test_limit_avoidance_fades_with_the_fastest_joints_speed():
+    s = _near_limit(4, 0.2)
+    fraction = s.config.limit_avoidance_speed_fraction
+    full = _avoidance_torque(4, 0.2)
+    off = _near_limit(4, 0.2, limit_avoidance_distance=0.0)
+    # The arm moving along its self-motion (J v = 0: no task damping), its
+    # fastest joint at `share` of the fade's speed.
+    n = np.linalg.svd(s.J)[2][-1]
+    n = n / np.max(np.abs(n) / (fraction * LIMITS.velocity))
+    for share, scale in ((0.5, 0.5), (0.75, 0.25), (1.2, 0.0)):
+        v = share * n
+        delta = s.step(f_meas=6.0, v=v)[L.torque] - off.step(f_meas=6.0, v=v)[L.torque]
+        np.testing.assert_allclose(delta, scale * full, rtol=1e-9, atol=1e-12)
+
+
+def test_limit_avoidance_push_is_capped_per_joint():
+    cfg = HybridForcePositionConfig()
+    k = cfg.limit_avoidance_stiffness[4]
+    # 0.05 rad deep: below the cap; 0.35 rad deep (still outside the guard's
+    # zone): k x depth beyond it.
+    assert k * 0.05 < cfg.limit_avoidance_max_torque < k * 0.35
+    cap = {"limit_avoidance_max_torque": cfg.limit_avoidance_max_torque}
+    shallow = _avoidance_torque(4, cfg.limit_avoidance_distance - 0.05, **cap)
+    deep = _avoidance_torque(4, cfg.limit_avoidance_distance - 0.35, **cap)
+    np.testing.assert_allclose(
+        deep / shallow, cfg.limit_avoidance_max_torque / (k * 0.05), rtol=1e-9
+    )
+
+
+def test_the_posture_target_follows_the_arm_only_within_the_distance():
+    cfg = HybridForcePositionConfig()
+    inside = _near_limit(4, cfg.limit_avoidance_distance - 0.1)
+    outside = _near_limit(4, cfg.limit_avoidance_distance + 0.1)
+    for s in (inside, outside):
+        s.x[L.q_posture] = s.q - 0.05  # a posture target elsewhere
+    moved = inside.q + 0.01
+    x = inside.step(f_meas=6.0, q=moved)
+    np.testing.assert_array_equal(x[L.q_posture], moved)  # now the posture
+    x = outside.step(f_meas=6.0, q=outside.q + 0.01)
+    np.testing.assert_array_equal(x[L.q_posture], outside.q - 0.05)  # kept
+    fixed = _near_limit(
+        4, cfg.limit_avoidance_distance - 0.1, limit_avoidance_posture_follow=False
+    )
+    fixed.x[L.q_posture] = fixed.q - 0.05
+    x = fixed.step(f_meas=6.0, q=fixed.q + 0.01)
+    np.testing.assert_array_equal(x[L.q_posture], fixed.q - 0.05)
 
 
 def test_joint_speed_above_its_limit_holds():
@@ -356,6 +476,14 @@ def test_config_errors_name_the_field():
         HybridForcePositionConfig(force_target=1.0)
     with pytest.raises(ValueError, match="posture_stiffness"):
         HybridForcePositionConfig(posture_stiffness=[1.0, 2.0])
+    with pytest.raises(ValueError, match="limit_avoidance_stiffness"):
+        HybridForcePositionConfig(limit_avoidance_stiffness=[1.0] * 6 + [-1.0])
+    with pytest.raises(ValueError, match="limit_avoidance_distance"):
+        HybridForcePositionConfig(limit_avoidance_distance=-0.1)
+    with pytest.raises(ValueError, match="limit_avoidance_time_constant"):
+        HybridForcePositionConfig(limit_avoidance_time_constant=0.0)
+    with pytest.raises(ValueError, match="limit_avoidance_max_torque"):
+        HybridForcePositionConfig(limit_avoidance_max_torque=0.0)
     with pytest.raises(ValueError, match="workspace_min"):
         SafetyConfig(workspace_min=[1.0, 0.0, 0.0], workspace_max=[0.5, 1.0, 1.0])
     with pytest.raises(ValueError, match="force_limit"):
