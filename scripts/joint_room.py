@@ -6,7 +6,9 @@ the controller's soft joint-limit zone (``SafetyConfig.joint_limit_margin`` insi
 a limit, where the guard fades the task's torque and pushes back), which joints
 did, and each joint's smallest room to its limit (deg).  The limits are the iiwa
 model's (models/); the joint angles are the log's ``/arm/joint_states``.  The last
-line sums the folders up.
+line sums the folders up.  (Each run's summary.json has the same figures, from
+the run's own joint log, under ``joints``; this script reads any log.mcap, also
+of runs from before that.)
 
 --postures N also asks, at N evenly spaced moments of each log, how much room the
 arm could have had: the largest smallest-room (deg) of any posture that puts the
@@ -31,6 +33,7 @@ import numpy as np
 
 from sono_drake.control.hybrid_force_position import SafetyConfig
 from sono_drake.logs.mcap_read import LogReadError, read_protobuf_topic
+from sono_drake.sim.navigation import joint_room
 
 
 def iiwa_limits() -> tuple[np.ndarray, np.ndarray]:
@@ -40,21 +43,6 @@ def iiwa_limits() -> tuple[np.ndarray, np.ndarray]:
     plant = make_controller_plant()
     limits = robot_limits(plant, plant.GetModelInstanceByName("iiwa"))
     return limits.position_lower, limits.position_upper
-
-
-def joint_room(
-    q: np.ndarray, lower: np.ndarray, upper: np.ndarray, margin: float
-) -> dict:
-    """Soft-zone share, joints that entered it (1-based) and the smallest room per
-    joint (deg) of joint angles q (samples x 7, rad)."""
-    room = np.minimum(q - lower, upper - q)
-    inside = room < margin
-    return {
-        "samples": int(len(q)),
-        "zone_share": float(inside.any(axis=1).mean()) if len(q) else 0.0,
-        "joints_in_zone": [int(j) + 1 for j in np.flatnonzero(inside.any(axis=0))],
-        "min_room_deg": np.degrees(room.min(axis=0)).round(1).tolist(),
-    }
 
 
 # Elbow (joint 3) angles tried per wrist solution by best_room.

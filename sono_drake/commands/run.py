@@ -151,6 +151,18 @@ def _run_navigation(args, scenario, out: Path) -> int:
     return 0
 
 
+def _joint_line(joints: dict | None) -> str:
+    if not joints or not joints["samples"]:
+        return "joint limits: n/a"
+    inside = ", ".join(map(str, joints["joints_in_zone"])) or "none"
+    return (
+        f"joint limits: {100 * joints['zone_share']:.1f} % of the run with a joint "
+        f"in the soft zone (joints: {inside}); least room per joint "
+        + " / ".join(f"{r:.0f}" for r in joints["min_room_deg"])
+        + " deg"
+    )
+
+
 def navigation_lines(summary: dict, out: Path) -> list[str]:
     """The printed outcome of a navigation trial."""
     force, planner, timing = summary["force"], summary["planner"], summary["timing"]
@@ -176,6 +188,7 @@ def navigation_lines(summary: dict, out: Path) -> list[str]:
         f"({timing['real_time_factor_excluding_planner']:.2f}x without the planner's "
         f"compute; {timing['simulated_s']:.1f} s simulated in "
         f"{timing['wall_s']:.1f} s)",
+        _joint_line(summary.get("joints")),
         "safety events: "
         + (", ".join(summary["safety"]["events_latched"]) or "none")
         + ("; SAFETY STOP" if summary["safety"]["safety_stop"] else ""),

@@ -19,7 +19,10 @@ summary.json: outcome (goal_reached | no_goal | safety_stop | unfinished),
 success, executed actions, final position error (mm, to the nearest target-view
 position), contact force mean/max and the fraction of scanning time in the force
 band (target +- FORCE_BAND_N while the planner runs), planner wall latency median /
-max, the real-time factor with and without the planner's compute, safety events.
+max, the real-time factor with and without the planner's compute, safety events,
+and how near the arm came to its joint limits (``joints``: the share of the run
+with a joint in the controller's soft zone, which joints, each joint's least room;
+``joint_room``).
 """
 
 from __future__ import annotations
@@ -408,6 +411,7 @@ def summarize_navigation(traces: NavigationTraces, handles, setup, scenario) -> 
     from sono_drake.sim.systems.world_model_planner import MODE_ORDER
 
     planner = handles.planner
+    joints = len(handles.controlled.limits.position_lower)
     t = traces.times
     mode_index = traces.planner[:, 0].astype(int) if len(t) else np.zeros(0, int)
     modes = [MODE_ORDER[i] for i in mode_index]
@@ -517,6 +521,14 @@ def summarize_navigation(traces: NavigationTraces, handles, setup, scenario) -> 
             "safety_stop": outcome == "safety_stop",
             "log": events[:200],
         },
+        # Over every logged sample of the run (scripts/joint_room.py reads the
+        # same from log.mcap).
+        "joints": joint_room(
+            traces.state[:, :joints],
+            handles.controlled.limits.position_lower,
+            handles.controlled.limits.position_upper,
+            scenario.controller.safety.joint_limit_margin,
+        ),
         "checkpoint": {
             "path": str(setup.checkpoint_dir),
             "weights_sha256": setup.checkpoint_sha256,
@@ -532,6 +544,27 @@ def summarize_navigation(traces: NavigationTraces, handles, setup, scenario) -> 
         "X_BP_final": None if X_BP_final is None else np.round(X_BP_final, 9).tolist(),
     }
     return summary
+
+
+def joint_room(
+    q: np.ndarray, lower: np.ndarray, upper: np.ndarray, margin: float
+) -> dict:
+    """How near joint angles q (samples x joints, rad) came to the limits: the
+    share of samples with some joint in the soft zone (within ``margin`` of a
+    limit, where the controller's guard fades the task's torque on that joint),
+    the joints that entered it (1-based) and each joint's least room (deg)."""
+    q = np.asarray(q, float).reshape(-1, len(lower))
+    room = np.minimum(q - lower, upper - q)
+    inside = room < margin
+    return {
+        "samples": int(len(q)),
+        "soft_zone_margin_rad": float(margin),
+        "zone_share": float(inside.any(axis=1).mean()) if len(q) else 0.0,
+        "joints_in_zone": [int(j) + 1 for j in np.flatnonzero(inside.any(axis=0))],
+        "min_room_deg": (
+            np.degrees(room.min(axis=0)).round(1).tolist() if len(q) else []
+        ),
+    }
 
 
 def _probe_pose_B(handles, q: np.ndarray) -> np.ndarray:

@@ -231,6 +231,9 @@ def summarize_trials(rows: list[dict]) -> dict:
     latency_max = [r["compute_ms_max"] for r in done if r["compute_ms_max"] is not None]
     ends = sum((Counter(r.get("branch_ends", {})) for r in done), Counter())
     measured = [r for r in done if r.get("path_mm") is not None and r.get("d0_mm")]
+    zone = [
+        r["soft_zone_fraction"] for r in done if r.get("soft_zone_fraction") is not None
+    ]
     return {
         "trials": len(rows),
         "completed": len(done),
@@ -254,6 +257,10 @@ def summarize_trials(rows: list[dict]) -> dict:
         ),
         "in_band_percent_mean": 100 * float(np.mean(in_band)) if in_band else None,
         "in_band_percent_min": 100 * float(np.min(in_band)) if in_band else None,
+        # Time with a joint in the controller's soft joint-limit zone: % of each
+        # run, mean over the trials, and how many trials had any.
+        "soft_zone_percent_mean": 100 * float(np.mean(zone)) if zone else None,
+        "soft_zone_trials": sum(1 for z in zone if z > 0) if zone else None,
         "planner_latency_ms_median": float(np.median(latency)) if latency else None,
         "planner_latency_ms_max": float(np.max(latency_max)) if latency_max else None,
         "safety_stops": sum(1 for r in done if r["safety_stop"]),
@@ -308,6 +315,10 @@ def trial_row(spec: TrialSpec, result) -> dict:
         local_actions=int(result.get("local_actions", 0)),
         # A trial folder reused from before paths were measured has none.
         d0_mm=result.get("d0_mm"),
+        # Share of the run with a joint in the guard's soft zone (None in a
+        # folder from before it was measured).
+        soft_zone_fraction=result.get("joints", {}).get("zone_share"),
+        soft_zone_joints=result.get("joints", {}).get("joints_in_zone"),
         path_mm=result.get("path_mm"),
         # A trial folder reused from before branch ends were counted has none.
         branch_ends=dict(result.get("branch_ends", {})),
@@ -407,9 +418,10 @@ def trials_markdown(result: dict) -> str:
         "Paper (robot-phantom experiment): 14/19 successes (73.7 %).",
         "",
         "| group | successes | rate % | actions (successes) | final error mm "
-        "(successes) | force mean / max N | in band % mean (min) | planner ms "
-        "median / max | safety stops | RTF (excl. planner) |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "(successes) | force mean / max N | in band % mean (min) | joint soft zone "
+        "% mean (trials) | planner ms median / max | safety stops | RTF (excl. "
+        "planner) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for name, s in result["summary"].items():
         lines.append(
@@ -418,6 +430,8 @@ def trials_markdown(result: dict) -> str:
             f"{_cell(s['final_error_mm_mean'])} ± {_cell(s['final_error_mm_sd'])} | "
             f"{_cell(s['force_mean_n'], '.2f')} / {_cell(s['force_max_n'], '.2f')} | "
             f"{_cell(s['in_band_percent_mean'])} ({_cell(s['in_band_percent_min'])}) | "
+            f"{_cell(s.get('soft_zone_percent_mean'))} "
+            f"({_cell(s.get('soft_zone_trials'), 'd')}) | "
             f"{_cell(s['planner_latency_ms_median'], '.0f')} / "
             f"{_cell(s['planner_latency_ms_max'], '.0f')} | {s['safety_stops']} | "
             f"{_cell(s['real_time_factor_median'], '.2f')} "
@@ -448,22 +462,24 @@ def trials_markdown(result: dict) -> str:
     lines += [
         "",
         "| trial | target | patient | start | outcome | actions | final error mm | "
-        "force max N | in band % | safety |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "force max N | in band % | joint soft zone % (joints) | safety |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in result["trials"]:
         head = (
             f"| {r['index']} | {r['target']} | {r['patient']} | {r['start_index']} | "
         )
         if r.get("failed"):
-            lines.append(head + f"FAILED: {r['reason']} | | | | | |")
+            lines.append(head + f"FAILED: {r['reason']} | | | | | | |")
             continue
-        band = r["in_band_fraction"]
+        band, zone = r["in_band_fraction"], r.get("soft_zone_fraction")
+        zone_joints = ", ".join(map(str, r.get("soft_zone_joints") or [])) or "none"
         lines.append(
             head + f"{r['outcome']} | {r['actions']} | "
             f"{_cell(r['final_position_error_mm'])} | "
             f"{_cell(r['force_max_n'], '.2f')} | "
             f"{_cell(None if band is None else 100 * band)} | "
-            f"{', '.join(r['safety_events']) or 'none'} |"
+            + ("n/a" if zone is None else f"{100 * zone:.1f} ({zone_joints})")
+            + f" | {', '.join(r['safety_events']) or 'none'} |"
         )
     return "\n".join(lines) + "\n"

@@ -114,6 +114,20 @@ def test_run_writes_its_outputs_and_summary(default_run):
     ends = summary["branch_ends"]
     assert summary["plans"] >= 1 and sum(ends.values()) == 8 * summary["plans"]
     assert set(ends) <= {"goal", "limit", *INVALID_CHECKS}
+    # The joints' room, from the run's traces, agrees with the MCAP's joint
+    # states (5 Hz) to within what a joint turns between two of those samples.
+    from sono_drake.logs.mcap_read import read_protobuf_topic
+    from sono_drake.sim.navigation import joint_room
+
+    joints = summary["joints"]
+    assert joints["samples"] > 0 and 0.0 <= joints["zone_share"] <= 1.0
+    messages = read_protobuf_topic(default_run / "log.mcap", "/arm/joint_states")
+    q = np.array([[j.position for j in m.joints] for _, m in messages])
+    lower = -np.radians([170.0, 120, 170, 120, 170, 120, 175])  # the iiwa 14's
+    from_log = joint_room(q, lower, -lower, joints["soft_zone_margin_rad"])
+    np.testing.assert_allclose(
+        joints["min_room_deg"], from_log["min_room_deg"], atol=1.0
+    )
 
 
 def test_mcap_has_the_topics_schemas_and_monotone_times(default_run):

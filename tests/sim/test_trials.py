@@ -61,6 +61,8 @@ def test_a_tiny_trial_run_writes_tables_and_resumes(tmp_path, phantom_cache):
     # one dataset step (5 mm) per action plus the probe's tracking slack.
     for r in rows:
         assert r["d0_mm"] > 0 and 0 <= r["path_mm"] <= 5.0 * r["actions"] + 5.0
+        assert 0.0 <= r["soft_zone_fraction"] <= 1.0
+    assert "joint soft zone % mean (trials)" in table
     assert "| overall |" in table.split("Paths (successes")[1]
     overall = result["summary"]["overall"]["branch_ends"]
     assert sum(overall.values()) == 8 * sum(r["plans"] for r in rows)
@@ -138,6 +140,46 @@ def test_trial_summary_paths_and_spl():
     # Rows from before paths were measured: no SPL.
     old = [dict(_row(True, None, None), d0_mm=None, path_mm=None)]
     assert summarize_trials(old)["spl"] is None
+    # Soft-zone time: the mean over the trials that measured it, and how many
+    # had any; rows from before it was measured count in neither.
+    assert summary["soft_zone_percent_mean"] is None
+    zoned = [
+        dict(_row(True, 1.0, 1.0), soft_zone_fraction=0.25, soft_zone_joints=[5, 7]),
+        dict(_row(True, 1.0, 1.0), soft_zone_fraction=0.0, soft_zone_joints=[]),
+        _row(False, 1.0, 1.0),
+    ]
+    summary = summarize_trials(zoned)
+    assert summary["soft_zone_percent_mean"] == pytest.approx(12.5)
+    assert summary["soft_zone_trials"] == 1
+
+
+def test_the_trials_table_shows_each_trials_soft_zone_time():
+    from sono_drake.sim.trials import summarize_trials, trials_markdown
+
+    head = dict(index=0, target="pancreas", patient="patient_004", start_index=0)
+    extra = dict(outcome="goal_reached", safety_events=[])
+    rows = [
+        dict(
+            _row(True, 1.0, 1.0),
+            **head,
+            **extra,
+            soft_zone_fraction=0.25,
+            soft_zone_joints=[5, 7],
+            branch_ends={},
+        ),
+        dict(_row(True, 1.0, 1.0), **dict(head, index=1), **extra, branch_ends={}),
+    ]
+    table = trials_markdown(
+        {"summary": {"overall": summarize_trials(rows)}, "trials": rows}
+    )
+    lines = table.splitlines()
+    assert "| 0 | pancreas | patient_004 | 0 | goal_reached |" in table
+    assert next(x for x in lines if x.startswith("| 0 |")).endswith(
+        "| 25.0 (5, 7) | none |"
+    )
+    assert next(x for x in lines if x.startswith("| 1 |")).endswith("| n/a | none |")
+    overall = next(x for x in lines if x.startswith("| overall |"))
+    assert "| 25.0 (1) |" in overall
 
 
 def test_tick_samples_are_the_last_trace_sample_at_or_before_each_tick():
