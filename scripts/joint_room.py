@@ -25,6 +25,7 @@ joint-limit avoidance, docs/station.md).
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import sys
 from pathlib import Path
@@ -38,9 +39,9 @@ from sono_drake.sim.navigation import joint_room
 
 def iiwa_limits() -> tuple[np.ndarray, np.ndarray]:
     """(lower, upper) joint limits (rad) of the station's iiwa model."""
-    from sono_drake.sim.station import make_controller_plant, robot_limits
+    from sono_drake.sim.station import robot_limits
 
-    plant = make_controller_plant()
+    plant = _ik_plant()[0]
     limits = robot_limits(plant, plant.GetModelInstanceByName("iiwa"))
     return limits.position_lower, limits.position_upper
 
@@ -49,19 +50,26 @@ def iiwa_limits() -> tuple[np.ndarray, np.ndarray]:
 ELBOW_SEEDS = 27
 
 
+@functools.cache
+def _ik_plant():
+    """The controller plant, its probe frame and a context (built once)."""
+    from sono_drake.sim.diagram import PROBE_FRAME
+    from sono_drake.sim.station import make_controller_plant
+
+    plant = make_controller_plant()
+    return plant, plant.GetFrameByName(PROBE_FRAME), plant.CreateDefaultContext()
+
+
 def best_room(q: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> float | None:
     """The largest smallest-room (deg) to a joint limit of a posture reaching the
     probe pose of q; None when no seed converges."""
     from pydrake.math import RigidTransform
 
     from sono_drake.control.hybrid_force_position import RobotLimits
-    from sono_drake.sim.diagram import PROBE_FRAME, wrist_flipped
+    from sono_drake.sim.diagram import wrist_flipped
     from sono_drake.sim.probe_ik import solve_probe_ik
-    from sono_drake.sim.station import make_controller_plant
 
-    plant = make_controller_plant()
-    frame = plant.GetFrameByName(PROBE_FRAME)
-    context = plant.CreateDefaultContext()
+    plant, frame, context = _ik_plant()
     plant.SetPositions(context, q)
     X_WP = RigidTransform(
         plant.CalcRelativeTransform(context, plant.world_frame(), frame)

@@ -235,12 +235,13 @@ class HybridForcePositionConfig:
     # stiffness past its velocity trip within 0.5 s (4 of 20 phantom trials,
     # with the push stepping and not fading).
     limit_avoidance_time_constant: float = 0.2
-    # While a joint lies within the distance, the posture target follows the
-    # arm (it is the current posture), so the posture spring does not pull the
-    # arm back toward the limit; once every joint is out, the spring holds the
-    # posture there.  Without it the start posture's pull along the self-motion
-    # (about 10 N m) matched the capped push and joint 5 stayed in its zone
-    # (seed-0 trial 13: 51 % of the scan; 0 % with it).
+    # While a joint lies within the distance (one with a non-zero stiffness: a
+    # joint that is pushed), the posture target follows the arm (it is the
+    # current posture), so the posture spring does not pull the arm back toward
+    # the limit; once every joint is out, the spring holds the posture there.
+    # Without it the start posture's pull along the self-motion (about 10 N m)
+    # matched the capped push and joint 5 stayed in its zone (seed-0 trial 13:
+    # 51 % of the run; 0 % with it).
     limit_avoidance_posture_follow: bool = True
     # Damping of the null-space pseudo-inverse (J J^T + lambda^2 I).
     nullspace_damping: float = 0.01
@@ -446,9 +447,12 @@ class HybridForcePositionLaw:
         x[L.status.start + STATUS_INDEX["mode"]] = Mode.APPROACH
         return x
 
-    def _limit_avoidance(self, x: np.ndarray, q_list: list, v_list: list) -> np.ndarray:
-        """The joint-limit avoidance's push (7,), low-passed from the state's
-        ``avoid_push``.  Each joint within ``limit_avoidance_distance`` of a limit
+    def _limit_avoidance(
+        self, x: np.ndarray, q_list: list, v_list: list
+    ) -> tuple[np.ndarray, bool]:
+        """(the joint-limit avoidance's push (7,), low-passed from the state's
+        ``avoid_push``; whether some joint within the distance is pushed, i.e. has a
+        non-zero stiffness).  Each joint within ``limit_avoidance_distance`` of a limit
         springs back (at most ``limit_avoidance_max_torque``); the whole push
         fades as the fastest joint nears ``limit_avoidance_speed_fraction`` of its
         speed limit; the result is filtered with ``limit_avoidance_time_constant``
@@ -464,7 +468,8 @@ class HybridForcePositionLaw:
             for q_i, (lower, upper, k) in zip(q_list, self._avoid, strict=True)
         ]
         filtered = x[StateLayout.avoid_push]
-        if any(push):
+        inside = any(push)
+        if inside:
             speed = max(
                 abs(v_i) / limit
                 for v_i, limit in zip(v_list, self._avoid_speed, strict=True)
@@ -472,8 +477,8 @@ class HybridForcePositionLaw:
             scale = max(0.0, 1.0 - speed)
             push = [scale * p for p in push]
         elif not filtered.any():
-            return filtered
-        return filtered + self._avoid_alpha * (np.asarray(push) - filtered)
+            return filtered, False
+        return filtered + self._avoid_alpha * (np.asarray(push) - filtered), inside
 
     def step(
         self,
@@ -690,12 +695,9 @@ class HybridForcePositionLaw:
         tau = JT @ (F - np.linalg.solve(A, J_WP @ tau_0)) + tau_0
         if self._avoid is not None:
             # Through the posture term's projector: only the self-motion turns.
-            push = self._limit_avoidance(x, q_list, v_list)
+            push, inside = self._limit_avoidance(x, q_list, v_list)
             x_next[L.avoid_push] = push
-            if cfg.limit_avoidance_posture_follow and any(
-                q_i < lower or q_i > upper
-                for q_i, (lower, upper, _) in zip(q_list, self._avoid, strict=True)
-            ):
+            if inside and cfg.limit_avoidance_posture_follow:
                 x_next[L.q_posture] = q
             if push.any():
                 tau += push - JT @ np.linalg.solve(A, J_WP @ push)
