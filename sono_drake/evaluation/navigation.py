@@ -629,7 +629,9 @@ def run_planner_trials(
             env, follower = envs[i], followers[i]
             action = None
             if follower.search is not None:
-                action = follower.local_action(env.X_BP, env.goal_distances[-1])
+                action = follower.local_action(
+                    env.X_BP, env.goal_distances[-1], env.actions, env.best_view()
+                )
             if action is None:
                 planned.append(i)
             else:

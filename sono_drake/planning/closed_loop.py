@@ -63,7 +63,9 @@ One tick every ``period`` seconds of simulated time:
    plan's steps are: the measured pose sits a steady few mm off the desired one
    (the probe pressed into the phantom along a tilted beam, the tracking lag),
    and re-anchoring each command at the measured pose would add that offset
-   every tick, drifting the probe away from the view being polled.
+   every tick, drifting the probe away from the view being polled.  From
+   ``PlannerConfig.local_late_actions`` executed actions on, a search may start
+   at the trial's best measured view, travelling there first.
 """
 
 from __future__ import annotations
@@ -252,6 +254,8 @@ class LoopState:
     # in C): the planner's evidence (PlanningProblem.evidence_C / evidence_d).
     best_d_goal: float = math.inf
     best_view_C: np.ndarray | None = None
+    # The measured probe pose (B) of that view: where a late local search starts.
+    best_view_X_BP: np.ndarray | None = None
     # Sim time of the terminal mode's start (None while running).
     end_time: float | None = None
     # Ticks at which plans were computed: their count.
@@ -439,7 +443,12 @@ class ClosedLoopPlanner:
         state = replace(state, d_goal=d_goal)
         if d_goal <= state.best_d_goal:  # the latest of equals, as the evaluation
             X_CP = self.patient.scene.X_CB @ inputs.X_BP
-            state = replace(state, best_d_goal=d_goal, best_view_C=X_CP[:3, 3].copy())
+            state = replace(
+                state,
+                best_d_goal=d_goal,
+                best_view_C=X_CP[:3, 3].copy(),
+                best_view_X_BP=np.array(inputs.X_BP, float),
+            )
         if d_goal <= self.patient.tau:
             events.append(("info", f"goal view observed: d_goal {d_goal:.3f}"))
             return record(
@@ -464,7 +473,12 @@ class ClosedLoopPlanner:
             )
         if state.search is not None:
             search = copy.deepcopy(state.search)
-            action = search.next_action(inputs.X_BP, d_goal)
+            action = search.next_action(
+                inputs.X_BP,
+                d_goal,
+                state.actions,
+                best=(state.best_view_X_BP, state.best_d_goal),
+            )
             state = replace(state, search=search)
             if action is not None:
                 return record(self._local_move(state, t, tick, action), local=True)

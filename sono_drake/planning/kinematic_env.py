@@ -23,7 +23,12 @@ import numpy as np
 from sono_drake.data.samples import encode_actions
 from sono_drake.graph.anatomy_graph import GraphBatch
 from sono_drake.graph.distance import batch_goal_distance
-from sono_drake.planning.planner import PlanningProblem, SkinModel, best_observed_view
+from sono_drake.planning.planner import (
+    PlanningProblem,
+    SkinModel,
+    best_observed_index,
+    best_observed_view,
+)
 
 
 class PatientScene:
@@ -217,6 +222,12 @@ class KinematicEnv:
             evidence_C=evidence_C,
             evidence_d=evidence_d,
         )
+
+    def best_view(self) -> tuple[np.ndarray, float]:
+        """(executed pose (4, 4) in B, observed d_goal) of the lowest observed d_goal
+        so far (the latest of equals)."""
+        best = best_observed_index(self.goal_distances)
+        return self.poses_B[best], float(self.goal_distances[best])
 
     def path_B(self) -> np.ndarray:
         """(n, 3) executed face-centre positions in B."""

@@ -26,6 +26,16 @@ stops following imagined plans and polls that view's neighbours by looking.
   than every earlier search's minimum.  Polls stop once the trial's searches
   have executed ``budget`` actions together; the way back to the base adds at
   most 3.
+- Late in a trial (``late_after`` executed actions or more, e.g. half the action
+  budget; 0: never) a search may start at the trial's best observed view so far
+  (the caller passes it), once that view has d_goal <= ``late_tau_scale`` x tau;
+  the probe travels there first (at most ``MAX_TRAVEL`` actions), and the
+  searches may execute ``budget`` more actions.  A trial that has not succeeded
+  by then has followed imagined plans past views that came near the goal
+  without matching it (near a steeply tilted target view a few degrees of tilt
+  decide the match); the remaining actions go to looking around the best of
+  them.  Early in a trial the looser threshold costs actions on trials the
+  plans would have finished (docs/results/navigation_late_search.md).
 
 Pure numpy; the caller executes the returned actions (the kinematic environment
 in the evaluation, the station in the Drake loop) and reports each observation.
@@ -48,6 +58,8 @@ POLL_MOVES = 10
 # Actions toward one polled pose (or back to the base) at most: the projection
 # onto the skin can keep the probe from reaching a pose exactly.
 MAX_TRANSIT = 3
+# Actions toward a late search's base (the trial's best view, elsewhere) at most.
+MAX_TRAVEL = 30
 
 
 def poll_moves(step_mm: float, turn_deg: float) -> np.ndarray:
@@ -70,7 +82,9 @@ class LocalSearch:
             observed d_goal <= tau_scale x tau (0: never); step_mm, turn_deg: the
             first sweep's translation (mm) and rotation (deg); budget: executed
             actions of all the trial's searches' polls together; rng: the trial's
-            stream (poll order); max_step_mm, max_step_deg: one action's bounds.
+            stream (poll order); max_step_mm, max_step_deg: one action's bounds;
+            late_tau_scale, late_after: the late start threshold and from how
+            many executed actions of the trial it applies (0: never).
     """
 
     tau: float
@@ -81,6 +95,8 @@ class LocalSearch:
     rng: np.random.Generator
     max_step_mm: float = 5.0
     max_step_deg: float = 4.0
+    late_tau_scale: float = 0.0
+    late_after: int = 0
     # The running search: base pose (4, 4) and its observed d_goal, the sweep
     # (0: full moves, 1: halved), the moves still to poll around the base.
     base: np.ndarray | None = None
@@ -94,6 +110,8 @@ class LocalSearch:
     transit: int = 0
     cut: bool = False
     returning: bool = False
+    # Travelling to a late search's base (the trial's best view, elsewhere).
+    travel: bool = False
     # A new search starts only below this (the best minimum of the earlier ones).
     resume_below: float = float("inf")
     # Executed actions of all searches, and how many searches started.
@@ -101,9 +119,10 @@ class LocalSearch:
     searches: int = 0
 
     def __post_init__(self) -> None:
-        if self.budget < 0:
-            raise ValueError(f"LocalSearch.budget >= 0: {self.budget}")
-        for name in ("tau", "tau_scale", "step_mm", "turn_deg"):
+        for name in ("budget", "late_after"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"LocalSearch.{name} >= 0: {getattr(self, name)}")
+        for name in ("tau", "tau_scale", "step_mm", "turn_deg", "late_tau_scale"):
             value = getattr(self, name)
             if not np.isfinite(value) or value < 0:
                 raise ValueError(f"LocalSearch.{name} must be >= 0, got {value}")
@@ -125,35 +144,67 @@ class LocalSearch:
             turn_deg=config.local_turn_deg,
             budget=config.local_actions,
             rng=rng,
+            late_tau_scale=config.local_late_tau_scale,
+            late_after=config.local_late_actions,
         )
 
     @property
     def active(self) -> bool:
         return self.base is not None
 
-    def next_action(self, X: np.ndarray, d_goal: float) -> np.ndarray | None:
-        """The relative action (4, 4) to execute from pose X (observed d_goal there),
-        or None when the planner should plan instead."""
+    def late(self, executed: int) -> bool:
+        """Whether the late rule applies after ``executed`` actions of the trial."""
+        return 0 < self.late_after <= executed and self.late_tau_scale > 0
+
+    def _budget(self, executed: int) -> int:
+        return self.budget * (2 if self.late(executed) else 1)
+
+    def next_action(
+        self, X: np.ndarray, d_goal: float, executed: int = 0, best=None
+    ) -> np.ndarray | None:
+        """The relative action (4, 4) to execute from pose X (observed d_goal there)
+        after ``executed`` actions of the trial, or None when the planner should
+        plan instead.  ``best``: the trial's best observed view so far (pose (4, 4),
+        d_goal), where a late search starts when it is better than this view."""
         X = np.asarray(X, float)
         if self.base is None:
-            if not self._may_start(d_goal):
+            start_X, start_d = X, float(d_goal)
+            if (
+                best is not None
+                and best[0] is not None
+                and self.late(executed)
+                and best[1] < d_goal
+            ):
+                start_X, start_d = np.asarray(best[0], float), float(best[1])
+            if not self._may_start(start_d, executed):
                 return None
-            self.base, self.base_d, self.sweep = X.copy(), float(d_goal), 0
+            self.base, self.base_d, self.sweep = start_X.copy(), start_d, 0
             self.searches += 1
             self._refill(first=None)
+            if not _same_pose(X, self.base):
+                self.travel, self.target, self.polled = True, self.base, None
+                self.transit = 0
+                return self._move(X)
         elif d_goal < self.base_d:
             self.base, self.base_d = X.copy(), float(d_goal)
-            self.target, self.returning = None, False
+            self.target, self.returning, self.travel = None, False, False
             self._refill(first=self.polled)
-        elif self.target is not None and self.cut and self.transit < MAX_TRANSIT:
+        elif self.travel and self.cut and self.transit < MAX_TRAVEL:
+            return self._move(X)  # on the way to the late search's base
+        elif (
+            not self.travel
+            and self.target is not None
+            and self.cut
+            and self.transit < MAX_TRANSIT
+        ):
             return self._move(X)  # on the way to the polled pose
         elif self.returning:
             return self._finish()
-        self.target = None
+        self.target, self.travel = None, False
         if not self.queue and self.sweep == 0:
             self.sweep = 1
             self._refill(first=None)
-        if not self.queue or self.spent >= self.budget:
+        if not self.queue or self.spent >= self._budget(executed):
             self.returning, self.polled, self.target = True, None, self.base
             if _same_pose(X, self.base):
                 return self._finish()
@@ -165,11 +216,14 @@ class LocalSearch:
         self.transit = 0
         return self._move(X)
 
-    def _may_start(self, d_goal: float) -> bool:
+    def _may_start(self, d_goal: float, executed: int) -> bool:
+        scale = self.tau_scale
+        if self.late(executed):
+            scale = max(scale, self.late_tau_scale)
         return (
             self.tau_scale > 0
-            and self.spent < self.budget
-            and d_goal <= self.tau_scale * self.tau
+            and self.spent < self._budget(executed)
+            and d_goal <= scale * self.tau
             and d_goal < self.resume_below
         )
 

@@ -68,7 +68,9 @@ One planning iteration for many trials at once (``plan``):
    ``PlanFollower.local_action``, ``planning.local_search``): once an OBSERVED
    view's d_goal is within that many tau, the probe polls the best view's
    neighbours by looking instead of following imagined plans, and planning
-   resumes from the best view at a local minimum.
+   resumes from the best view at a local minimum.  From ``local_late_actions``
+   executed actions on, a search may also start at the trial's best observed
+   view within ``local_late_tau_scale`` tau (the late search).
 
 Frames: the planner works in each patient's canonical frame C (the frame the
 dataset stores and the model sees); ``SkinModel`` maps to B for the skin checks.
@@ -245,6 +247,15 @@ class PlannerConfig:
     local_turn_deg: float = 4.0
     # Executed actions of all of a trial's local searches together.
     local_actions: int = 40
+    # Extension (0 = off, the paper): the late search.  From this many executed
+    # actions of a trial on (half the protocol's budget), a local search may start
+    # at the trial's best observed view once its d_goal <= ``local_late_tau_scale``
+    # x tau, travelling there first, and the searches may execute
+    # ``local_actions`` more (``planning.local_search``).  Validation cohort,
+    # h = 1, two seeds (320 trials): 305 against 301, 5 trials won and 1 lost
+    # (docs/results/navigation_late_search.md).
+    local_late_actions: int = 75
+    local_late_tau_scale: float = 3.0
     # Seeds the candidate noise (combined with the per-call seed).
     random_seed: int = 0
 
@@ -253,7 +264,12 @@ class PlannerConfig:
             raise ValueError(f"PlannerConfig.candidates >= 1: {self.candidates}")
         if self.max_states < 1:
             raise ValueError(f"PlannerConfig.max_states >= 1: {self.max_states}")
-        for name in ("persist_actions", "persist_fallback_actions", "local_actions"):
+        for name in (
+            "persist_actions",
+            "persist_fallback_actions",
+            "local_actions",
+            "local_late_actions",
+        ):
             if getattr(self, name) < 0:
                 raise ValueError(f"PlannerConfig.{name} >= 0: {getattr(self, name)}")
         for name in (
@@ -270,6 +286,7 @@ class PlannerConfig:
             "local_tau_scale",
             "local_step_mm",
             "local_turn_deg",
+            "local_late_tau_scale",
         ):
             value = getattr(self, name)
             if not np.isfinite(value) or value < 0:
@@ -311,6 +328,8 @@ class PlannerConfig:
                 "persist_actions": 0,
                 "persist_fallback_actions": 0,
                 "local_tau_scale": 0.0,
+                "local_late_actions": 0,
+                "local_late_tau_scale": 0.0,
                 **overrides,
             }
         )
@@ -478,11 +497,16 @@ def best_observed_view(goal_distances, poses_C) -> tuple[np.ndarray | None, floa
     """(position in C (3,), observed d_goal) of the lowest observed d_goal so far
     (the latest of equals); (None, inf) before any observation.  The
     ``PlanningProblem.evidence_C`` / ``evidence_d`` of a trial's history."""
-    d = np.asarray(goal_distances, float)
-    if not len(d):
+    if not len(goal_distances):
         return None, float("inf")
-    best = len(d) - 1 - int(np.argmin(d[::-1]))
-    return np.asarray(poses_C[best], float)[:3, 3].copy(), float(d[best])
+    best = best_observed_index(goal_distances)
+    return np.asarray(poses_C[best], float)[:3, 3].copy(), float(goal_distances[best])
+
+
+def best_observed_index(goal_distances) -> int:
+    """Index of the lowest observed d_goal (the latest of equals)."""
+    d = np.asarray(goal_distances, float)
+    return len(d) - 1 - int(np.argmin(d[::-1]))
 
 
 def prior_centre(problem: PlanningProblem, config: PlannerConfig, tau: float):
@@ -613,13 +637,16 @@ class PlanFollower:
         self.actions = self.actions[count:]
         self.followed += count
 
-    def local_action(self, X: np.ndarray, d_goal: float) -> np.ndarray | None:
+    def local_action(
+        self, X: np.ndarray, d_goal: float, executed: int = 0, best=None
+    ) -> np.ndarray | None:
         """The local search's next action (4, 4) from pose X with its observed
-        d_goal (``planning.local_search``), or None: plan (and ``choose``).  A
-        local move forgets the followed plan, which started elsewhere."""
+        d_goal after ``executed`` actions of the trial (``planning.local_search``),
+        or None: plan (and ``choose``).  A local move forgets the followed plan,
+        which started elsewhere."""
         if self.search is None:
             return None
-        action = self.search.next_action(X, d_goal)
+        action = self.search.next_action(X, d_goal, executed, best)
         if action is not None:
             self.actions, self.followed, self.goal = np.zeros((0, 4, 4)), 0, False
         return action

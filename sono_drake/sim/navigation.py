@@ -212,6 +212,7 @@ def planner_config_for(scenario):
         "persist_fallback_actions",
         "evidence_tau_scale",
         "local_tau_scale",
+        "local_late_actions",
     ):
         if getattr(nav, name) >= 0:
             overrides[name] = getattr(nav, name)

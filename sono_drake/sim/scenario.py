@@ -380,6 +380,10 @@ class NavigationConfig:
     # Local search near an observed near-match (PlannerConfig.local_tau_scale):
     # -1 = its default, 0 = off.
     local_tau_scale: float = -1.0
+    # The late local search (PlannerConfig.local_late_actions: executed actions
+    # from which a search may start at the trial's best view): -1 = its default,
+    # 0 = off.
+    local_late_actions: int = -1
     # The target prior of the planner's prior rules: "atlas" (the checkpoint's
     # mean target-view position of the training patients), "retrieval" (where
     # training views that look like the goal graphs were seen: the checkpoint's
@@ -425,7 +429,11 @@ class NavigationConfig:
             )
         if self.candidates < 0 or self.max_states < 0 or self.torch_threads < 0:
             raise ValueError("candidates, max_states, torch_threads must be >= 0")
-        for name in ("persist_actions", "persist_fallback_actions"):
+        for name in (
+            "persist_actions",
+            "persist_fallback_actions",
+            "local_late_actions",
+        ):
             if getattr(self, name) < -1:
                 raise ValueError(
                     f"{name} must be >= 0, or -1 for the planner's default, "

@@ -480,3 +480,39 @@ def test_local_search_with_a_steady_tracking_offset_returns_to_the_measured_base
     np.testing.assert_allclose(
         planner.problems[0].current_pose, base_measured, atol=1e-9
     )
+
+
+def test_late_local_search_travels_back_to_the_best_measured_view():
+    # tau = 0.05: no early search (1 tau) at far_graph's 0.43; from 6 executed
+    # actions on a search may start at the best view within 10 tau.
+    config = PlannerConfig(
+        persist_actions=0,
+        local_tau_scale=1.0,
+        local_late_actions=6,
+        local_late_tau_scale=10.0,
+    )
+    planner = ScriptedPlanner(states=10)
+    loop = make_loop(planner, config=config, latency=0.0)
+    state = loop.initial_state()
+    state, record = _tick_at_desired(loop, state, 0.5, far_graph())
+    assert record.planned and not record.local
+    best = state.segment.pose(0.5)  # where the best view so far was measured
+    np.testing.assert_allclose(state.best_view_X_BP, best)
+    k = 1
+    while state.actions < 6:  # the plans lead along +x, to worse views
+        k += 1
+        state, record = _tick_at_desired(loop, state, 0.5 * k, _very_far_graph())
+        assert not record.local
+    # Now late: the search's first moves go back toward the best view, 5 mm
+    # (STEP) per action, then it polls around it.
+    x_far = state.segment.X_to[0, 3]  # where the next tick measures the probe
+    assert x_far - best[0, 3] == pytest.approx(6 * STEP)
+    xs = []
+    for _ in range(6):
+        k += 1
+        state, record = _tick_at_desired(loop, state, 0.5 * k, _very_far_graph())
+        assert record.local and not record.planned
+        xs.append(state.segment.X_to[0, 3])
+    np.testing.assert_allclose(xs, x_far - STEP * np.arange(1, 7), atol=1e-12)
+    np.testing.assert_allclose(state.segment.X_to, best, atol=1e-12)
+    assert state.search.searches == 1 and state.search.active

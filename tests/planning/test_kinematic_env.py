@@ -120,5 +120,9 @@ def test_problem_history_is_padded_like_the_training_samples(scene):
     assert env.goal_distances[0] == 0.0 < min(env.goal_distances[1:])
     assert problem.evidence_d == 0.0
     np.testing.assert_allclose(problem.evidence_C, (X_CB @ env.poses_B[0])[:3, 3])
+    # The late local search's start: the same view's full executed pose, in B.
+    X_best, d_best = env.best_view()
+    np.testing.assert_array_equal(X_best, env.poses_B[0])
+    assert d_best == 0.0
     # The trial's own stream of candidate noise reaches the planner.
     assert problem.noise_key == 17

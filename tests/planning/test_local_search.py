@@ -188,7 +188,14 @@ def test_follower_forgets_its_plan_on_a_local_move():
 
 
 @pytest.mark.parametrize(
-    "field, value", [("budget", -1), ("tau_scale", -0.5), ("step_mm", float("nan"))]
+    "field, value",
+    [
+        ("budget", -1),
+        ("tau_scale", -0.5),
+        ("step_mm", float("nan")),
+        ("late_after", -1),
+        ("late_tau_scale", -1.0),
+    ],
 )
 def test_bad_settings_raise(field, value):
     with pytest.raises(ValueError, match=field):
@@ -201,8 +208,83 @@ def test_the_paper_planner_has_no_local_search_and_bad_settings_raise():
     assert PlannerConfig.paper().local_tau_scale == 0.0
     rng = np.random.default_rng(0)
     assert LocalSearch.from_config(PlannerConfig.paper(), 0.1, rng) is None
-    search = LocalSearch.from_config(PlannerConfig(local_actions=7), 0.1, rng)
+    paper = PlannerConfig.paper()
+    assert paper.local_late_actions == 0 and paper.local_late_tau_scale == 0.0
+    search = LocalSearch.from_config(
+        PlannerConfig(local_actions=7, local_late_actions=20), 0.1, rng
+    )
     assert search.budget == 7 and search.tau_scale == PlannerConfig().local_tau_scale
-    for name, value in [("local_actions", -1), ("local_turn_deg", -2.0)]:
+    assert search.late_after == 20
+    assert search.late_tau_scale == PlannerConfig().local_late_tau_scale
+    for name, value in [
+        ("local_actions", -1),
+        ("local_turn_deg", -2.0),
+        ("local_late_actions", -3),
+        ("local_late_tau_scale", float("inf")),
+    ]:
         with pytest.raises(ValueError, match=name):
             PlannerConfig(**{name: value})
+
+
+def test_late_threshold_applies_only_from_late_after_actions():
+    search = _search(tau_scale=1.5, late_tau_scale=3.0, late_after=75)
+    # 0.25 = 2.5 tau: above the early threshold, below the late one.
+    assert search.next_action(np.eye(4), 0.25, executed=74) is None
+    assert search.searches == 0
+    assert search.next_action(np.eye(4), 0.25, executed=75) is not None
+    assert search.searches == 1 and search.active
+    # Off without a late threshold, whatever the count.
+    off = _search(tau_scale=1.5, late_after=75)
+    assert off.next_action(np.eye(4), 0.25, executed=140) is None
+
+
+def test_late_budget_adds_the_search_budget_once():
+    search = _search(budget=10, late_tau_scale=3.0, late_after=50)
+    search.spent = 10  # the early searches used theirs
+    assert search.next_action(np.eye(4), 0.1, executed=49) is None
+    assert search.next_action(np.eye(4), 0.1, executed=50) is not None
+    search = _search(budget=10, late_tau_scale=3.0, late_after=50)
+    search.spent = 20
+    assert search.next_action(np.eye(4), 0.1, executed=60) is None
+
+
+def test_late_search_travels_to_the_best_view_and_polls_around_it():
+    # The best view, 40 mm along +x, was seen earlier; the probe is at the origin
+    # with a worse view.  d_goal is a bowl around 44 mm along +x.
+    d_goal = _bowl([44.0, 0.0, 0.0])
+    best = np.eye(4)
+    best[0, 3] = 0.040
+    search = _search(
+        tau_scale=1.0, late_tau_scale=3.0, late_after=10, budget=100, turn_deg=4.0
+    )
+    X = np.eye(4)
+    assert d_goal(X) > 3.0 * search.tau  # no search here on its own
+    poses = [X]
+    action = search.next_action(X, d_goal(X), executed=10, best=(best, d_goal(best)))
+    assert action is not None and search.searches == 1
+    np.testing.assert_allclose(search.base, best)
+    for k in range(500):
+        poses.append(poses[-1] @ action)
+        action = search.next_action(
+            poses[-1], d_goal(poses[-1]), executed=11 + k, best=(best, d_goal(best))
+        )
+        if action is None:
+            break
+    steps = np.linalg.norm(np.diff([P[:3, 3] for P in poses], axis=0), axis=1)
+    assert steps.max() <= 5e-3 + 1e-12  # within the step bound
+    # The first 8 actions go straight toward the best view (40 mm in 5-mm steps).
+    np.testing.assert_allclose(poses[8][:3, 3], [0.040, 0, 0], atol=1e-9)
+    np.testing.assert_allclose([P[1, 3] for P in poses[:9]], 0.0, atol=1e-12)
+    # Then it polls and ends within the halved sweep's 2 mm of the bowl's bottom.
+    np.testing.assert_allclose(poses[-1][:3, 3], [0.044, 0, 0], atol=2e-3)
+    assert search.searches == 1 and not search.active
+
+
+def test_late_search_does_not_travel_to_a_view_no_better_than_the_current():
+    search = _search(tau_scale=1.0, late_tau_scale=3.0, late_after=10)
+    far = np.eye(4)
+    far[0, 3] = 0.05
+    action = search.next_action(np.eye(4), 0.2, executed=20, best=(far, 0.2))
+    # Equal d_goal: the search starts here (the latest of equals), not there.
+    np.testing.assert_allclose(search.base, np.eye(4))
+    assert np.linalg.norm(action[:3, 3]) <= 4.5e-3

@@ -357,6 +357,12 @@ class _BowlEnv(_CountingEnv):
         self.goal_distances.append(self._d(self.poses[-1]))
         self.actions += 1
 
+    def best_view(self):
+        from sono_drake.planning.planner import best_observed_index
+
+        best = best_observed_index(self.goal_distances)
+        return self.poses[best], self.goal_distances[best]
+
 
 def test_trials_near_a_match_search_locally_and_the_others_plan():
     from sono_drake.evaluation.navigation import run_planner_trials

@@ -325,6 +325,14 @@ def test_the_scenario_sets_the_planners_persistence():
     assert replace(local, local_tau_scale=default.local_tau_scale) == default
     with pytest.raises(ValueError, match="local_tau_scale"):
         fast_scenario(text="{navigation: {local_tau_scale: 11.0}}")
+    assert default.local_late_actions == PlannerConfig().local_late_actions > 0
+    late = planner_config_for(
+        fast_scenario(text="{navigation: {local_late_actions: 0}}")
+    )
+    assert late.local_late_actions == 0
+    assert replace(late, local_late_actions=default.local_late_actions) == default
+    with pytest.raises(ValueError, match="local_late_actions"):
+        fast_scenario(text="{navigation: {local_late_actions: -2}}")
 
 
 def test_the_retrieval_prior_comes_from_the_checkpoints_bank(
