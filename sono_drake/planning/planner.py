@@ -252,8 +252,9 @@ class PlannerConfig:
     # at the trial's best observed view once its d_goal <= ``local_late_tau_scale``
     # x tau, travelling there first, and the searches may execute
     # ``local_actions`` more (``planning.local_search``).  Validation cohort,
-    # h = 1, two seeds (320 trials): 305 against 301, 5 trials won and 1 lost
-    # (docs/results/navigation_late_search.md).
+    # h = 1, two seeds (320 trials): 305 against 301, 5 trials won and 1 lost.
+    # It costs perfect imagination (the oracle, whose plans would have finished)
+    # 18 of 240 test trials (docs/results/navigation_late_search.md).
     local_late_actions: int = 75
     local_late_tau_scale: float = 3.0
     # Seeds the candidate noise (combined with the per-call seed).
