@@ -250,11 +250,10 @@ class LoopState:
     since_plan: int = 0
     segment: Segment | None = None
     d_goal: float | None = None
-    # The lowest observed d_goal so far and where it was observed (X_CP position
-    # in C): the planner's evidence (PlanningProblem.evidence_C / evidence_d).
+    # The lowest observed d_goal so far and the measured probe pose (B) where it
+    # was observed: the planner's evidence (PlanningProblem.evidence_C, its
+    # position in C, and evidence_d) and where a late local search starts.
     best_d_goal: float = math.inf
-    best_view_C: np.ndarray | None = None
-    # The measured probe pose (B) of that view: where a late local search starts.
     best_view_X_BP: np.ndarray | None = None
     # Sim time of the terminal mode's start (None while running).
     end_time: float | None = None
@@ -442,12 +441,8 @@ class ClosedLoopPlanner:
         d_goal = float(batch_goal_distance(inputs.graph, self.patient.goals)[0])
         state = replace(state, d_goal=d_goal)
         if d_goal <= state.best_d_goal:  # the latest of equals, as the evaluation
-            X_CP = self.patient.scene.X_CB @ inputs.X_BP
             state = replace(
-                state,
-                best_d_goal=d_goal,
-                best_view_C=X_CP[:3, 3].copy(),
-                best_view_X_BP=np.array(inputs.X_BP, float),
+                state, best_d_goal=d_goal, best_view_X_BP=np.array(inputs.X_BP, float)
             )
         if d_goal <= self.patient.tau:
             events.append(("info", f"goal view observed: d_goal {d_goal:.3f}"))
@@ -613,7 +608,11 @@ class ClosedLoopPlanner:
             goal_key=("closed_loop", self.patient.target),
             scene=self.patient.scene,
             prior_C=self.patient.prior_C,
-            evidence_C=state.best_view_C,
+            evidence_C=(
+                None
+                if state.best_view_X_BP is None
+                else (self.patient.scene.X_CB @ state.best_view_X_BP)[:3, 3]
+            ),
             evidence_d=state.best_d_goal,
         )
 

@@ -169,12 +169,7 @@ class LocalSearch:
         X = np.asarray(X, float)
         if self.base is None:
             start_X, start_d = X, float(d_goal)
-            if (
-                best is not None
-                and best[0] is not None
-                and self.late(executed)
-                and best[1] < d_goal
-            ):
+            if best is not None and self.late(executed) and best[1] < d_goal:
                 start_X, start_d = np.asarray(best[0], float), float(best[1])
             if not self._may_start(start_d, executed):
                 return None

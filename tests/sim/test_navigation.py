@@ -288,51 +288,31 @@ def test_scenario_text_overrides_fields():
         load_scenario(NAVIGATION_FILE, "default", "{navigation: {targte: x}}")
 
 
-def test_the_scenario_sets_the_planners_persistence():
+@pytest.mark.parametrize(
+    "name, value, bad",
+    [
+        ("persist_actions", 0, -2),
+        ("persist_fallback_actions", 7, -2),
+        ("evidence_tau_scale", 1.5, -0.5),
+        ("local_tau_scale", 0.0, 11.0),
+        ("local_late_actions", 0, -2),
+    ],
+)
+def test_the_scenario_sets_the_planners_overrides(name, value, bad):
     from sono_drake.planning.planner import PlannerConfig
     from sono_drake.sim.navigation import planner_config_for
 
     default = planner_config_for(fast_scenario())
-    assert default.persist_actions == PlannerConfig().persist_actions > 0
-    off = planner_config_for(fast_scenario(text="{navigation: {persist_actions: 0}}"))
-    assert off.persist_actions == 0
-    assert replace(off, persist_actions=default.persist_actions) == default
-    with pytest.raises(ValueError, match="persist_actions"):
-        fast_scenario(text="{navigation: {persist_actions: -2}}")
-    fallback = planner_config_for(
-        fast_scenario(text="{navigation: {persist_fallback_actions: 7}}")
+    assert getattr(default, name) == getattr(PlannerConfig(), name)
+    if name in ("persist_actions", "local_late_actions"):
+        assert getattr(default, name) > 0  # on by default
+    changed = planner_config_for(
+        fast_scenario(text=f"{{navigation: {{{name}: {value}}}}}")
     )
-    assert fallback.persist_fallback_actions == 7
-    assert (
-        replace(fallback, persist_fallback_actions=default.persist_fallback_actions)
-        == default
-    )
-    with pytest.raises(ValueError, match="persist_fallback_actions"):
-        fast_scenario(text="{navigation: {persist_fallback_actions: -2}}")
-    assert default.evidence_tau_scale == PlannerConfig().evidence_tau_scale
-    on = planner_config_for(
-        fast_scenario(text="{navigation: {evidence_tau_scale: 1.5}}")
-    )
-    assert on.evidence_tau_scale == 1.5
-    assert replace(on, evidence_tau_scale=default.evidence_tau_scale) == default
-    with pytest.raises(ValueError, match="evidence_tau_scale"):
-        fast_scenario(text="{navigation: {evidence_tau_scale: -0.5}}")
-    assert default.local_tau_scale == PlannerConfig().local_tau_scale
-    local = planner_config_for(
-        fast_scenario(text="{navigation: {local_tau_scale: 0.0}}")
-    )
-    assert local.local_tau_scale == 0.0
-    assert replace(local, local_tau_scale=default.local_tau_scale) == default
-    with pytest.raises(ValueError, match="local_tau_scale"):
-        fast_scenario(text="{navigation: {local_tau_scale: 11.0}}")
-    assert default.local_late_actions == PlannerConfig().local_late_actions > 0
-    late = planner_config_for(
-        fast_scenario(text="{navigation: {local_late_actions: 0}}")
-    )
-    assert late.local_late_actions == 0
-    assert replace(late, local_late_actions=default.local_late_actions) == default
-    with pytest.raises(ValueError, match="local_late_actions"):
-        fast_scenario(text="{navigation: {local_late_actions: -2}}")
+    assert getattr(changed, name) == value
+    assert replace(changed, **{name: getattr(default, name)}) == default
+    with pytest.raises(ValueError, match=name):
+        fast_scenario(text=f"{{navigation: {{{name}: {bad}}}}}")
 
 
 def test_the_retrieval_prior_comes_from_the_checkpoints_bank(
