@@ -13,6 +13,12 @@ Failures are per task, never a traceback of the pool:
   at a time, each in a fresh one-worker pool, so the task that kills its worker is
   identified: it becomes a ``TaskFailure`` ("worker process died") and the others
   complete.  Each task is attempted at most twice, so the loop is bounded.
+- workers start from a fork server (``WORKER_START``), not as forks of this
+  process: a fork of a process whose torch has already run a multithreaded
+  operation inherits an OpenMP thread pool without its threads, and its first
+  multithreaded operation waits for them forever.  So, as with any spawned
+  pool, a task function must be importable (module level), and a script that
+  starts a pool guards its top level with ``if __name__ == "__main__":``.
 
 ``backend="ray"`` runs the same task functions on a Ray cluster instead
 (``ray_address``; none: a Ray instance started here with ``workers`` CPUs, shut
@@ -38,6 +44,7 @@ the local pool: tasks are pure functions of their inputs and seeds.  On Ray:
 
 from __future__ import annotations
 
+import multiprocessing
 import os
 import shutil
 import tempfile
@@ -51,6 +58,8 @@ from pathlib import Path
 from sono_drake.errors import SonoDrakeError
 
 BACKENDS = ("local", "ray")
+# How the local pool starts its workers (the module docstring says why not fork).
+WORKER_START = "forkserver"
 # Retries of a failed task on Ray: RAY_RETRIES + 1 attempts in all.
 RAY_RETRIES = 2
 RAY_INSTALL_HINT = 'pip install -e ".[ray]"'
@@ -208,6 +217,17 @@ def map_with_progress(
     return results
 
 
+def threads_per_worker(workers: int) -> int:
+    """Torch threads for each of ``workers`` local processes: this machine's CPUs
+    shared among them (at least 1).  More threads than that only make the
+    workers wait for each other's cores."""
+    try:
+        cpus = len(os.sched_getaffinity(0))
+    except AttributeError:  # no affinity call on this platform
+        cpus = os.cpu_count() or 1
+    return max(1, cpus // max(1, workers))
+
+
 class WorkerDied(SonoDrakeError):
     """A worker process exited while running a task (e.g. killed for memory)."""
 
@@ -217,7 +237,8 @@ def _run_pool(function, tasks, indices, workers, record, fail) -> list[int]:
     indices = list(indices)
     pending: dict = {}
     broken: list[int] = []
-    with ProcessPoolExecutor(max_workers=workers) as pool:
+    context = multiprocessing.get_context(WORKER_START)
+    with ProcessPoolExecutor(max_workers=workers, mp_context=context) as pool:
         queue = iter(indices)
         # Keep at most 2 x workers tasks submitted so memory stays bounded.
         for i in queue:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import subprocess
 import sys
 
 import pytest
@@ -12,6 +13,7 @@ from sono_drake.parallel import (
     TaskFailure,
     WorkerDied,
     map_with_progress,
+    threads_per_worker,
 )
 
 
@@ -101,3 +103,35 @@ def test_a_ray_rerun_with_every_task_done_needs_no_cluster(monkeypatch):
         remote=RemoteRun(reuse=lambda task: 10 * task),  # both left by a run
     )
     assert results == [10, 20]
+
+
+def test_workers_run_torch_after_this_process_has_run_it(tmp_path):
+    # A forked worker of a process whose torch has run a multithreaded product
+    # waits forever in its own first one (the OpenMP pool's threads are not
+    # forked); the pool's workers must not start that way.
+    script = tmp_path / "pool.py"
+    script.write_text(
+        "import torch\n"
+        "from sono_drake.parallel import map_with_progress\n"
+        "def product(n):\n"
+        "    x = torch.ones(300, 300)\n"
+        "    return float((x @ x)[0, 0]) + n\n"
+        "if __name__ == '__main__':\n"
+        "    torch.set_num_threads(2)\n"
+        "    x = torch.ones(300, 300)\n"
+        "    assert float((x @ x).sum()) == 300.0**3\n"
+        "    print(map_with_progress(product, [0, 1, 2, 3], 2, progress=False))\n"
+    )
+    result = subprocess.run(
+        [sys.executable, str(script)], capture_output=True, text=True, timeout=120
+    )
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.strip() == "[300.0, 301.0, 302.0, 303.0]"
+
+
+def test_threads_per_worker_share_this_machines_cpus():
+    cpus = len(os.sched_getaffinity(0))
+    assert threads_per_worker(1) == cpus
+    assert threads_per_worker(cpus) == 1
+    assert threads_per_worker(10 * cpus) == 1  # never 0
+    assert 1 <= threads_per_worker(2) and 2 * threads_per_worker(2) <= max(cpus, 2)

@@ -135,7 +135,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--backend ray: all the cluster's CPUs)",
     )
     parser.add_argument("--seed", type=int, default=0, help="seed (default 0)")
-    parser.add_argument("--threads", type=int, default=None, help="torch threads")
+    parser.add_argument(
+        "--threads",
+        type=int,
+        default=None,
+        help="torch threads per worker (default: torch's own with one worker; "
+        "with several, this machine's CPUs shared among them)",
+    )
     parser.add_argument("--cache-dir", default=None, help="skin-mesh cache")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_backend_arguments(parser)

@@ -1117,7 +1117,8 @@ def evaluate_navigation(
     ``workers`` > 1 runs the (planner, horizon, noise) groups in that many
     processes (each loads the scenes and the model once; with fewer groups than
     workers each group's trials are split, ``split_groups``); results are
-    identical.
+    identical.  ``threads``: torch threads per process (None: torch's default
+    with one worker, the CPUs shared among several, ``threads_per_worker``).
     ``backend="ray"`` runs the groups on a Ray cluster (``sono_drake.parallel``;
     ``workers`` None: all its CPUs): the test scenes, the goal graphs and the
     model loaded here travel through the object store once per worker, so the
@@ -1125,10 +1126,17 @@ def evaluate_navigation(
     """
     from sono_drake.atomic import atomic_write_json, prepare_output_dir
     from sono_drake.data.store import dataset_sensing, read_manifest
-    from sono_drake.parallel import RemoteRun, TaskFailure, map_with_progress
+    from sono_drake.parallel import (
+        RemoteRun,
+        TaskFailure,
+        map_with_progress,
+        threads_per_worker,
+    )
 
     config = NavigationConfig() if config is None else config
     started = time.perf_counter()
+    if threads is None and backend == "local" and (workers or 1) > 1:
+        threads = threads_per_worker(workers)
     manifest = read_manifest(dataset)
     sensing = dataset_sensing(manifest)
     info: dict = {}
@@ -1291,6 +1299,7 @@ def evaluate_navigation(
         "trials_per_target": {t: sum(s.target == t for s in specs) for t in targets},
         "reference_paths": summarize_reference(reference),
         "workers": workers,
+        "threads": threads,
         "backend": backend,
         "seconds": round(seconds, 1),
     }

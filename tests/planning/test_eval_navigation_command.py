@@ -10,6 +10,7 @@ import pytest
 
 from sono_drake.cli import build_parser, main
 from sono_drake.graph.schema import DEFAULT_SCHEMA
+from sono_drake.parallel import threads_per_worker
 from tests.scripts import load_script
 
 DASHED = re.compile(r"^--[a-z0-9]+(-[a-z0-9]+)*$")
@@ -150,6 +151,7 @@ def test_end_to_end_on_a_tiny_dataset_and_model(tmp_path, capsys):
     assert json.loads((again / "navigation_trials.json").read_text()) == json.loads(
         (out / "navigation_trials.json").read_text()
     )
+    assert json.loads((again / "navigation_config.json").read_text())["threads"] == 1
     # One group over two workers: its trials split in two, the same records
     # (the oracle imagines without the model, so no batch can round otherwise).
     split = tmp_path / "nav_split"
@@ -167,7 +169,10 @@ def test_end_to_end_on_a_tiny_dataset_and_model(tmp_path, capsys):
     # Two worker processes with the progress bar on: one bar of finished trials
     # over every group (2 groups x 4 trials), the same trials.
     bars = tmp_path / "nav3"
+    # No --threads: the two workers share this machine's CPUs (the model-free
+    # planners' trials do not depend on it).
     quiet = [a for a in args if a != "--no-progress"]
+    del quiet[quiet.index("--threads") : quiet.index("--threads") + 2]
     planners = quiet.index("--planner")
     quiet[planners + 1 : planners + 5] = ["greedy", "random"]
     capsys.readouterr()
@@ -177,6 +182,8 @@ def test_end_to_end_on_a_tiny_dataset_and_model(tmp_path, capsys):
     first = json.loads((out / "navigation_trials.json").read_text())
     third = json.loads((bars / "navigation_trials.json").read_text())
     assert third == {k: first[k] for k in ("greedy", "random")}
+    settings = json.loads((bars / "navigation_config.json").read_text())
+    assert settings["threads"] == threads_per_worker(2)
     # The training patients, for choosing planner settings (with the prior on).
     train = tmp_path / "nav_train"
     train_args = args[: args.index("--planner")] + ["--planner", "world_model"]
