@@ -85,6 +85,10 @@ class SurfaceSettings:
             raise ValueError(f"cut_margin_mm must be >= 0, got {self.cut_margin_mm}")
 
 
+# Points per vectorised closest-point call (BodySurface.closest_points).
+_CLOSEST_BLOCK = 256
+
+
 def _point_triangle_closest(p, a, b, c):
     """Closest points on triangles (a, b, c) to points p, all (n, 3); returns
     (points, barycentric (n, 3)).  Ericson, Real-Time Collision Detection, 5.1.5."""
@@ -234,31 +238,32 @@ class BodySurface:
         """Closest skin points, outward normals and distances for points (n, 3).
 
         Exact among the ``candidates`` triangles with the nearest centroids (on this
-        smooth, fine mesh that is the true nearest triangle for points within a few
-        centimetres of the skin).
+        smooth, fine mesh, for points within a few centimetres of the skin, the
+        nearest point to within micrometres: trimesh's proximity query agrees to
+        4 um on a 2-mm ellipsoid, tests/anatomy/test_surface.py).
         Returns:
             points_B (n, 3), normals_B (n, 3) unit outward, distances (n,) metres.
         """
         p = np.asarray(p_B, dtype=float).reshape(-1, 3)
-        k = min(candidates, len(self._triangles))
+        n, k = len(p), min(candidates, len(self._triangles))
         _, index = self._centroid_tree.query(p, k=k)
-        index = index.reshape(len(p), k)
-        best_points = np.zeros_like(p)
-        best_dist = np.full(len(p), np.inf)
-        best_face = np.zeros(len(p), dtype=int)
-        best_bary = np.zeros((len(p), 3))
-        tri = self._triangles
-        for j in range(k):
-            faces = index[:, j]
-            points, bary = _point_triangle_closest(
-                p, tri[faces, 0], tri[faces, 1], tri[faces, 2]
-            )
-            dist = np.linalg.norm(points - p, axis=1)
-            better = dist < best_dist
-            best_dist[better] = dist[better]
-            best_points[better] = points[better]
-            best_face[better] = faces[better]
-            best_bary[better] = bary[better]
+        index = index.reshape(n, k)
+        best_points, best_bary = np.zeros((n, 3)), np.zeros((n, 3))
+        best_dist, best_face = np.zeros(n), np.zeros(n, dtype=int)
+        # All (point, candidate) pairs of a block of points in one call: the
+        # probe's per-frame projection queries single points, where one call per
+        # candidate cost 6x more; blocks keep large queries in cache.
+        for start in range(0, n, _CLOSEST_BLOCK):
+            block = slice(start, min(n, start + _CLOSEST_BLOCK))
+            faces = index[block].ravel()  # point-major: (point, candidate)
+            tri = self._triangles[faces]
+            q = np.repeat(p[block], k, axis=0)
+            points, bary = _point_triangle_closest(q, tri[:, 0], tri[:, 1], tri[:, 2])
+            dist = np.linalg.norm(points - q, axis=1).reshape(-1, k)
+            # The nearest candidate; among equals the first (nearest centroid).
+            pick = np.arange(len(dist)) * k + dist.argmin(axis=1)
+            best_points[block], best_bary[block] = points[pick], bary[pick]
+            best_dist[block], best_face[block] = dist.ravel()[pick], faces[pick]
         corners = self.mesh.faces[best_face]
         normals = np.einsum("ni,nij->nj", best_bary, self._vertex_normals[corners])
         normals /= np.linalg.norm(normals, axis=1, keepdims=True)

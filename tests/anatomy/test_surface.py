@@ -108,3 +108,31 @@ def test_synthetic_patient_surface_is_cached_and_outward(
     volume = synthetic_patient.volume
     assert volume.inside_body(points - 0.005 * normals).all()
     assert not volume.inside_body(points + 0.005 * normals).any()
+
+
+def test_closest_points_are_the_nearest_and_do_not_depend_on_the_batch(
+    ellipsoid_surface, rng
+):
+    # 600 queries within 2 cm of the skin: more than two blocks of the
+    # vectorised search.
+    directions = rng.normal(size=(600, 3))
+    directions /= np.linalg.norm(directions, axis=1, keepdims=True)
+    on_ellipsoid = directions / np.sqrt(
+        ((directions / SEMI) ** 2).sum(1, keepdims=True)
+    )
+    queries = on_ellipsoid + rng.uniform(-0.02, 0.02, (600, 1)) * _ellipsoid_normal(
+        on_ellipsoid
+    )
+    points, normals, distances = ellipsoid_surface.closest_points(queries)
+    # The nearest point of the whole mesh, as trimesh's proximity query finds
+    # it, to within 10 micrometres (the two differ by a few, either way, where
+    # neighbouring triangles are nearly as near).
+    import trimesh
+
+    _, nearest, _ = trimesh.proximity.closest_point(ellipsoid_surface.mesh, queries)
+    np.testing.assert_allclose(distances, nearest, atol=1e-5)
+    # A point's answer is the same queried alone as in the batch.
+    for i in (0, 255, 256, 511, 512, 599):
+        alone = ellipsoid_surface.closest_points(queries[i])
+        for got, batch in zip(alone, (points, normals, distances), strict=True):
+            np.testing.assert_array_equal(got[0], batch[i])
