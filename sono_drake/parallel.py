@@ -180,7 +180,7 @@ def map_with_progress(
     if ray_address is not None:
         raise BackendError("--ray-address needs --backend ray")
 
-    workers = max(1, min(workers or os.cpu_count() or 1, len(tasks)))
+    workers = max(1, min(workers or available_cpus(), len(tasks)))
     results: list = [None] * len(tasks)
     done = [False] * len(tasks)
 
@@ -217,15 +217,20 @@ def map_with_progress(
     return results
 
 
+def available_cpus() -> int:
+    """The CPUs this process may run on: its CPU affinity where the platform has
+    one (taskset, a container's cpuset), else the machine's count (at least 1)."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # no affinity call on this platform
+        return os.cpu_count() or 1
+
+
 def threads_per_worker(workers: int) -> int:
-    """Torch threads for each of ``workers`` local processes: this machine's CPUs
+    """Torch threads for each of ``workers`` local processes: the available CPUs
     shared among them (at least 1).  More threads than that only make the
     workers wait for each other's cores."""
-    try:
-        cpus = len(os.sched_getaffinity(0))
-    except AttributeError:  # no affinity call on this platform
-        cpus = os.cpu_count() or 1
-    return max(1, cpus // max(1, workers))
+    return max(1, available_cpus() // max(1, workers))
 
 
 class WorkerDied(SonoDrakeError):
@@ -291,8 +296,8 @@ def connect_ray(address: str | None = None, cpus: int | None = None):
 
     An already initialised Ray (a test's, a notebook's) is used as it is; else
     ``address`` (or the environment's ``RAY_ADDRESS``) is joined, or without one a
-    Ray instance is started on this machine with ``cpus`` CPUs (default all cores)
-    and shut down when the tasks are done.
+    Ray instance is started on this machine with ``cpus`` CPUs (default: every CPU
+    this process may use) and shut down when the tasks are done.
 
     Raises:
         BackendError: Ray is not installed, or the cluster cannot be reached.
@@ -313,7 +318,7 @@ def connect_ray(address: str | None = None, cpus: int | None = None):
         _check_reachable(address)
         options["address"] = address
     else:
-        options["num_cpus"] = max(1, cpus or os.cpu_count() or 1)
+        options["num_cpus"] = max(1, cpus or available_cpus())
     try:
         ray.init(**options)
     except (ConnectionError, RuntimeError, ValueError) as error:

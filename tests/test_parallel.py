@@ -135,3 +135,22 @@ def test_threads_per_worker_share_this_machines_cpus():
     assert threads_per_worker(cpus) == 1
     assert threads_per_worker(10 * cpus) == 1  # never 0
     assert 1 <= threads_per_worker(2) and 2 * threads_per_worker(2) <= max(cpus, 2)
+
+
+def _worker_pid(task: int) -> int:
+    return os.getpid()
+
+
+def test_the_default_pool_is_sized_by_the_cpus_this_process_may_use(monkeypatch):
+    # Restricted to one CPU (taskset, a container's cpuset), a machine with more
+    # must not start a pool: the one worker runs here, in this process.
+    monkeypatch.setattr(os, "cpu_count", lambda: 8)
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {0}, raising=False)
+    pids = map_with_progress(_worker_pid, [0, 1, 2], progress=False)
+    assert pids == [os.getpid()] * 3
+    assert threads_per_worker(1) == 1
+    # Two CPUs allowed: two worker processes, neither of them this one.
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {0, 1}, raising=False)
+    pids = map_with_progress(_worker_pid, [0, 1, 2, 3], progress=False)
+    assert os.getpid() not in pids
+    assert threads_per_worker(1) == 2

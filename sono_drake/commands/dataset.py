@@ -34,7 +34,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--workers",
         type=int,
         default=None,
-        help="worker processes (default: all cores)",
+        help="worker processes (default: every CPU this process may use)",
     )
     parser.add_argument("--seed", type=int, default=0, help="random seed")
     parser.add_argument(

@@ -40,6 +40,8 @@ near-match (sono_drake/planning/local_search.py), --local-actions bounds it.
 from __future__ import annotations
 
 import argparse
+import json
+from pathlib import Path
 
 from sono_drake.commands import (
     add_backend_arguments,
@@ -259,5 +261,11 @@ def main(args: argparse.Namespace) -> int:
                 for key, entry in horizons.items()
             )
             print(f"{planner} {target}: {cells}")
+    settings = json.loads((Path(args.out) / "navigation_config.json").read_text())
+    for target, patients in settings.get("patients_left_out", {}).items():
+        print(
+            f"warning: {target}: no view on {', '.join(patients)}; its trials went "
+            "to the other patients"
+        )
     print(f"-> {args.out}/navigation.md")
     return 0

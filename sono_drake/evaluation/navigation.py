@@ -3,7 +3,10 @@
 Definitions the paper leaves open, pinned here:
 
 - Trials: per target organ ``trials`` (paper: 120) spread evenly over the dataset's
-  TEST patients (patient i gets trials // P, the first trials % P one more).  Start
+  TEST patients (patient i gets trials // P, the first trials % P one more); a
+  patient without a view of the target (its label map lacks the organ, or no view
+  qualified) is left out for that target, and the others share its trials
+  (``trial_patients``; navigation_config.json's ``patients_left_out``).  Start
   poses are drawn with the dataset's start-region rule (``trajectories.paths.
   sample_start_poses`` with the manifest's PathConfig: the lower / mid abdomen
   window, random array direction, tilt up to start_max_tilt_deg, at least
@@ -69,7 +72,9 @@ plans set aside for a followed one: ``plans``,
 ``branch_ends``, "goal", "limit" or the failed check of ``planning.planner.
 INVALID_CHECKS`` -> count),
 navigation_config.json (the resolved settings, planner config, tau and where it
-came from, d_split, ``reference_paths``), navigation.md (beside the paper's
+came from, d_split, ``reference_paths``, and ``patients_left_out``: per target
+the patients without a view of it, whose share of its trials the others took),
+navigation.md (beside the paper's
 Table II), navigation_paths.png (executed paths and imagined branches on the skin
 map), navigation_success.png (success rate vs d0 per planner) and
 navigation_efficiency.png (the successes' executed path vs d0, beside the
@@ -738,11 +743,51 @@ def training_d_split(dataset, manifest, sensing, tilt, cache_dir) -> float:
     return float(np.median(np.concatenate(d0)))
 
 
+def _used_goal_set(manifest, config, p: int, organ: int) -> tuple[str, int]:
+    """(split name, goal set index) of the goal graphs navigated patient p's
+    trials for target ``organ`` use (``config.goals``)."""
+    n_targets = len(manifest["targets"])
+    if config.goals == "other":
+        n_train = len(manifest["splits"]["train"]["patients"])
+        return "train", (p % n_train) * n_targets + organ
+    return config.patients, p * n_targets + organ
+
+
+def trial_patients(manifest, split, targets, config, train=None) -> dict:
+    """{target: [index of each navigated patient its trials are spread over]}:
+    the patients with a target view of it (its trials need a goal set and the
+    views' poses for d0 and the final error) whose goal graphs, with ``--goals
+    other`` those of the training patient it is paired with, are not empty.  A
+    label map without the organ, or with no view of it that qualified, leaves a
+    patient out for that target (the dataset build warns about it)."""
+    patients = manifest["splits"][config.patients]["patients"]
+    out = {}
+    for target in targets:
+        organ = manifest["targets"].index(target)
+        eligible = []
+        for p in range(len(patients)):
+            goal_split, used_set = _used_goal_set(manifest, config, p, organ)
+            used = train if goal_split == "train" else split
+            own = p * len(manifest["targets"]) + organ
+            if np.any(split.goal_mask[own]) and np.any(used.goal_mask[used_set]):
+                eligible.append(p)
+        out[target] = eligible
+    return out
+
+
+def _trials_per_patient(trials: int, eligible: list[int]) -> dict[int, int]:
+    """{patient index: trials}: ``trials`` spread evenly over ``eligible`` (the
+    first ones take the remainder)."""
+    n = len(eligible)
+    return {p: trials // n + (rank < trials % n) for rank, p in enumerate(eligible)}
+
+
 def draw_trials(
     manifest, split, scenes, targets, config: NavigationConfig, tau, train=None
 ):
     """TrialSpecs per target (module docstring), spread over the patients of
-    ``split`` (``config.patients``: the test patients, or the training ones).
+    ``split`` (``config.patients``: the test patients, or the training ones)
+    that have a view of it (``trial_patients``).
 
     With ``config.goals == "other"`` the goal graphs come from the training split
     ``train`` (test patient i: training patient i mod n_train); starts whose
@@ -753,8 +798,18 @@ def draw_trials(
     patients = manifest["splits"][config.patients]["patients"]
     n_targets = len(manifest["targets"])
     paths = PathConfig(**manifest["config"]["paths"])
+    shares = {
+        target: _trials_per_patient(config.trials, eligible)
+        for target, eligible in trial_patients(
+            manifest, split, targets, config, train
+        ).items()
+        if eligible
+    }
     specs = []
     for p, pid in enumerate(patients):
+        wants = {target: share[p] for target, share in shares.items() if p in share}
+        if not wants:
+            continue  # no view of any target on this patient
         scene = scenes[pid]
         X_BC = np.linalg.inv(scene.X_CB)
         views_all = np.concatenate(
@@ -763,13 +818,10 @@ def draw_trials(
                 for g in range(p * n_targets, (p + 1) * n_targets)
             ]
         )
-        want = max(
-            config.trials // len(patients) + (p < config.trials % len(patients)), 0
-        )
         rng = np.random.default_rng((config.seed, _START_STREAM, p))
         settings = replace(
             paths,
-            starts_per_patient=3 * want + 8,
+            starts_per_patient=3 * max(wants.values()) + 8,
             min_start_spacing_mm=config.start_spacing_mm,
         )
         _, X_starts, _ = sample_start_poses(
@@ -778,20 +830,18 @@ def draw_trials(
         X_starts = scene.project(X_starts[rng.permutation(len(X_starts))])
         observed = scene.sense(X_starts)
         for target in targets:
+            if target not in wants:
+                continue
             organ = manifest["targets"].index(target)
             goal_set = p * n_targets + organ
-            goal_split, used_set = config.patients, goal_set
-            if config.goals == "other":
-                n_train = len(manifest["splits"]["train"]["patients"])
-                goal_split = "train"
-                used_set = (p % n_train) * n_targets + organ
+            goal_split, used_set = _used_goal_set(manifest, config, p, organ)
             goals = _goal_batch(
                 train if goal_split == "train" else split,
                 used_set,
                 scene.extractor.schema,
             )
             d_goal = batch_goal_distance(observed, goals)
-            usable = np.flatnonzero(d_goal > tau)[:want]
+            usable = np.flatnonzero(d_goal > tau)[: wants[target]]
             views = (
                 X_BC @ np.asarray(split.goal_poses[goal_set])[split.goal_mask[goal_set]]
             )
@@ -1193,6 +1243,25 @@ def evaluate_navigation(
     # groups.
     inner_bars = progress and backend == "local" and (workers or 1) <= 1
     navigated, scenes = context["splits"][config.patients], context["scenes"]
+    patients = manifest["splits"][config.patients]["patients"]
+    eligible = trial_patients(
+        manifest, navigated, targets, config, context["splits"]["train"]
+    )
+    for target in targets:
+        if not eligible[target]:
+            raise NavigationEvalError(
+                f"no {config.patients} patient has a {target} view"
+                + (
+                    " (nor its training patient's goal graphs)"
+                    if config.goals == "other"
+                    else ""
+                )
+                + ": nothing to navigate to"
+            )
+    left_out = {
+        target: [pid for p, pid in enumerate(patients) if p not in eligible[target]]
+        for target in targets
+    }
     specs = draw_trials(
         manifest, navigated, scenes, targets, config, tau, context["splits"]["train"]
     )
@@ -1279,7 +1348,6 @@ def evaluate_navigation(
             paths_out[task.planner] = output["paths"]
             branches_out[task.planner] = output["branches"]
     result = sweep[f"{config.observation_noise[0]:g}"]
-    patients = manifest["splits"][config.patients]["patients"]
     reference = reference_rows(
         navigated, targets, list(manifest["targets"]), scenes, patients, tau
     )
@@ -1297,6 +1365,8 @@ def evaluate_navigation(
         "test_patients": patients if config.patients == "test" else [],
         "navigated_patients": patients,
         "trials_per_target": {t: sum(s.target == t for s in specs) for t in targets},
+        # Patients without a view of a target: its trials went to the others.
+        "patients_left_out": {t: ids for t, ids in left_out.items() if ids},
         "reference_paths": summarize_reference(reference),
         "workers": workers,
         "threads": threads,

@@ -315,3 +315,54 @@ def test_the_trial_bar_sums_the_latest_count_of_every_group():
 def test_the_prior_bank_script_refuses_a_folder_without_a_checkpoint(tmp_path, capsys):
     assert load_script("prior_bank").main([str(tmp_path), str(tmp_path)]) == 2
     assert "not a checkpoint" in capsys.readouterr().out
+
+
+def test_a_patient_without_a_view_of_a_target_leaves_its_trials_to_the_others(
+    tmp_path, capsys
+):
+    # A real label map may lack an organ: the dataset keeps the patient (with a
+    # warning) and the evaluation must spread that target's trials over the test
+    # patients that have a view of it, and say so.
+    from dataclasses import replace
+
+    import nibabel as nib
+
+    from sono_drake.anatomy.label_maps import load_label_map
+    from sono_drake.anatomy.synthetic import write_cohort
+    from sono_drake.data.build import DatasetConfig, build_dataset
+    from sono_drake.trajectories.paths import PathConfig
+
+    cohort, dataset, cache = tmp_path / "c", tmp_path / "d", str(tmp_path / "s")
+    write_cohort(cohort, 3, seed=11, spacing_mm=3.0, workers=1, progress=False)
+    path = cohort / "patient_002" / "labels.nii.gz"
+    image = nib.load(path)
+    labels = np.asarray(image.dataobj).copy()
+    pancreas = list(load_label_map("cads").node_ids["pancreas"])
+    assert np.isin(labels, pancreas).any()
+    labels[np.isin(labels, pancreas)] = 0
+    nib.save(nib.Nifti1Image(labels, image.affine, image.header), path)
+    config = DatasetConfig(
+        test_patient_ids=("patient_001", "patient_002"),
+        seed=5,
+        paths=replace(PathConfig(), starts_per_patient=2),
+        pictures=False,
+    )
+    build_dataset(cohort, dataset, config, workers=1, cache_dir=cache, progress=False)
+    out = tmp_path / "nav"
+    args = ["eval-navigation", "--dataset", str(dataset), "--out", str(out)]
+    args += ["--trials", "4", "--execute", "1", "--planner", "random"]
+    args += ["--budget", "2", "--cache-dir", cache, "--no-progress"]
+    assert main(args) == 0
+    stdout = capsys.readouterr().out
+    assert "warning: pancreas: no view on patient_002" in stdout
+    settings = json.loads((out / "navigation_config.json").read_text())
+    assert settings["patients_left_out"] == {"pancreas": ["patient_002"]}
+    records = json.loads((out / "navigation_trials.json").read_text())
+    records = records["random"]["execute_1"]
+    patients = {
+        target: [r["patient"] for r in records if r["target"] == target]
+        for target in ("gallbladder", "pancreas")
+    }
+    assert patients["pancreas"] == ["patient_001"] * 4
+    assert sorted(patients["gallbladder"]) == ["patient_001"] * 2 + ["patient_002"] * 2
+    assert settings["trials_per_target"] == {"gallbladder": 4, "pancreas": 4}
