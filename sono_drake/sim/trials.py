@@ -66,6 +66,15 @@ def test_patient_indices(info: dict) -> list[tuple[str, int]]:
     return out
 
 
+def label_file_patient(label_file: str) -> str:
+    """A label map's patient id, as the dataset builder names it: the file name
+    without .nii / .nii.gz, or the folder's name for a ``labels.nii.gz``."""
+    path = Path(label_file)
+    if path.name == "labels.nii.gz" and path.parent.name:
+        return path.parent.name
+    return path.name.split(".nii")[0]
+
+
 def make_specs(
     base, info: dict, trials: int, seed: int, targets=None
 ) -> list[TrialSpec]:
@@ -76,7 +85,7 @@ def make_specs(
     if trials < len(targets):
         raise TrialsError(f"--trials must be >= {len(targets)} (one per target)")
     if base.patient.label_file:
-        patients = [(Path(base.patient.label_file).name, -1)]
+        patients = [(label_file_patient(base.patient.label_file), -1)]
     else:
         patients = test_patient_indices(info)
         if not patients:

@@ -34,6 +34,24 @@ def test_specs_split_targets_and_spread_test_patients():
         make_specs(base(), info, trials=1, seed=0)
 
 
+def test_a_scenario_label_map_names_its_patient_as_the_dataset_builder_does():
+    from sono_drake.learning.checkpoint import read_checkpoint_info
+    from sono_drake.sim.navigation import checkpoint_directory
+    from sono_drake.sim.trials import make_specs
+
+    info = read_checkpoint_info(checkpoint_directory(base()))
+    for label_file, patient in (
+        ("/data/case_17/labels.nii.gz", "case_17"),  # a patient folder
+        ("/data/s0042.nii.gz", "s0042"),  # a file of a folder of label maps
+        ("s0043.nii", "s0043"),
+    ):
+        scenario = base()
+        scenario.patient.label_file = label_file
+        specs = make_specs(scenario, info, trials=4, seed=0)
+        assert {s.patient for s in specs} == {patient}
+        assert [s.start_index for s in specs] == [0, 1, 0, 1]
+
+
 def test_a_tiny_trial_run_writes_tables_and_resumes(tmp_path, phantom_cache):
     from sono_drake.sim.trials import run_trials
 
