@@ -8,6 +8,7 @@ along every scan line beyond the first bone (spine) pixel, with a bright bone su
 
 from __future__ import annotations
 
+import functools
 from pathlib import Path
 
 import numpy as np
@@ -67,6 +68,34 @@ def label_image_rgb(
         rgb[(image == 0) & ~body_mask] = AIR_COLOUR
     rgb[~probe.sector_mask] = OUTSIDE_COLOUR
     return rgb
+
+
+def label_image_rgb8(
+    image: np.ndarray, node_names: tuple[str, ...], probe: ConvexProbe
+) -> np.ndarray:
+    """(rows, cols, 3) uint8 RGB of a label image: ``label_image_rgb`` scaled to
+    0..255 (the same bytes as ``(255 * rgb).astype(np.uint8)``), looked up in an
+    8-bit palette; for logs that store a frame many times a second."""
+    palette = _palette_rgb8(tuple(node_names))
+    index = np.where(
+        probe.sector_mask, np.clip(image, 0, len(node_names)), len(palette) - 1
+    )
+    # One gather of whole palette rows (np.take: about 4x faster here than fancy
+    # indexing of the float palette, scaling and the outside-mask assignment).
+    return np.take(palette, index.ravel(), axis=0).reshape(*index.shape, 3)
+
+
+@functools.cache
+def _palette_rgb8(node_names: tuple[str, ...]) -> np.ndarray:
+    """uint8 colours: background, each node, and last the outside of the sector."""
+    colours = (
+        [BACKGROUND_COLOUR]
+        + [node_colour(n, k) for k, n in enumerate(node_names)]
+        + [OUTSIDE_COLOUR]
+    )
+    palette = (255 * np.clip(np.array(colours), 0, 1)).astype(np.uint8)
+    palette.setflags(write=False)
+    return palette
 
 
 def bmode_like(

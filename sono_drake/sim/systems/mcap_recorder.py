@@ -9,7 +9,7 @@ from pydrake.systems.framework import BasicVector, EventStatus, LeafSystem
 
 from sono_drake.control.hybrid_force_position import STATUS_FIELDS, STATUS_INDEX
 from sono_drake.graph.anatomy_graph import GraphBatch
-from sono_drake.imaging.render import label_image_rgb
+from sono_drake.imaging.render import label_image_rgb8
 from sono_drake.logs.mcap_io import lines_entity, mesh_entity
 
 JOINT_NAMES = tuple(f"iiwa_joint_{i}" for i in range(1, 8))
@@ -173,12 +173,10 @@ class McapRecorder(LeafSystem):
     def _write_observation(self, t, observation, state) -> None:
         log = self._log
         if observation.image is not None:
-            rgb = label_image_rgb(
+            rgb = label_image_rgb8(
                 observation.image, self._schema.node_names, self._probe
             )
-            log.raw_image(
-                "/us/sector", t, "image", (255 * np.clip(rgb, 0, 1)).astype(np.uint8)
-            )
+            log.raw_image("/us/sector", t, "image", rgb)
         log.json(
             "/anatomy_graph/observed",
             t,
