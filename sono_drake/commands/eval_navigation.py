@@ -262,6 +262,12 @@ def main(args: argparse.Namespace) -> int:
             )
             print(f"{planner} {target}: {cells}")
     settings = json.loads((Path(args.out) / "navigation_config.json").read_text())
+    for target, count in settings["trials_per_target"].items():
+        if count < args.trials:
+            print(
+                f"warning: {target}: {count} of {args.trials} trials (too few usable "
+                "start poses: the starts' spacing or start matches of the goal)"
+            )
     for target, patients in settings.get("patients_left_out", {}).items():
         print(
             f"warning: {target}: no view on {', '.join(patients)}; its trials went "

@@ -71,13 +71,13 @@ def micro_f1(
         valid = np.ones(predicted.shape, dtype=bool)
     valid = np.broadcast_to(np.asarray(valid, dtype=bool), predicted.shape)
     n = predicted.shape[0]
+    if n == 0:
+        return Metric(float("nan"), float("nan"), 0)
     p = (predicted & valid).reshape(n, -1)
     r = (reference & valid).reshape(n, -1)
     tp = (p & r).sum(1)
     fp = (p & ~r).sum(1)
     fn = (~p & r).sum(1)
-    if n == 0:
-        return Metric(float("nan"), float("nan"), 0)
     if tp.sum() + fp.sum() + fn.sum() == 0:
         # Nothing predicted and nothing present anywhere: perfect agreement.
         return Metric(1.0, 0.0, n)
@@ -158,6 +158,8 @@ def bbox_miou(
     iou = box_iou(predicted_boxes, reference_boxes)  # (n, N)
     iou = np.where(np.asarray(predicted_presence, dtype=bool), iou, 0.0)
     n = reference_presence.shape[0]
+    if n == 0:
+        return Metric(float("nan"), float("nan"), 0)
     numerators = np.where(reference_presence, iou, 0.0).reshape(n, -1).sum(1)
     denominators = reference_presence.reshape(n, -1).sum(1)
     return ratio_metric(numerators, denominators)

@@ -562,7 +562,8 @@ def _record(spec: TrialSpec, env, d_split_mm: float, follower=None) -> dict:
         "patient": spec.patient,
         "target": spec.target,
         "d0_mm": round(spec.d0_mm, 3),
-        "group": "near" if spec.d0_mm <= d_split_mm else "far",
+        # From the recorded d0, as ``summarize`` groups the records.
+        "group": "near" if round(spec.d0_mm, 3) <= d_split_mm else "far",
         "success": bool(env.success),
         "actions": int(env.actions),
         "final_error_mm": round(1e3 * float(error), 3),
@@ -663,10 +664,14 @@ def run_planner_trials(
     return kept, followers
 
 
-def run_policy_trials(envs: list, step, config: PlannerConfig, seed: int) -> None:
-    """Greedy or random walk: ``step(env, rng, config)`` until each trial is done."""
-    for i, env in enumerate(envs):
-        rng = np.random.default_rng((seed, 104_729, i))
+def run_policy_trials(
+    specs: list, envs: list, step, config: PlannerConfig, seed: int
+) -> None:
+    """Greedy or random walk: ``step(env, rng, config)`` until each trial is done,
+    each trial with its own stream (its index: the same draws however a group is
+    split over workers)."""
+    for spec, env in zip(specs, envs, strict=True):
+        rng = np.random.default_rng((seed, 104_729, spec.index))
         while not env.done:
             step(env, rng, config)
 
@@ -1006,6 +1011,10 @@ def _install_context(keyed: tuple) -> None:
     (on Ray: the driver's loaded context, shipped once per worker)."""
     key, context = keyed
     _CONTEXT.clear()
+    # The goal-batch and prior caches are keyed by the ids of a context's objects:
+    # a new context's objects may reuse a freed one's id.
+    _GOAL_BATCHES.clear()
+    _RETRIEVED.clear()
     _CONTEXT[key] = context
 
 
@@ -1135,7 +1144,7 @@ def run_group(task: GroupTask) -> dict:
         )
     else:
         step = greedy_step if task.planner == "greedy" else random_walk_step
-        run_policy_trials(envs, step, config.planner, config.seed)
+        run_policy_trials(task.specs, envs, step, config.planner, config.seed)
     update(len(envs))
     bar.close()
     records = [

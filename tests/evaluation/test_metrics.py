@@ -127,6 +127,18 @@ def test_bbox_miou_with_no_reference_node_is_undefined():
     assert math.isnan(metric.value) and metric.count == 0
 
 
+def test_metrics_of_no_samples_are_undefined_not_an_error():
+    f1 = micro_f1(np.zeros((0, 7), bool), np.zeros((0, 7), bool))
+    assert math.isnan(f1.value) and f1.count == 0
+    miou = bbox_miou(
+        np.zeros((0, 7, 4)),
+        np.zeros((0, 7, 4)),
+        np.zeros((0, 7), bool),
+        np.zeros((0, 7), bool),
+    )
+    assert math.isnan(miou.value) and miou.count == 0
+
+
 def test_standard_error_reduces_to_the_mean_standard_error_for_equal_denominators():
     rng = np.random.default_rng(0)
     a = rng.random(50) * 4

@@ -411,3 +411,63 @@ def _finished(env):
             "prior_C": None,
         },
     )()
+
+
+class _Walk:
+    """A stand-in trial: one step, which records the stream's first draw."""
+
+    def __init__(self):
+        self.done, self.draw = False, None
+
+
+def _one_draw(env, rng, config):
+    env.draw = rng.random()
+    env.done = True
+
+
+def test_a_random_walk_draws_the_same_wherever_its_trial_runs():
+    from types import SimpleNamespace
+
+    from sono_drake.evaluation.navigation import run_policy_trials
+    from sono_drake.planning.planner import PlannerConfig
+
+    specs = [SimpleNamespace(index=i) for i in range(6)]
+    whole = [_Walk() for _ in specs]
+    run_policy_trials(specs, whole, _one_draw, PlannerConfig(), seed=3)
+    # The group split over two workers (``split_groups``: trials k, k + 2, ...).
+    for k in range(2):
+        part = [_Walk() for _ in specs[k::2]]
+        run_policy_trials(specs[k::2], part, _one_draw, PlannerConfig(), seed=3)
+        assert [e.draw for e in part] == [e.draw for e in whole[k::2]]
+    assert len({e.draw for e in whole}) == len(whole)  # one stream per trial
+
+
+def test_a_new_context_never_gets_a_freed_splits_goal_graphs():
+    from types import SimpleNamespace
+
+    from sono_drake.evaluation import navigation as nav
+    from sono_drake.graph.schema import DEFAULT_SCHEMA
+
+    schema = DEFAULT_SCHEMA
+    N, P, R = schema.num_nodes, schema.num_pairs, schema.num_relations
+
+    def split(presence):
+        return SimpleNamespace(
+            goal_mask=np.ones((1, 3), bool),
+            goal_presence=np.full((1, 3, N), presence, np.float32),
+            goal_attributes=np.zeros((1, 3, N, schema.num_attributes), np.float32),
+            goal_pair_features=np.zeros(
+                (1, 3, P, schema.num_pair_features), np.float32
+            ),
+            goal_relations=np.zeros((1, 3, R), np.float32),
+        )
+
+    old, new = split(0.0), split(1.0)
+    # What a freed split leaves behind when a new one reuses its id.
+    nav._GOAL_BATCHES[(id(new), 0)] = nav._goal_batch(old, 0, schema)
+    nav._install_context(("another dataset", {}))
+    try:
+        assert nav._goal_batch(new, 0, schema).presence.min() == 1.0
+    finally:
+        nav._CONTEXT.clear()
+        nav._GOAL_BATCHES.clear()
