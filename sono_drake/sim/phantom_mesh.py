@@ -5,8 +5,9 @@ compliant .obj silently becomes its convex hull), every tet with positive volume
 Drake's orientation.  This module builds one from ``LabelVolume.body``:
 
 1. a smoothed signed distance ``phi`` of the body mask (metres, < 0 inside) on the
-   label grid; the Gaussian (``surface_smoothing``) removes the label map's voxel
-   staircase;
+   label grid (a grid finer than about 1.5 mm pooled by whole voxels first, so that
+   memory follows the body's size: ``SDF_SPACING_M``); the Gaussian
+   (``surface_smoothing``) removes the label map's voxel staircase;
 2. a coarse grid of ``voxel_size`` cubes, axis-aligned in B, keeps the cubes whose
    centre has ``phi < 0`` (largest 6-connected component, holes filled);
 3. each kept cube is split into the 6 Kuhn tets around its main diagonal, which
@@ -40,7 +41,7 @@ from sono_drake.anatomy.label_volume import LabelVolume
 from sono_drake.atomic import atomic_write, atomic_write_json
 
 # Bump when the meshing algorithm changes, so cached meshes are rebuilt.
-MESH_FORMAT_VERSION = 1
+MESH_FORMAT_VERSION = 2
 
 # Corners of the unit cube by bit index c = dx + 2 dy + 4 dz; the Kuhn split uses the
 # six monotone paths 0 -> 7 (one per permutation of the axes).
@@ -129,22 +130,43 @@ def _tet_volumes(vertices: np.ndarray, tets: np.ndarray) -> np.ndarray:
     return np.einsum("ij,ij->i", b - a, np.cross(c - a, d - a)) / 6.0
 
 
-def _signed_distance(volume: LabelVolume, smoothing: float):
-    """Smoothed signed distance of the body mask on (a crop of) the label grid.
+# The signed distance is computed on a grid of about this spacing: a finer label
+# map (a CT's native 0.7-0.9 mm) is pooled by whole voxels first (``pool_factors``),
+# so its memory follows the body's size, not the scan's resolution (scipy's exact
+# distance transform needs about 80 bytes per voxel: 6 GB for a 0.75-mm torso).
+# The phantom's cubes are ``voxel_size`` (12 mm); label maps coarser than 1 mm
+# are used as they are.
+SDF_SPACING_M = 1.5e-3
 
-    Returns (phi, offset): phi[i, j, k] in metres (< 0 inside) at label voxel
-    (i, j, k) + offset.
+
+def pool_factors(spacing: np.ndarray) -> np.ndarray:
+    """Whole label voxels pooled per signed-distance voxel, per axis (>= 1)."""
+    return np.maximum(1, np.round(SDF_SPACING_M / np.asarray(spacing))).astype(int)
+
+
+def _signed_distance(volume: LabelVolume, smoothing: float):
+    """Smoothed signed distance of the body mask on (a crop of) the label grid,
+    pooled by ``pool_factors`` (block majority) where the grid is finer.
+
+    Returns (phi, shift, scale): phi[I] in metres (< 0 inside) at the label voxel
+    coordinates shift + scale * I (per axis; scale 1 and an integer shift unpooled).
     """
     body = volume.body
     if not body.any():
         raise ValueError("the body mask is empty: no phantom can be built")
-    spacing = volume.spacing
-    # Crop to the body with a margin of a few voxels (the EDT is the costly part).
-    ijk = np.argwhere(body)
-    pad = 4 + int(np.ceil(3 * smoothing / spacing.min()))
-    lower = ijk.min(axis=0) - pad
-    upper = ijk.max(axis=0) + pad + 1
-    offset = lower
+    factors = pool_factors(volume.spacing)
+    spacing = volume.spacing * factors
+    # Crop to the body with a margin of a few voxels (the EDT is the costly part);
+    # its extent a whole number of pooled voxels.
+    lower = np.array(
+        [np.flatnonzero(np.any(body, axis=_others(a)))[0] for a in range(3)]
+    )
+    last = np.array(
+        [np.flatnonzero(np.any(body, axis=_others(a)))[-1] for a in range(3)]
+    )
+    pad = factors * (4 + int(np.ceil(3 * smoothing / spacing.min())))
+    lower = lower - pad
+    upper = lower + factors * -(-(last + pad + 1 - lower) // factors)
     crop = np.zeros(tuple(upper - lower), dtype=bool)
     src_lo = np.maximum(lower, 0)
     src_hi = np.minimum(upper, body.shape)
@@ -153,31 +175,61 @@ def _signed_distance(volume: LabelVolume, smoothing: float):
             slice(a - o, b - o) for a, b, o in zip(src_lo, src_hi, lower, strict=True)
         )
     ] = body[tuple(slice(a, b) for a, b in zip(src_lo, src_hi, strict=True))]
-    outside = ndimage.distance_transform_edt(~crop, sampling=spacing)
-    inside = ndimage.distance_transform_edt(crop, sampling=spacing)
+    if (factors > 1).any():
+        blocks = crop.reshape(
+            [
+                n
+                for pair in zip(crop.shape // factors, factors, strict=True)
+                for n in pair
+            ]
+        ).sum(axis=(1, 3, 5), dtype=np.int32)
+        crop = 2 * blocks >= int(np.prod(factors))
+        del blocks
     # Voxel-centre distances to the other class overshoot the boundary (half-way
-    # between the centres) by half a voxel.
+    # between the centres) by half a voxel.  In place, one class at a time: the
+    # same values as np.where(crop, -(inside - half), outside - half) in float64,
+    # rounded to float32, with less memory.
     half = 0.5 * float(spacing.mean())
-    phi = np.where(crop, -(inside - half), outside - half).astype(np.float32)
-    del outside, inside
+    phi = np.empty(crop.shape, dtype=np.float32)
+    distance = ndimage.distance_transform_edt(~crop, sampling=spacing)
+    np.subtract(distance, half, out=distance)
+    phi[...] = distance
+    del distance
+    distance = ndimage.distance_transform_edt(crop, sampling=spacing)
+    np.subtract(distance, half, out=distance)
+    np.negative(distance, out=distance)
+    np.copyto(phi, distance, casting="same_kind", where=crop)
+    del distance
     if smoothing > 0:
         phi = ndimage.gaussian_filter(phi, sigma=smoothing / spacing, mode="nearest")
-    return phi, offset
+    return phi, lower + 0.5 * (factors - 1), factors.astype(np.float64)
+
+
+def _others(axis: int) -> tuple[int, int]:
+    return tuple(a for a in range(3) if a != axis)
 
 
 class _Field:
     """Trilinear phi and its gradient at points in B."""
 
-    def __init__(self, volume: LabelVolume, phi: np.ndarray, offset: np.ndarray):
+    def __init__(
+        self,
+        volume: LabelVolume,
+        phi: np.ndarray,
+        shift: np.ndarray,
+        scale: np.ndarray,
+    ):
         self._volume = volume
         self._phi = phi
-        self._offset = offset.astype(np.float64)
+        self._shift = np.asarray(shift, dtype=np.float64)
+        self._scale = np.asarray(scale, dtype=np.float64)
         self._grad = [np.gradient(phi, axis=a) for a in range(3)]
-        # d ijk / d p_B, to turn index-space gradients into B gradients.
-        self._inv = np.linalg.inv(volume.affine[:3, :3])
+        # d I / d p_B (phi's index per metre), to turn index-space gradients into B
+        # gradients.
+        self._inv = np.linalg.inv(volume.affine[:3, :3]) / self._scale[:, None]
 
     def _coords(self, p_B: np.ndarray) -> np.ndarray:
-        return (self._volume.B_to_voxel(p_B) - self._offset).T
+        return ((self._volume.B_to_voxel(p_B) - self._shift) / self._scale).T
 
     def value(self, p_B: np.ndarray) -> np.ndarray:
         return ndimage.map_coordinates(
@@ -239,12 +291,12 @@ def build_tet_mesh(volume: LabelVolume, config: PhantomMeshConfig) -> TetMesh:
         TetMesh with positive-volume tets and outward boundary triangles.
     """
     h = float(config.voxel_size)
-    phi, offset = _signed_distance(volume, config.surface_smoothing)
-    field = _Field(volume, phi, offset)
+    phi, shift, scale = _signed_distance(volume, config.surface_smoothing)
+    field = _Field(volume, phi, shift, scale)
 
     # Coarse cube grid over the body's bounds in B.
-    lower_vox = offset.astype(float)
-    upper_vox = offset + np.array(phi.shape) - 1.0
+    lower_vox = shift
+    upper_vox = shift + scale * (np.array(phi.shape) - 1.0)
     corners = np.array(
         [[a, b, c] for a in (0, 1) for b in (0, 1) for c in (0, 1)], dtype=float
     )

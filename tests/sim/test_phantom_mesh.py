@@ -147,3 +147,63 @@ def test_empty_body_mask_is_an_error(elliptic_volume):
 def test_bad_voxel_size_names_the_field():
     with pytest.raises(ValueError, match="voxel_size"):
         PhantomMeshConfig(voxel_size=0.5)
+
+
+def test_pool_factors_bring_fine_grids_to_the_working_spacing():
+    from sono_drake.sim.phantom_mesh import pool_factors
+
+    assert pool_factors(np.array([0.0015, 0.003, 0.005])).tolist() == [1, 1, 1]
+    assert pool_factors(np.array([0.00075, 0.0008, 0.0012])).tolist() == [2, 2, 1]
+    assert pool_factors(np.array([0.0005, 0.0007, 0.0025])).tolist() == [3, 2, 1]
+
+
+def _upsampled(volume: LabelVolume, factor: int) -> LabelVolume:
+    """The same body on a grid ``factor`` times finer (each voxel repeated)."""
+    body = volume.body
+    for axis in range(3):
+        body = np.repeat(body, factor, axis=axis)
+    spacing = volume.spacing / factor
+    affine = np.diag([*spacing, 1.0])
+    # Fine voxel centres around each coarse centre, symmetrically.
+    affine[:3, 3] = volume.affine[:3, 3] - 0.5 * (volume.spacing - spacing)
+    return LabelVolume(
+        labels=np.zeros(body.shape, dtype=np.uint8),
+        affine=affine,
+        node_names=volume.node_names,
+        body=body,
+        meta={"source": "test:upsampled"},
+    )
+
+
+def test_a_fine_label_map_is_pooled_and_meshes_the_body_of_its_coarse_source():
+    # A 0.75-mm copy of a 1.5-mm mask: its signed distance is computed on the
+    # 1.5-mm grid (an eighth of the voxels: memory follows the body's size), and
+    # the phantom is the coarse source's.
+    from sono_drake.sim.phantom_mesh import _signed_distance
+
+    from .conftest import elliptic_cylinder_volume
+
+    coarse = elliptic_cylinder_volume(spacing=0.0015)
+    fine = _upsampled(coarse, 2)
+    phi_coarse, shift_coarse, scale_coarse = _signed_distance(coarse, 0.003)
+    phi_fine, shift_fine, scale_fine = _signed_distance(fine, 0.003)
+    assert scale_coarse.tolist() == [1, 1, 1] and scale_fine.tolist() == [2, 2, 2]
+    assert phi_fine.shape == phi_coarse.shape
+    np.testing.assert_allclose(phi_fine, phi_coarse, atol=1e-7)
+    a, b = build_tet_mesh(coarse, CONFIG), build_tet_mesh(fine, CONFIG)
+    assert np.array_equal(a.tetrahedra, b.tetrahedra)
+    np.testing.assert_allclose(b.vertices, a.vertices, atol=1e-6)
+
+
+def test_a_fine_label_maps_skin_still_lies_on_the_ellipse():
+    from .conftest import elliptic_cylinder_volume
+
+    mesh = build_tet_mesh(elliptic_cylinder_volume(spacing=0.00075), CONFIG)
+    skin = mesh.vertices[mesh.surface_vertex_indices()]
+    side = skin[np.abs(skin[:, 2]) < ELLIPSE_LENGTH / 2 - 0.012]
+    x, y = side[:, 0], side[:, 1]
+    r = np.sqrt((x / ELLIPSE_A) ** 2 + (y / ELLIPSE_B) ** 2)
+    grad = np.hypot(x / ELLIPSE_A**2, y / ELLIPSE_B**2) / r
+    distance = np.abs(r - 1.0) / grad
+    assert np.percentile(distance, 95) < 0.0015
+    assert distance.max() < 0.004
