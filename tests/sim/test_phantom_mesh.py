@@ -35,7 +35,8 @@ def test_mesh_volume_matches_the_elliptic_cylinder(mesh):
     assert mesh.tet_volumes().sum() == pytest.approx(expected, rel=0.04)
 
 
-def test_side_skin_lies_on_the_ellipse(mesh):
+def _side_skin_distances(mesh) -> np.ndarray:
+    """Distances (m) of the side skin's vertices to the analytic ellipse."""
     skin = mesh.vertices[mesh.surface_vertex_indices()]
     side = skin[np.abs(skin[:, 2]) < ELLIPSE_LENGTH / 2 - 0.012]
     assert len(side) > 50
@@ -43,7 +44,11 @@ def test_side_skin_lies_on_the_ellipse(mesh):
     x, y = side[:, 0], side[:, 1]
     r = np.sqrt((x / ELLIPSE_A) ** 2 + (y / ELLIPSE_B) ** 2)
     grad = np.hypot(x / ELLIPSE_A**2, y / ELLIPSE_B**2) / r
-    distance = np.abs(r - 1.0) / grad
+    return np.abs(r - 1.0) / grad
+
+
+def test_side_skin_lies_on_the_ellipse(mesh):
+    distance = _side_skin_distances(mesh)
     assert np.percentile(distance, 95) < 0.0015
     assert distance.max() < 0.004
 
@@ -199,11 +204,6 @@ def test_a_fine_label_maps_skin_still_lies_on_the_ellipse():
     from .conftest import elliptic_cylinder_volume
 
     mesh = build_tet_mesh(elliptic_cylinder_volume(spacing=0.00075), CONFIG)
-    skin = mesh.vertices[mesh.surface_vertex_indices()]
-    side = skin[np.abs(skin[:, 2]) < ELLIPSE_LENGTH / 2 - 0.012]
-    x, y = side[:, 0], side[:, 1]
-    r = np.sqrt((x / ELLIPSE_A) ** 2 + (y / ELLIPSE_B) ** 2)
-    grad = np.hypot(x / ELLIPSE_A**2, y / ELLIPSE_B**2) / r
-    distance = np.abs(r - 1.0) / grad
+    distance = _side_skin_distances(mesh)
     assert np.percentile(distance, 95) < 0.0015
     assert distance.max() < 0.004
