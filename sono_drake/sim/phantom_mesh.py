@@ -158,12 +158,9 @@ def _signed_distance(volume: LabelVolume, smoothing: float):
     spacing = volume.spacing * factors
     # Crop to the body with a margin of a few voxels (the EDT is the costly part);
     # its extent a whole number of pooled voxels.
-    lower = np.array(
-        [np.flatnonzero(np.any(body, axis=_others(a)))[0] for a in range(3)]
-    )
-    last = np.array(
-        [np.flatnonzero(np.any(body, axis=_others(a)))[-1] for a in range(3)]
-    )
+    occupied = [np.flatnonzero(np.any(body, axis=_others(a))) for a in range(3)]
+    lower = np.array([index[0] for index in occupied])
+    last = np.array([index[-1] for index in occupied])
     pad = factors * (4 + int(np.ceil(3 * smoothing / spacing.min())))
     lower = lower - pad
     upper = lower + factors * -(-(last + pad + 1 - lower) // factors)
