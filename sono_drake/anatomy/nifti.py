@@ -16,12 +16,21 @@ The body (skin) mask, in order of preference:
    a body-mask file given explicitly (``body=``);
 2. the CT image, when given (on the label map's grid, or on a larger grid with the
    same axes and spacing that holds it, e.g. more slices): voxels above -500 HU,
-   the largest connected component, holes filled slice by slice (axial) and in 3-D;
+   the largest connected component, holes filled slice by slice (axial);
 3. otherwise the filled hull of all labelled tissue: every non-zero label (nodes and
    non-node classes alike, e.g. CADS subcutaneous tissue), closed with a 3-voxel
-   structuring element, holes filled axially and in 3-D.  With maps that label the
-   subcutaneous layer (CADS, the synthetic cohort) this is the skin; with organ-only
-   maps it under-estimates the body and a CT or body mask should be given.
+   structuring element twice (a 5-voxel box), holes filled axially.  With maps that
+   label the subcutaneous layer (CADS, the synthetic cohort) this is the skin; with
+   organ-only maps it under-estimates the body and a CT or body mask should be given.
+
+Filling every axial slice's holes leaves none in 3-D: a background voxel left
+unfilled is connected within its slice to the slice's edge, which lies on the
+volume's border, so a 3-D fill after it changes nothing and is not run.
+
+A load peaks at about 5 bytes per voxel, the file's own array included
+(scripts/bench_label_load.py): ids keep their on-disk integer type (uint8 for
+TotalSegmentator and CADS files, not int32), and the ids present and the node
+labels are found slab by slab.
 """
 
 from __future__ import annotations
@@ -75,9 +84,30 @@ def _read_canonical(path: Path):
     return data, np.asarray(canonical.affine, dtype=np.float64), orientation
 
 
+# Voxels per slab of the slab-wise passes over a label array (8 M: 64 MB of index
+# temporaries at most).
+SLAB_VOXELS = 1 << 23
+
+
+# Ids up to this value index their lookup tables directly; a map with larger ids
+# (sparse ids, e.g. 10^6) is indexed by each id's rank among the ids present, so no
+# table grows with the largest id.
+MAX_TABLE_ID = (1 << 16) - 1
+
+
+def _slabs(shape: tuple) -> tuple[range, int]:
+    """(start rows along axis 0, rows per slab) of slabs of <= SLAB_VOXELS voxels."""
+    rows = max(1, SLAB_VOXELS // max(1, int(np.prod(shape[1:]))))
+    return range(0, shape[0], rows), rows
+
+
 def _as_integer_labels(data: np.ndarray, path: Path) -> np.ndarray:
-    if np.issubdtype(data.dtype, np.integer) or data.dtype == bool:
-        return data.astype(np.int32, copy=False)
+    """Integer ids of a label array: integer data as it is (no copy), bool as
+    uint8, float data rounded into the smallest type that holds it."""
+    if data.dtype == bool:
+        return data.view(np.uint8)
+    if np.issubdtype(data.dtype, np.integer):
+        return data
     if not np.all(np.isfinite(data)):
         raise AnatomyInputError(f"{path}: labels contain NaN or inf")
     rounded = np.rint(data)
@@ -87,15 +117,66 @@ def _as_integer_labels(data: np.ndarray, path: Path) -> np.ndarray:
         raise AnatomyInputError(
             f"{path}: float labels (e.g. {example:g}); a label map holds integer ids"
         )
-    return rounded.astype(np.int32)
+    low, high = (float(rounded.min()), float(rounded.max())) if rounded.size else (0, 0)
+    for dtype in (np.uint8, np.uint16, np.int32):
+        info = np.iinfo(dtype)
+        if info.min <= low and high <= info.max:
+            return rounded.astype(dtype)
+    raise AnatomyInputError(f"{path}: label ids beyond the int32 range")
 
 
-def _fill_axial_and_3d(mask: np.ndarray) -> np.ndarray:
+def present_ids(ids: np.ndarray) -> np.ndarray:
+    """Sorted distinct values of an integer array (``np.unique``), slab by slab:
+    temporaries of one slab, not a sorted copy of the whole array."""
+    starts, rows = _slabs(ids.shape)
+    found = [np.unique(ids[start : start + rows]) for start in starts]
+    return np.unique(np.concatenate(found)) if found else np.zeros(0, ids.dtype)
+
+
+def _take_slabs(table: np.ndarray, index: np.ndarray) -> np.ndarray:
+    """``table[index]`` slab by slab (a wide id type's index temporaries stay
+    small)."""
+    out = np.empty(index.shape, dtype=table.dtype)
+    starts, rows = _slabs(index.shape)
+    for start in starts:
+        np.take(table, index[start : start + rows], out=out[start : start + rows])
+    return out
+
+
+def _id_tables(
+    ids: np.ndarray, present: np.ndarray, mapping: LabelMap
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(index, node table, body table): ``node_table[index]`` is the node label of
+    every voxel and ``body_table[index]`` whether its id is a body id.  The index
+    is ``ids`` itself, or for ids above MAX_TABLE_ID each id's rank in
+    ``present`` (computed slab by slab)."""
+    max_id = int(present.max())
+    if max_id <= MAX_TABLE_ID:
+        table = mapping.lookup_table(max_id)
+        body_table = np.zeros(len(table), dtype=bool)
+        body_table[list(mapping.body_ids)] = True
+        return ids, table, body_table
+    rank_type = np.uint16 if len(present) <= 1 << 16 else np.int64
+    index = np.empty(ids.shape, dtype=rank_type)
+    starts, rows = _slabs(ids.shape)
+    for start in starts:
+        index[start : start + rows] = np.searchsorted(
+            present, ids[start : start + rows]
+        )
+    own = mapping.lookup_table(0)  # sized by the map's own largest id
+    known = present < len(own)
+    table = np.where(known, own[np.where(known, present, 0)], 0).astype(np.uint8)
+    return index, table, np.isin(present, list(mapping.body_ids))
+
+
+def _fill_axial(mask: np.ndarray) -> np.ndarray:
+    """Holes of every axial slice filled (see the module docstring: no 3-D holes
+    remain after it)."""
     filled = mask.copy()
     for k in range(mask.shape[2]):
         if filled[:, :, k].any():
             filled[:, :, k] = ndimage.binary_fill_holes(filled[:, :, k])
-    return ndimage.binary_fill_holes(filled)
+    return filled
 
 
 def body_from_ct(ct_hu: np.ndarray, threshold_hu: float = -500.0) -> np.ndarray:
@@ -107,17 +188,24 @@ def body_from_ct(ct_hu: np.ndarray, threshold_hu: float = -500.0) -> np.ndarray:
     sizes = np.bincount(components.reshape(-1))
     sizes[0] = 0
     mask = components == int(np.argmax(sizes))
-    return _fill_axial_and_3d(mask)
+    return _fill_axial(mask)
 
 
 def body_from_labels(any_label: np.ndarray) -> np.ndarray:
     """Filled hull of all labelled tissue (see module docstring, rule 3)."""
     if not any_label.any():
         return any_label.copy()
-    closed = ndimage.binary_closing(
-        any_label, structure=np.ones((3, 3, 3)), iterations=2
+    # binary_closing with a 3x3x3 box, twice, is a closing with a 5-voxel box: a
+    # separable maximum then minimum filter (zero outside the volume, as
+    # binary_closing's border), the same mask in a fifth of the time.
+    closed = ndimage.minimum_filter(
+        ndimage.maximum_filter(any_label, size=5, mode="constant", cval=0),
+        size=5,
+        mode="constant",
+        cval=0,
     )
-    return _fill_axial_and_3d(closed | any_label)
+    closed |= any_label
+    return _fill_axial(closed)
 
 
 def _volume(
@@ -223,7 +311,7 @@ def load_label_volume(
         raise AnatomyInputError(f"{path}: empty volume (no labels)")
     if ids.min() < 0:
         raise AnatomyInputError(f"{path}: negative label ids")
-    present = np.unique(ids)
+    present = present_ids(ids)
     mapping = (
         detect_label_map(present) if label_map == "auto" else load_label_map(label_map)
     )
@@ -233,10 +321,11 @@ def load_label_volume(
             f"{path}: none of its ids ({_id_summary(present)}) matches a node of the "
             f"{mapping.name} label map"
         )
-    table = mapping.lookup_table(int(present.max()))
-    labels = table[ids]
-    if mapping.body_ids and np.isin(ids, mapping.body_ids).any():
-        body = np.isin(ids, mapping.body_ids) | (labels > 0)
+    index, table, body_table = _id_tables(ids, present, mapping)
+    labels = _take_slabs(table, index)
+    if set(mapping.body_ids) & set(present.tolist()):
+        body = _take_slabs(body_table, index)
+        body |= labels > 0
         body_source = "body labels"
     elif body is not None:
         body = _load_body_mask(body, ids.shape, affine_mm) | (labels > 0)

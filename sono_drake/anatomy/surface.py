@@ -490,6 +490,28 @@ def cut_planes_of(volume: LabelVolume) -> np.ndarray:
     return np.array(rows, float).reshape(-1, 4)
 
 
+# Voxels per block of the in-place blur's passes.
+_BLUR_BLOCK_VOXELS = 1 << 22
+
+
+def _gaussian_in_place(field: np.ndarray, sigma: np.ndarray) -> None:
+    """``ndimage.gaussian_filter(field, sigma)`` written back into ``field``
+    (float32, 3-D), without a second volume: the same 1-D passes along axes 0, 1,
+    2 in turn (reflecting edges, truncated at 4 sigma), each pass over blocks cut
+    along another axis, whose lines it does not mix.  Bit-identical to
+    ``gaussian_filter``, which keeps the input and its output both."""
+    for axis, axis_sigma in enumerate(sigma):
+        if axis_sigma <= 1e-15:  # gaussian_filter skips such axes too
+            continue
+        across = (axis + 1) % 3
+        rows = max(1, _BLUR_BLOCK_VOXELS * field.shape[across] // field.size)
+        for start in range(0, field.shape[across], rows):
+            index = [slice(None)] * 3
+            index[across] = slice(start, start + rows)
+            block = field[tuple(index)]
+            block[...] = ndimage.gaussian_filter1d(block, float(axis_sigma), axis)
+
+
 def _skin_mesh(volume: LabelVolume, settings: SurfaceSettings):
     import trimesh
     from skimage.measure import marching_cubes
@@ -497,8 +519,11 @@ def _skin_mesh(volume: LabelVolume, settings: SurfaceSettings):
     sigma = settings.smoothing_mm * 1e-3 / volume.spacing
     # Pad beyond the blur's reach so the level set closes where the scan is cut.
     pad = int(np.ceil(3 * sigma.max())) + 2
-    body = np.pad(volume.body.astype(np.float32), pad)
-    smooth = ndimage.gaussian_filter(body, sigma) if settings.smoothing_mm > 0 else body
+    # One float32 volume, padded, blurred in place (4 bytes per voxel, not 12).
+    smooth = np.zeros(tuple(n + 2 * pad for n in volume.shape), dtype=np.float32)
+    smooth[tuple(slice(pad, pad + n) for n in volume.shape)] = volume.body
+    if settings.smoothing_mm > 0:
+        _gaussian_in_place(smooth, sigma)
     verts, faces, _, _ = marching_cubes(
         smooth, level=0.5, step_size=settings.step_voxels, allow_degenerate=False
     )

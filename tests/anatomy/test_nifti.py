@@ -2,13 +2,20 @@
 
 from __future__ import annotations
 
+import tracemalloc
+from pathlib import Path
+
 import nibabel as nib
 import numpy as np
 import pytest
+from scipy import ndimage
 
+from sono_drake.anatomy import nifti
 from sono_drake.anatomy.nifti import (
     AnatomyInputError,
+    body_from_labels,
     load_label_volume,
+    present_ids,
     save_label_map,
 )
 from sono_drake.cli import main
@@ -130,3 +137,107 @@ def test_bad_input_gives_one_clear_line(tmp_path, capsys, case):
 def test_loader_raises_typed_error(tmp_path):
     with pytest.raises(AnatomyInputError):
         load_label_volume(tmp_path / "absent.nii.gz")
+
+
+def _reference_hull(any_label: np.ndarray) -> np.ndarray:
+    """The documented body-hull rule, written with scipy's binary operators: a
+    closing with a 3x3x3 box twice, holes filled per axial slice and in 3-D."""
+    closed = ndimage.binary_closing(
+        any_label, structure=np.ones((3, 3, 3)), iterations=2
+    )
+    filled = closed | any_label
+    for k in range(filled.shape[2]):
+        filled[:, :, k] = ndimage.binary_fill_holes(filled[:, :, k])
+    return ndimage.binary_fill_holes(filled)
+
+
+def test_the_body_hull_is_the_documented_closing_and_fill():
+    rng = np.random.default_rng(5)
+    grid = np.indices((30, 26, 22)).transpose(1, 2, 3, 0) - np.array([15, 13, 11])
+    radius = np.linalg.norm(grid, axis=-1)
+    shell = (radius > 7) & (radius < 9.5)  # a hollow ball: a 3-D cavity
+    shell[15, :, :] &= radius[15] > 8.5  # thinner in one plane
+    shell[:, 13, 14:] = False  # a slit through the shell
+    cut = np.zeros((30, 26, 22), bool)
+    cut[3:27, 2:24, :] = True  # reaches both axial ends: a scan cut there
+    cut[8:20, 8:16, 5:9] = False  # an enclosed pocket
+    masks = [shell, cut, rng.random((30, 26, 22)) < 0.05]
+    masks += [rng.random((30, 26, 22)) < 0.3, np.zeros((30, 26, 22), bool)]
+    for mask in masks:
+        assert np.array_equal(body_from_labels(mask), _reference_hull(mask))
+
+
+def test_the_ct_body_is_the_largest_component_with_its_holes_filled():
+    rng = np.random.default_rng(7)
+    ct = np.full((28, 24, 20), -1000.0, dtype=np.float32)
+    ct[4:24, 3:21, :] = 40.0  # the body, cut at both axial ends
+    ct[10:16, 11:16, 6:12] = -900.0  # air inside (bowel gas): a hole
+    ct[9:13, 0:9, :] = -950.0  # a groove open to the outside: not a hole
+    ct[0:2, 0:2, 0:2] = 300.0  # a table fragment: a smaller component
+    ct += rng.normal(0.0, 20.0, ct.shape).astype(np.float32)
+    mask = ct > -500.0
+    components, _ = ndimage.label(mask)
+    largest = components == np.argmax(np.bincount(components.ravel())[1:]) + 1
+    filled = largest.copy()
+    for k in range(filled.shape[2]):
+        filled[:, :, k] = ndimage.binary_fill_holes(filled[:, :, k])
+    reference = ndimage.binary_fill_holes(filled)
+    body = nifti.body_from_ct(ct)
+    assert np.array_equal(body, reference)
+    assert body[12, 13, 8] and not body[10, 6, 8] and not body[0, 0, 0]
+
+
+def test_ids_present_are_found_slab_by_slab(monkeypatch):
+    rng = np.random.default_rng(6)
+    monkeypatch.setattr(nifti, "SLAB_VOXELS", 37)  # slabs of one row of 5 x 7
+    for dtype in (np.uint8, np.int16, np.uint32):
+        ids = rng.choice(np.array([0, 3, 9, 250], dtype), size=(11, 5, 7))
+        assert np.array_equal(present_ids(ids), np.unique(ids))
+
+
+@pytest.mark.parametrize("dtype", [np.int16, np.uint16, np.int32, np.uint32])
+def test_wide_and_sparse_ids_give_the_uint8_maps_volume(tmp_path, dtype):
+    """The same map stored with a wider id type, or with a non-node tissue id far
+    above the node ids (4 * 10^9 in uint32: no table as long as the largest id)."""
+    ids = _hand_map()
+    ids[2:38, 1:29, 0:20][ids[2:38, 1:29, 0:20] == 0] = 158  # tissue reaching the skin
+    save_label_map(tmp_path / "u8.nii.gz", ids, _ras_affine())
+    reference = load_label_volume(tmp_path / "u8.nii.gz", "cads")
+    wide = ids.astype(dtype)
+    if dtype == np.uint32:
+        wide[ids == 158] = 4_000_000_000
+    elif dtype == np.int32:
+        wide[ids == 158] = 70_000  # above the direct-table bound
+    save_label_map(tmp_path / "wide.nii.gz", wide, _ras_affine(), dtype=dtype)
+    tracemalloc.start()
+    try:
+        volume = load_label_volume(tmp_path / "wide.nii.gz", "cads")
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    # 24,000 voxels: a few MB, not a table indexed by the largest id (4 GB).
+    assert peak < 50e6
+    assert volume.labels.dtype == np.uint8
+    assert np.array_equal(volume.labels, reference.labels)
+    assert np.array_equal(volume.body, reference.body)
+    # Independently: the liver box of _hand_map, and a body bigger than the nodes.
+    assert volume.node_voxel_counts()["liver"] == 1000
+    assert volume.body.sum() > (volume.labels > 0).sum()
+
+
+def test_body_ids_of_a_label_map_mark_the_body(tmp_path):
+    text = (Path(nifti.__file__).parent / "label_maps" / "cads.yaml").read_text()
+    yaml_path = tmp_path / "with_body.yaml"
+    yaml_path.write_text(
+        text.replace("name: cads", "name: with_body").replace(
+            "body: {ids: [], classes: [body]}", "body: {ids: [200], classes: [body]}"
+        )
+    )
+    ids = _hand_map()
+    ids[1:39, 1:29, 1:19][ids[1:39, 1:29, 1:19] == 0] = 200
+    save_label_map(tmp_path / "labels.nii.gz", ids, _ras_affine())
+    volume = load_label_volume(tmp_path / "labels.nii.gz", str(yaml_path))
+    assert volume.meta["body_source"] == "body labels"
+    # The body is exactly the body-id voxels plus the node voxels.
+    assert np.array_equal(volume.body, ids > 0)
+    assert volume.node_voxel_counts()["liver"] == 1000

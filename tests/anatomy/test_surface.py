@@ -151,3 +151,18 @@ def test_the_mask_centroid_is_the_mean_voxel_index_without_listing_the_voxels():
     assert _mask_centroid_ijk(mask).tolist() == [2.0, 3.0, 4.0]
     with pytest.raises(ValueError, match="empty"):
         _mask_centroid_ijk(np.zeros((3, 3, 3), bool))
+
+
+def test_the_in_place_blur_is_scipys_gaussian_filter(monkeypatch):
+    from scipy import ndimage
+
+    from sono_drake.anatomy import surface
+
+    rng = np.random.default_rng(4)
+    field = (rng.random((23, 17, 31)) < 0.4).astype(np.float32)
+    # Blocks of a few lines, so every pass is cut into many blocks.
+    monkeypatch.setattr(surface, "_BLUR_BLOCK_VOXELS", 50)
+    for sigma in ((2.0, 1.0, 3.5), (1.5, 0.0, 0.7), (0.0, 0.0, 2.0)):
+        blurred = field.copy()
+        surface._gaussian_in_place(blurred, np.array(sigma))
+        assert np.array_equal(blurred, ndimage.gaussian_filter(field, sigma))
