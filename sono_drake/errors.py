@@ -16,3 +16,9 @@ class SonoDrakeError(Exception):
 
 class OutputPathError(SonoDrakeError):
     """An output folder that cannot be used (a file, under a file, not writable)."""
+
+
+class SetupError(SonoDrakeError, ValueError):
+    """A scenario that cannot be set up as given: a start out of the arm's reach, a
+    scan waypoint off the body, a probe direction along the skin normal.  Also a
+    ValueError, as these were before they had a type of their own."""

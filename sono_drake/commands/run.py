@@ -45,6 +45,8 @@ from sono_drake.atomic import prepare_output_dir
 from sono_drake.cli import UserError
 
 DEFAULT_SCENARIO = "default"
+# The longest --duration (s), as the scenario's simulation_duration.
+MAX_DURATION_S = 3600.0
 
 
 def default_scenario_file() -> Path:
@@ -75,7 +77,8 @@ def add_scenario_arguments(parser: argparse.ArgumentParser) -> None:
         "--scenario_text",
         dest="scenario_text",
         default=None,
-        help="YAML merged over the named scenario, e.g. '{random_seed: 3}'",
+        help="YAML merged over the named scenario, e.g. '{random_seed: 3}'; "
+        "relative paths in it are taken from the current folder",
     )
 
 
@@ -114,18 +117,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
-    if args.duration is not None and not args.duration > 0:
-        raise UserError(f"--duration must be > 0 s, got {args.duration}")
+    if args.duration is not None and not 0 < args.duration <= MAX_DURATION_S:
+        raise UserError(
+            f"--duration must lie in (0, {MAX_DURATION_S:g}] s, got {args.duration}"
+        )
     scenario_file = args.scenario_file or default_scenario_file()
-    out = prepare_output_dir(
-        args.out or Path("out") / args.scenario_name, what="--out folder"
-    )
     from sono_drake.sim.scenario import load_scenario
 
+    # The scenario first: a typo in its name or fields leaves no empty folder.
     try:
         scenario = load_scenario(scenario_file, args.scenario_name, args.scenario_text)
     except (FileNotFoundError, ValueError) as error:
         raise UserError(str(error)) from None
+    out = prepare_output_dir(
+        args.out or Path("out") / args.scenario_name, what="--out folder"
+    )
     if scenario.navigation.enabled:
         return _run_navigation(args, scenario, out)
     return _run_scan(args, scenario, out)
@@ -134,19 +140,18 @@ def main(args: argparse.Namespace) -> int:
 def _run_navigation(args, scenario, out: Path) -> int:
     from sono_drake.sim.navigation import run_navigation
 
-    try:
-        summary = run_navigation(
-            scenario,
-            out,
-            name=args.scenario_name,
-            duration=args.duration,
-            cache_dir=args.cache_dir,
-            progress=True,
-            replay=not args.no_replay and scenario.write_replay,
-            diagram_svg=args.diagram_svg,
-        )
-    except ValueError as error:  # an unreachable start, a bad patient
-        raise UserError(str(error)) from None
+    # A start out of reach, a patient without the target: SonoDrakeError
+    # subclasses (SetupError, PatientSetupError), printed on one line by the CLI.
+    summary = run_navigation(
+        scenario,
+        out,
+        name=args.scenario_name,
+        duration=args.duration,
+        cache_dir=args.cache_dir,
+        progress=True,
+        replay=not args.no_replay and scenario.write_replay,
+        diagram_svg=args.diagram_svg,
+    )
     print("\n".join(navigation_lines(summary, out)), file=sys.stdout)
     return 0
 

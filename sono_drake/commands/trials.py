@@ -79,7 +79,6 @@ def main(args: argparse.Namespace) -> int:
     from sono_drake.sim.scenario import load_scenario
     from sono_drake.sim.trials import run_trials
 
-    out = prepare_output_dir(args.out, what="--out folder")
     try:
         base = load_scenario(
             args.scenario_file or default_scenario_file(),
@@ -88,6 +87,8 @@ def main(args: argparse.Namespace) -> int:
         )
     except (FileNotFoundError, ValueError) as error:
         raise UserError(str(error)) from None
+    # After the scenario: a typo in it leaves no empty folder.
+    out = prepare_output_dir(args.out, what="--out folder")
     result = run_trials(
         base,
         out,

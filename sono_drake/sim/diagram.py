@@ -53,6 +53,7 @@ from pydrake.systems.primitives import LogVectorOutput, RandomSource, VectorLogS
 
 from sono_drake.anatomy.label_volume import LabelVolume
 from sono_drake.control.hybrid_force_position import RobotLimits
+from sono_drake.errors import SetupError
 from sono_drake.sim.probe_ik import solve_probe_ik
 from sono_drake.sim.scan_path import ScanPath, make_scan_path
 from sono_drake.sim.scenario import Scenario
@@ -579,7 +580,7 @@ def _reachable_start(controlled: ControlledStation, scenario: Scenario, setup):
         if reachable == wanted:
             return np.asarray(X_BP), q
         reachable += 1
-    raise ValueError(
+    raise SetupError(
         f"only {reachable} of {len(setup.start_candidates)} start candidates are in "
         f"the arm's reach with room to move; navigation.start_index {wanted} is "
         "out of range" + (f" ({error})" if error else "")

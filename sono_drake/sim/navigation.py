@@ -16,13 +16,14 @@ run`` for a navigation scenario:
    (redrawn from log.mcap), replay.html and, last, summary.json.
 
 summary.json: outcome (goal_reached | no_goal | safety_stop | unfinished),
-success, executed actions, final position error (mm, to the nearest target-view
-position), contact force mean/max and the fraction of scanning time in the force
-band (target +- FORCE_BAND_N while the planner runs), planner wall latency median /
-max, the real-time factor with and without the planner's compute, safety events,
-and how near the arm came to its joint limits (``joints``: the share of the run
-with a joint in the controller's soft zone, which joints, each joint's least room;
-``joint_room``).
+success, executed actions, final position error (mm, from the probe's pose on the
+skin at the tick that ended the trial to the nearest target-view position;
+``final_pose_B``), contact force mean/max and the fraction of scanning time in
+the force band (target +- FORCE_BAND_N while the planner runs), planner wall
+latency median / max, the real-time factor with and without the planner's
+compute, safety events, and how near the arm came to its joint limits
+(``joints``: the share of the run with a joint in the controller's soft zone,
+which joints, each joint's least room; ``joint_room``).
 """
 
 from __future__ import annotations
@@ -292,11 +293,15 @@ def simulate_navigation(
     planner = handles.planner
     planner_context = planner.GetMyContextFromRoot(context)
 
+    # At least one log period after the end, so that the log (and the summary
+    # read from it) holds the tick that ended the trial.
+    hold = max(nav.hold_after_end, scenario.log_period)
+
     def monitor(root_context):
         state = planner.loop_state(planner_context)
         if (
             state.end_time is not None
-            and root_context.get_time() >= state.end_time + nav.hold_after_end - 1e-9
+            and root_context.get_time() >= state.end_time + hold - 1e-9
         ):
             return EventStatus.ReachedTermination(planner, "trial ended")
         return EventStatus.Succeeded()
@@ -383,24 +388,48 @@ def tick_sample_indices(trace_times: np.ndarray, tick_times) -> np.ndarray:
     return np.clip(index - 1, 0, max(len(trace_times) - 1, 0))
 
 
-def scan_path_mm(traces: NavigationTraces, handles, records, scene) -> float | None:
-    """The probe's face-centre path (mm) through its poses at the planner ticks,
-    from the trial's first tick (PLANNING) to the tick that ended it, each
-    projected onto the skin as the loop reads it (None before the trial started).
-    The 5-ms trace itself jitters under force control; a tick is one action."""
-    from sono_drake.evaluation.navigation import executed_path_length
-
-    times = []
+def tick_poses_B(traces: NavigationTraces, handles, records, scene):
+    """The probe's poses (n, 4, 4) in B at the planner ticks, from the trial's
+    first tick (PLANNING) to the tick that ended it, each projected onto the skin
+    as the loop reads it, and whether the last one ended the trial; (None, False)
+    before the trial started.  The 5-ms trace itself jitters under force control;
+    a tick is one action."""
+    times, ended = [], False
     for record in records:
         if record.mode in SCANNING_OR_ENDED:
             times.append(record.time_s)
             if record.mode not in ("planning", "executing"):
+                ended = True
                 break
     if not times or not len(traces.times):
-        return None
+        return None, False
     index = tick_sample_indices(traces.times, times)
     poses = np.stack([_probe_pose_B(handles, traces.state[i, :7]) for i in index])
-    return 1e3 * executed_path_length(scene.project(poses))
+    return scene.project(poses), ended
+
+
+def scan_path_mm(traces: NavigationTraces, handles, records, scene) -> float | None:
+    """The probe's face-centre path (mm) through ``tick_poses_B`` (None before the
+    trial started)."""
+    from sono_drake.evaluation.navigation import executed_path_length
+
+    poses, _ = tick_poses_B(traces, handles, records, scene)
+    return None if poses is None else 1e3 * executed_path_length(poses)
+
+
+def final_pose_B(traces: NavigationTraces, handles, records, scene):
+    """Where the trial ended, on the skin: the probe's pose at the tick that ended
+    it (the pose of the observed match for a success), projected onto the skin as
+    the loop reads it, so that the ~7 mm the phantom indents under the probe is
+    not counted as position error (the target views, d0 and the kinematic
+    evaluation's poses all lie on the skin).  An unfinished run: its last logged
+    pose, projected.  None with no samples."""
+    if not len(traces.times):
+        return None
+    poses, ended = tick_poses_B(traces, handles, records, scene)
+    if ended:
+        return poses[-1]
+    return scene.project(_probe_pose_B(handles, traces.state[-1, :7])[None])[0]
 
 
 def summarize_navigation(traces: NavigationTraces, handles, setup, scenario) -> dict:
@@ -426,8 +455,7 @@ def summarize_navigation(traces: NavigationTraces, handles, setup, scenario) -> 
     outcome = modes[-1] if modes else "unfinished"
     if outcome in ("approaching", "planning", "executing"):
         outcome = "unfinished"
-    # The final probe pose from the last logged joint angles.
-    X_BP_final = _probe_pose_B(handles, traces.state[-1, :7]) if len(t) else None
+    X_BP_final = final_pose_B(traces, handles, records, setup.patient.scene)
     latched = int(traces.status[-1, STATUS_INDEX["safety_events"]]) if len(t) else 0
     statuses = [r.status for r in records if r.planned]
     path_mm = scan_path_mm(traces, handles, records, setup.patient.scene)
@@ -647,6 +675,12 @@ def run_navigation(
 
     out_dir = prepare_output_dir(out_dir)
     (out_dir / "summary.json").unlink(missing_ok=True)
+    # An earlier run's replay must not pass for this run's (--no-replay).
+    (out_dir / "replay.html").unlink(missing_ok=True)
+    if diagram_svg:  # checked before the setup, not after the trial's minutes
+        folder = Path(diagram_svg).resolve().parent
+        if not folder.is_dir():
+            raise NavigationError(f"--diagram-svg: no folder {folder}")
 
     def say(message: str) -> None:
         if progress:
@@ -697,10 +731,17 @@ def write_diagram_svg(diagram, path) -> Path:
     dot_text = diagram.GetGraphvizString(max_depth=1)
     dot = shutil.which("dot")
     if dot is not None:
-        result = subprocess.run(
-            [dot, "-Tsvg"], input=dot_text, capture_output=True, text=True, timeout=60
-        )
-        if result.returncode == 0:
+        try:
+            result = subprocess.run(
+                [dot, "-Tsvg"],
+                input=dot_text,
+                capture_output=True,
+                text=True,
+                timeout=60,
+            )
+        except subprocess.TimeoutExpired:
+            result = None  # the .dot text below instead
+        if result is not None and result.returncode == 0:
             atomic_write_text(path, result.stdout)
             return path
     dot_path = path.with_suffix(".dot")

@@ -39,6 +39,7 @@ from scipy import ndimage
 
 from sono_drake.anatomy.label_volume import LabelVolume
 from sono_drake.atomic import atomic_write, atomic_write_json
+from sono_drake.errors import SetupError
 
 # Bump when the meshing algorithm changes, so cached meshes are rebuilt.
 MESH_FORMAT_VERSION = 2
@@ -153,7 +154,7 @@ def _signed_distance(volume: LabelVolume, smoothing: float):
     """
     body = volume.body
     if not body.any():
-        raise ValueError("the body mask is empty: no phantom can be built")
+        raise SetupError("the body mask is empty: no phantom can be built")
     factors = pool_factors(volume.spacing)
     spacing = volume.spacing * factors
     # Crop to the body with a margin of a few voxels (the EDT is the costly part);

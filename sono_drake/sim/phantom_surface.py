@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from sono_drake.errors import SetupError
 from sono_drake.sim.phantom_mesh import TetMesh
 
 
@@ -141,7 +142,7 @@ class PhantomSurface:
         origins = np.array([[x_B + dx, start_y, z_B + dz] for dx, dz in offsets])
         points, normals, hit = self.raycast_B(origins, np.array([0.0, -1.0, 0.0]))
         if not hit[0]:
-            raise ValueError(
+            raise SetupError(
                 f"no anterior skin above (x_B, z_B) = ({x_B:.3f}, {z_B:.3f}) m: the "
                 f"body spans x_B {self.lower_B[0]:.3f}..{self.upper_B[0]:.3f}, z_B "
                 f"{self.lower_B[2]:.3f}..{self.upper_B[2]:.3f}"
@@ -175,7 +176,7 @@ class PhantomSurface:
         direction_B = R_WB.T @ np.array([0.0, 0.0, -1.0])
         points, normals, hit = self.raycast_B(origins_B, direction_B)
         if not hit[0]:
-            raise ValueError(
+            raise SetupError(
                 f"no phantom surface below (x_W, y_W) = ({x_W:.3f}, {y_W:.3f}) m"
             )
         normal = normals[hit].mean(axis=0)
@@ -196,7 +197,7 @@ def probe_rotation(normal_out: np.ndarray, array_direction: np.ndarray) -> np.nd
     x = a - (a @ z) * z
     length = np.linalg.norm(x)
     if length < 1e-6 * max(np.linalg.norm(a), 1e-300):
-        raise ValueError(
+        raise SetupError(
             f"array direction {a.tolist()} is parallel to the skin normal; choose a "
             "direction along the skin"
         )

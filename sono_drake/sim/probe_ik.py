@@ -8,6 +8,7 @@ from pydrake.multibody.plant import MultibodyPlant
 from pydrake.multibody.tree import Frame, JacobianWrtVariable
 
 from sono_drake.control.hybrid_force_position import RobotLimits, rotation_log
+from sono_drake.errors import SetupError
 
 
 def solve_probe_ik(
@@ -55,7 +56,7 @@ def solve_probe_ik(
         dq += 0.1 * N @ (q_seed - q)
         q = np.clip(q + dq, lower, upper)
     if np.linalg.norm(error[3:]) > 1e-3 or np.linalg.norm(error[:3]) > 1e-2:
-        raise ValueError(
+        raise SetupError(
             "the start probe pose is out of the arm's reach: position error "
             f"{np.linalg.norm(error[3:]) * 1e3:.1f} mm, orientation error "
             f"{np.linalg.norm(error[:3]):.3f} rad at p_WP = "

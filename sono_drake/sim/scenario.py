@@ -28,7 +28,7 @@ from pathlib import Path
 
 from pydrake.common.yaml import yaml_dump, yaml_dump_typed, yaml_load, yaml_load_typed
 from pydrake.multibody.plant import MultibodyPlantConfig
-from pydrake.systems.analysis import SimulatorConfig
+from pydrake.systems.analysis import GetIntegrationSchemes, SimulatorConfig
 
 from sono_drake.control.hybrid_force_position import HybridForcePositionConfig
 from sono_drake.planning.prior_bank import PRIORS
@@ -111,12 +111,42 @@ def check_plant_config(
         )
 
 
+# The largest navigation.start_index: each index draws 3 (n + 1) + 8 free starts
+# and may try every one of them for the arm's reach.
+MAX_START_INDEX = 999
+
+
+def _check_simulator_config(config) -> None:
+    """A SimulatorConfig Drake will accept (it raises a RuntimeError otherwise, only
+    once the simulator is built, after the phantom has been meshed)."""
+    schemes = GetIntegrationSchemes()
+    if config.integration_scheme not in schemes:
+        raise ValueError(
+            f"simulator_config.integration_scheme must be one of {', '.join(schemes)}"
+            f", got {config.integration_scheme!r}"
+        )
+    if not (config.max_step_size > 0 and math.isfinite(config.max_step_size)):
+        raise ValueError(
+            f"simulator_config.max_step_size must be > 0, got {config.max_step_size}"
+        )
+    if not config.accuracy > 0:
+        raise ValueError(
+            f"simulator_config.accuracy must be > 0, got {config.accuracy}"
+        )
+    if not config.target_realtime_rate >= 0:
+        raise ValueError(
+            "simulator_config.target_realtime_rate must be >= 0, got "
+            f"{config.target_realtime_rate}"
+        )
+
+
 @dataclass
 class PatientConfig:
     """Which label map the phantom is made from."""
 
     # A NIfTI label map (file or per-class folder); empty = the synthetic patient
-    # below.  Relative paths are taken from the scenario file's folder.
+    # below.  Relative paths are taken from the scenario file's folder (from the
+    # current folder when given in --scenario_text).
     label_file: str = ""
     # Label-map name for label_file's ids ('auto', 'cads', 'totalsegmentator', or a
     # YAML path).
@@ -127,8 +157,10 @@ class PatientConfig:
     spacing_mm: float = 1.5
 
     def __post_init__(self) -> None:
-        if self.index < 0:
-            raise ValueError(f"index must be >= 0, got {self.index}")
+        if self.index < 0 or self.seed < 0:
+            raise ValueError(
+                f"seed and index must be >= 0, got seed {self.seed}, index {self.index}"
+            )
         if not (0.75 <= self.spacing_mm <= 5.0):
             raise ValueError(f"spacing_mm must lie in [0.75, 5], got {self.spacing_mm}")
 
@@ -289,6 +321,8 @@ class ScanPathConfig:
         _check_range(self, "end_dwell", 0.0, 600.0)
         _check_range(self, "hover_height", 0.0, 0.1)
         _check_list(self, "array_direction", 3)
+        if not any(self.array_direction):
+            raise ValueError("array_direction must not be zero, got [0, 0, 0]")
         _check_range(self, "tilt_deg", -85.0, 85.0)
         _check_range(self, "normal_smoothing_radius", 0.0, 0.05)
         last_t = -math.inf
@@ -316,7 +350,8 @@ class NavigationConfig:
     # Target organ (a schema node name, e.g. gallbladder); "" = a scan scenario.
     target: str = ""
     # World-model checkpoint folder; "" = the shipped checkpoint.  Relative paths
-    # are taken from the scenario file's folder.
+    # are taken from the scenario file's folder (from the current folder when
+    # given in --scenario_text).
     checkpoint: str = ""
     # Start pose: skin parameters [theta (rad), height (m), psi (rad), tilt_a,
     # tilt_b (rad)] of trajectories.skin_poses; empty = a random free start drawn
@@ -400,10 +435,18 @@ class NavigationConfig:
         return bool(self.target)
 
     def __post_init__(self) -> None:
-        if self.start_q and len(self.start_q) != 5:
-            raise ValueError(f"start_q must be 5 numbers or empty, got {self.start_q}")
-        if self.start_index < 0:
-            raise ValueError(f"start_index must be >= 0, got {self.start_index}")
+        if self.start_q and (
+            len(self.start_q) != 5 or not all(_finite(v) for v in self.start_q)
+        ):
+            raise ValueError(
+                f"start_q must be 5 finite numbers or empty, got {self.start_q}"
+            )
+        if not 0 <= self.start_index <= MAX_START_INDEX:
+            raise ValueError(
+                f"start_index must lie in 0..{MAX_START_INDEX}, got {self.start_index}"
+            )
+        if self.start_seed < 0:
+            raise ValueError(f"start_seed must be >= 0, got {self.start_seed}")
         if self.start_posture not in ("roomiest", "first"):
             raise ValueError(
                 "start_posture must be 'roomiest' or 'first', got "
@@ -412,7 +455,17 @@ class NavigationConfig:
         _check_range(self, "start_twist_room_deg", 0.0, 100.0)
         _check_range(self, "imaging_rate_hz", 1.0, 100.0)
         _check_range(self, "planner_period", 0.05, 10.0)
-        _check_range(self, "latency", -1.0, 60.0)
+        # A planner tick reads one new frame at least: its period a whole number
+        # of imaging periods (20 Hz and 0.5 s: 10 frames a tick).
+        frames = self.planner_period * self.imaging_rate_hz
+        if round(frames) < 1 or abs(frames - round(frames)) > 1e-6:
+            raise ValueError(
+                f"planner_period ({self.planner_period} s) must be a whole number of "
+                f"imaging periods (1 / imaging_rate_hz = "
+                f"{1 / self.imaging_rate_hz:.6g} s)"
+            )
+        # The loop itself allows a plan to come at most 10 ticks late.
+        _check_range(self, "latency", -1.0, 10.0 * self.planner_period)
         if self.budget < 1 or self.execute_steps < 1:
             raise ValueError("budget and execute_steps must be >= 1")
         _check_range(self, "coupling_force_n", 0.0, 50.0)
@@ -508,6 +561,9 @@ class Scenario:
     def __post_init__(self) -> None:
         _check_range(self, "simulation_duration", 0.0, 3600.0)
         _check_range(self, "log_period", 1e-4, 1.0)
+        if self.random_seed < 0:
+            raise ValueError(f"random_seed must be >= 0, got {self.random_seed}")
+        _check_simulator_config(self.simulator_config)
         check_plant_config(
             self.plant_config, self.controller.control_period, self.allow_legacy_tamsi
         )
@@ -557,6 +613,7 @@ def load_scenario(
         entry = {}
     if not isinstance(entry, dict):
         raise ValueError(f"{filename}: scenario {name!r} must be a mapping")
+    overrides = None
     if scenario_text:
         try:
             overrides = yaml_load(data=scenario_text)
@@ -579,12 +636,16 @@ def load_scenario(
         detail = str(error) or type(error).__name__
         raise ValueError(f"{filename}: scenario {name!r}: {detail}") from None
     validate(scenario, name)
-    label_file = scenario.patient.label_file
-    if label_file and not Path(label_file).is_absolute():
-        scenario.patient.label_file = str((filename.parent / label_file).resolve())
-    checkpoint = scenario.navigation.checkpoint
-    if checkpoint and not Path(checkpoint).is_absolute():
-        scenario.navigation.checkpoint = str((filename.parent / checkpoint).resolve())
+    # Relative paths: from the scenario file's folder, or from the current folder
+    # when --scenario_text gave them (as any path typed on a command line).
+    for section, key in (("patient", "label_file"), ("navigation", "checkpoint")):
+        config = getattr(scenario, section)
+        value = getattr(config, key)
+        if not value or Path(value).is_absolute():
+            continue
+        typed = isinstance(overrides, dict) and isinstance(overrides.get(section), dict)
+        base = Path.cwd() if typed and key in overrides[section] else filename.parent
+        setattr(config, key, str((base / value).resolve()))
     return scenario
 
 

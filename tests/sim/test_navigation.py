@@ -49,6 +49,7 @@ def default_run(tmp_path_factory, phantom_cache):
     from sono_drake.cli import main
 
     out = tmp_path_factory.mktemp("nav_default")
+    (out / "replay.html").write_text("an earlier run's replay")
     code = main(
         [
             "run",
@@ -101,6 +102,9 @@ def test_run_writes_its_outputs_and_summary(default_run):
     summary = json.loads((default_run / "summary.json").read_text())
     for name in ("log.mcap", "traces.png", "scenario.yaml"):
         assert (default_run / name).stat().st_size > 0, name
+    # The earlier run's replay is gone: this one (--no-replay) wrote none.
+    assert not (default_run / "replay.html").exists()
+    assert "replay.html" not in summary["outputs"]
     assert summary["target"] == "gallbladder"
     assert summary["timing"]["simulated_s"] == pytest.approx(4.0)
     assert summary["force"]["band_n"] == [4.0, 8.0]
@@ -128,6 +132,31 @@ def test_run_writes_its_outputs_and_summary(default_run):
     np.testing.assert_allclose(
         joints["min_room_deg"], from_log["min_room_deg"], atol=1.0
     )
+
+
+def test_the_final_position_error_is_measured_on_the_skin(default_run, setup):
+    """The phantom indents ~7 mm under the probe; the error is taken from the pose
+    the loop reads, on the skin, as the target views and d0 are."""
+    summary = json.loads((default_run / "summary.json").read_text())
+    p = np.asarray(summary["X_BP_final"])[:3, 3]
+    surface = setup.patient.scene.surface
+    assert surface.closest_points(p[None])[2][0] < 1e-4
+    nearest = np.linalg.norm(setup.patient.views_B[:, :3, 3] - p, axis=1).min()
+    assert summary["final_position_error_mm"] == pytest.approx(1e3 * nearest, abs=1e-3)
+
+
+def test_a_trial_that_ends_without_a_hold_is_summarised_at_its_end(
+    setup, tmp_path, phantom_cache
+):
+    from sono_drake.sim.navigation import run_navigation
+
+    scenario = fast_scenario(text="{navigation: {budget: 2, hold_after_end: 0.0}}")
+    summary = run_navigation(
+        scenario, tmp_path, cache_dir=phantom_cache, replay=False, volume=setup.volume
+    )
+    # The log (and so the summary) holds the tick that ended the trial.
+    assert summary["outcome"] == "no_goal"
+    assert summary["actions"] == 2
 
 
 def test_mcap_has_the_topics_schemas_and_monotone_times(default_run):
@@ -398,7 +427,15 @@ def test_the_start_posture_leaves_the_probe_room_to_turn(setup, phantom_cache):
 
 
 def test_periods_must_be_multiples_of_the_plant_step():
+    # 30 Hz: 33.3 ms, not a whole number of 2 ms steps (1 s is 30 frames).
     with pytest.raises(ValueError, match="exact multiple"):
+        load_scenario(
+            NAVIGATION_FILE,
+            "default",
+            "{navigation: {imaging_rate_hz: 30, planner_period: 1.0}}",
+        )
+    # 0.503 s is neither a whole number of steps nor of 50 ms frames.
+    with pytest.raises(ValueError, match="whole number of imaging periods"):
         load_scenario(
             NAVIGATION_FILE, "default", "{navigation: {planner_period: 0.503}}"
         )

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from sono_drake.anatomy.label_volume import LabelVolume
+from sono_drake.errors import SetupError
 from sono_drake.sim import phantom_mesh
 from sono_drake.sim.phantom_mesh import (
     PhantomMeshConfig,
@@ -145,7 +146,7 @@ def test_empty_body_mask_is_an_error(elliptic_volume):
         elliptic_volume.node_names,
         np.zeros_like(elliptic_volume.body),
     )
-    with pytest.raises(ValueError, match="empty"):
+    with pytest.raises(SetupError, match="empty"):
         build_tet_mesh(empty, CONFIG)
 
 

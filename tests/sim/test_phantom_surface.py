@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from sono_drake.errors import SetupError
 from sono_drake.sim.phantom_mesh import PhantomMeshConfig, build_tet_mesh
 from sono_drake.sim.phantom_surface import PhantomSurface, probe_rotation
 
@@ -41,7 +42,7 @@ def test_ray_missing_the_body_reports_no_hit(surface):
         np.array([[0.5, 0.5, 0.0]]), np.array([0.0, -1.0, 0.0])
     )
     assert not hit[0] and np.all(np.isnan(points[0])) and np.all(np.isnan(normals[0]))
-    with pytest.raises(ValueError, match="no anterior skin"):
+    with pytest.raises(SetupError, match="no anterior skin"):
         surface.anterior_point_B(0.5, 0.0)
 
 
@@ -65,5 +66,5 @@ def test_probe_rotation_points_z_into_the_body():
     np.testing.assert_allclose(R[:, 0], [1.0, 0.0, 0.0], atol=1e-12)
     np.testing.assert_allclose(R.T @ R, np.eye(3), atol=1e-12)
     assert np.linalg.det(R) == pytest.approx(1.0)
-    with pytest.raises(ValueError, match="parallel"):
+    with pytest.raises(SetupError, match="parallel"):
         probe_rotation(normal, normal)

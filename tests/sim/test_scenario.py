@@ -162,3 +162,87 @@ def test_start_posture_fields_are_read_and_checked(tmp_path):
         load_scenario(path, "t")
     with pytest.raises(ValueError, match="start_twist_room_deg"):
         load_scenario(path, "u")
+
+
+@pytest.mark.parametrize(
+    "text, message",
+    [
+        ("{random_seed: -1}", "random_seed must be >= 0"),
+        ("{patient: {seed: -1}}", "seed and index must be >= 0"),
+        ("{navigation: {start_seed: -2}}", "start_seed must be >= 0"),
+        ("{navigation: {start_index: 1000}}", "start_index must lie in 0..999"),
+        ("{navigation: {start_q: [0, 0.1, 0, 0, .nan]}}", "5 finite numbers"),
+        ("{navigation: {latency: 5.5}}", r"latency must lie in \[-1.0, 5.0\]"),
+        ("{navigation: {imaging_rate_hz: 3}}", "whole number of imaging periods"),
+        ("{navigation: {imaging_rate_hz: 1}}", "whole number of imaging periods"),
+        ("{simulator_config: {integration_scheme: foo}}", "one of .*runge_kutta3"),
+        ("{simulator_config: {max_step_size: 0}}", "max_step_size must be > 0"),
+        ("{scan_path: {array_direction: [0, 0, 0]}}", "must not be zero"),
+    ],
+)
+def test_values_drake_or_the_loop_would_refuse_later_are_refused_at_load(text, message):
+    """Each of these used to load and fail only after the phantom was meshed (a
+    traceback from Drake, numpy or the loop's own settings), or never."""
+    with pytest.raises(ValueError, match=message):
+        load_scenario(DIAGRAMS_DIR / "navigation.yaml", "default", text)
+
+
+def test_the_loop_accepts_every_latency_the_scenario_accepts():
+    from sono_drake.planning.closed_loop import ClosedLoopSettings
+
+    nav = load_scenario(
+        DIAGRAMS_DIR / "navigation.yaml", "default", "{navigation: {latency: 5.0}}"
+    ).navigation
+    settings = ClosedLoopSettings(period=nav.planner_period, latency=nav.latency_s)
+    assert settings.latency == 10 * settings.period
+
+
+def test_relative_paths_come_from_the_scenario_file_or_the_command_line(
+    tmp_path, monkeypatch
+):
+    folder = tmp_path / "scenarios"
+    folder.mkdir()
+    path = folder / "own.yaml"
+    path.write_text(
+        "s:\n  patient: {label_file: maps/labels.nii.gz}\n"
+        "  navigation: {target: liver}\n"
+    )
+    monkeypatch.chdir(tmp_path)
+    from_file = load_scenario(path, "s")
+    assert from_file.patient.label_file == str(folder / "maps" / "labels.nii.gz")
+    assert from_file.navigation.checkpoint == ""
+    typed = load_scenario(
+        path, "s", "{patient: {label_file: mine.nii.gz}, navigation: {checkpoint: ck}}"
+    )
+    assert typed.patient.label_file == str(tmp_path / "mine.nii.gz")
+    assert typed.navigation.checkpoint == str(tmp_path / "ck")
+    # A --scenario_text that leaves the path alone keeps the file's rule.
+    other = load_scenario(path, "s", "{navigation: {target: pancreas}}")
+    assert other.patient.label_file == from_file.patient.label_file
+
+
+@pytest.mark.parametrize("command", ["run", "trials"])
+@pytest.mark.parametrize(
+    "flags, message",
+    [
+        (["--scenario-text", "{random_seed: -1}"], "random_seed must be >= 0"),
+        (["--scenario-name", "defualt"], "no scenario named 'defualt'"),
+    ],
+)
+def test_a_bad_scenario_is_one_line_and_leaves_no_output_folder(
+    command, flags, message, tmp_path, capsys
+):
+    from sono_drake.cli import main
+
+    out = tmp_path / "out"
+    assert main([command, *flags, "--out", str(out)]) == 2
+    error = capsys.readouterr().err
+    assert len(error.splitlines()) == 1 and message in error, error
+    assert not out.exists()
+
+
+def test_run_refuses_a_duration_that_never_ends(tmp_path, capsys):
+    from sono_drake.cli import main
+
+    assert main(["run", "--duration", "inf", "--out", str(tmp_path / "o")]) == 2
+    assert "--duration must lie in (0, 3600] s" in capsys.readouterr().err

@@ -150,7 +150,9 @@ class McapRecorder(LeafSystem):
         state = self._planner_state.Eval(context)
         if observation.frame != self._last_frame:
             self._last_frame = observation.frame
-            self._write_observation(t, observation, state)
+            # Stamped when the frame was sliced (it may be up to one publish
+            # period older than t), so that it lines up with /tf of that time.
+            self._write_observation(observation.time_s, observation, state)
         if state.tick != self._last_tick:
             for tick in range(self._last_tick + 1, state.tick + 1):
                 record = self._planner.records.get(tick)
