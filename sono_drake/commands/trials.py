@@ -72,6 +72,8 @@ def main(args: argparse.Namespace) -> int:
     check_backend_arguments(args)
     if args.trials < 1:
         raise UserError(f"--trials must be >= 1, got {args.trials}")
+    if args.seed < 0:
+        raise UserError(f"--seed must be >= 0, got {args.seed}")
     if args.workers is not None and args.workers < 1:
         raise UserError(f"--workers must be >= 1, got {args.workers}")
     from sono_drake.atomic import prepare_output_dir

@@ -419,11 +419,12 @@ def scan_path_mm(traces: NavigationTraces, handles, records, scene) -> float | N
 
 def final_pose_B(traces: NavigationTraces, handles, records, scene):
     """Where the trial ended, on the skin: the probe's pose at the tick that ended
-    it (the pose of the observed match for a success), projected onto the skin as
-    the loop reads it, so that the ~7 mm the phantom indents under the probe is
-    not counted as position error (the target views, d0 and the kinematic
-    evaluation's poses all lie on the skin).  An unfinished run: its last logged
-    pose, projected.  None with no samples."""
+    it, projected onto the skin as the loop reads it, so that the ~7 mm the
+    phantom indents under the probe is not counted as position error (the target
+    views, d0 and the kinematic evaluation's poses all lie on the skin).  For a
+    success the matching frame was sliced one imaging period before that tick
+    (docs/closed_loop.md), under 0.5 mm of travel at the loop's speed.  An
+    unfinished run: its last logged pose, projected.  None with no samples."""
     if not len(traces.times):
         return None
     poses, ended = tick_poses_B(traces, handles, records, scene)
@@ -678,9 +679,11 @@ def run_navigation(
     # An earlier run's replay must not pass for this run's (--no-replay).
     (out_dir / "replay.html").unlink(missing_ok=True)
     if diagram_svg:  # checked before the setup, not after the trial's minutes
-        folder = Path(diagram_svg).resolve().parent
-        if not folder.is_dir():
-            raise NavigationError(f"--diagram-svg: no folder {folder}")
+        target = Path(diagram_svg).resolve()
+        if target.is_dir() or not target.parent.is_dir():
+            raise NavigationError(
+                f"--diagram-svg {diagram_svg}: not a file path in an existing folder"
+            )
 
     def say(message: str) -> None:
         if progress:

@@ -307,7 +307,7 @@ def build_tet_mesh(volume: LabelVolume, config: PhantomMeshConfig) -> TetMesh:
     inside = (field.value(grid) < 0).reshape(tuple(counts))
     labels, n = ndimage.label(inside)
     if n == 0:
-        raise ValueError(
+        raise SetupError(
             f"the body mask is thinner than voxel_size={h} m: no phantom cube is inside"
         )
     sizes = np.bincount(labels.reshape(-1))[1:]

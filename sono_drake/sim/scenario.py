@@ -117,8 +117,9 @@ MAX_START_INDEX = 999
 
 
 def _check_simulator_config(config) -> None:
-    """A SimulatorConfig Drake will accept (it raises a RuntimeError otherwise, only
-    once the simulator is built, after the phantom has been meshed)."""
+    """A usable SimulatorConfig, checked at load: an unknown integration scheme
+    otherwise raises a RuntimeError only once the simulator is built, after the
+    phantom has been meshed; a step size or accuracy <= 0 means nothing."""
     schemes = GetIntegrationSchemes()
     if config.integration_scheme not in schemes:
         raise ValueError(

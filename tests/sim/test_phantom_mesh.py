@@ -150,6 +150,20 @@ def test_empty_body_mask_is_an_error(elliptic_volume):
         build_tet_mesh(empty, CONFIG)
 
 
+def test_a_body_thinner_than_a_phantom_voxel_is_a_setup_error(elliptic_volume):
+    thin = np.zeros_like(elliptic_volume.body)
+    middle = thin.shape[1] // 2
+    thin[:, middle, :] = elliptic_volume.body[:, middle, :]  # one voxel thick
+    volume = LabelVolume(
+        elliptic_volume.labels * thin,
+        elliptic_volume.affine,
+        elliptic_volume.node_names,
+        thin,
+    )
+    with pytest.raises(SetupError, match="thinner than voxel_size"):
+        build_tet_mesh(volume, CONFIG)
+
+
 def test_bad_voxel_size_names_the_field():
     with pytest.raises(ValueError, match="voxel_size"):
         PhantomMeshConfig(voxel_size=0.5)

@@ -181,8 +181,9 @@ def test_start_posture_fields_are_read_and_checked(tmp_path):
     ],
 )
 def test_values_drake_or_the_loop_would_refuse_later_are_refused_at_load(text, message):
-    """Each of these used to load and fail only after the phantom was meshed (a
-    traceback from Drake, numpy or the loop's own settings), or never."""
+    """Each of these used to load, and then failed only after the phantom was
+    meshed (a traceback from Drake, numpy or the loop's own settings) or ran with
+    a meaningless setting."""
     with pytest.raises(ValueError, match=message):
         load_scenario(DIAGRAMS_DIR / "navigation.yaml", "default", text)
 
@@ -239,6 +240,14 @@ def test_a_bad_scenario_is_one_line_and_leaves_no_output_folder(
     error = capsys.readouterr().err
     assert len(error.splitlines()) == 1 and message in error, error
     assert not out.exists()
+
+
+def test_trials_refuses_a_negative_seed(tmp_path, capsys):
+    from sono_drake.cli import main
+
+    assert main(["trials", "--seed", "-1", "--out", str(tmp_path / "o")]) == 2
+    assert "--seed must be >= 0" in capsys.readouterr().err
+    assert not (tmp_path / "o").exists()
 
 
 def test_run_refuses_a_duration_that_never_ends(tmp_path, capsys):
