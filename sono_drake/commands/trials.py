@@ -106,9 +106,11 @@ def main(args: argparse.Namespace) -> int:
     for name, s in result["summary"].items():
         rate = "n/a" if s["success_rate"] is None else f"{s['success_rate']:.1f} %"
         band = s["in_band_percent_mean"]
+        skipped = s.get("not_run", 0)
         print(
-            f"{name}: {s['successes']}/{s['trials']} successes ({rate}), "
-            f"{s['safety_stops']} safety stops, "
+            f"{name}: {s['successes']}/{s['trials'] - skipped} successes ({rate}), "
+            + (f"{skipped} not run, " if skipped else "")
+            + f"{s['safety_stops']} safety stops, "
             f"in band {'n/a' if band is None else f'{band:.1f}'} % of scanning time",
             file=sys.stdout,
         )

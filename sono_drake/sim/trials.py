@@ -14,8 +14,12 @@ closed loops.  ``run_trials(base, out_dir, trials, ...)``:
 - Each trial is ``sim.navigation.run_navigation`` in ``out_dir/trial_XXX_<target>/``
   (summary.json, log.mcap, traces.png, scenario.yaml); a trial folder whose
   summary.json records the same trial spec is reused (resumable).  Trials run in a
-  local process pool or on Ray (``sono_drake.parallel``).  A trial that
-  raises is reported as failed with its reason, and the others go on.
+  local process pool or on Ray (``sono_drake.parallel``).  A trial that cannot
+  be posed on its patient (no view of the target in the label map, no free start
+  in the arm's reach: ``PatientSetupError``, ``SetupError``, ``NavigationError``)
+  is reported as NOT RUN with its reason and left out of the success rate (the
+  summaries count it under ``not_run``); a trial that raises anything else is a
+  failed trial, with its reason, and counts in the rate.  The others go on.
 - trials.json (every trial, per-target and overall summaries) and trials.md (the
   tables), written last.
 """
@@ -200,17 +204,24 @@ def run_trial(task: TrialTask) -> dict:
     earlier = reusable_trial(task)
     if earlier is not None:
         return earlier
+    from sono_drake.errors import SetupError
+    from sono_drake.planning.patient_setup import PatientSetupError
+    from sono_drake.sim.navigation import NavigationError
     from sono_drake.sim.scenario import scenario_from_yaml
 
     scenario = trial_scenario(scenario_from_yaml(task.base_yaml, "base"), task.spec)
-    summary = run_navigation(
-        scenario,
-        folder,
-        name=task.spec.folder,
-        cache_dir=task.cache_dir,
-        replay=task.replay,
-        volume=_shipped_volume(scenario.patient),
-    )
+    try:
+        summary = run_navigation(
+            scenario,
+            folder,
+            name=task.spec.folder,
+            cache_dir=task.cache_dir,
+            replay=task.replay,
+            volume=_shipped_volume(scenario.patient),
+        )
+    except (PatientSetupError, SetupError, NavigationError) as error:
+        # The trial cannot be posed here (module docstring): not run.
+        return {"not_run": True, "reason": " ".join(str(error).split())}
     summary["trial"] = spec
     from sono_drake.atomic import atomic_write_json
 
@@ -229,7 +240,9 @@ def summarize_trials(rows: list[dict]) -> dict:
     """Per-group summary of trial rows."""
     from sono_drake.evaluation.navigation import spl_percent
 
-    done = [r for r in rows if not r.get("failed")]
+    not_run = [r for r in rows if r.get("not_run")]
+    attempted = [r for r in rows if not r.get("not_run")]
+    done = [r for r in attempted if not r.get("failed")]
     wins = [r for r in done if r["success"]]
     actions = _mean_sd([r["actions"] for r in wins])
     error = _mean_sd([r["final_position_error_mm"] for r in wins])
@@ -245,10 +258,13 @@ def summarize_trials(rows: list[dict]) -> dict:
     ]
     return {
         "trials": len(rows),
+        # Trials that could not be posed on their patient (not in the rate).
+        "not_run": len(not_run),
         "completed": len(done),
-        "failed": len(rows) - len(done),
+        "failed": len(attempted) - len(done),
         "successes": len(wins),
-        "success_rate": 100.0 * len(wins) / len(rows) if rows else None,
+        # Over the trials run (completed or failed).
+        "success_rate": 100.0 * len(wins) / len(attempted) if attempted else None,
         "actions_mean": actions[0],
         "actions_sd": actions[1],
         "final_error_mm_mean": error[0],
@@ -299,6 +315,9 @@ def trial_row(spec: TrialSpec, result) -> dict:
         row.update(
             failed=True, reason=getattr(result, "reason", str(result)), success=False
         )
+        return row
+    if result.get("not_run"):
+        row.update(failed=False, not_run=True, reason=result["reason"], success=False)
         return row
     force, planner, timing = result["force"], result["planner"], result["timing"]
     row.update(
@@ -433,8 +452,9 @@ def trials_markdown(result: dict) -> str:
         "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for name, s in result["summary"].items():
+        run = s["trials"] - s.get("not_run", 0)
         lines.append(
-            f"| {name} | {s['successes']}/{s['trials']} | {_cell(s['success_rate'])} | "
+            f"| {name} | {s['successes']}/{run} | {_cell(s['success_rate'])} | "
             f"{_cell(s['actions_mean'])} ± {_cell(s['actions_sd'])} | "
             f"{_cell(s['final_error_mm_mean'])} ± {_cell(s['final_error_mm_sd'])} | "
             f"{_cell(s['force_mean_n'], '.2f')} / {_cell(s['force_max_n'], '.2f')} | "
@@ -446,6 +466,17 @@ def trials_markdown(result: dict) -> str:
             f"{_cell(s['real_time_factor_median'], '.2f')} "
             f"({_cell(s['real_time_factor_excluding_planner_median'], '.2f')}) |"
         )
+    skipped = {
+        n: s["not_run"] for n, s in result["summary"].items() if s.get("not_run")
+    }
+    if skipped:
+        lines += [
+            "",
+            "Not run (the trial cannot be posed on its patient; not in the rate, "
+            "reasons in the last table): "
+            + ", ".join(f"{name} {count}" for name, count in skipped.items())
+            + ".",
+        ]
     lines += [
         "",
         "Paths (successes; SPL: success weighted by path length over all trials):",
@@ -478,8 +509,9 @@ def trials_markdown(result: dict) -> str:
         head = (
             f"| {r['index']} | {r['target']} | {r['patient']} | {r['start_index']} | "
         )
-        if r.get("failed"):
-            lines.append(head + f"FAILED: {r['reason']} | | | | | | |")
+        if r.get("failed") or r.get("not_run"):
+            what = "NOT RUN" if r.get("not_run") else "FAILED"
+            lines.append(head + f"{what}: {r['reason']} | | | | | | |")
             continue
         band, zone = r["in_band_fraction"], r.get("soft_zone_fraction")
         zone_joints = ", ".join(map(str, r.get("soft_zone_joints") or [])) or "none"

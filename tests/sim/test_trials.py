@@ -208,3 +208,49 @@ def test_tick_samples_are_the_last_trace_sample_at_or_before_each_tick():
     trace = np.arange(0.0, 1.0001, 0.25)  # 0, .25, .5, .75, 1
     index = tick_sample_indices(trace, [-0.1, 0.0, 0.3, 0.5, 2.0])
     assert index.tolist() == [0, 0, 1, 2, 4]
+
+
+def test_a_trial_that_cannot_be_posed_is_not_run_and_not_in_the_rate(
+    tmp_path, monkeypatch
+):
+    """A label map without the target: the trial is NOT RUN with its reason, the
+    rate is over the trials that ran; a crash still counts as a failed trial."""
+    from sono_drake.planning.patient_setup import PatientSetupError
+    from sono_drake.sim import navigation
+    from sono_drake.sim.scenario import dump_scenario
+    from sono_drake.sim.trials import (
+        TrialSpec,
+        TrialTask,
+        run_trial,
+        summarize_trials,
+        trial_row,
+        trials_markdown,
+    )
+
+    def no_pancreas(scenario, *args, **kwargs):
+        raise PatientSetupError("labels.nii.gz: no pancreas in the label map")
+
+    monkeypatch.setattr(navigation, "run_navigation", no_pancreas)
+    spec = TrialSpec(1, "pancreas", "case_1", -1, 0, 0, 0)
+    task = TrialTask(dump_scenario(base(), "base"), spec, str(tmp_path), None, False)
+    result = run_trial(task)
+    assert result == {
+        "not_run": True,
+        "reason": "labels.nii.gz: no pancreas in the label map",
+    }
+    head = dict(target="pancreas", patient="case_1", start_index=0)
+    skipped = trial_row(spec, result)
+    assert skipped["not_run"] and not skipped["failed"] and not skipped["success"]
+    won = dict(_row(True, 1.0, 1.0), index=0, **head, outcome="goal_reached")
+    crashed = dict(index=2, **head, failed=True, success=False, reason="boom")
+    rows = [dict(won, safety_events=[], branch_ends={}), skipped, crashed]
+    summary = summarize_trials(rows)
+    assert summary["trials"] == 3 and summary["not_run"] == 1
+    assert summary["failed"] == 1 and summary["completed"] == 1
+    assert summary["success_rate"] == pytest.approx(50.0)  # 1 of the 2 that ran
+    table = trials_markdown({"summary": {"overall": summary}, "trials": rows})
+    assert "| overall | 1/2 | 50.0 |" in table
+    assert "NOT RUN: labels.nii.gz: no pancreas in the label map" in table
+    assert "FAILED: boom" in table and "Not run (" in table and "overall 1." in table
+    # Nothing ran at all: no rate.
+    assert summarize_trials([skipped])["success_rate"] is None
