@@ -9,10 +9,14 @@ Only the dataset's training split is read.  Writes a complete checkpoint folder
 (model.json + model.safetensors, the input's records plus
 provenance.rollout_finetune), finetune_log.csv, finetune_log.json and
 loss_chunks.png; nothing is written before the last step.  The shipped checkpoint
-is the defaults' fine-tune of the 5-epoch `sono-drake train` checkpoint:
+is two fine-tunes of the 5-epoch `sono-drake train` checkpoint: the defaults',
+then the same recipe at half the learning rate with another seed (both recorded
+in its model.json, provenance.rollout_finetune):
 
   sono-drake finetune --checkpoint DIR --dataset out/dataset --out out/model_ft \\
       --threads 2
+  sono-drake finetune --checkpoint out/model_ft --dataset out/dataset \\
+      --out out/model_ft2 --lr 1e-4 --seed 1 --threads 2
 """
 
 from __future__ import annotations

@@ -242,6 +242,20 @@ def dataset_sensing(manifest: dict):
     return SensingConfig.from_dict(manifest["sensing"])
 
 
+def _split_files(root: Path, split: str) -> dict:
+    """{array name: {"shape", "dtype"}} the manifest records for ``split`` ({}
+    while the dataset is being built and has no manifest yet)."""
+    path = root / "manifest.json"
+    if not path.is_file():
+        return {}
+    try:
+        manifest = json.loads(path.read_text())
+    except (OSError, ValueError) as error:
+        raise DatasetFormatError(f"{path}: not valid JSON ({error})") from None
+    files = manifest.get("splits", {}).get(split, {}).get("files", {})
+    return files if isinstance(files, dict) else {}
+
+
 @dataclass
 class DatasetSplit:
     """Memory-mapped arrays of one split (see module docstring)."""
@@ -254,10 +268,41 @@ class DatasetSplit:
         folder = self.root / self.split
         if not folder.is_dir():
             raise DatasetFormatError(f"{folder}: no such split")
-        for path in sorted(folder.glob("*.npy")):
-            if path.name.startswith("."):  # a temporary file of an atomic write
-                continue
-            setattr(self, path.stem, np.load(path, mmap_mode="r"))
+        # The manifest lists each array's shape and dtype (absent only while the
+        # dataset is being built): a missing, truncated or replaced file is a
+        # one-line DatasetFormatError here, not an AttributeError mid-training.
+        expected = _split_files(self.root, self.split)
+        names = sorted(
+            path.stem
+            for path in folder.glob("*.npy")
+            if not path.name.startswith(".")  # a temporary file of an atomic write
+        )
+        missing = sorted(set(expected) - set(names))
+        if missing:
+            raise DatasetFormatError(
+                f"{folder}: missing {', '.join(m + '.npy' for m in missing)} "
+                "(the dataset is incomplete; rebuild it with `sono-drake dataset`)"
+            )
+        for name in names:
+            path = folder / f"{name}.npy"
+            try:
+                array = np.load(path, mmap_mode="r")
+            except (OSError, ValueError) as error:
+                raise DatasetFormatError(
+                    f"{path}: not a readable .npy array ({error}); rebuild the "
+                    "dataset with `sono-drake dataset`"
+                ) from None
+            want = expected.get(name)
+            if want is not None and (
+                list(array.shape) != list(want["shape"])
+                or str(array.dtype) != want["dtype"]
+            ):
+                raise DatasetFormatError(
+                    f"{path}: {array.dtype} {list(array.shape)}, the manifest "
+                    f"says {want['dtype']} {list(want['shape'])}; rebuild the "
+                    "dataset with `sono-drake dataset`"
+                )
+            setattr(self, name, array)
 
     def __len__(self) -> int:
         return int(len(self.samples))

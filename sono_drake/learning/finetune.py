@@ -63,7 +63,8 @@ class FinetuneError(SonoDrakeError, ValueError):
 class FinetuneConfig:
     """Settings of a rollout fine-tune (stored in the checkpoint's provenance)."""
 
-    # The shipped checkpoint's recipe (docs/results/navigation_rollout_finetune.md).
+    # The recipe of the shipped checkpoint's first fine-tune; its second ran the
+    # same at learning_rate 1e-4, seed 1 (docs/results/navigation_rollout_finetune.md).
     steps: int = 3000
     chunks: int = 4
     batch_size: int = 64
@@ -283,12 +284,13 @@ def finetune_rollout(
             counted = 0
     model.eval()
     seconds = round(time.perf_counter() - started, 1)
-    provenance = dict(info["provenance"])
+    provenance = dict(info.get("provenance") or {})
     earlier = provenance.get("rollout_finetune")
     provenance["rollout_finetune"] = {
         **asdict(config),
         "from": checkpoint.name,  # the folder name: no machine paths
-        "from_weights_sha256": info["weights_sha256"],
+        # A model.json without the record (optional in checkpoint.py): None.
+        "from_weights_sha256": info.get("weights_sha256"),
         "training_samples": samples,
         "git_revision": git_revision(),
         "torch": torch.__version__,
@@ -309,6 +311,9 @@ def finetune_rollout(
         }
     out.mkdir(parents=True, exist_ok=True)
     _write_logs(out, rows, {"finetune_config": asdict(config), "from": checkpoint.name})
+    # The retrieval prior's bank (planning/prior_bank.py) for the Drake loop,
+    # written before model.json: a folder with a model.json is complete.
+    write_checkpoint_bank(out, dataset.split, manifest)
     save_checkpoint(
         out,
         model,
@@ -318,8 +323,6 @@ def finetune_rollout(
         provenance,
         info.get("train_config"),
     )
-    # The retrieval prior's bank (planning/prior_bank.py) for the Drake loop.
-    write_checkpoint_bank(out, dataset.split, manifest)
     print(
         "final chunk losses "
         + ", ".join(f"{rows[-1][f'chunk_{c + 1}']:.4f}" for c in range(config.chunks))

@@ -71,6 +71,8 @@ from sono_drake.planning.patient_setup import navigation_record
 from sono_drake.planning.prior_bank import write_checkpoint_bank
 
 STATE_FORMAT = "sono_drake.train_state/1"
+# The metadata key of train_state.safetensors that holds the state's JSON.
+STATE_KEY = "sono_drake.train_state"
 
 
 class TrainingError(SonoDrakeError, ValueError):
@@ -187,7 +189,10 @@ def _plot_losses(out: Path, rows: list[dict]) -> None:
 
 
 def _evaluate(model, dataset, indices, slots, device, precision, loss_config, pos_w):
-    """Mean validation loss terms over ``indices`` (exact means over all entries)."""
+    """Validation loss terms over ``indices``: the chunks' losses (256 samples
+    each) averaged with each chunk weighted by its sample count.  A term that is
+    itself a mean over masked entries (nodes, relations) is therefore a mean of
+    chunk means, not the mean over every entry of the split."""
     model.eval()
     sums = {name: 0.0 for name in ("total", *LOSS_TERMS)}
     batches = 0
@@ -335,25 +340,38 @@ def train(
     )
     epoch_done, rows, elapsed_before = 0, [], 0.0
     state_json = out / "train_state.json"
-    if state_json.is_file():
-        state = json.loads(state_json.read_text())
+    state_tensors = out / "train_state.safetensors"
+    if state_json.is_file() or state_tensors.is_file():
+        state, tensors = _read_train_state(out)
         if state.get("format") != STATE_FORMAT or state.get("run_key") != key:
             raise TrainingError(
                 f"{out} holds a training run with other settings or data; use "
                 "another --out (or delete it)"
             )
-        tensors = load_file(out / "train_state.safetensors", device="cpu")
-        model.load_state_dict(
-            {
-                k[len("model.") :]: v
-                for k, v in tensors.items()
-                if k.startswith("model.")
-            }
-        )
-        _restore_optimizer(optimizer, tensors, state["optimizer"])
-        epoch_done, rows = int(state["epoch"]), list(state["log"])
-        elapsed_before = float(state["seconds"])
+        try:
+            model.load_state_dict(
+                {
+                    k[len("model.") :]: v
+                    for k, v in tensors.items()
+                    if k.startswith("model.")
+                }
+            )
+            _restore_optimizer(optimizer, tensors, state["optimizer"])
+            epoch_done, rows = int(state["epoch"]), list(state["log"])
+            elapsed_before = float(state["seconds"])
+        except (RuntimeError, KeyError, TypeError, ValueError) as error:
+            raise TrainingError(
+                f"{out}: its saved training state does not fit this run "
+                f"({' '.join(str(error).split())[:200]}); use another --out, or "
+                "delete train_state.* to train from the start"
+            ) from None
         say(f"resuming {out} after epoch {epoch_done} of {config.epochs}")
+    elif (out / "model.json").is_file() and _checkpoint_run_key(out) != key:
+        raise TrainingError(
+            f"{out} holds a checkpoint that is not a resumable training run (a "
+            "shipped or fine-tuned model, or one trained elsewhere); use another "
+            "--out"
+        )
     if main_process:
         out.mkdir(parents=True, exist_ok=True)
         # The retrieval prior's bank (planning/prior_bank.py) for the Drake loop:
@@ -476,6 +494,9 @@ def train(
         rows.append(row)
         if main_process:
             provenance = {
+                # This run's settings and data (a rerun that finds the checkpoint
+                # without a training state knows it for its own).
+                "run_key": key,
                 "dataset": {**summary, "path_name": dataset_dir.name},
                 "validation_patients": val_patients,
                 "seed": config.seed,
@@ -508,21 +529,24 @@ def train(
             }
             optimizer_tensors, optimizer_meta = _optimizer_tensors(optimizer)
             tensors.update(optimizer_tensors)
+            state = {
+                "format": STATE_FORMAT,
+                "run_key": key,
+                "epoch": epoch,
+                "seconds": seconds,
+                "optimizer": optimizer_meta,
+                "log": rows,
+            }
+            # The state travels inside the tensors' file, so weights and epoch
+            # are replaced in one atomic rename (train_state.json is a readable
+            # copy; an interruption between the two writes leaves it one epoch
+            # behind, and a resume reads the tensors' copy).
+            metadata = {STATE_KEY: json.dumps(state)}
             atomic_write(
-                out / "train_state.safetensors",
-                lambda tmp, t=tensors: save_file(t, tmp),
+                state_tensors,
+                lambda tmp, t=tensors, m=metadata: save_file(t, tmp, metadata=m),
             )
-            atomic_write_json(
-                state_json,
-                {
-                    "format": STATE_FORMAT,
-                    "run_key": key,
-                    "epoch": epoch,
-                    "seconds": seconds,
-                    "optimizer": optimizer_meta,
-                    "log": rows,
-                },
-            )
+            atomic_write_json(state_json, state)
             _write_logs(out, rows, header)
             say(
                 f"epoch {epoch}/{config.epochs}: train {means[0]:.4f}, validation "
@@ -535,6 +559,47 @@ def train(
     if world > 1 and started_group:
         dist.destroy_process_group()
     return row
+
+
+def _checkpoint_run_key(out: Path) -> str | None:
+    """The run key a ``train`` checkpoint in ``out`` records (None: none, or not
+    readable): a run interrupted after its first checkpoint but before its first
+    training state is this run's own, and starts again."""
+    try:
+        info = json.loads((out / "model.json").read_text())
+        return info.get("provenance", {}).get("run_key")
+    except (OSError, ValueError, AttributeError):
+        return None
+
+
+def _read_train_state(out: Path) -> tuple[dict, dict]:
+    """(state, tensors) of a resumable run in ``out``: the state from the
+    tensors' own metadata (written in the same rename as the weights), else from
+    train_state.json (runs saved before the state moved into the tensors' file).
+
+    Raises:
+        TrainingError: a missing, truncated or unreadable state file (one line).
+    """
+    from safetensors import safe_open
+
+    path = out / "train_state.safetensors"
+    try:
+        with safe_open(str(path), framework="pt", device="cpu") as handle:
+            metadata = handle.metadata() or {}
+        tensors = load_file(path, device="cpu")
+        if STATE_KEY in metadata:
+            state = json.loads(metadata[STATE_KEY])
+        else:
+            state = json.loads((out / "train_state.json").read_text())
+    except Exception as error:  # safetensors, OS and JSON errors alike
+        raise TrainingError(
+            f"{out}: its saved training state cannot be read "
+            f"({type(error).__name__}: {' '.join(str(error).split())[:200]}); "
+            "delete train_state.* to train from the start, or use another --out"
+        ) from None
+    if not isinstance(state, dict):
+        raise TrainingError(f"{out}: its saved training state is not a JSON object")
+    return state, tensors
 
 
 def train_config_from_args(preset: str, **overrides) -> TrainConfig:

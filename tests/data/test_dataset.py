@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import shutil
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -422,3 +423,39 @@ def test_trajectory_statistics_of_hand_built_paths():
     # path 11 windows of 20 mm, the 5-point path none.
     expected = (2 * 40.0 + 11 * 20.0) / 13
     assert stats["future_travel_mm"]["mean"] == pytest.approx(expected, abs=0.01)
+
+
+def test_a_damaged_split_is_a_one_line_format_error(small_dataset, tmp_path):
+    """A split whose arrays do not match the manifest (a file deleted, cut short
+    or replaced) is refused when opened, naming the file."""
+    from sono_drake.data.store import DatasetFormatError
+
+    out = small_dataset[0]
+    manifest = read_manifest(out)
+    files = manifest["splits"]["test"]["files"]
+
+    def damaged(name: str) -> Path:
+        root = tmp_path / name
+        root.mkdir()
+        shutil.copy(out / "manifest.json", root / "manifest.json")
+        shutil.copytree(out / "test", root / "test")
+        return root
+
+    root = damaged("missing")
+    (root / "test" / "goal_mask.npy").unlink()
+    with pytest.raises(DatasetFormatError, match=r"missing goal_mask\.npy"):
+        DatasetSplit(root, "test")
+    root = damaged("truncated")
+    poses = root / "test" / "poses.npy"
+    poses.write_bytes(poses.read_bytes()[: poses.stat().st_size // 2])
+    with pytest.raises(DatasetFormatError, match=r"poses\.npy: not a readable"):
+        DatasetSplit(root, "test")
+    root = damaged("replaced")
+    shape = files["q"]["shape"]
+    np.save(root / "test" / "q.npy", np.zeros((shape[0] + 1, shape[1]), np.float32))
+    with pytest.raises(DatasetFormatError, match=r"q\.npy: float32 .* manifest says"):
+        DatasetSplit(root, "test")
+    assert (
+        len(DatasetSplit(damaged("intact"), "test"))
+        == manifest["splits"]["test"]["samples"]
+    )

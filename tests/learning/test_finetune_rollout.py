@@ -230,3 +230,23 @@ def test_the_command_refuses_its_own_input_and_a_missing_dataset(
     )
     err = capsys.readouterr().err
     assert code == 2 and err.count("\n") == 1 and "nothing" in err
+
+
+def test_a_checkpoint_without_its_optional_records_fine_tunes(
+    tiny_dataset, tiny_checkpoint, tmp_path
+):
+    """weights_sha256 and provenance are optional in a model.json; a fine-tune of
+    such a checkpoint used to fail with a KeyError after all its steps."""
+    import shutil
+
+    bare = tmp_path / "bare"
+    shutil.copytree(tiny_checkpoint, bare)
+    info = json.loads((bare / "model.json").read_text())
+    del info["weights_sha256"], info["provenance"]
+    (bare / "model.json").write_text(json.dumps(info))
+    config = FinetuneConfig(steps=1, chunks=2, batch_size=8, seed=5)
+    finetune_rollout(
+        bare, tiny_dataset, tmp_path / "out", config, threads=1, progress=False
+    )
+    record = load_checkpoint(tmp_path / "out")[1]["provenance"]["rollout_finetune"]
+    assert record["from"] == "bare" and record["from_weights_sha256"] is None

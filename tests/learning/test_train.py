@@ -114,6 +114,64 @@ def test_an_interrupted_run_resumes_to_the_same_weights(
         assert torch.equal(a[key], b[key]), key
 
 
+def test_an_interruption_between_the_two_state_files_resumes_right(
+    tiny_dataset, tmp_path, monkeypatch
+):
+    """Killed after epoch 2's weights were saved but before its train_state.json:
+    the resume must not train epoch 2 again on top of them."""
+    config = tiny_config(epochs=3, max_train_samples=32)
+    run(tiny_dataset, tmp_path / "straight", config)
+    original = train_module.atomic_write_json
+
+    def die_at_epoch_2(path, data, **kwargs):
+        if Path(path).name == "train_state.json" and data["epoch"] == 2:
+            raise KeyboardInterrupt
+        return original(path, data, **kwargs)
+
+    monkeypatch.setattr(train_module, "atomic_write_json", die_at_epoch_2)
+    with pytest.raises(KeyboardInterrupt):
+        run(tiny_dataset, tmp_path / "resumed", config)
+    monkeypatch.setattr(train_module, "atomic_write_json", original)
+    stale = json.loads((tmp_path / "resumed" / "train_state.json").read_text())
+    assert stale["epoch"] == 1  # one epoch behind the saved weights
+    run(tiny_dataset, tmp_path / "resumed", config)
+    a = load_file(tmp_path / "straight" / "model.safetensors")
+    b = load_file(tmp_path / "resumed" / "model.safetensors")
+    for key in a:
+        assert torch.equal(a[key], b[key]), key
+
+
+def test_an_unreadable_training_state_is_one_line(tiny_dataset, tmp_path, capsys):
+    args = ["train", "--preset", "tiny", "--epochs", "2", "--batch-size", "16"]
+    args += ["--max-train-samples", "32", "--threads", "1", "--no-progress"]
+    args += ["--dataset", str(tiny_dataset), "--out", str(tmp_path)]
+    config = tiny_config(epochs=1, max_train_samples=32)
+    run(tiny_dataset, tmp_path, config)
+    state = tmp_path / "train_state.safetensors"
+    state.write_bytes(state.read_bytes()[:1000])  # truncated
+    assert main(args) == 2
+    error = capsys.readouterr().err.strip()
+    assert len(error.splitlines()) == 1 and "cannot be read" in error, error
+
+
+def test_a_checkpoint_that_is_not_a_training_run_is_not_trained_over(
+    tiny_dataset, tmp_path
+):
+    shipped = REPO / "models" / "checkpoints" / "small" / "model.json"
+    (tmp_path / "model.json").write_text(shipped.read_text())
+    with pytest.raises(train_module.TrainingError, match="not a resumable"):
+        run(tiny_dataset, tmp_path, tiny_config(epochs=1, max_train_samples=32))
+    assert (tmp_path / "model.json").read_text() == shipped.read_text()
+    # A run interrupted after its first checkpoint but before its first training
+    # state is its own: it starts again.
+    own = tmp_path / "own"
+    run(tiny_dataset, own, tiny_config(epochs=1, max_train_samples=32))
+    for name in ("train_state.json", "train_state.safetensors"):
+        (own / name).unlink()
+    run(tiny_dataset, own, tiny_config(epochs=1, max_train_samples=32))
+    assert (own / "train_state.json").is_file()
+
+
 def test_a_folder_with_another_run_is_refused(tiny_dataset, tmp_path):
     run(tiny_dataset, tmp_path, tiny_config(epochs=1))
     with pytest.raises(train_module.TrainingError, match="other settings"):
