@@ -287,9 +287,11 @@ class DatasetSplit:
             path = folder / f"{name}.npy"
             try:
                 array = np.load(path, mmap_mode="r")
-            except (OSError, ValueError) as error:
+            except (OSError, ValueError, EOFError) as error:
+                # EOFError: a file cut to nothing (numpy reads no header at all).
+                reason = " ".join(str(error).split())[:200] or type(error).__name__
                 raise DatasetFormatError(
-                    f"{path}: not a readable .npy array ({error}); rebuild the "
+                    f"{path}: not a readable .npy array ({reason}); rebuild the "
                     "dataset with `sono-drake dataset`"
                 ) from None
             want = expected.get(name)

@@ -366,11 +366,20 @@ def train(
                 "delete train_state.* to train from the start"
             ) from None
         say(f"resuming {out} after epoch {epoch_done} of {config.epochs}")
-    elif (out / "model.json").is_file() and _checkpoint_run_key(out) != key:
+    elif (out / "model.json").is_file() and not _own_checkpoint(
+        out,
+        key,
+        {
+            "model": model_config.to_dict(),
+            "train": config.to_dict(),
+            "dataset": summary,
+            "precision": chosen_precision,
+        },
+    ):
         raise TrainingError(
             f"{out} holds a checkpoint that is not a resumable training run (a "
-            "shipped or fine-tuned model, or one trained elsewhere); use another "
-            "--out"
+            "shipped or fine-tuned model, or one trained with other settings or "
+            "data); use another --out"
         )
     if main_process:
         out.mkdir(parents=True, exist_ok=True)
@@ -561,15 +570,33 @@ def train(
     return row
 
 
-def _checkpoint_run_key(out: Path) -> str | None:
-    """The run key a ``train`` checkpoint in ``out`` records (None: none, or not
-    readable): a run interrupted after its first checkpoint but before its first
-    training state is this run's own, and starts again."""
+def _own_checkpoint(out: Path, key: str, entries: dict) -> bool:
+    """Whether ``out/model.json`` is this run's own checkpoint, saved before its
+    first training state (an interruption between the two): then the run starts
+    again.  A fine-tuned model never is (its provenance copies the base run's);
+    a checkpoint that records its run key is this run's when the keys agree; one
+    written before checkpoints recorded it is when the settings and data the key
+    hashes (``entries``: model, train, dataset, precision) are the ones it
+    records.  An unreadable model.json is not."""
     try:
         info = json.loads((out / "model.json").read_text())
-        return info.get("provenance", {}).get("run_key")
-    except (OSError, ValueError, AttributeError):
-        return None
+        provenance = info["provenance"]
+        if not isinstance(provenance, dict) or "rollout_finetune" in provenance:
+            return False
+        if "run_key" in provenance:
+            return provenance["run_key"] == key
+        dataset = dict(provenance["dataset"])
+        dataset.pop("path_name", None)
+        recorded = {
+            "model": info["model_config"],
+            "train": info["train_config"],
+            "dataset": dataset,
+            "precision": provenance["precision"],
+        }
+    except (OSError, ValueError, KeyError, TypeError, AttributeError):
+        return False
+    # Compared as JSON reads them back (tuples become lists).
+    return recorded == json.loads(json.dumps(entries))
 
 
 def _read_train_state(out: Path) -> tuple[dict, dict]:

@@ -450,6 +450,10 @@ def test_a_damaged_split_is_a_one_line_format_error(small_dataset, tmp_path):
     poses.write_bytes(poses.read_bytes()[: poses.stat().st_size // 2])
     with pytest.raises(DatasetFormatError, match=r"poses\.npy: not a readable"):
         DatasetSplit(root, "test")
+    root = damaged("empty")  # cut to nothing (a full disk): numpy reads no header
+    (root / "test" / "poses.npy").write_bytes(b"")
+    with pytest.raises(DatasetFormatError, match=r"poses\.npy: not a readable"):
+        DatasetSplit(root, "test")
     root = damaged("replaced")
     shape = files["q"]["shape"]
     np.save(root / "test" / "q.npy", np.zeros((shape[0] + 1, shape[1]), np.float32))

@@ -25,7 +25,7 @@ from sono_drake.learning.finetune import (
 )
 from sono_drake.learning.random_batch import random_batch
 from sono_drake.learning.rollout import action_between, decode_graphs
-from sono_drake.learning.train import train
+from sono_drake.learning.train import TrainingError, train
 from sono_drake.learning.world_model import WorldModel
 
 from .test_train import tiny_config
@@ -119,11 +119,10 @@ def test_cosine_schedule_decays_from_the_peak_to_zero():
     assert FinetuneConfig(schedule="constant").learning_rate_at(1999) == 2e-4
 
 
-@pytest.fixture(scope="module")
-def tiny_checkpoint(tiny_dataset, tmp_path_factory):
-    out = tmp_path_factory.mktemp("finetune_base")
+def _train_tiny(dataset, out) -> None:
+    """One epoch of the tiny preset on one thread (the base of the fine-tunes)."""
     train(
-        tiny_dataset,
+        dataset,
         out,
         preset="tiny",
         config=tiny_config(epochs=1),
@@ -132,6 +131,12 @@ def tiny_checkpoint(tiny_dataset, tmp_path_factory):
         threads=1,
         progress=False,
     )
+
+
+@pytest.fixture(scope="module")
+def tiny_checkpoint(tiny_dataset, tmp_path_factory):
+    out = tmp_path_factory.mktemp("finetune_base")
+    _train_tiny(tiny_dataset, out)
     return out
 
 
@@ -250,3 +255,31 @@ def test_a_checkpoint_without_its_optional_records_fine_tunes(
     )
     record = load_checkpoint(tmp_path / "out")[1]["provenance"]["rollout_finetune"]
     assert record["from"] == "bare" and record["from_weights_sha256"] is None
+
+
+def test_training_into_a_fine_tune_is_refused(tiny_dataset, tiny_checkpoint, tmp_path):
+    """A fine-tune keeps its base run's provenance; `train` with the base run's
+    own settings must still not take the folder for an interrupted run of its own
+    and train over the fine-tuned weights."""
+    out = tmp_path / "tuned"
+    config = FinetuneConfig(steps=1, chunks=2, batch_size=8, seed=5)
+    finetune_rollout(
+        tiny_checkpoint, tiny_dataset, out, config, threads=1, progress=False
+    )
+    info = json.loads((out / "model.json").read_text())
+    assert "run_key" not in info["provenance"]
+    base = json.loads((tiny_checkpoint / "model.json").read_text())["provenance"]
+    # Fine-tunes written before the key was dropped still carry the base run's.
+    for provenance in (
+        info["provenance"],
+        {**info["provenance"], "run_key": base["run_key"]},
+    ):
+        (out / "model.json").write_text(json.dumps({**info, "provenance": provenance}))
+        before = (out / "model.safetensors").read_bytes()
+        with pytest.raises(TrainingError, match="not a resumable"):
+            _train_tiny(tiny_dataset, out)
+        assert (out / "model.safetensors").read_bytes() == before
+        assert (
+            "rollout_finetune"
+            in json.loads((out / "model.json").read_text())["provenance"]
+        )
