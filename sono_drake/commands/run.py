@@ -137,6 +137,16 @@ def main(args: argparse.Namespace) -> int:
     return _run_scan(args, scenario, out)
 
 
+def _run_options(args) -> dict:
+    """The keyword arguments both kinds of run take from the command line."""
+    return {
+        "name": args.scenario_name,
+        "duration": args.duration,
+        "cache_dir": args.cache_dir,
+        "progress": True,
+    }
+
+
 def _run_navigation(args, scenario, out: Path) -> int:
     from sono_drake.sim.navigation import run_navigation
 
@@ -145,10 +155,7 @@ def _run_navigation(args, scenario, out: Path) -> int:
     summary = run_navigation(
         scenario,
         out,
-        name=args.scenario_name,
-        duration=args.duration,
-        cache_dir=args.cache_dir,
-        progress=True,
+        **_run_options(args),
         replay=not args.no_replay and scenario.write_replay,
         diagram_svg=args.diagram_svg,
     )
@@ -212,10 +219,7 @@ def _run_scan(args, scenario, out: Path) -> int:
     summary = run_scenario(
         scenario,
         out,
-        name=args.scenario_name,
-        duration=args.duration,
-        cache_dir=args.cache_dir,
-        progress=True,
+        **_run_options(args),
         replay=False if args.no_replay else None,
     )
     force = summary["force"]

@@ -285,9 +285,6 @@ def finetune_rollout(
     model.eval()
     seconds = round(time.perf_counter() - started, 1)
     provenance = dict(info.get("provenance") or {})
-    # The base run's key names that run's checkpoint, not this fine-tune's: a
-    # `train` into this folder must not take it for its own (train._own_checkpoint).
-    provenance.pop("run_key", None)
     earlier = provenance.get("rollout_finetune")
     provenance["rollout_finetune"] = {
         **asdict(config),

@@ -41,7 +41,7 @@ from pathlib import Path
 import numpy as np
 import torch
 import torch.distributed as dist
-from safetensors.torch import load_file, save_file
+from safetensors.torch import save_file
 from torch.utils.data.distributed import DistributedSampler
 
 from sono_drake.atomic import atomic_write, atomic_write_csv, atomic_write_json
@@ -329,15 +329,14 @@ def train(
         weight_decay=config.weight_decay,
     )
     summary = dataset_summary(manifest)
-    key = _run_key(
-        {
-            "preset": preset,
-            "model": model_config.to_dict(),
-            "train": config.to_dict(),
-            "dataset": summary,
-            "precision": chosen_precision,
-        }
-    )
+    # This run's settings and data (a checkpoint's model.json records them too).
+    run = {
+        "model": model_config.to_dict(),
+        "train": config.to_dict(),
+        "dataset": summary,
+        "precision": chosen_precision,
+    }
+    key = _run_key({"preset": preset, **run})
     epoch_done, rows, elapsed_before = 0, [], 0.0
     state_json = out / "train_state.json"
     state_tensors = out / "train_state.safetensors"
@@ -366,16 +365,7 @@ def train(
                 "delete train_state.* to train from the start"
             ) from None
         say(f"resuming {out} after epoch {epoch_done} of {config.epochs}")
-    elif (out / "model.json").is_file() and not _own_checkpoint(
-        out,
-        key,
-        {
-            "model": model_config.to_dict(),
-            "train": config.to_dict(),
-            "dataset": summary,
-            "precision": chosen_precision,
-        },
-    ):
+    elif (out / "model.json").is_file() and not _own_checkpoint(out, run):
         raise TrainingError(
             f"{out} holds a checkpoint that is not a resumable training run (a "
             "shipped or fine-tuned model, or one trained with other settings or "
@@ -503,9 +493,6 @@ def train(
         rows.append(row)
         if main_process:
             provenance = {
-                # This run's settings and data (a rerun that finds the checkpoint
-                # without a training state knows it for its own).
-                "run_key": key,
                 "dataset": {**summary, "path_name": dataset_dir.name},
                 "validation_patients": val_patients,
                 "seed": config.seed,
@@ -570,21 +557,18 @@ def train(
     return row
 
 
-def _own_checkpoint(out: Path, key: str, entries: dict) -> bool:
+def _own_checkpoint(out: Path, entries: dict) -> bool:
     """Whether ``out/model.json`` is this run's own checkpoint, saved before its
     first training state (an interruption between the two): then the run starts
-    again.  A fine-tuned model never is (its provenance copies the base run's);
-    a checkpoint that records its run key is this run's when the keys agree; one
-    written before checkpoints recorded it is when the settings and data the key
-    hashes (``entries``: model, train, dataset, precision) are the ones it
-    records.  An unreadable model.json is not."""
+    again.  It is when the settings and data of the run (``entries``: model,
+    train, dataset, precision) are the ones it records; a fine-tuned
+    model never is (its provenance copies the base run's), nor is an unreadable
+    model.json."""
     try:
         info = json.loads((out / "model.json").read_text())
         provenance = info["provenance"]
         if not isinstance(provenance, dict) or "rollout_finetune" in provenance:
             return False
-        if "run_key" in provenance:
-            return provenance["run_key"] == key
         dataset = dict(provenance["dataset"])
         dataset.pop("path_name", None)
         recorded = {
@@ -613,7 +597,7 @@ def _read_train_state(out: Path) -> tuple[dict, dict]:
     try:
         with safe_open(str(path), framework="pt", device="cpu") as handle:
             metadata = handle.metadata() or {}
-        tensors = load_file(path, device="cpu")
+            tensors = {name: handle.get_tensor(name) for name in handle.keys()}
         if STATE_KEY in metadata:
             state = json.loads(metadata[STATE_KEY])
         else:

@@ -266,20 +266,10 @@ def test_training_into_a_fine_tune_is_refused(tiny_dataset, tiny_checkpoint, tmp
     finetune_rollout(
         tiny_checkpoint, tiny_dataset, out, config, threads=1, progress=False
     )
-    info = json.loads((out / "model.json").read_text())
-    assert "run_key" not in info["provenance"]
-    base = json.loads((tiny_checkpoint / "model.json").read_text())["provenance"]
-    # Fine-tunes written before the key was dropped still carry the base run's.
-    for provenance in (
-        info["provenance"],
-        {**info["provenance"], "run_key": base["run_key"]},
-    ):
-        (out / "model.json").write_text(json.dumps({**info, "provenance": provenance}))
-        before = (out / "model.safetensors").read_bytes()
-        with pytest.raises(TrainingError, match="not a resumable"):
-            _train_tiny(tiny_dataset, out)
-        assert (out / "model.safetensors").read_bytes() == before
-        assert (
-            "rollout_finetune"
-            in json.loads((out / "model.json").read_text())["provenance"]
-        )
+    before = (out / "model.safetensors").read_bytes()
+    with pytest.raises(TrainingError, match="not a resumable"):
+        _train_tiny(tiny_dataset, out)
+    assert (out / "model.safetensors").read_bytes() == before
+    assert (
+        "rollout_finetune" in json.loads((out / "model.json").read_text())["provenance"]
+    )

@@ -172,23 +172,16 @@ def test_a_checkpoint_that_is_not_a_training_run_is_not_trained_over(
     assert (own / "train_state.json").is_file()
 
 
-def test_an_older_checkpoint_without_a_run_key_restarts_only_for_its_own_run(
+def test_a_checkpoint_without_its_state_restarts_only_for_its_own_run(
     tiny_dataset, tmp_path
 ):
-    """A folder from a version whose checkpoints did not record their run key,
-    interrupted after its first checkpoint but before its first training state:
-    the same settings and data start it again; other settings are refused."""
+    """A folder interrupted after its first checkpoint but before its first
+    training state: the same settings and data start it again; other settings
+    are refused."""
     config = tiny_config(epochs=1, max_train_samples=32)
-
-    def as_older_version(out):
-        for name in ("train_state.json", "train_state.safetensors"):
-            (out / name).unlink()
-        info = json.loads((out / "model.json").read_text())
-        del info["provenance"]["run_key"]
-        (out / "model.json").write_text(json.dumps(info))
-
     run(tiny_dataset, tmp_path, config)
-    as_older_version(tmp_path)
+    for name in ("train_state.json", "train_state.safetensors"):
+        (tmp_path / name).unlink()
     with pytest.raises(train_module.TrainingError, match="not a resumable"):
         run(tiny_dataset, tmp_path, tiny_config(epochs=1, max_train_samples=32, seed=9))
     assert not (tmp_path / "train_state.json").exists()
