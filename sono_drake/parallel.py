@@ -201,7 +201,8 @@ def map_with_progress(
                     value = function(task)
                 except KeyboardInterrupt:
                     raise
-                except Exception as error:  # reported per task
+                except (Exception, SystemExit) as error:  # reported per task
+                    # SystemExit too: a native library's failed check may raise it.
                     fail(i, error)
                 else:
                     record(i, value)
@@ -260,7 +261,7 @@ def _run_pool(function, tasks, indices, workers, record, fail) -> list[int]:
                     finished[i] = ("ok", future.result())
                 except BrokenProcessPool:
                     broken.append(i)
-                except Exception as error:
+                except (Exception, SystemExit) as error:
                     finished[i] = ("error", error)
             if broken:
                 broken += list(pending.values()) + list(queue)

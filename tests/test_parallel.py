@@ -33,6 +33,24 @@ def test_results_come_back_in_task_order(workers):
     ]
 
 
+def _exit_on_two(task: int) -> int:
+    if task == 2:
+        raise SystemExit("Failure at native_check.cc:12 in Solve()")
+    return task
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_a_task_raising_systemexit_is_a_failure_of_that_task(workers):
+    """A native library's failed check may raise SystemExit: it used to end the
+    whole run, without the other tasks' results."""
+    results = map_with_progress(
+        _exit_on_two, [1, 2, 3], workers, progress=False, collect_failures=True
+    )
+    assert results[0] == 1 and results[2] == 3
+    assert isinstance(results[1], TaskFailure)
+    assert "SystemExit: Failure at native_check.cc" in results[1].reason
+
+
 def test_a_raising_task_is_reported_in_its_slot():
     results = map_with_progress(
         _square_or_fail, [1, 3, 4], 1, progress=False, collect_failures=True

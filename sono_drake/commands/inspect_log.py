@@ -3,9 +3,10 @@
 Prints one row per topic (schema, encoding, message count, first and last
 simulation time in seconds), then each metadata record's name with its keys.  A log
 whose writer was killed has no footer: it is read up to the cut and reported as
-truncated.  --plot also draws the run's traces (pressing force and band, tracking
-error, planner compute time, planner mode) from the log alone.  docs/logs.md
-describes the topics.  Example:
+truncated; one whose run raised is finished but says so ("run aborted by
+RuntimeError", from its log_end record).  --plot also draws the run's traces
+(pressing force and band, tracking error, planner compute time, planner mode)
+from the log alone.  docs/logs.md describes the topics.  Example:
 
   sono-drake inspect out/run/log.mcap --plot out/run/traces.png
 """
@@ -14,6 +15,8 @@ from __future__ import annotations
 
 import argparse
 import json
+
+from sono_drake.logs.mcap_io import LOG_END_RECORD
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -31,6 +34,13 @@ def _time(value: float | None) -> str:
 def print_summary(summary: dict) -> None:
     """The inspect table of a summarize_log result."""
     state = "finished" if summary["valid"] else f"TRUNCATED: {summary['problem']}"
+    end = next(
+        (r["data"] for r in summary["metadata"] if r["name"] == LOG_END_RECORD), None
+    )
+    if summary["valid"] and end is not None and end.get("status") != "complete":
+        # Finished as a file, but the run writing it ended with an exception.
+        cause = f" by {end['exception']}" if end.get("exception") else ""
+        state = f"finished, run {end.get('status', 'unknown')}{cause}"
     print(f"{summary['path']}  ({summary['message_count']} messages, {state})")
     rows = [
         (

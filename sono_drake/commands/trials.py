@@ -18,10 +18,12 @@ trials.json (every trial and the summaries: successes, actions to goal, final
 position error, contact force mean/max, % of scanning time in the force band,
 planner latency, safety stops, real-time factor; the successes' d0 and executed
 path, and SPL), written last.  Re-running with
-the same arguments reuses finished trials (resumable).  A trial that fails is
-reported with its reason and the rest go on.  Each trial takes about a minute or
-two of one core; --workers runs trials in parallel processes, --backend ray
-[--ray-address ADDR] on a Ray cluster (docs/scaling.md).
+the same arguments reuses finished trials (resumable); a trial whose base
+scenario or checkpoint changed is run again.  --seed seeds the start poses and is
+every trial's random_seed (the scenario's own random_seed is not used).  A trial
+that fails is reported with its reason and the rest go on.  Each trial takes
+about a minute or two of one core; --workers runs trials in parallel processes,
+--backend ray [--ray-address ADDR] on a Ray cluster (docs/scaling.md).
 """
 
 from __future__ import annotations
@@ -44,7 +46,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_scenario_arguments(parser)  # the base navigation scenario
     parser.add_argument("--trials", type=int, default=20, help="number of trials")
     parser.add_argument("--out", required=True, help="output folder")
-    parser.add_argument("--seed", type=int, default=0, help="start-pose seed")
+    parser.add_argument(
+        "--seed",
+        type=int,
+        default=0,
+        help="seeds the start poses; also each trial's random_seed (sensor noise, "
+        "planner candidates), in place of the scenario's",
+    )
     parser.add_argument(
         "--workers",
         type=int,

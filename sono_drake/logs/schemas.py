@@ -124,10 +124,12 @@ PLANNER_TIMING_SCHEMA = _object(
     "One planner tick: when its inputs were read, when its plan takes effect, how "
     "long it computed and what it found.",
     {
-        "tick": {"type": "integer", "description": "planner tick index, from 0"},
+        "tick": {"type": "integer", "description": "planner tick index, from 1"},
         "plan_time_s": _number("simulation time the planner's inputs were read, s"),
         "release_time_s": _number("simulation time the plan becomes active, s"),
-        "compute_ms": _number("wall-clock planning time, ms"),
+        "compute_ms": _nullable_number(
+            "wall-clock planning time, ms (null for a tick that did not plan)"
+        ),
         "status": {
             "type": "string",
             "enum": list(PLAN_STATUSES),

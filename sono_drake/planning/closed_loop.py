@@ -31,9 +31,13 @@ One tick every ``period`` seconds of simulated time:
    face centre on the skin, beam within the tilt limit), since the probe origin
    sits a few mm inside the indented phantom.
 4. Deterministic latency: a plan computed from the inputs at t_k becomes active at
-   t_k + ``latency`` (``latency`` = 0 activates it at once), however long the
-   machine took; the wall time is recorded separately (``TickRecord``).  A new plan
-   is computed every ``execute_steps`` executed actions (the execution horizon h);
+   t_k + ``latency`` (``latency`` = 0 activates it at once; a whole number of
+   periods, since plans are released at ticks), however long the machine took;
+   the wall time is recorded separately (``TickRecord``).  A new plan is computed
+   every ``execute_steps`` executed actions (the execution horizon h: its inputs
+   are read ``latency`` before the followed plan's h-th action is done, so that
+   it is released when it is due); ticks spent waiting for the first plan do not
+   count as idle;
    with plan persistence (``PlannerConfig.persist_actions``) a released plan
    replaces the goal plan being followed only as ``keeps_followed_plan`` allows
    (``TickRecord.kept`` marks the plans set aside).
@@ -131,7 +135,8 @@ class ClosedLoopSettings:
 
     # Planner tick period (s): one executed action per tick.
     period: float = 0.5
-    # Sim time (s) from reading the inputs to the plan becoming active.
+    # Sim time (s) from reading the inputs to the plan becoming active: a whole
+    # number of periods, at most 10.
     latency: float = 0.5
     # Executed actions allowed (paper protocol: 150).
     budget: int = 150
@@ -159,12 +164,22 @@ class ClosedLoopSettings:
     # Seeds the planner's candidate noise (with the tick).
     random_seed: int = 0
 
+    @property
+    def latency_ticks(self) -> int:
+        return round(self.latency / self.period)
+
     def __post_init__(self) -> None:
         if not self.period > 0:
             raise ValueError(f"period must be > 0 s, got {self.period}")
         if not 0 <= self.latency <= 10 * self.period:
             raise ValueError(
                 f"latency must lie in [0, 10 periods], got {self.latency} s"
+            )
+        ticks = self.latency / self.period
+        if abs(ticks - round(ticks)) > 1e-6:
+            raise ValueError(
+                f"latency ({self.latency} s) must be a whole number of periods "
+                f"({self.period} s): plans are released at ticks"
             )
         if self.budget < 1 or self.execute_steps < 1 or self.settle_ticks < 1:
             raise ValueError("budget, execute_steps and settle_ticks must be >= 1")
@@ -355,10 +370,11 @@ class ClosedLoopPlanner:
         tick = state.tick + 1
         events: list = []
         hold = self._hold_segment(state, t)
+        mode_before = state.mode
 
         def record(new: LoopState, **kw) -> tuple[LoopState, TickRecord]:
-            if new.mode != state.mode:
-                events.append(("info", f"mode {state.mode} -> {new.mode}"))
+            if new.mode != mode_before:
+                events.append(("info", f"mode {mode_before} -> {new.mode}"))
             defaults = dict(planned=False, compute_ms=None, status="NONE", plan=None)
             defaults.update(kw)
             return new, TickRecord(
@@ -484,10 +500,14 @@ class ClosedLoopPlanner:
         if pending is not None and pending.release_time <= t + 1e-9:
             active, kept = self._release(active, pending, state.actions)
             pending, since_plan = None, 0
-        # Plan every execute_steps actions (and whenever nothing is pending/active).
+        # Plan every execute_steps actions (and whenever nothing is pending/active):
+        # read the inputs latency_ticks actions early, so that the plan is
+        # released as the followed one's h-th action is done.
         planned, compute_ms, status, new_plan, error = False, None, "NONE", None, None
         failures = state.failures
-        due = pending is None and (active is None or since_plan >= s.execute_steps - 1)
+        due = pending is None and (
+            active is None or since_plan + s.latency_ticks >= s.execute_steps
+        )
         if due:
             planned = True
             start = time.perf_counter()
@@ -541,7 +561,13 @@ class ClosedLoopPlanner:
         if failures >= s.max_planner_failures:
             return no_goal()
         step = self._next_step(active, state.actions)
-        if step is None:
+        if step is None and pending is not None and active is None:
+            # Waiting for the first plan (or the first after a local search):
+            # its latency, not idleness.
+            state = replace(
+                state, mode=PlannerMode.PLANNING, segment=self._hold_segment(state, t)
+            )
+        elif step is None:
             idle = state.idle_ticks + 1
             if idle >= s.max_idle_ticks:
                 events.append(("warning", f"no plan moved the probe for {idle} ticks"))

@@ -686,11 +686,13 @@ def add_mcap_recorder(builder, handles: NavigationDiagram, log, setup, scenario)
             scenario.controller.force_target,
             FORCE_BAND_N,
             phantom_mesh=(np.asarray(skin.vertices), np.asarray(skin.faces)),
+            goals=setup.patient.goals,
         ),
     )
     connections = (
         (station.diagram.GetOutputPort("body_poses"), "body_poses"),
         (station.diagram.GetOutputPort("iiwa_state_measured"), "iiwa_state"),
+        (handles.controller.GetOutputPort("iiwa_torque_commanded"), "iiwa_torque"),
         (
             handles.controlled.probe_wrench.GetOutputPort("probe_wrench_measured"),
             "probe_wrench",

@@ -122,6 +122,10 @@ def prepare_navigation(
     nav = scenario.navigation
     if not nav.enabled:
         raise NavigationError("the scenario has no navigation.target")
+    try:  # before the minutes of setup
+        config = planner_config_for(scenario)
+    except ValueError as error:
+        raise NavigationError(f"navigation planner settings: {error}") from None
     if nav.torch_threads:
         torch.set_num_threads(nav.torch_threads)
     folder = checkpoint_directory(scenario)
@@ -145,7 +149,6 @@ def prepare_navigation(
         if X_BP_start is None
         else np.asarray(X_BP_start, float)[None]
     )
-    config = planner_config_for(scenario)
     weights = folder / info.get("weights", "model.safetensors")
     return NavigationSetup(
         volume=volume,
@@ -196,6 +199,10 @@ def trial_prior(mode: str, folder: Path, sensing, patient):
     return choose_prior(mode, patient.prior_C, bank, patient.goals)
 
 
+# What run_navigation writes into its folder (summary.json last).
+RUN_OUTPUTS = ("summary.json", "replay.html", "log.mcap", "traces.png", "scenario.yaml")
+
+
 def planner_config_for(scenario):
     """The PlannerConfig of a scenario: the defaults, seeded by the scenario, with
     its navigation section's planner overrides."""
@@ -205,6 +212,10 @@ def planner_config_for(scenario):
     overrides = {}
     if nav.candidates:
         overrides["candidates"] = nav.candidates
+        # Fewer candidates than the default spread: all of them spread.
+        overrides["spread_candidates"] = min(
+            PlannerConfig.spread_candidates, nav.candidates
+        )
     if nav.max_states:
         overrides["max_states"] = nav.max_states
     # -1 = the planner's default (the scenario checks every other value).
@@ -293,9 +304,10 @@ def simulate_navigation(
     planner = handles.planner
     planner_context = planner.GetMyContextFromRoot(context)
 
-    # At least one log period after the end, so that the log (and the summary
-    # read from it) holds the tick that ended the trial.
-    hold = max(nav.hold_after_end, scenario.log_period)
+    # At least one log period and one MCAP publish (an imaging period) after the
+    # end, so that the traces, the summary read from them and the MCAP log hold
+    # the tick that ended the trial.
+    hold = max(nav.hold_after_end, scenario.log_period, 1.0 / nav.imaging_rate_hz)
 
     def monitor(root_context):
         state = planner.loop_state(planner_context)
@@ -675,9 +687,10 @@ def run_navigation(
     from sono_drake.sim.scenario import dump_scenario
 
     out_dir = prepare_output_dir(out_dir)
-    (out_dir / "summary.json").unlink(missing_ok=True)
-    # An earlier run's replay must not pass for this run's (--no-replay).
-    (out_dir / "replay.html").unlink(missing_ok=True)
+    # An earlier run's outputs must not pass for this run's (a failed setup,
+    # --no-replay): this run writes its own or none.
+    for earlier in RUN_OUTPUTS:
+        (out_dir / earlier).unlink(missing_ok=True)
     if diagram_svg:  # checked before the setup, not after the trial's minutes
         target = Path(diagram_svg).resolve()
         if target.is_dir() or not target.parent.is_dir():

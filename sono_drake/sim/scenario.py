@@ -101,6 +101,23 @@ def check_plant_config(
             "plant_config.discrete_contact_approximation must be one of "
             f"{CONTACT_APPROXIMATIONS}, got {approximation!r}"
         )
+    # Drake refuses these only while building the plant (or aborts the process).
+    for name in ("penetration_allowance", "stiction_tolerance"):
+        value = getattr(plant, name)
+        if not (_finite(value) and value > 0):
+            raise ValueError(f"plant_config.{name} must be > 0, got {value}")
+    if not (
+        _finite(plant.sap_near_rigid_threshold) and plant.sap_near_rigid_threshold >= 0
+    ):
+        raise ValueError(
+            "plant_config.sap_near_rigid_threshold must be >= 0, got "
+            f"{plant.sap_near_rigid_threshold}"
+        )
+    if plant.contact_surface_representation not in ("triangle", "polygon"):
+        raise ValueError(
+            "plant_config.contact_surface_representation must be 'triangle' or "
+            f"'polygon', got {plant.contact_surface_representation!r}"
+        )
     ratio = control_period / plant.time_step
     steps = round(ratio)
     if steps < 1 or abs(ratio - steps) > 1e-6:
@@ -376,8 +393,8 @@ class NavigationConfig:
     # Planner tick (s): one executed action per tick, the paper's step (~4.5 mm)
     # in one period.
     planner_period: float = 0.5
-    # Sim time (s) from reading the inputs to a plan becoming active; < 0 = one
-    # planner period.
+    # Sim time (s) from reading the inputs to a plan becoming active: a whole
+    # number of planner periods (0..10); < 0 = one planner period.
     latency: float = -1.0
     # Executed actions allowed (paper: 150) and the execution horizon h.
     budget: int = 150
@@ -465,8 +482,16 @@ class NavigationConfig:
                 f"imaging periods (1 / imaging_rate_hz = "
                 f"{1 / self.imaging_rate_hz:.6g} s)"
             )
-        # The loop itself allows a plan to come at most 10 ticks late.
+        # The loop itself allows a plan to come at most 10 ticks late, and
+        # releases plans at ticks: a whole number of planner periods.
         _check_range(self, "latency", -1.0, 10.0 * self.planner_period)
+        periods = self.latency / self.planner_period
+        if self.latency >= 0 and abs(periods - round(periods)) > 1e-6:
+            raise ValueError(
+                f"latency ({self.latency} s) must be a whole number of planner "
+                f"periods ({self.planner_period} s), or < 0 for one period: plans "
+                "are released at planner ticks"
+            )
         if self.budget < 1 or self.execute_steps < 1:
             raise ValueError("budget and execute_steps must be >= 1")
         _check_range(self, "coupling_force_n", 0.0, 50.0)

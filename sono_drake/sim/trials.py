@@ -13,7 +13,10 @@ closed loops.  ``run_trials(base, out_dir, trials, ...)``:
   from ``seed``: deterministic, and the same starts for every target.
 - Each trial is ``sim.navigation.run_navigation`` in ``out_dir/trial_XXX_<target>/``
   (summary.json, log.mcap, traces.png, scenario.yaml); a trial folder whose
-  summary.json records the same trial spec is reused (resumable).  Trials run in a
+  summary.json records the same trial spec, base scenario and checkpoint
+  (``trial_key``) is reused (resumable); any other is run again.  The trials'
+  ``seed`` seeds their start poses and is each trial's ``random_seed`` (sensor
+  noise, the planner's candidates) in place of the base scenario's.  Trials run in a
   local process pool or on Ray (``sono_drake.parallel``).  A trial that cannot
   be posed on its patient (no view of the target in the label map, no free start
   in the arm's reach: ``PatientSetupError``, ``SetupError``, ``NavigationError``)
@@ -26,6 +29,7 @@ closed loops.  ``run_trials(base, out_dir, trials, ...)``:
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 from collections import Counter
@@ -86,6 +90,15 @@ def make_specs(
 
     settings = navigation_settings(info)
     targets = list(targets or settings["targets"])
+    organs = _schema_nodes(info)
+    unknown = [t for t in targets if t not in organs]
+    if unknown:
+        raise TrialsError(
+            f"unknown target organ(s) {', '.join(map(repr, unknown))}; the "
+            f"checkpoint's schema has {', '.join(organs)}"
+        )
+    if len(set(targets)) < len(targets):
+        raise TrialsError(f"targets named twice: {' '.join(targets)}")
     if trials < len(targets):
         raise TrialsError(f"--trials must be >= {len(targets)} (one per target)")
     if base.patient.label_file:
@@ -116,6 +129,34 @@ def make_specs(
     return specs
 
 
+def _schema_nodes(info: dict) -> tuple:
+    """The organ names a checkpoint's graphs have (its training data's schema)."""
+    from sono_drake.graph.schema import DEFAULT_SCHEMA, GraphSchema
+
+    schema = info.get("sensing", {}).get("schema")
+    return (GraphSchema.from_dict(schema) if schema else DEFAULT_SCHEMA).node_names
+
+
+def checkpoint_identity(folder) -> str:
+    """sha256 of a checkpoint's model.json and weights: another checkpoint, or the
+    same folder retrained, has another."""
+    from sono_drake.atomic import sha256_file
+
+    folder = Path(folder)
+    digest = hashlib.sha256((folder / "model.json").read_bytes())
+    weights = folder / "model.safetensors"
+    if weights.is_file():
+        digest.update(sha256_file(weights).encode())
+    return digest.hexdigest()
+
+
+def trial_key(task) -> str:
+    """What a trial's result depends on besides its spec: the base scenario (as
+    YAML) and the checkpoint's identity."""
+    text = f"{task.base_yaml}\n{task.checkpoint_id}"
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
 def trial_scenario(base, spec: TrialSpec):
     from copy import deepcopy
 
@@ -139,11 +180,12 @@ class TrialTask:
     out_dir: str
     cache_dir: str | None
     replay: bool
+    checkpoint_id: str = ""  # checkpoint_identity of the base's checkpoint
 
 
 def reusable_trial(task: TrialTask) -> dict | None:
-    """The summary an earlier run left for this trial, or None (none, damaged, or
-    another spec)."""
+    """The summary an earlier run left for this trial, or None (none, damaged,
+    another spec, or another base scenario or checkpoint)."""
     summary_path = Path(task.out_dir) / task.spec.folder / "summary.json"
     if not summary_path.is_file():
         return None
@@ -151,7 +193,10 @@ def reusable_trial(task: TrialTask) -> dict | None:
         old = json.loads(summary_path.read_text())
     except (OSError, json.JSONDecodeError):
         return None
-    return old if old.get("trial") == asdict(task.spec) else None
+    same = old.get("trial") == asdict(task.spec) and old.get("trial_key") == trial_key(
+        task
+    )
+    return old if same else None
 
 
 # On a Ray worker: the large inputs the driver shipped once (``install_shipped``).
@@ -223,6 +268,7 @@ def run_trial(task: TrialTask) -> dict:
         # The trial cannot be posed here (module docstring): not run.
         return {"not_run": True, "reason": " ".join(str(error).split())}
     summary["trial"] = spec
+    summary["trial_key"] = trial_key(task)
     from sono_drake.atomic import atomic_write_json
 
     atomic_write_json(summary_path, summary, indent=2)
@@ -236,10 +282,30 @@ def _mean_sd(values) -> tuple[float | None, float | None]:
     return float(np.mean(values)), float(np.std(values))
 
 
-def summarize_trials(rows: list[dict]) -> dict:
-    """Per-group summary of trial rows."""
+def _spl(attempted: list[dict]) -> float | None:
+    """SPL (%) over the trials run, or None when there are none or a success has
+    no measured path (a folder from before paths were measured)."""
     from sono_drake.evaluation.navigation import spl_percent
 
+    if not attempted:
+        return None
+    rows = []
+    for r in attempted:
+        success = bool(r.get("success")) and not r.get("failed")
+        if success and (r.get("path_mm") is None or r.get("d0_mm") is None):
+            return None
+        rows.append(
+            {
+                "success": success,
+                "d0_mm": r.get("d0_mm") if success else 0.0,
+                "path_mm": r.get("path_mm") if success else 0.0,
+            }
+        )
+    return spl_percent(rows)
+
+
+def summarize_trials(rows: list[dict]) -> dict:
+    """Per-group summary of trial rows."""
     not_run = [r for r in rows if r.get("not_run")]
     attempted = [r for r in rows if not r.get("not_run")]
     done = [r for r in attempted if not r.get("failed")]
@@ -252,7 +318,6 @@ def summarize_trials(rows: list[dict]) -> dict:
     ]
     latency_max = [r["compute_ms_max"] for r in done if r["compute_ms_max"] is not None]
     ends = sum((Counter(r.get("branch_ends", {})) for r in done), Counter())
-    measured = [r for r in done if r.get("path_mm") is not None and r.get("d0_mm")]
     zone = [
         r["soft_zone_fraction"] for r in done if r.get("soft_zone_fraction") is not None
     ]
@@ -271,9 +336,9 @@ def summarize_trials(rows: list[dict]) -> dict:
         "final_error_mm_sd": error[1],
         "d0_mm_mean": _mean_sd([r.get("d0_mm") for r in wins])[0],
         "path_mm_mean": _mean_sd([r.get("path_mm") for r in wins])[0],
-        # Success weighted by path length over the trials with a measured path
-        # (evaluation.navigation: Anderson et al. 2018), %.
-        "spl": spl_percent(measured) if measured else None,
+        # Success weighted by path length over every trial run (a failed or
+        # crashed trial weighs 0; evaluation.navigation: Anderson et al. 2018), %.
+        "spl": _spl(attempted),
         "local_actions_mean": _mean_sd([r.get("local_actions") for r in done])[0],
         "force_mean_n": _mean_sd([r["force_mean_n"] for r in done])[0],
         "force_max_n": max(
@@ -393,7 +458,11 @@ def run_trials(
     from sono_drake.sim.scenario import dump_scenario
 
     base_yaml = dump_scenario(base, "base")
-    tasks = [TrialTask(base_yaml, s, str(out_dir), cache_dir, replay) for s in specs]
+    identity = checkpoint_identity(checkpoint_directory(base))
+    tasks = [
+        TrialTask(base_yaml, s, str(out_dir), cache_dir, replay, identity)
+        for s in specs
+    ]
     results = map_with_progress(
         run_trial,
         tasks,

@@ -67,6 +67,21 @@ def test_inspect_reports_a_truncated_log(every_method_log, tmp_path, capsys):
     assert "TRUNCATED" in capsys.readouterr().out
 
 
+def test_inspect_says_when_the_run_writing_the_log_raised(tmp_path, capsys):
+    """A log finished by an exception is a valid file: inspect used to call it
+    just "finished", hiding that its run aborted."""
+    path = tmp_path / "aborted.mcap"
+    try:
+        with McapLog(path) as log:
+            log.json("/planner/status", 0.0, {"mode": "planning"})
+            raise RuntimeError("solver failed")
+    except RuntimeError:
+        pass
+    assert main(["inspect", str(path)]) == 0
+    first = capsys.readouterr().out.splitlines()[0]
+    assert "finished, run aborted by RuntimeError" in first
+
+
 def test_every_panel_without_data_still_draws(tmp_path):
     path = tmp_path / "empty.mcap"
     with McapLog(path) as log:

@@ -174,6 +174,51 @@ def test_a_late_plan_goes_on_with_the_step_its_latency_used_up():
     assert state.active.actions_at_plan == state.actions - 2
 
 
+@pytest.mark.parametrize("latency_periods", [0, 1, 2])
+def test_a_new_plan_comes_every_execute_steps_actions_whatever_the_latency(
+    latency_periods,
+):
+    """h = 5: with any latency a plan is followed for 5 actions, then the next
+    (read latency before, so that it is released as the 5th action ends)."""
+    loop = make_loop(
+        ScriptedPlanner(states=20), latency=0.5 * latency_periods, execute_steps=5
+    )
+    state, records = run_ticks(loop, 40)
+    planned = [r.tick for r in records if r.planned]
+    released = [r.tick + latency_periods for r in records if r.planned]
+    assert len(planned) >= 6
+    assert set(np.diff(planned)) == {5}
+    # Every action after the first release comes from a plan followed for at most
+    # 5 actions: the releases are 5 ticks apart, and each tick executed one.
+    assert set(np.diff(released)) == {5}
+    assert state.actions == 40 - latency_periods
+
+
+@pytest.mark.parametrize("latency", [0.3, 0.75, 1.2])
+def test_a_latency_between_ticks_is_refused(latency):
+    """Plans are released at ticks: 0.3 s at 0.5 s ticks used to act as 0.5 s
+    while the log said 0.3 s."""
+    with pytest.raises(ValueError, match="whole number of periods"):
+        make_loop(ScriptedPlanner(), latency=latency)
+
+
+def test_waiting_for_the_first_plan_is_not_idleness():
+    """The longest latency allowed (10 periods) used to end every trial as
+    no_goal before its first plan came: the wait counted as idle ticks."""
+    loop = make_loop(ScriptedPlanner(states=30), latency=5.0, max_idle_ticks=10)
+    state, _ = run_ticks(loop, 16)
+    assert state.mode == PlannerMode.EXECUTING and state.end_time is None
+    assert state.actions == 16 - 10
+    assert state.idle_ticks == 0
+
+
+def test_every_mode_change_is_logged_with_the_mode_it_left():
+    loop = make_loop(ScriptedPlanner(), settle_ticks=1)
+    state, records = run_ticks(loop, 3)
+    changes = [m for r in records for level, m in r.events if m.startswith("mode ")]
+    assert changes == ["mode approaching -> planning", "mode planning -> executing"]
+
+
 def test_observed_goal_match_ends_the_trial_and_holds():
     loop = make_loop(ScriptedPlanner())
     state, _ = run_ticks(loop, 4)

@@ -155,6 +155,30 @@ def test_a_trial_that_ends_without_a_hold_is_summarised_at_its_end(
     # The log (and so the summary) holds the tick that ended the trial.
     assert summary["outcome"] == "no_goal"
     assert summary["actions"] == 2
+    # So does the MCAP log: its last status is the end (with no hold it used to
+    # stop at the tick before, the MCAP recorder publishing at 20 Hz).
+    from sono_drake.logs.mcap_read import read_json_topics
+
+    status = read_json_topics(tmp_path / "log.mcap", ["/planner/status"])
+    assert status["/planner/status"][-1][1]["mode"] == "no_goal"
+
+
+def test_a_run_that_fails_leaves_no_earlier_runs_outputs(setup, tmp_path):
+    from sono_drake.sim.navigation import RUN_OUTPUTS, NavigationError, run_navigation
+
+    for name in RUN_OUTPUTS:
+        (tmp_path / name).write_text("an earlier run's")
+    scenario = fast_scenario(text="{navigation: {target: spleen}}")
+    with pytest.raises(NavigationError, match="spleen"):
+        run_navigation(scenario, tmp_path, replay=False, volume=setup.volume)
+    assert sorted(p.name for p in tmp_path.iterdir()) == []
+
+
+def test_too_few_candidates_for_the_default_spread_all_spread():
+    from sono_drake.sim.navigation import planner_config_for
+
+    config = planner_config_for(fast_scenario(text="{navigation: {candidates: 2}}"))
+    assert config.candidates == 2 and config.spread_candidates == 2
 
 
 def test_mcap_has_the_topics_schemas_and_monotone_times(default_run):
@@ -183,6 +207,17 @@ def test_mcap_has_the_topics_schemas_and_monotone_times(default_run):
                     assert len(data["branch_ends"]) == data["branches"]
                     assert data["reaching"] == data["branch_ends"].count("goal")
     assert schemas == EXPECTED_TOPICS
+    # Every JSON message obeys the JSON Schema the log carries for its topic.
+    import jsonschema
+
+    with open(default_run / "log.mcap", "rb") as stream:
+        reader = make_reader(stream)
+        checked = 0
+        for schema, channel, message in reader.iter_messages():
+            if channel.message_encoding == "json":
+                jsonschema.validate(json.loads(message.data), json.loads(schema.data))
+                checked += 1
+    assert checked > 50
     for topic, stamps in times.items():
         assert all(b >= a for a, b in zip(stamps, stamps[1:], strict=False)), topic
     assert decoded > 100
@@ -190,6 +225,43 @@ def test_mcap_has_the_topics_schemas_and_monotone_times(default_run):
         assert record in metadata, record
     assert metadata["log_end"]["status"] == "complete"
     assert len(metadata["checkpoint"]["weights_sha256"]) == 64
+
+
+def test_the_log_has_torques_goal_distances_and_the_image_frame(default_run):
+    from scipy.spatial.transform import Rotation
+
+    from sono_drake.logs.mcap_read import read_json_topics, read_protobuf_topic
+
+    joints = read_protobuf_topic(default_run / "log.mcap", "/arm/joint_states")
+    efforts = np.array([[j.effort for j in m.joints] for _, m in joints[10:]])
+    assert np.abs(efforts).max() > 1.0  # gravity alone needs tens of N m
+    observed = read_json_topics(default_run / "log.mcap", ["/anatomy_graph/observed"])
+    frames = [m for _, m in observed["/anatomy_graph/observed"]]
+    assert any(m["coupled"] for m in frames)
+    for m in frames:
+        assert (m["d_goal"] is not None) == m["coupled"]
+        assert m["d_goal"] is None or m["d_goal"] >= 0
+
+    def pose(transform):
+        X = np.eye(4)
+        q = transform.rotation
+        X[:3, :3] = Rotation.from_quat([q.x, q.y, q.z, q.w]).as_matrix()
+        X[:3, 3] = [
+            transform.translation.x,
+            transform.translation.y,
+            transform.translation.z,
+        ]
+        return X
+
+    _, last = read_protobuf_topic(default_run / "log.mcap", "/tf")[-1]
+    X = {(t.parent_frame_id, t.child_frame_id): pose(t) for t in last.transforms}
+    X_W_image = X["world", "B"] @ X["B", "image"]
+    X_WP = X["world", "P"]
+    # The image plane is P's x-z plane (depth +y along the beam +z_P), at the
+    # skin pose it was sliced at: a few mm from the indented probe origin.
+    assert X_W_image[:3, 1] @ X_WP[:3, 2] > np.cos(np.radians(5))
+    assert X_W_image[:3, 0] @ X_WP[:3, 0] > np.cos(np.radians(5))
+    assert np.linalg.norm(X_W_image[:3, 3] - X_WP[:3, 3]) < 0.015
 
 
 def test_inspect_redraws_the_traces_from_the_log(default_run, tmp_path, capsys):

@@ -121,6 +121,53 @@ def test_trial_tasks_travel_to_worker_processes():
     assert scenario.plant_config.time_step == base().plant_config.time_step
 
 
+def test_a_trial_folder_is_reused_only_for_the_same_scenario_and_checkpoint(
+    tmp_path,
+):
+    """A finished trial used to be reused after the base scenario changed (a
+    larger budget, another imaginer): its old summary passed for the new run's."""
+    from dataclasses import asdict, replace
+
+    from sono_drake.sim.scenario import dump_scenario
+    from sono_drake.sim.trials import TrialSpec, TrialTask, reusable_trial, trial_key
+
+    spec = TrialSpec(0, "gallbladder", "patient_004", 4, 0, 0, 0)
+    task = TrialTask(dump_scenario(base(), "base"), spec, str(tmp_path), None, False)
+    task = replace(task, checkpoint_id="a")
+    folder = tmp_path / spec.folder
+    folder.mkdir()
+    summary = {
+        "outcome": "no_goal",
+        "trial": asdict(spec),
+        "trial_key": trial_key(task),
+    }
+    (folder / "summary.json").write_text(json.dumps(summary))
+    assert reusable_trial(task) == summary
+    changed = base()
+    changed.navigation.budget = 5
+    assert (
+        reusable_trial(replace(task, base_yaml=dump_scenario(changed, "base"))) is None
+    )
+    assert reusable_trial(replace(task, checkpoint_id="b")) is None
+    assert reusable_trial(replace(task, spec=replace(spec, start_index=1))) is None
+    # A folder written before the key was recorded is run again.
+    del summary["trial_key"]
+    (folder / "summary.json").write_text(json.dumps(summary))
+    assert reusable_trial(task) is None
+
+
+def test_a_misspelt_target_is_refused_before_any_trial():
+    from sono_drake.learning.checkpoint import read_checkpoint_info
+    from sono_drake.sim.navigation import checkpoint_directory
+    from sono_drake.sim.trials import TrialsError, make_specs
+
+    info = read_checkpoint_info(checkpoint_directory(base()))
+    with pytest.raises(TrialsError, match="unknown target organ.*'gallblader'"):
+        make_specs(base(), info, 2, 0, targets=["gallblader"])
+    with pytest.raises(TrialsError, match="named twice"):
+        make_specs(base(), info, 2, 0, targets=["pancreas", "pancreas"])
+
+
 def _row(success, d0, path, local=0):
     return dict(
         failed=False,
@@ -148,10 +195,15 @@ def test_trial_summary_paths_and_spl():
         _row(True, 100.0, 200.0, local=4),  # a detour: 0.5
         _row(True, 50.0, 40.0),  # shorter than d0: 1
         _row(False, 80.0, 300.0, local=2),  # a failure: 0
-        {"failed": True, "success": False},  # not run: not counted
+        {"failed": True, "success": False},  # crashed: a failure, 0
+        {"failed": True, "success": False, "not_run": True},  # not counted
+        dict(_row(False, None, None, local=2), d0_mm=None, path_mm=None),  # 0
     ]
     summary = summarize_trials(rows)
-    assert summary["spl"] == pytest.approx(100 * 1.5 / 3, abs=0.01)
+    # Over the 5 trials run (the crash and the unmeasured failure weigh 0; these
+    # two used to be left out, which raised the SPL above the success rate).
+    assert summary["spl"] == pytest.approx(100 * 1.5 / 5, abs=0.01)
+    assert summary["spl"] <= summary["success_rate"]
     assert summary["d0_mm_mean"] == pytest.approx(75.0)  # successes only
     assert summary["path_mm_mean"] == pytest.approx(120.0)
     assert summary["local_actions_mean"] == pytest.approx(2.0)

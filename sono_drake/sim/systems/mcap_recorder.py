@@ -9,6 +9,7 @@ from pydrake.systems.framework import BasicVector, EventStatus, LeafSystem
 
 from sono_drake.control.hybrid_force_position import STATUS_FIELDS, STATUS_INDEX
 from sono_drake.graph.anatomy_graph import GraphBatch
+from sono_drake.graph.distance import batch_goal_distance
 from sono_drake.imaging.render import label_image_rgb8
 from sono_drake.logs.mcap_io import lines_entity, mesh_entity
 
@@ -16,6 +17,9 @@ JOINT_NAMES = tuple(f"iiwa_joint_{i}" for i in range(1, 8))
 CHOSEN_RGBA = (0.95, 0.2, 0.15, 1.0)
 BRANCH_RGBA = (0.3, 0.6, 1.0, 0.6)
 PHANTOM_RGBA = (0.93, 0.78, 0.68, 0.45)
+# The sector image's frame in the probe frame at which it was sliced: +x = +x_P,
+# +y = +z_P (depth), +z = -y_P (docs/logs.md, Frames).
+X_P_IMAGE = np.array([[1.0, 0, 0, 0], [0, 0, -1.0, 0], [0, 1.0, 0, 0], [0, 0, 0, 1.0]])
 
 
 class McapRecorder(LeafSystem):
@@ -24,14 +28,17 @@ class McapRecorder(LeafSystem):
     Input ports:
       body_poses           abstract vector of RigidTransform (the plant's)
       iiwa_state           [14] q, v
+      iiwa_torque          [7] commanded joint torques (N m)
       probe_wrench         [6] true [torque; force] on the probe face, about P, in W
       controller_status    [len(STATUS_FIELDS)]
       observation          abstract Observation (AnatomyGraphObserver)
       planner_state        abstract LoopState (WorldModelPlanner)
       probe_pose_desired   abstract RigidTransform X_WP desired
-    No outputs.  A periodic publish event every ``period`` (sim time) writes /tf,
+    No outputs.  A periodic publish event every ``period`` (sim time) writes /tf
+    (world -> B, world -> P, and B -> image: where the latest frame was sliced),
     the probe poses, joint states and /probe/wrench; a new ultrasound frame adds
-    /us/sector and /anatomy_graph/observed; a new planner tick adds
+    /us/sector and /anatomy_graph/observed (with its d_goal to ``goals``); a new
+    planner tick adds
     /planner/status, its /planner/timing, /log lines and, for a new plan,
     /scene/plan (chosen branch red, the others blue) and /anatomy_graph/imagined
     (the chosen branch's last state: presence only, the plan keeps no more).
@@ -55,6 +62,7 @@ class McapRecorder(LeafSystem):
         force_desired: float,
         force_band: float,
         phantom_mesh: tuple[np.ndarray, np.ndarray] | None = None,
+        goals: GraphBatch | None = None,
     ):
         super().__init__()
         self._log = log
@@ -69,6 +77,8 @@ class McapRecorder(LeafSystem):
         self._force = float(force_desired)
         self._band = float(force_band)
         self._phantom_mesh = phantom_mesh
+        self._goals = goals
+        self._X_B_image = X_P_IMAGE  # until the first frame
         self._last_frame = -1
         self._last_tick = 0
         self._wrote_phantom = False
@@ -76,6 +86,7 @@ class McapRecorder(LeafSystem):
             "body_poses", AbstractValue.Make([RigidTransform()])
         )
         self._state = self.DeclareVectorInputPort("iiwa_state", BasicVector(14))
+        self._torque = self.DeclareVectorInputPort("iiwa_torque", BasicVector(7))
         self._wrench = self.DeclareVectorInputPort("probe_wrench", BasicVector(6))
         self._status = self.DeclareVectorInputPort(
             "controller_status", BasicVector(len(STATUS_FIELDS))
@@ -106,12 +117,15 @@ class McapRecorder(LeafSystem):
                 [mesh_entity("phantom", "B", vertices, faces, PHANTOM_RGBA)],
             )
             self._wrote_phantom = True
+        observation = self._observation.Eval(context)
+        if observation.X_BP_imaging is not None:
+            self._X_B_image = observation.X_BP_imaging @ X_P_IMAGE
         log.frame_transforms(
             t,
             [
                 ("world", "B", self._X_WB),
                 ("world", "P", X_WP),
-                ("P", "image", np.eye(4)),
+                ("B", "image", self._X_B_image),
             ],
         )
         log.pose("/probe/pose", t, "world", X_WP)
@@ -122,12 +136,13 @@ class McapRecorder(LeafSystem):
             self._pose_desired.Eval(context).GetAsMatrix4(),
         )
         x = self._state.Eval(context)
-        log.joint_states(t, JOINT_NAMES, x[:7], x[7:])
+        log.joint_states(
+            t, JOINT_NAMES, x[:7], x[7:], efforts=self._torque.Eval(context)
+        )
         status = self._status.Eval(context)
         wrench = self._wrench.Eval(context)
         R_WP = X_WP[:3, :3]
         force_P = R_WP.T @ wrench[3:]
-        observation = self._observation.Eval(context)
         log.json(
             "/probe/wrench",
             t,
@@ -185,9 +200,16 @@ class McapRecorder(LeafSystem):
             {
                 "coupled": bool(observation.coupled),
                 "graph": observation.graph.graph(0).to_json_dict(),
-                "d_goal": None,
+                "d_goal": self._goal_distance(observation),
             },
         )
+
+    def _goal_distance(self, observation) -> float | None:
+        """d_goal of a coupled frame's graph to the goal set (None: no goal set,
+        or no acoustic contact, hence no graph)."""
+        if self._goals is None or not observation.coupled:
+            return None
+        return float(batch_goal_distance(observation.graph, self._goals)[0])
 
     def _write_tick(self, t, record) -> None:
         log = self._log
