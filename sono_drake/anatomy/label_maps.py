@@ -314,19 +314,35 @@ def load_label_map(name_or_path: str) -> LabelMap:
     )
 
 
-def detect_label_map(present_ids: np.ndarray) -> LabelMap:
+def detect_label_map(present_ids: np.ndarray, extent_mm=None) -> LabelMap:
     """Guess the label map of a multi-label volume from the ids it holds.
 
-    Rule (documented for users): ids above 117 (CADS tissue classes such as
-    subcutaneous tissue 158) -> cads; TotalSegmentator v2's aorta (52) or IVC (63)
-    present -> totalsegmentator; CADS / v1 pancreas (10) or aorta (7) with neither of
-    those -> cads; otherwise totalsegmentator.
+    Rule (documented for users), in order:
+    1. ids above 117 (CADS tissue classes such as subcutaneous tissue 158;
+       TotalSegmentator v2 ends at 117) -> cads;
+    2. with ``extent_mm`` (id -> (3,) extent in mm along x, y, z) and id 7 present:
+       id 7 is CADS's aorta or TotalSegmentator v2's pancreas, told apart by shape:
+       taller than 1.5x its width -> cads (a vertical vessel); as wide as tall or
+       wider -> totalsegmentator (the pancreas lies across the abdomen).  This
+       decides organ-only maps (``--roi_subset``, CADS without its tissue parts);
+    3. TotalSegmentator v2's aorta (52) or IVC (63) present -> totalsegmentator;
+    4. CADS / v1 pancreas (10) or aorta (7) -> cads; otherwise totalsegmentator.
+    Pass the label map's name where a file defeats this guess.
     """
     ids = {int(i) for i in present_ids if i > 0}
     if any(i > 117 for i in ids):
         return load_label_map("cads")
+    if extent_mm is not None and 7 in ids:
+        x, y, z = (float(v) for v in extent_mm(7))
+        if z > 1.5 * max(x, y):
+            return load_label_map("cads")
+        if max(x, y) >= z:
+            return load_label_map("totalsegmentator")
     if ids & {52, 63}:
         return load_label_map("totalsegmentator")
+    if ids & {7, 10}:
+        return load_label_map("cads")
+    return load_label_map("totalsegmentator")
     if ids & {7, 10} and not ids & {52, 63}:
         return load_label_map("cads")
     return load_label_map("totalsegmentator")

@@ -23,6 +23,11 @@ The body (skin) mask, in order of preference:
    label the subcutaneous layer (CADS, the synthetic cohort) this is the skin; with
    organ-only maps it under-estimates the body and a CT or body mask should be given.
 
+In rules 2 and 3 each axial slice's edges are closed where the body is cut by them
+(between the body's outermost points on that edge) before its holes are filled: a
+scan cut at the side cuts the torso open, and the unlabelled tissue behind the cut
+face would otherwise count as outside.
+
 Filling every axial slice's holes leaves none in 3-D: a background voxel left
 unfilled is connected within its slice to the slice's edge, which lies on the
 volume's border, so a 3-D fill after it changes nothing and is not run.
@@ -70,11 +75,28 @@ def _read_canonical(path: Path):
         raise AnatomyInputError(f"not a NIfTI file (.nii / .nii.gz): {path}")
     try:
         image = nib.load(str(path))
+        header = image.header
+        codes = (int(header["qform_code"]), int(header["sform_code"]))
+    except Exception as error:  # nibabel raises many types on corrupt files
+        raise AnatomyInputError(f"cannot read NIfTI file {path}: {error}") from None
+    if codes == (0, 0):
+        # nibabel then builds an affine from the voxel sizes alone, with x
+        # flipped: a guess, under which a patient may come out mirrored.
+        raise AnatomyInputError(
+            f"{path}: neither qform nor sform is set (both codes 0), so its "
+            "orientation is unknown; write the file with its scanner affine"
+        )
+    try:
         orientation = "".join(nib.aff2axcodes(image.affine))
         canonical = nib.as_closest_canonical(image)
         data = np.asanyarray(canonical.dataobj)
     except Exception as error:  # nibabel raises many types on corrupt files
         raise AnatomyInputError(f"cannot read NIfTI file {path}: {error}") from None
+    if data.dtype.fields is not None or np.issubdtype(data.dtype, np.complexfloating):
+        raise AnatomyInputError(
+            f"{path}: unsupported voxel type {data.dtype} (RGB or complex); a label "
+            "map holds integer ids"
+        )
     if data.ndim == 4 and data.shape[3] == 1:
         data = data[..., 0]
     if data.ndim != 3:
@@ -103,26 +125,58 @@ def _slabs(shape: tuple) -> tuple[range, int]:
 
 def _as_integer_labels(data: np.ndarray, path: Path) -> np.ndarray:
     """Integer ids of a label array: integer data as it is (no copy), bool as
-    uint8, float data rounded into the smallest type that holds it."""
+    uint8, float data rounded into the smallest type that holds it (checked and
+    rounded slab by slab: no whole-array float temporaries)."""
     if data.dtype == bool:
         return data.view(np.uint8)
     if np.issubdtype(data.dtype, np.integer):
         return data
-    if not np.all(np.isfinite(data)):
-        raise AnatomyInputError(f"{path}: labels contain NaN or inf")
-    rounded = np.rint(data)
-    bad = np.abs(data - rounded) > 1e-6
-    if bad.any():
-        example = float(data[bad].flat[0])
-        raise AnatomyInputError(
-            f"{path}: float labels (e.g. {example:g}); a label map holds integer ids"
-        )
-    low, high = (float(rounded.min()), float(rounded.max())) if rounded.size else (0, 0)
+    starts, rows = _slabs(data.shape)
+    low, high = np.inf, -np.inf
+    for start in starts:
+        block = data[start : start + rows]
+        if not np.all(np.isfinite(block)):
+            raise AnatomyInputError(f"{path}: labels contain NaN or inf")
+        rounded = np.rint(block)
+        # Ids written through float32 (or a scale slope) carry round-off: 1e-3
+        # of an id is still that id, a fraction beyond it is no label map.
+        bad = np.abs(block - rounded) > 1e-3
+        if bad.any():
+            example = float(block[bad].flat[0])
+            raise AnatomyInputError(
+                f"{path}: non-integer labels (e.g. {example!r}); a label map holds "
+                "integer ids"
+            )
+        if rounded.size:
+            low, high = min(low, float(rounded.min())), max(high, float(rounded.max()))
+    if low > high:  # no voxels
+        low = high = 0.0
     for dtype in (np.uint8, np.uint16, np.int32):
         info = np.iinfo(dtype)
         if info.min <= low and high <= info.max:
-            return rounded.astype(dtype)
+            out = np.empty(data.shape, dtype)
+            for start in starts:
+                out[start : start + rows] = np.rint(data[start : start + rows])
+            return out
     raise AnatomyInputError(f"{path}: label ids beyond the int32 range")
+
+
+def _id_extent_mm(ids: np.ndarray, value: int, affine_mm: np.ndarray) -> np.ndarray:
+    """(3,) extent (mm) along the RAS+ voxel axes of the voxels holding ``value``
+    (zeros when none), slab by slab."""
+    low = np.full(3, np.iinfo(np.int64).max)
+    high = np.full(3, -1)
+    starts, rows = _slabs(ids.shape)
+    for start in starts:
+        where = np.nonzero(ids[start : start + rows] == value)
+        if len(where[0]):
+            index = [w.min() for w in where], [w.max() for w in where]
+            low = np.minimum(low, np.array(index[0]) + (start, 0, 0))
+            high = np.maximum(high, np.array(index[1]) + (start, 0, 0))
+    if high[0] < 0:
+        return np.zeros(3)
+    spacing = np.linalg.norm(affine_mm[:3, :3], axis=0)
+    return (high - low + 1) * spacing
 
 
 def present_ids(ids: np.ndarray) -> np.ndarray:
@@ -171,12 +225,31 @@ def _id_tables(
 
 def _fill_axial(mask: np.ndarray) -> np.ndarray:
     """Holes of every axial slice filled (see the module docstring: no 3-D holes
-    remain after it)."""
+    remain after it), the slice's edges closed where the body is cut by them."""
     filled = mask.copy()
     for k in range(mask.shape[2]):
         if filled[:, :, k].any():
-            filled[:, :, k] = ndimage.binary_fill_holes(filled[:, :, k])
+            filled[:, :, k] = _fill_slice(filled[:, :, k])
     return filled
+
+
+def _fill_slice(image: np.ndarray) -> np.ndarray:
+    """Holes of one axial slice filled, with each edge the body touches closed
+    between the body's outermost points on it: a scan cut at the side cuts the
+    torso open, and the unlabelled cavity behind the cut face (fat, bowel) would
+    otherwise count as outside the body."""
+    padded = np.zeros((image.shape[0] + 2, image.shape[1] + 2), bool)
+    padded[1:-1, 1:-1] = image
+    for edge, border in (
+        (image[0, :], padded[0, 1:-1]),
+        (image[-1, :], padded[-1, 1:-1]),
+        (image[:, 0], padded[1:-1, 0]),
+        (image[:, -1], padded[1:-1, -1]),
+    ):
+        touching = np.flatnonzero(edge)
+        if len(touching):
+            border[touching[0] : touching[-1] + 1] = True
+    return ndimage.binary_fill_holes(padded)[1:-1, 1:-1]
 
 
 def body_from_ct(ct_hu: np.ndarray, threshold_hu: float = -500.0) -> np.ndarray:
@@ -313,7 +386,9 @@ def load_label_volume(
         raise AnatomyInputError(f"{path}: negative label ids")
     present = present_ids(ids)
     mapping = (
-        detect_label_map(present) if label_map == "auto" else load_label_map(label_map)
+        detect_label_map(present, lambda i: _id_extent_mm(ids, i, affine_mm))
+        if label_map == "auto"
+        else load_label_map(label_map)
     )
     node_ids_present = sorted(set(present.tolist()) & mapping.all_node_ids())
     if not node_ids_present:

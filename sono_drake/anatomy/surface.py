@@ -376,6 +376,12 @@ class BodySurface:
             + radius[t0, h0 + 1] * (1 - ft) * fh
             + radius[t0 + 1, h0 + 1] * ft * fh
         )
+        if not np.all(np.isfinite(r)):
+            raise SurfaceError(
+                "the skin has no point along some directions from the body's axis "
+                "(a body mask that is no closed torso, e.g. the hull of an "
+                "organ-only label map): give the patient's CT or a body mask"
+            )
         points = np.stack(
             [
                 self.axis_xy[0] + r * np.sin(wrapped),
@@ -524,6 +530,12 @@ def _skin_mesh(volume: LabelVolume, settings: SurfaceSettings):
     smooth[tuple(slice(pad, pad + n) for n in volume.shape)] = volume.body
     if settings.smoothing_mm > 0:
         _gaussian_in_place(smooth, sigma)
+    if not smooth.max() > 0.5:  # marching cubes would raise a bare ValueError
+        raise SurfaceError(
+            f"the body mask (shape {tuple(volume.shape)}) is too thin to mesh a skin "
+            f"from: smoothed by {settings.smoothing_mm} mm it nowhere reaches half "
+            "occupancy"
+        )
     verts, faces, _, _ = marching_cubes(
         smooth, level=0.5, step_size=settings.step_voxels, allow_degenerate=False
     )

@@ -45,6 +45,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import sys
 import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -196,8 +197,10 @@ def discover_cohort(
     """The patients of a cohort directory.
 
     A cohort is either a directory with cohort.json (``sono-drake cohort``), or a
-    directory of label maps: ``*.nii.gz`` files or sub-folders holding
-    ``labels.nii.gz`` (patient id = file stem / folder name).  A patient's CT is
+    directory of label maps: ``*.nii.gz`` files (any case), sub-folders holding
+    ``labels.nii.gz``, or sub-folders of per-class masks (TotalSegmentator's default
+    output; patient id = file stem / folder name).  Anything else inside is
+    skipped with a note on stderr.  A patient's CT is
     ``<patient>/ct.nii.gz`` beside the labels, or the file named by ``ct_pattern``
     (relative to the cohort folder, ``{patient}`` replaced by the patient id, e.g.
     ``ct/{patient}.nii.gz``); a body mask ``<patient>/body.nii.gz`` beside the labels
@@ -227,10 +230,20 @@ def discover_cohort(
     else:
         raw = []
         for path in sorted(cohort_dir.iterdir()):
-            if path.is_file() and path.name.endswith((".nii.gz", ".nii")):
-                raw.append((path.name.split(".nii")[0], path, label_map))
-            elif path.is_dir() and (path / "labels.nii.gz").exists():
+            name = path.name.lower()
+            if path.is_file() and name.endswith((".nii.gz", ".nii")):
+                raw.append((path.name[: name.index(".nii")], path, label_map))
+            elif path.is_dir() and (path / "labels.nii.gz").is_file():
                 raw.append((path.name, path / "labels.nii.gz", label_map))
+            elif path.is_dir() and _class_masks(path):
+                # A folder of per-class masks (TotalSegmentator's default output).
+                raw.append((path.name, path, label_map))
+            elif not name.startswith("."):
+                print(
+                    f"note: {path} is neither a label map nor a patient folder "
+                    "(labels.nii.gz or per-class masks inside); skipped",
+                    file=sys.stderr,
+                )
     if not raw:
         raise DatasetError(
             f"{cohort_dir}: no cohort.json and no label maps (*.nii.gz) inside"
@@ -270,12 +283,28 @@ def discover_cohort(
     return entries
 
 
+def _class_masks(folder: Path) -> list[Path]:
+    """The NIfTI files of a folder (a per-class mask folder when not empty)."""
+    return sorted(
+        p
+        for p in folder.iterdir()
+        if p.is_file() and p.name.lower().endswith((".nii.gz", ".nii"))
+    )
+
+
 def file_digest(path: str | Path | None) -> str:
-    """sha256 of a file's bytes (hex, 16 chars); "-" for no file."""
+    """sha256 of a file's bytes, or of a mask folder's file names and bytes (hex,
+    16 chars); "-" for no file."""
     if path is None:
         return "-"
     from sono_drake.atomic import sha256_file
 
+    path = Path(path)
+    if path.is_dir():
+        digest = hashlib.sha256()
+        for mask in _class_masks(path):
+            digest.update(f"{mask.name}\0{sha256_file(mask)}\0".encode())
+        return digest.hexdigest()[:16]
     return sha256_file(path)[:16]
 
 
@@ -824,11 +853,27 @@ def build_dataset(
         keep = _terminal_keep(parts[pid], tau.tau, config, schema)
         terminal_rejected += int((~keep).sum())
         parts[pid] = _drop_trajectories(parts[pid], keep)
+    # A patient left without trajectories fails alone (its views still count in
+    # tau, which comes before the terminal check).
     empty = [p for p in ids if len(parts[p]["trajectories"]) == 0]
-    if empty:
+    for pid in empty:
+        failed.append(
+            {
+                "patient": pid,
+                "reason": f"every trajectory failed the terminal check (tau "
+                f"{tau.tau:.3f})",
+            }
+        )
+        del parts[pid]
+    ids = [p for p in ids if p not in empty]
+    train_ids = [p for p in train_ids if p not in empty]
+    test_ids = [p for p in test_ids if p not in empty]
+    summaries = [s for s in summaries if s["patient"] not in empty]
+    if not train_ids or not test_ids:
+        side = "training" if not train_ids else "test"
         raise DatasetError(
-            f"patient {empty[0]}: every trajectory failed the terminal check "
-            f"(tau {tau.tau:.3f})"
+            f"no {side} patient is left: every trajectory of "
+            f"{', '.join(empty)} failed the terminal check (tau {tau.tau:.3f})"
         )
     pruning = prune_relation_slots(
         [parts[p] for p in train_ids],

@@ -112,7 +112,7 @@ def _bad_inputs(tmp_path):
         "missing": ([str(tmp_path / "absent.nii.gz")], "file not found"),
         "not_nifti": ([str(not_nifti)], "not a NIfTI file"),
         "corrupt": ([str(corrupt)], "cannot read NIfTI"),
-        "float": ([str(floats)], "float labels"),
+        "float": ([str(floats)], "non-integer labels"),
         "empty": ([str(empty)], "empty volume"),
         "no_nodes": ([str(no_nodes)], "matches a node"),
         "unknown_map": ([str(good), "--label-map", "nonsense"], "unknown label map"),
@@ -134,20 +134,118 @@ def test_bad_input_gives_one_clear_line(tmp_path, capsys, case):
     assert "Traceback" not in captured.err
 
 
+def test_a_torso_cut_at_the_side_keeps_its_cavity_inside_the_body():
+    """A scan cut through the torso's side: the unlabelled cavity behind the cut
+    face used to count as outside the body (a hollow phantom)."""
+    grid = np.indices((40, 30, 6)).transpose(1, 2, 3, 0)[..., :2] - (20, 15)
+    r = np.linalg.norm(grid, axis=-1)
+    wall = (r > 9) & (r < 12)  # a labelled body wall around an unlabelled cavity
+    body = body_from_labels(wall)
+    assert body[20, 15].all()  # uncut: the cavity is inside
+    cut = wall[14:]  # the cut face crosses the wall and the cavity
+    body_cut = body_from_labels(cut)
+    np.testing.assert_array_equal(body_cut, body[14:])
+    # Air beside a body that merely touches an edge stays outside.
+    notch = np.zeros((20, 20, 3), bool)
+    notch[0:10, 5:15] = True
+    notch[0:6, 9:11] = False  # a notch open to the edge between two touching runs
+    notch[8:10, 9:11] = False  # ... and its inner end, still open through it
+    filled = body_from_labels(notch)
+    assert filled[0:6, 9:11].all()  # the edge is closed between the runs
+    assert not filled[12:, :].any() and not filled[:, :4].any()
+
+
+def test_a_file_without_qform_and_sform_is_refused(tmp_path):
+    path = tmp_path / "no_orientation.nii.gz"
+    image = nib.Nifti1Image(_hand_map(), _ras_affine())
+    image.set_qform(None, code=0)
+    image.set_sform(None, code=0)
+    nib.save(image, path)
+    with pytest.raises(AnatomyInputError, match="neither qform nor sform"):
+        load_label_volume(path, "cads")
+
+
+def test_rgb_voxels_are_refused_in_one_line(tmp_path):
+    path = tmp_path / "rgb.nii.gz"
+    rgb = np.zeros((8, 8, 8), dtype=[("R", "u1"), ("G", "u1"), ("B", "u1")])
+    nib.save(nib.Nifti1Image(rgb, _ras_affine()), path)
+    with pytest.raises(AnatomyInputError, match="unsupported voxel type"):
+        load_label_volume(path, "cads")
+
+
+def test_float_ids_with_round_off_are_those_ids(tmp_path):
+    path = tmp_path / "roundoff.nii.gz"
+    ids = _hand_map().astype(np.float32) * np.float32(1 + 1e-6)
+    assert (ids != np.rint(ids)).any()
+    save_label_map(path, ids, _ras_affine(), dtype=np.float32)
+    assert load_label_volume(path, "cads").node_voxel_counts()["liver"] == 1000
+
+
+def test_id_7_is_told_apart_by_its_shape_in_organ_only_maps(tmp_path):
+    """Id 7 is CADS's aorta and TotalSegmentator v2's pancreas; an organ-only
+    TotalSegmentator map (ids 2..7) used to be read as CADS, its pancreas as a
+    vessel."""
+    ts = np.zeros((40, 30, 30), dtype=np.uint8)
+    ts[25:35, 10:20, 5:20] = 5  # liver
+    ts[8:30, 14:18, 12:16] = 7  # pancreas: across the abdomen
+    path = tmp_path / "ts_roi.nii.gz"
+    save_label_map(path, ts, _ras_affine())
+    volume = load_label_volume(path)
+    assert volume.meta["label_map"] == "totalsegmentator_v2"
+    assert volume.node_voxel_counts()["pancreas"] == 22 * 4 * 4
+    cads = np.zeros((40, 30, 30), dtype=np.uint8)
+    cads[25:35, 10:20, 5:20] = 5
+    cads[18:21, 8:11, 0:30] = 7  # aorta: a vertical vessel
+    cads[8:30, 14:18, 12:16] = 10  # pancreas
+    path = tmp_path / "cads_organs.nii.gz"
+    save_label_map(path, cads, _ras_affine())
+    volume = load_label_volume(path)
+    assert volume.meta["label_map"] == "cads"
+    assert volume.node_voxel_counts()["vessel"] == 3 * 3 * 30
+
+
 def test_loader_raises_typed_error(tmp_path):
     with pytest.raises(AnatomyInputError):
         load_label_volume(tmp_path / "absent.nii.gz")
 
 
+def _outside_of_slice(image: np.ndarray) -> np.ndarray:
+    """Background of one axial slice reachable from beyond its edges, where each
+    edge is closed between the first and last body pixel on it: the background
+    components (4-connected, as binary_fill_holes) touching the open part of a
+    one-pixel frame around the slice."""
+    frame = np.zeros((image.shape[0] + 2, image.shape[1] + 2), bool)
+    frame[1:-1, 1:-1] = image
+    for edge, index in (
+        (image[0, :], (0, slice(1, -1))),
+        (image[-1, :], (-1, slice(1, -1))),
+        (image[:, 0], (slice(1, -1), 0)),
+        (image[:, -1], (slice(1, -1), -1)),
+    ):
+        on = np.flatnonzero(edge)
+        if len(on):
+            line = frame[index]
+            line[on[0] : on[-1] + 1] = True
+    components, _ = ndimage.label(~frame)
+    border = np.zeros_like(frame)
+    border[[0, -1], :] = border[:, [0, -1]] = True
+    open_labels = np.unique(components[border & ~frame])
+    outside = np.isin(components, open_labels[open_labels > 0])
+    return outside[1:-1, 1:-1]
+
+
 def _reference_hull(any_label: np.ndarray) -> np.ndarray:
-    """The documented body-hull rule, written with scipy's binary operators: a
-    closing with a 3x3x3 box twice, holes filled per axial slice and in 3-D."""
+    """The documented body-hull rule, written with scipy's binary operators and
+    a flood fill from outside: a closing with a 3x3x3 box twice, each axial slice
+    filled but for the background reachable past its edges (closed where the
+    body is cut by them), then holes filled in 3-D."""
     closed = ndimage.binary_closing(
         any_label, structure=np.ones((3, 3, 3)), iterations=2
     )
     filled = closed | any_label
     for k in range(filled.shape[2]):
-        filled[:, :, k] = ndimage.binary_fill_holes(filled[:, :, k])
+        if filled[:, :, k].any():
+            filled[:, :, k] = ~_outside_of_slice(filled[:, :, k])
     return ndimage.binary_fill_holes(filled)
 
 

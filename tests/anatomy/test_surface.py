@@ -166,3 +166,20 @@ def test_the_in_place_blur_is_scipys_gaussian_filter(monkeypatch):
         blurred = field.copy()
         surface._gaussian_in_place(blurred, np.array(sigma))
         assert np.array_equal(blurred, ndimage.gaussian_filter(field, sigma))
+
+
+def test_a_body_one_slice_thin_is_a_surface_error(tmp_path):
+    """marching cubes used to raise a bare ValueError ("Surface level must be
+    within volume data range") from deep inside a run or a dataset build."""
+    from sono_drake.anatomy.surface import SurfaceError
+
+    body = np.zeros((30, 20, 1), bool)
+    body[5:25, 4:16] = True
+    volume = LabelVolume(
+        labels=body.astype(np.uint8),
+        affine=np.diag([0.003] * 3 + [1.0]),
+        node_names=("liver",) + ("x",) * 6,
+        body=body,
+    )
+    with pytest.raises(SurfaceError, match="too thin to mesh"):
+        BodySurface.from_volume(volume, cache_dir=tmp_path, use_cache=False)

@@ -463,3 +463,46 @@ def test_a_damaged_split_is_a_one_line_format_error(small_dataset, tmp_path):
         len(DatasetSplit(damaged("intact"), "test"))
         == manifest["splits"]["test"]["samples"]
     )
+
+
+def test_a_patient_failing_every_terminal_check_fails_alone(
+    small_cohort, small_dataset, tmp_path, monkeypatch
+):
+    """It used to end the whole build (one error line), the other patients' data
+    discarded."""
+    import shutil
+
+    import numpy as np
+
+    from sono_drake.data import build
+    from tests.data.conftest import SMALL_CONFIG
+
+    out, summary, cache = small_dataset
+    shutil.copytree(out / "parts", tmp_path / "parts")  # reused: same inputs
+    victim = summary["split"]["train"][0]
+    victim_frame = np.load(out / "parts" / f"{victim}.npz")["X_CB"]
+    original = build._terminal_keep
+
+    def reject_victim(part, tau, config, schema):
+        keep = original(part, tau, config, schema)
+        return (
+            np.zeros_like(keep) if np.array_equal(part["X_CB"], victim_frame) else keep
+        )
+
+    monkeypatch.setattr(build, "_terminal_keep", reject_victim)
+    again = build.build_dataset(
+        small_cohort,
+        tmp_path,
+        SMALL_CONFIG,
+        workers=1,
+        cache_dir=str(cache),
+        progress=False,
+    )
+    assert {"patient": victim, "reason": again["failed_patients"][-1]["reason"]} in (
+        again["failed_patients"]
+    )
+    assert "terminal check" in again["failed_patients"][-1]["reason"]
+    assert victim not in again["split"]["train"] + again["split"]["test"]
+    assert again["patients_with_data"] == summary["patients_with_data"] - 1
+    assert again["split"]["test"] == summary["split"]["test"]
+    assert again["tau"] == summary["tau"]  # calibrated before the terminal check

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import shutil
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -300,3 +301,30 @@ def test_relation_pruning_is_stored_and_computed_on_training_patients(ct_dataset
     # The training split holds only trajectories that passed every check, as the
     # pruning did: the two computations see the same waypoints.
     assert kept == expected.tolist()
+
+
+def test_discovery_finds_upper_case_files_and_class_mask_folders(tmp_path, capsys):
+    """A.NII.GZ and a TotalSegmentator class-mask folder used to be skipped
+    silently; anything else in the folder is named on stderr."""
+    from sono_drake.anatomy.nifti import save_label_map
+    from sono_drake.data.build import discover_cohort, file_digest
+
+    ids = np.zeros((8, 8, 8), np.uint8)
+    ids[2:6, 2:6, 2:6] = 5
+    affine = np.diag([2.0, 2.0, 2.0, 1.0])
+    save_label_map(tmp_path / "A.NII.GZ", ids, affine)
+    save_label_map(tmp_path / "b.nii.gz", ids, affine)
+    masks = tmp_path / "case_c"
+    masks.mkdir()
+    save_label_map(masks / "liver.nii.gz", ids > 0, affine)
+    (tmp_path / "notes").mkdir()
+    entries = discover_cohort(tmp_path)
+    assert [e.patient_id for e in entries] == ["A", "b", "case_c"]
+    assert Path(entries[2].labels_path) == masks
+    assert (
+        "notes is neither a label map nor a patient folder" in capsys.readouterr().err
+    )
+    # A mask folder's digest follows its files' bytes.
+    before = file_digest(masks)
+    save_label_map(masks / "liver.nii.gz", np.roll(ids, 1, 0) > 0, affine)
+    assert file_digest(masks) != before

@@ -100,6 +100,21 @@ def test_unknown_scenario_fails_with_one_line_and_no_summary(tmp_path, capsys):
     assert not (out / "summary.json").exists()
 
 
+def test_a_bad_label_file_fails_in_one_line_and_leaves_no_empty_folder(
+    tmp_path, capsys
+):
+    bad = tmp_path / "labels.nii.gz"
+    bad.write_text("not a NIfTI file")
+    out = tmp_path / "new_out"
+    text = f"{{patient: {{label_file: {bad}}}}}"
+    code = main(["run", "--scenario_text", text, "--out", str(out), "--no-replay"])
+    assert code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[-1].startswith("sono-drake run: error: cannot read NIfTI file")
+    assert not any("Traceback" in line for line in err)
+    assert not out.exists()
+
+
 def test_bad_duration_is_a_user_error(tmp_path):
     code = main(
         [
