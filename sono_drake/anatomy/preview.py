@@ -22,6 +22,8 @@ NODE_COLOURS = {
     "stomach": "#4a90d9",
 }
 BODY_COLOUR = "#3a3a3a"
+# The positive direction of B's axes (RAS+).
+SIDES = ("patient right", "anterior", "superior")
 OUTSIDE_COLOUR = "#000000"
 
 
@@ -46,6 +48,26 @@ def _slice_rgb(volume: LabelVolume, axis: int, index: int) -> np.ndarray:
     return table[codes]
 
 
+def panel_frame(volume: LabelVolume) -> tuple[bool, np.ndarray, np.ndarray, list]:
+    """(aligned, lower mm, upper mm, axis names) of the preview's panels.
+
+    Slices are cut along the voxel axes.  After the reorientation to RAS+ they are
+    B's axes unless the scan is oblique (a tilted gantry, a rotated affine): then
+    the panels are drawn in mm along the voxel axes from the first voxel, and say
+    so, instead of over B's bounding box."""
+    spacing_mm = volume.spacing * 1e3
+    direction = volume.affine[:3, :3] / volume.spacing
+    if np.allclose(direction, np.eye(3), atol=1e-3):
+        lower, upper = volume.bounds_B()
+        names = [f"{c} (mm, {d} ->)" for c, d in zip("xyz", SIDES, strict=True)]
+        return True, lower * 1e3, upper * 1e3, names
+    names = [
+        f"{v} (mm, voxel axis ~{c}, {d.split()[-1]} ->)"
+        for v, c, d in zip("ijk", "xyz", SIDES, strict=True)
+    ]
+    return False, np.zeros(3), np.array(volume.shape) * spacing_mm, names
+
+
 def write_preview(
     volume: LabelVolume, out_png: str | Path, targets=("gallbladder", "pancreas")
 ) -> None:
@@ -59,8 +81,7 @@ def write_preview(
     from matplotlib.patches import Patch
 
     spacing_mm = volume.spacing * 1e3
-    lower, upper = volume.bounds_B()
-    lower_mm, upper_mm = lower * 1e3, upper * 1e3
+    aligned, lower_mm, upper_mm, names = panel_frame(volume)
     centres = {}
     for name in targets:
         c = volume.node_centroid_B(name) if name in volume.node_names else None
@@ -72,9 +93,9 @@ def write_preview(
         len(targets) + 1, 3, figsize=(13, 4.2 * (len(targets) + 1))
     )
     views = [
-        (2, "axial", (0, 1), "x (mm, patient right ->)", "y (mm, anterior ->)"),
-        (0, "sagittal", (1, 2), "y (mm, anterior ->)", "z (mm, superior ->)"),
-        (1, "coronal", (0, 2), "x (mm, patient right ->)", "z (mm, superior ->)"),
+        (2, "axial", (0, 1), names[0], names[1]),
+        (0, "sagittal", (1, 2), names[1], names[2]),
+        (1, "coronal", (0, 2), names[0], names[2]),
     ]
     for row, name in enumerate(targets):
         ijk = np.clip(centres[name], 0, np.array(volume.shape) - 1)
@@ -88,8 +109,12 @@ def write_preview(
                 extent=extent,
                 interpolation="nearest",
             )
-            position = volume.voxel_to_B(ijk[None].astype(float))[0][axis] * 1e3
-            ax.set_title(f"{title} through {name} ({'xyz'[axis]} = {position:.0f} mm)")
+            if aligned:
+                position = volume.voxel_to_B(ijk[None].astype(float))[0][axis] * 1e3
+                where = f"{'xyz'[axis]} = {position:.0f} mm"
+            else:
+                where = f"{'ijk'[axis]} = {ijk[axis] * spacing_mm[axis]:.0f} mm"
+            ax.set_title(f"{title} through {name} ({where})")
             ax.set_xlabel(xlabel)
             ax.set_ylabel(ylabel)
             ax.set_aspect("equal")
@@ -97,7 +122,9 @@ def write_preview(
     body = volume.body
     any_body = body.any(axis=1)
     first_from_front = body.shape[1] - 1 - np.argmax(body[:, ::-1, :], axis=1)
-    y_mm = volume.affine[1, 3] * 1e3 + first_from_front * spacing_mm[1]
+    y_mm = (volume.affine[1, 3] * 1e3 if aligned else 0.0) + (
+        first_from_front * spacing_mm[1]
+    )
     y_mm = np.where(any_body, y_mm, np.nan)
     ax = axes[-1, 0]
     image = ax.imshow(
@@ -106,10 +133,10 @@ def write_preview(
         cmap="copper",
         extent=[lower_mm[0], upper_mm[0], lower_mm[2], upper_mm[2]],
     )
-    fig.colorbar(image, ax=ax, label="anterior skin y (mm)")
+    fig.colorbar(image, ax=ax, label=f"anterior skin {'y' if aligned else 'j'} (mm)")
     ax.set_title("skin surface seen from the front (height map)")
-    ax.set_xlabel("x (mm, patient right ->)")
-    ax.set_ylabel("z (mm, superior ->)")
+    ax.set_xlabel(names[0])
+    ax.set_ylabel(names[2])
     # Maximum-intensity style projection of the organs, coronal.
     ax = axes[-1, 1]
     table = colour_table(volume.node_names)
@@ -127,8 +154,8 @@ def write_preview(
         extent=[lower_mm[0], upper_mm[0], lower_mm[2], upper_mm[2]],
     )
     ax.set_title("organs seen from the front (first organ hit)")
-    ax.set_xlabel("x (mm, patient right ->)")
-    ax.set_ylabel("z (mm, superior ->)")
+    ax.set_xlabel(names[0])
+    ax.set_ylabel(names[2])
     axes[-1, 2].axis("off")
     handles = [
         Patch(color=NODE_COLOURS.get(n, "#999999"), label=n) for n in volume.node_names
@@ -138,6 +165,7 @@ def write_preview(
     source = volume.meta.get("source", "")
     fig.suptitle(
         f"{source}  shape {volume.shape}  spacing {np.round(spacing_mm, 2).tolist()} mm"
+        + ("" if aligned else "  (oblique scan: panels along its voxel axes)")
     )
     fig.tight_layout()
     try:

@@ -276,7 +276,11 @@ ANATOMY_GRAPH_IMAGINED_SCHEMA = _object(
     {
         **_GRAPH_COMMON,
         "branch": {"type": "integer", "description": "branch index within the plan"},
-        "step": {"type": "integer", "description": "predicted step, from 1"},
+        "step": {
+            "type": "integer",
+            "description": "predicted step of the graph, from 1 (0: a plan that "
+            "holds the probe)",
+        },
     },
 )
 

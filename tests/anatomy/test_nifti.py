@@ -339,3 +339,26 @@ def test_body_ids_of_a_label_map_mark_the_body(tmp_path):
     # The body is exactly the body-id voxels plus the node voxels.
     assert np.array_equal(volume.body, ids > 0)
     assert volume.node_voxel_counts()["liver"] == 1000
+
+
+def test_the_preview_of_an_oblique_scan_is_drawn_along_its_voxel_axes(tmp_path):
+    """Its slices are cut along the voxel axes: they used to be drawn over B's
+    bounding box with world x / y / z labels, organs off their true place."""
+    from sono_drake.anatomy.preview import panel_frame
+
+    path = tmp_path / "straight.nii.gz"
+    save_label_map(path, _hand_map(), _ras_affine())
+    aligned, lower, upper, names = panel_frame(load_label_volume(path, "cads"))
+    assert aligned and names[0].startswith("x (mm")
+    np.testing.assert_allclose(lower, [-41.0, -31.0, -21.0])
+    tilt = np.radians(20.0)
+    rotation = np.array(
+        [[1, 0, 0], [0, np.cos(tilt), -np.sin(tilt)], [0, np.sin(tilt), np.cos(tilt)]]
+    )
+    oblique = _ras_affine()
+    oblique[:3, :3] = rotation * SPACING_MM
+    path = tmp_path / "oblique.nii.gz"
+    save_label_map(path, _hand_map(), oblique)
+    aligned, lower, upper, names = panel_frame(load_label_volume(path, "cads"))
+    assert not aligned and names[2].startswith("k (mm, voxel axis ~z")
+    np.testing.assert_allclose(upper - lower, np.array([40, 30, 20]) * SPACING_MM)
