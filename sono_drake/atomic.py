@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 import os
 from collections.abc import Callable
+from contextlib import contextmanager
 from pathlib import Path
 
 from sono_drake.errors import OutputPathError
@@ -76,6 +77,22 @@ def sha256_file(path: str | Path) -> str:
         for block in iter(lambda: handle.read(1 << 20), b""):
             digest.update(block)
     return digest.hexdigest()
+
+
+@contextmanager
+def output_dir(path: str | Path, what: str = "output folder"):
+    """``prepare_output_dir`` for a block of work: when the block fails and this
+    call created the folder, which is still empty, the folder is removed again (a
+    refused run leaves no empty folder behind)."""
+    path = Path(path)
+    existed = path.exists()
+    out = prepare_output_dir(path, what)
+    try:
+        yield out
+    except BaseException:
+        if not existed and out.is_dir() and not any(out.iterdir()):
+            out.rmdir()
+        raise
 
 
 def prepare_output_dir(path: str | Path, what: str = "output folder") -> Path:

@@ -50,6 +50,8 @@ def main(args: argparse.Namespace) -> int:
         value = getattr(args, name)
         if value is not None and value < 1:
             raise PredictionEvalError(f"--{name.replace('_', '-')} must be >= 1")
+    if args.seed < 0:
+        raise PredictionEvalError(f"--seed must be >= 0, got {args.seed}")
     from sono_drake.learning.checkpoint import shipped_checkpoint_dir
 
     result = evaluate_prediction(

@@ -68,7 +68,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
-    from sono_drake.atomic import prepare_output_dir
+    from sono_drake.atomic import output_dir
     from sono_drake.learning.finetune import FinetuneConfig, finetune_rollout
 
     config = FinetuneConfig(
@@ -79,13 +79,13 @@ def main(args: argparse.Namespace) -> int:
         schedule=args.schedule,
         seed=args.seed,
     )
-    prepare_output_dir(args.out, "fine-tune output folder")
-    finetune_rollout(
-        args.checkpoint,
-        args.dataset,
-        args.out,
-        config,
-        threads=args.threads,
-        progress=not args.no_progress,
-    )
+    with output_dir(args.out, "fine-tune output folder"):
+        finetune_rollout(
+            args.checkpoint,
+            args.dataset,
+            args.out,
+            config,
+            threads=args.threads,
+            progress=not args.no_progress,
+        )
     return 0

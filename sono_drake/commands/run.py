@@ -41,7 +41,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from sono_drake.atomic import prepare_output_dir
+from sono_drake.atomic import output_dir
 from sono_drake.cli import UserError
 
 DEFAULT_SCENARIO = "default"
@@ -129,19 +129,14 @@ def main(args: argparse.Namespace) -> int:
         scenario = load_scenario(scenario_file, args.scenario_name, args.scenario_text)
     except (FileNotFoundError, ValueError) as error:
         raise UserError(str(error)) from None
-    wanted = Path(args.out or Path("out") / args.scenario_name)
-    existed = wanted.exists()
-    out = prepare_output_dir(wanted, what="--out folder")
-    try:
+    # A run that fails before writing anything (a bad label file, a patient
+    # without the target) leaves no empty folder behind.
+    with output_dir(
+        args.out or Path("out") / args.scenario_name, what="--out folder"
+    ) as out:
         if scenario.navigation.enabled:
             return _run_navigation(args, scenario, out)
         return _run_scan(args, scenario, out)
-    except BaseException:
-        # A run that fails before writing anything (a bad label file, a patient
-        # without the target) leaves no empty folder behind.
-        if not existed and out.is_dir() and not any(out.iterdir()):
-            out.rmdir()
-        raise
 
 
 def _run_options(args) -> dict:

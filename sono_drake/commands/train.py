@@ -59,7 +59,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
-    from sono_drake.atomic import prepare_output_dir
+    from sono_drake.atomic import output_dir
     from sono_drake.learning.train import train, train_config_from_args
 
     try:
@@ -76,17 +76,17 @@ def main(args: argparse.Namespace) -> int:
         from sono_drake.learning.train import TrainingError
 
         raise TrainingError(str(error)) from None
-    prepare_output_dir(args.out, "training output folder")
-    row = train(
-        args.dataset,
-        args.out,
-        preset=args.preset,
-        config=config,
-        device=args.device,
-        precision=args.precision,
-        threads=args.threads,
-        progress=not args.no_progress,
-    )
+    with output_dir(args.out, "training output folder"):
+        row = train(
+            args.dataset,
+            args.out,
+            preset=args.preset,
+            config=config,
+            device=args.device,
+            precision=args.precision,
+            threads=args.threads,
+            progress=not args.no_progress,
+        )
     if row:
         print(
             f"epoch {row['epoch']}: train loss {row['train_total']:.4f}, validation "

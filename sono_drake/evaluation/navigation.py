@@ -154,6 +154,20 @@ PAPER_TABLE_II = {
 _START_STREAM = 7919
 
 
+# What evaluate_navigation writes (navigation.json last).
+NAVIGATION_OUTPUTS = (
+    "navigation.json",
+    "navigation_trials.json",
+    "navigation_config.json",
+    "navigation_noise.json",
+    "navigation_noise.png",
+    "navigation.md",
+    "navigation_paths.png",
+    "navigation_success.png",
+    "navigation_efficiency.png",
+)
+
+
 class NavigationEvalError(SonoDrakeError):
     """The navigation evaluation cannot run on these inputs (one line)."""
 
@@ -210,6 +224,8 @@ class NavigationConfig:
     def __post_init__(self) -> None:
         if self.trials < 1 or self.budget < 1:
             raise ValueError("NavigationConfig.trials and budget must be >= 1")
+        if self.seed < 0:
+            raise ValueError(f"NavigationConfig.seed must be >= 0: {self.seed}")
         if self.pictures_per_target < 1:
             raise ValueError(
                 "NavigationConfig.pictures_per_target must be >= 1 (navigation_"
@@ -678,8 +694,12 @@ def run_policy_trials(
 
 # ---- the protocol ---------------------------------------------------------------
 def default_checkpoint() -> Path | None:
-    """The shipped checkpoint (models/checkpoints/small) when it exists."""
-    path = Path(__file__).resolve().parents[2] / "models" / "checkpoints" / "small"
+    """The shipped checkpoint when it exists (``learning.checkpoint.
+    shipped_checkpoint_dir``: models/checkpoints/small, or under
+    $SONO_DRAKE_MODELS), as eval-prediction and the closed loop find it."""
+    from sono_drake.learning.checkpoint import shipped_checkpoint_dir
+
+    path = shipped_checkpoint_dir()
     return path if (path / "model.json").exists() else None
 
 
@@ -897,8 +917,10 @@ def split_groups(tasks: list[GroupTask], workers: int | None) -> list[GroupTask]
     workers // groups interleaved shares (part k: trials k, k + n, ...), so a run
     of one horizon uses every worker.  Every trial draws from its own noise
     streams, so where it runs does not change its draws; only the batched model
-    calls see other batch sizes (identical records in our runs, see
-    docs/results/navigation_retrieval_prior.md)."""
+    calls see other batch sizes, whose float rounding differs in the last digits
+    (identical outcomes in the runs of docs/results/navigation_retrieval_prior.md;
+    distances may differ in the 5th decimal, and a trial whose goal distance
+    lies that close to tau could end otherwise)."""
     if not workers or workers <= len(tasks):
         return tasks
     parts = workers // len(tasks)
@@ -1175,8 +1197,9 @@ def evaluate_navigation(
 
     ``workers`` > 1 runs the (planner, horizon, noise) groups in that many
     processes (each loads the scenes and the model once; with fewer groups than
-    workers each group's trials are split, ``split_groups``); results are
-    identical.  ``threads``: torch threads per process (None: torch's default
+    workers each group's trials are split, ``split_groups``): the same draws,
+    and the same records up to the float rounding of other batch sizes
+    (``split_groups``).  ``threads``: torch threads per process (None: torch's default
     with one worker, the CPUs shared among several, ``threads_per_worker``).
     ``backend="ray"`` runs the groups on a Ray cluster (``sono_drake.parallel``;
     ``workers`` None: all its CPUs): the test scenes, the goal graphs and the
@@ -1229,6 +1252,10 @@ def evaluate_navigation(
     if config.goals == "other" and not manifest["splits"]["train"]["patients"]:
         raise NavigationEvalError("--goals other needs training patients")
     out_dir = prepare_output_dir(out_dir, "output folder")
+    # An earlier run's outputs must not pass for this one's, nor sit beside them
+    # (a noise sweep's files after a run without one).
+    for name in NAVIGATION_OUTPUTS:
+        (out_dir / name).unlink(missing_ok=True)
     tau = goal_tau(manifest, config)
     tilt = np.deg2rad(manifest["config"]["paths"]["max_tilt_deg"])
     d_split_mm = 1e3 * training_d_split(dataset, manifest, sensing, tilt, cache_dir)

@@ -46,6 +46,13 @@ TARGETS = ("gallbladder", "pancreas")
 PREDICTORS = ("model", "copy_last")
 REFERENCES = ("predicted_pose", "true_pose")
 INITIAL_STEPS = (1, 3, 5, 10)
+# What evaluate_prediction writes (prediction.json last).
+PREDICTION_OUTPUTS = (
+    "prediction.json",
+    "prediction_per_patient.json",
+    "prediction.md",
+    "prediction.png",
+)
 METRIC_KEYS = ("node_f1", "relation_f1_strict", "relation_f1_covisible", "bbox_miou")
 
 # Paper Table I (held-out CADS cases): n -> (node F1, relation F1, bbox mIoU), %.
@@ -143,6 +150,9 @@ def evaluate_prediction(
         info, manifest["sensing"], manifest.get("format"), f"dataset {dataset}"
     )
     out_dir = prepare_output_dir(out_dir, "output folder")
+    # An earlier run's outputs must not pass for this one's (or sit beside them).
+    for name in PREDICTION_OUTPUTS:
+        (out_dir / name).unlink(missing_ok=True)
     sensing = dataset_sensing(manifest)
     schema = sensing.schema
     slots = list(model.relation_slots)
@@ -280,7 +290,7 @@ def evaluate_prediction(
                     per_patient[predictor][target].setdefault(str(n), {})[reference] = (
                         spread
                     )
-    atomic_write_json(out_dir / "prediction.json", result)
+    # prediction.json last: it marks a complete evaluation.
     atomic_write_json(out_dir / "prediction_per_patient.json", per_patient)
     _write_markdown(
         out_dir / "prediction.md",
@@ -292,6 +302,7 @@ def evaluate_prediction(
         time.perf_counter() - started,
     )
     _write_plot(out_dir / "prediction.png", result, targets, future)
+    atomic_write_json(out_dir / "prediction.json", result)
     return result
 
 
@@ -381,6 +392,11 @@ def finetune_summary(provenance: dict) -> str:
     )
 
 
+def _count(value) -> str:
+    """A parameter count with thousands separators ('?' when not recorded)."""
+    return f"{value:,}" if isinstance(value, int) else "?"
+
+
 def _write_markdown(path, result, per_patient, targets, future, info, seconds) -> None:
     from sono_drake.atomic import atomic_write_text
 
@@ -390,7 +406,7 @@ def _write_markdown(path, result, per_patient, targets, future, info, seconds) -
     lines = [
         "# Scene-graph prediction (paper Table I protocol)",
         "",
-        f"Checkpoint: {info.get('parameters', '?'):,} parameters (d_model "
+        f"Checkpoint: {_count(info.get('parameters'))} parameters (d_model "
         f"{info['model_config'].get('d_model', '?')}, trained "
         f"{provenance.get('epochs', '?')} epochs{tuned}). "
         f"Evaluated in {seconds:.0f} s. Values in %, mean ± standard error over "

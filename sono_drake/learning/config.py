@@ -17,6 +17,7 @@ with :func:`model_config_for` so no size is typed by hand.  Presets:
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass, field, fields, replace
 
 from sono_drake.graph.schema import GraphSchema
@@ -195,8 +196,13 @@ class TrainConfig:
 
     def __post_init__(self) -> None:
         _check_positive(self, ("epochs", "batch_size", "max_validation_samples"))
-        if not self.learning_rate > 0:
-            raise ValueError(f"TrainConfig.learning_rate must be > 0, got {self}")
+        if not (math.isfinite(self.learning_rate) and self.learning_rate > 0):
+            raise ValueError(
+                f"TrainConfig.learning_rate must be finite and > 0, got "
+                f"{self.learning_rate}"
+            )
+        if self.seed < 0:
+            raise ValueError(f"TrainConfig.seed must be >= 0, got {self.seed}")
         if self.warmup_steps < 0 or self.weight_decay < 0 or self.grad_clip <= 0:
             raise ValueError(
                 "TrainConfig.warmup_steps / weight_decay must be >= 0, grad_clip > 0"

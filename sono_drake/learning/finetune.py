@@ -23,6 +23,7 @@ the shipped checkpoint folder keeps beside them).
 
 from __future__ import annotations
 
+import json
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -84,8 +85,12 @@ class FinetuneConfig:
                 f"chunks must be >= 2 (one chunk is ordinary training), got "
                 f"{self.chunks}"
             )
-        if not self.learning_rate > 0:
-            raise FinetuneError(f"learning rate must be > 0, got {self.learning_rate}")
+        if not (np.isfinite(self.learning_rate) and self.learning_rate > 0):
+            raise FinetuneError(
+                f"learning rate must be finite and > 0, got {self.learning_rate}"
+            )
+        if self.seed < 0:
+            raise FinetuneError(f"seed must be >= 0, got {self.seed}")
         if self.schedule not in SCHEDULES:
             raise FinetuneError(
                 f"schedule {self.schedule!r} is not one of {', '.join(SCHEDULES)}"
@@ -179,6 +184,29 @@ def _write_logs(out: Path, rows: list[dict], header: dict) -> None:
     plt.close(fig)
 
 
+def _check_out_is_free(out: Path) -> None:
+    """Refuse an --out holding another kind of run: a training run's folder (its
+    state would resume over the fine-tuned weights) or a checkpoint that is no
+    fine-tune (a trained or shipped model).  An earlier fine-tune's folder is
+    replaced."""
+    if any(out.glob("train_state.*")):
+        raise FinetuneError(
+            f"--out {out} holds a training run (train_state.*); write the fine-tune "
+            "elsewhere"
+        )
+    info_path = out / "model.json"
+    if info_path.is_file():
+        try:
+            provenance = json.loads(info_path.read_text()).get("provenance") or {}
+        except (OSError, ValueError, AttributeError):
+            provenance = {}
+        if not (isinstance(provenance, dict) and "rollout_finetune" in provenance):
+            raise FinetuneError(
+                f"--out {out} holds a checkpoint that is not a fine-tune; write the "
+                "fine-tune elsewhere"
+            )
+
+
 def finetune_rollout(
     checkpoint: str | Path,
     dataset_dir: str | Path,
@@ -200,6 +228,7 @@ def finetune_rollout(
         raise FinetuneError(
             f"--out {out} is the input checkpoint; write the fine-tune elsewhere"
         )
+    _check_out_is_free(out)
     if threads is not None:
         if threads < 1:
             raise FinetuneError(f"--threads must be >= 1, got {threads}")

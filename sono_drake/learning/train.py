@@ -152,7 +152,15 @@ def _run_key(entries: dict) -> str:
 
 def _write_logs(out: Path, rows: list[dict], header: dict) -> None:
     atomic_write_csv(out / "log.csv", rows)
-    atomic_write_json(out / "log.json", {**header, "epochs": rows})
+    # Strict JSON: a loss not measured (no validation patients) is null, not NaN.
+    strict = [
+        {
+            k: None if isinstance(v, float) and not math.isfinite(v) else v
+            for k, v in r.items()
+        }
+        for r in rows
+    ]
+    atomic_write_json(out / "log.json", {**header, "epochs": strict})
     _plot_losses(out, rows)
 
 
@@ -341,6 +349,11 @@ def train(
     state_json = out / "train_state.json"
     state_tensors = out / "train_state.safetensors"
     if state_json.is_file() or state_tensors.is_file():
+        if (out / "model.json").is_file() and not _own_checkpoint(out, run):
+            raise TrainingError(
+                f"{out}: its model.json is not this training run's (a fine-tune or "
+                "another model was written over it); use another --out"
+            )
         state, tensors = _read_train_state(out)
         if state.get("format") != STATE_FORMAT or state.get("run_key") != key:
             raise TrainingError(
@@ -464,6 +477,12 @@ def train(
             dist.all_reduce(sums)
             sums /= world
         means = (sums / steps_per_epoch).tolist()
+        if not all(math.isfinite(m) for m in means):
+            # Every rank sees the same reduced means: all stop, nothing is saved.
+            raise TrainingError(
+                f"epoch {epoch}: the training loss is not finite ({means[0]}); the "
+                "learning rate may be too high. Nothing of this epoch was saved"
+            )
         validation = (
             _evaluate(
                 model,

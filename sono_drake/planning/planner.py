@@ -307,9 +307,10 @@ class PlannerConfig:
                 "PlannerConfig.imagined_tau_scale must be > 0: "
                 f"{self.imagined_tau_scale}"
             )
-        if not self.nominal_step_mm > 0:
+        if not (np.isfinite(self.nominal_step_mm) and self.nominal_step_mm > 0):
             raise ValueError(
-                f"PlannerConfig.nominal_step_mm must be > 0: {self.nominal_step_mm}"
+                "PlannerConfig.nominal_step_mm must be finite and > 0: "
+                f"{self.nominal_step_mm}"
             )
 
     @classmethod

@@ -149,3 +149,33 @@ def test_the_report_names_every_rollout_fine_tune_oldest_first():
         " + a rollout fine-tune of 3 chunks, 500 steps"
     )
     assert finetune_summary({}) == ""
+
+
+def test_prediction_json_comes_last_and_no_earlier_output_survives(
+    evaluated, tiny_dataset, tmp_path, monkeypatch
+):
+    """prediction.json, written first, made a run that failed while drawing look
+    complete; an earlier run's files were left beside a new run's."""
+    from sono_drake.evaluation import prediction
+
+    model, _, _ = evaluated
+    for name in prediction.PREDICTION_OUTPUTS:
+        (tmp_path / name).write_text("an earlier run's")
+
+    def broken_plot(*args, **kwargs):
+        raise RuntimeError("no display")
+
+    monkeypatch.setattr(prediction, "_write_plot", broken_plot)
+    with pytest.raises(RuntimeError, match="no display"):
+        prediction.evaluate_prediction(
+            model, tiny_dataset, tmp_path, threads=1, max_samples=8, progress=False
+        )
+    assert not (tmp_path / "prediction.json").exists()
+    assert not (tmp_path / "prediction.png").exists()
+    assert (tmp_path / "prediction.md").read_text() != "an earlier run's"
+
+
+def test_a_parameter_count_not_recorded_reads_as_unknown():
+    from sono_drake.evaluation.prediction import _count
+
+    assert _count(1234567) == "1,234,567" and _count(None) == "?"

@@ -4,6 +4,7 @@ fine-tune on a tiny dataset is a complete, deterministic checkpoint."""
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -104,6 +105,8 @@ def test_rollout_losses_has_one_finite_term_per_chunk():
         ({"chunks": 1}, "chunks"),
         ({"steps": 0}, "steps"),
         ({"schedule": "step"}, "schedule"),
+        ({"learning_rate": float("inf")}, "finite"),
+        ({"seed": -1}, "seed must be >= 0"),
     ],
 )
 def test_bad_settings_are_refused_in_one_line(changes, words):
@@ -273,3 +276,48 @@ def test_training_into_a_fine_tune_is_refused(tiny_dataset, tiny_checkpoint, tmp
     assert (
         "rollout_finetune" in json.loads((out / "model.json").read_text())["provenance"]
     )
+
+
+def test_a_fine_tune_into_a_training_runs_folder_is_refused(
+    tiny_dataset, tiny_checkpoint, tmp_path
+):
+    """It used to replace the run's weights beside its train_state, and `train`
+    then took the mixed folder for its own finished run."""
+    import shutil
+
+    run = tmp_path / "run"
+    shutil.copytree(tiny_checkpoint, run)
+    before = (run / "model.safetensors").read_bytes()
+    config = FinetuneConfig(steps=1, chunks=2, batch_size=8, seed=5)
+    with pytest.raises(FinetuneError, match="holds a training run"):
+        finetune_rollout(tiny_checkpoint, tiny_dataset, run, config, threads=1)
+    for name in run.glob("train_state.*"):
+        name.unlink()
+    with pytest.raises(FinetuneError, match="not a fine-tune"):
+        finetune_rollout(tiny_checkpoint, tiny_dataset, run, config, threads=1)
+    assert (run / "model.safetensors").read_bytes() == before
+    # An earlier fine-tune's folder is replaced by the new fine-tune.
+    tuned = tmp_path / "tuned"
+    finetune_rollout(tiny_checkpoint, tiny_dataset, tuned, config, progress=False)
+    again = replace(config, seed=6)
+    finetune_rollout(tiny_checkpoint, tiny_dataset, tuned, again, progress=False)
+    record = load_checkpoint(tuned)[1]["provenance"]["rollout_finetune"]
+    assert record["seed"] == 6
+
+
+def test_training_resumes_only_under_its_own_model_json(
+    tiny_dataset, tiny_checkpoint, tmp_path
+):
+    """A training run's folder whose model.json a fine-tune (of an older version,
+    or a copy) replaced: `train` said "already trained" and kept the mix."""
+    import shutil
+
+    run = tmp_path / "run"
+    shutil.copytree(tiny_checkpoint, run)
+    tuned = tmp_path / "tuned"
+    config = FinetuneConfig(steps=1, chunks=2, batch_size=8, seed=5)
+    finetune_rollout(tiny_checkpoint, tiny_dataset, tuned, config, progress=False)
+    for name in ("model.json", "model.safetensors"):
+        shutil.copy(tuned / name, run / name)
+    with pytest.raises(TrainingError, match="not this training run's"):
+        _train_tiny(tiny_dataset, run)

@@ -251,3 +251,51 @@ def test_two_ddp_processes_match_one_process(tiny_dataset, tmp_path):
     wb = load_file(tmp_path / "ddp" / "model.safetensors")
     for key in wa:
         assert torch.allclose(wa[key], wb[key], atol=1e-3, rtol=1e-3), key
+
+
+@pytest.mark.parametrize(
+    "changes, words",
+    [({"learning_rate": float("inf")}, "finite"), ({"seed": -1}, "seed must be")],
+)
+def test_bad_training_settings_are_refused(changes, words):
+    with pytest.raises(ValueError, match=words):
+        tiny_config(**changes)
+
+
+def test_a_negative_seed_is_one_line_and_leaves_no_folder(
+    tiny_dataset, tmp_path, capsys
+):
+    out = tmp_path / "new"
+    code = main(
+        ["train", "--dataset", str(tiny_dataset), "--out", str(out), "--seed", "-1"]
+    )
+    assert code == 2
+    assert "seed must be >= 0" in capsys.readouterr().err.strip().splitlines()[-1]
+    assert not out.exists()
+    # A refusal inside the run (a missing dataset) leaves no empty folder either.
+    code = main(["train", "--dataset", str(tmp_path / "absent"), "--out", str(out)])
+    assert code == 2 and not out.exists()
+
+
+def test_a_non_finite_loss_stops_training_before_saving(
+    tiny_dataset, tmp_path, monkeypatch
+):
+    """`--lr inf` used to train to NaN weights and write them with exit 0."""
+    original = train_module.world_model_loss
+
+    def diverged(*args, **kwargs):
+        total, terms = original(*args, **kwargs)
+        return total * float("nan"), terms
+
+    monkeypatch.setattr(train_module, "world_model_loss", diverged)
+    with pytest.raises(train_module.TrainingError, match="not finite"):
+        run(tiny_dataset, tmp_path, tiny_config(epochs=1))
+    assert not (tmp_path / "model.safetensors").exists()
+
+
+def test_the_json_log_is_strict_json(tiny_dataset, tmp_path):
+    """Without validation patients the validation losses are null, not NaN."""
+    run(tiny_dataset, tmp_path, tiny_config(epochs=1, validation_patients=0))
+    text = (tmp_path / "log.json").read_text()
+    rows = json.loads(text, parse_constant=lambda name: pytest.fail(name))["epochs"]
+    assert rows[0]["val_total"] is None and rows[0]["train_total"] > 0

@@ -87,6 +87,8 @@ def test_end_to_end_on_a_tiny_dataset_and_model(tmp_path, capsys):
         == 0
     )
     out = tmp_path / "nav"
+    out.mkdir()
+    (out / "navigation_noise.png").write_text("an earlier run's noise sweep")
     args = [
         "eval-navigation",
         "--checkpoint",
@@ -112,6 +114,8 @@ def test_end_to_end_on_a_tiny_dataset_and_model(tmp_path, capsys):
         "--no-progress",
     ]
     assert main(args + ["--out", str(out)]) == 0
+    # This run made no noise sweep: the earlier run's picture is gone.
+    assert not (out / "navigation_noise.png").exists()
     result = json.loads((out / "navigation.json").read_text())
     for planner in ("world_model", "oracle", "greedy", "random"):
         for target in ("gallbladder", "pancreas"):
@@ -366,3 +370,31 @@ def test_a_patient_without_a_view_of_a_target_leaves_its_trials_to_the_others(
     assert patients["pancreas"] == ["patient_001"] * 4
     assert sorted(patients["gallbladder"]) == ["patient_001"] * 2 + ["patient_002"] * 2
     assert settings["trials_per_target"] == {"gallbladder": 4, "pancreas": 4}
+
+
+def test_a_negative_seed_and_an_infinite_step_are_refused():
+    from sono_drake.evaluation.navigation import NavigationConfig
+    from sono_drake.planning.planner import PlannerConfig
+
+    with pytest.raises(ValueError, match="seed must be >= 0"):
+        NavigationConfig(seed=-1)
+    with pytest.raises(ValueError, match="nominal_step_mm must be finite"):
+        PlannerConfig(nominal_step_mm=float("inf"))
+
+
+def test_the_default_checkpoint_is_the_one_eval_prediction_uses(tmp_path, monkeypatch):
+    """eval-navigation's default ignored $SONO_DRAKE_MODELS, eval-prediction's and
+    the closed loop's did not: the two evaluations could use two models."""
+    import shutil
+
+    from sono_drake.evaluation.navigation import default_checkpoint
+    from sono_drake.learning.checkpoint import shipped_checkpoint_dir
+
+    shipped = shipped_checkpoint_dir()
+    other = tmp_path / "models"
+    target = other / shipped.relative_to(shipped.parents[1])
+    target.parent.mkdir(parents=True)
+    shutil.copytree(shipped, target)
+    monkeypatch.setenv("SONO_DRAKE_MODELS", str(other))
+    assert shipped_checkpoint_dir() == target
+    assert default_checkpoint() == target
