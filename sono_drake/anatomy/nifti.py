@@ -436,13 +436,14 @@ def _load_folder(folder: Path, label_map: str, ct, body_file=None) -> LabelVolum
     labels = None
     any_tissue = None
     reference_affine = None
-    orientation = None
+    orientations: list[str] = []  # of the masks read, in order
     matched = []
     for n, name in enumerate(mapping.node_names):
         for cls in mapping.node_classes[name]:
             if cls not in files:
                 continue
             data, affine_mm, orientation = _read_canonical(files[cls])
+            orientations.append(orientation)
             mask = _as_integer_labels(data, files[cls]) > 0
             if labels is None:
                 labels = np.zeros(mask.shape, dtype=np.uint8)
@@ -485,7 +486,8 @@ def _load_folder(folder: Path, label_map: str, ct, body_file=None) -> LabelVolum
     meta = {
         "source": str(folder),
         "label_map": mapping.name,
-        "orientation_on_disk": orientation,
+        # The masks' own orientation, or each one they use when they differ.
+        "orientation_on_disk": "/".join(dict.fromkeys(orientations)),
         "body_source": body_source,
     }
     return _volume(labels, reference_affine, mapping, body | (labels > 0), meta)

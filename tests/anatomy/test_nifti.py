@@ -86,6 +86,22 @@ def test_per_class_folder_matches_multilabel_file(tmp_path):
     assert from_folder.node_voxel_counts() == from_file.node_voxel_counts()
 
 
+def test_a_folder_of_masks_in_two_orientations_names_both(tmp_path):
+    """It named the orientation of the last mask read only."""
+    ids = _hand_map()
+    folder = tmp_path / "segmentations"
+    folder.mkdir()
+    save_label_map(folder / "liver.nii.gz", (ids == 5).astype(np.uint8), _ras_affine())
+    las = _ras_affine().copy()
+    las[0, 0] = -SPACING_MM
+    las[0, 3] = _ras_affine()[0, 3] + (ids.shape[0] - 1) * SPACING_MM
+    stomach = (ids == 6).astype(np.uint8)[::-1]
+    save_label_map(folder / "stomach.nii.gz", stomach, las)
+    volume = load_label_volume(folder, "totalsegmentator")
+    assert volume.meta["orientation_on_disk"] == "RAS/LAS"
+    assert volume.node_voxel_counts()["stomach"] == int((ids == 6).sum())
+
+
 def test_float_labels_with_integer_values_are_accepted(tmp_path):
     path = tmp_path / "float_int.nii.gz"
     save_label_map(
