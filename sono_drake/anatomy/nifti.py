@@ -23,10 +23,12 @@ The body (skin) mask, in order of preference:
    label the subcutaneous layer (CADS, the synthetic cohort) this is the skin; with
    organ-only maps it under-estimates the body and a CT or body mask should be given.
 
-In rules 2 and 3 each axial slice's edges are closed where the body is cut by them
+In rule 3 each axial slice's edges are closed where the body is cut by them
 (between the body's outermost points on that edge) before its holes are filled: a
 scan cut at the side cuts the torso open, and the unlabelled tissue behind the cut
-face would otherwise count as outside.
+face would otherwise count as outside.  A CT's body (rule 2) keeps that tissue by
+its threshold, and is filled without closing its edges (closing them would enclose
+the air between the table and the body where both reach an edge).
 
 Filling every axial slice's holes leaves none in 3-D: a background voxel left
 unfilled is connected within its slice to the slice's edge, which lies on the
@@ -223,13 +225,18 @@ def _id_tables(
     return index, table, np.isin(present, list(mapping.body_ids))
 
 
-def _fill_axial(mask: np.ndarray) -> np.ndarray:
+def _fill_axial(mask: np.ndarray, close_cut_edges: bool = False) -> np.ndarray:
     """Holes of every axial slice filled (see the module docstring: no 3-D holes
-    remain after it), the slice's edges closed where the body is cut by them."""
+    remain after it); with ``close_cut_edges`` each slice's edges are closed where
+    the body is cut by them first."""
     filled = mask.copy()
     for k in range(mask.shape[2]):
         if filled[:, :, k].any():
-            filled[:, :, k] = _fill_slice(filled[:, :, k])
+            filled[:, :, k] = (
+                _fill_slice(filled[:, :, k])
+                if close_cut_edges
+                else ndimage.binary_fill_holes(filled[:, :, k])
+            )
     return filled
 
 
@@ -278,7 +285,11 @@ def body_from_labels(any_label: np.ndarray) -> np.ndarray:
         cval=0,
     )
     closed |= any_label
-    return _fill_axial(closed)
+    # Unlabelled tissue (fat, bowel) behind a face where the scan cuts the torso
+    # is inside the body.  Not for a CT's body: its threshold keeps that tissue
+    # already, and closing its edges would enclose the air between the table
+    # and the body where both reach the edge.
+    return _fill_axial(closed, close_cut_edges=True)
 
 
 def _volume(

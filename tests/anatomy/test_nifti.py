@@ -301,6 +301,19 @@ def test_the_ct_body_is_the_largest_component_with_its_holes_filled():
     assert body[12, 13, 8] and not body[10, 6, 8] and not body[0, 0, 0]
 
 
+def test_the_air_between_a_ct_body_and_its_table_stays_outside():
+    """A CT cut at the sides: the body and the table under it both reach the
+    edges.  Closing the edges (as for a label hull) would enclose the air between
+    them; the CT's body keeps its own tissue by the threshold and is not closed."""
+    ct = np.full((30, 30, 4), -1000.0, dtype=np.float32)
+    ct[:, 12:28, :] = 40.0  # the body, cut at both sides
+    ct[:, 4:6, :] = 200.0  # the table, cut at both sides
+    ct[5:25, 6:12, :] = 200.0  # joined to the body in the middle (one component)
+    body = nifti.body_from_ct(ct)
+    assert not body[1, 8].any() and not body[28, 8].any()  # air under the flanks
+    assert body[15, 20].all() and body[15, 5].all()
+
+
 def test_ids_present_are_found_slab_by_slab(monkeypatch):
     rng = np.random.default_rng(6)
     monkeypatch.setattr(nifti, "SLAB_VOXELS", 37)  # slabs of one row of 5 x 7
