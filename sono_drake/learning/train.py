@@ -349,16 +349,16 @@ def train(
     state_json = out / "train_state.json"
     state_tensors = out / "train_state.safetensors"
     if state_json.is_file() or state_tensors.is_file():
-        if (out / "model.json").is_file() and not _own_checkpoint(out, run):
-            raise TrainingError(
-                f"{out}: its model.json is not this training run's (a fine-tune or "
-                "another model was written over it); use another --out"
-            )
         state, tensors = _read_train_state(out)
         if state.get("format") != STATE_FORMAT or state.get("run_key") != key:
             raise TrainingError(
                 f"{out} holds a training run with other settings or data; use "
                 "another --out (or delete it)"
+            )
+        if (out / "model.json").is_file() and not _own_checkpoint(out, run):
+            raise TrainingError(
+                f"{out}: its model.json is not this training run's (a fine-tune or "
+                "another model was written over it); use another --out"
             )
         try:
             model.load_state_dict(
