@@ -79,6 +79,14 @@ def sha256_file(path: str | Path) -> str:
     return digest.hexdigest()
 
 
+def remove_earlier_outputs(folder: str | Path, names) -> None:
+    """Delete the files ``names`` from ``folder`` (those absent are skipped): what
+    a command writes there, so an earlier run's files neither pass for this run's
+    (it writes its own or none) nor sit beside them."""
+    for name in names:
+        (Path(folder) / name).unlink(missing_ok=True)
+
+
 @contextmanager
 def output_dir(path: str | Path, what: str = "output folder"):
     """``prepare_output_dir`` for a block of work: when the block fails and this

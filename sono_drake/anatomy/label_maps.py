@@ -343,6 +343,3 @@ def detect_label_map(present_ids: np.ndarray, extent_mm=None) -> LabelMap:
     if ids & {7, 10}:
         return load_label_map("cads")
     return load_label_map("totalsegmentator")
-    if ids & {7, 10} and not ids & {52, 63}:
-        return load_label_map("cads")
-    return load_label_map("totalsegmentator")

@@ -1206,7 +1206,11 @@ def evaluate_navigation(
     model loaded here travel through the object store once per worker, so the
     workers need neither the dataset, the cohort nor the checkpoint on their disks.
     """
-    from sono_drake.atomic import atomic_write_json, prepare_output_dir
+    from sono_drake.atomic import (
+        atomic_write_json,
+        prepare_output_dir,
+        remove_earlier_outputs,
+    )
     from sono_drake.data.store import dataset_sensing, read_manifest
     from sono_drake.parallel import (
         RemoteRun,
@@ -1252,10 +1256,8 @@ def evaluate_navigation(
     if config.goals == "other" and not manifest["splits"]["train"]["patients"]:
         raise NavigationEvalError("--goals other needs training patients")
     out_dir = prepare_output_dir(out_dir, "output folder")
-    # An earlier run's outputs must not pass for this one's, nor sit beside them
-    # (a noise sweep's files after a run without one).
-    for name in NAVIGATION_OUTPUTS:
-        (out_dir / name).unlink(missing_ok=True)
+    # E.g. a noise sweep's files after a run without one.
+    remove_earlier_outputs(out_dir, NAVIGATION_OUTPUTS)
     tau = goal_tau(manifest, config)
     tilt = np.deg2rad(manifest["config"]["paths"]["max_tilt_deg"])
     d_split_mm = 1e3 * training_d_split(dataset, manifest, sensing, tilt, cache_dir)

@@ -135,7 +135,11 @@ def evaluate_prediction(
     """Run the protocol (module docstring); writes the outputs, returns the JSON."""
     from tqdm import tqdm
 
-    from sono_drake.atomic import atomic_write_json, prepare_output_dir
+    from sono_drake.atomic import (
+        atomic_write_json,
+        prepare_output_dir,
+        remove_earlier_outputs,
+    )
     from sono_drake.data.store import DatasetSplit, dataset_sensing, read_manifest
     from sono_drake.data.torch_dataset import SGPoseDataset
     from sono_drake.learning.checkpoint import check_compatible, load_checkpoint
@@ -150,9 +154,7 @@ def evaluate_prediction(
         info, manifest["sensing"], manifest.get("format"), f"dataset {dataset}"
     )
     out_dir = prepare_output_dir(out_dir, "output folder")
-    # An earlier run's outputs must not pass for this one's (or sit beside them).
-    for name in PREDICTION_OUTPUTS:
-        (out_dir / name).unlink(missing_ok=True)
+    remove_earlier_outputs(out_dir, PREDICTION_OUTPUTS)
     sensing = dataset_sensing(manifest)
     schema = sensing.schema
     slots = list(model.relation_slots)

@@ -680,6 +680,7 @@ def run_navigation(
         atomic_write_json,
         atomic_write_text,
         prepare_output_dir,
+        remove_earlier_outputs,
     )
     from sono_drake.logs.mcap_io import McapLog
     from sono_drake.logs.plots import plot_traces
@@ -687,10 +688,7 @@ def run_navigation(
     from sono_drake.sim.scenario import dump_scenario
 
     out_dir = prepare_output_dir(out_dir)
-    # An earlier run's outputs must not pass for this run's (a failed setup,
-    # --no-replay): this run writes its own or none.
-    for earlier in RUN_OUTPUTS:
-        (out_dir / earlier).unlink(missing_ok=True)
+    remove_earlier_outputs(out_dir, RUN_OUTPUTS)  # a failed setup, --no-replay
     if diagram_svg:  # checked before the setup, not after the trial's minutes
         target = Path(diagram_svg).resolve()
         if target.is_dir() or not target.parent.is_dir():

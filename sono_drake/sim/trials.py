@@ -283,24 +283,20 @@ def _mean_sd(values) -> tuple[float | None, float | None]:
 
 
 def _spl(attempted: list[dict]) -> float | None:
-    """SPL (%) over the trials run, or None when there are none or a success has
-    no measured path (a folder from before paths were measured)."""
+    """SPL (%) over the trials run (a crash or a failure weighs 0), or None when
+    there are none or a success has no measured path (a folder from before paths
+    were measured)."""
     from sono_drake.evaluation.navigation import spl_percent
 
-    if not attempted:
+    rows = [
+        {**r, "success": bool(r.get("success")) and not r.get("failed")}
+        for r in attempted
+    ]
+    if not rows or any(
+        r["success"] and (r.get("path_mm") is None or r.get("d0_mm") is None)
+        for r in rows
+    ):
         return None
-    rows = []
-    for r in attempted:
-        success = bool(r.get("success")) and not r.get("failed")
-        if success and (r.get("path_mm") is None or r.get("d0_mm") is None):
-            return None
-        rows.append(
-            {
-                "success": success,
-                "d0_mm": r.get("d0_mm") if success else 0.0,
-                "path_mm": r.get("path_mm") if success else 0.0,
-            }
-        )
     return spl_percent(rows)
 
 
