@@ -46,7 +46,11 @@ Definitions the paper leaves open, pinned here:
   success rate (% of trials), actions to goal (executed actions until the first
   observed match; mean and population sd over successes), final position error
   (the minimum distance from the final face centre to the target's view positions,
-  mm; mean and sd over successes); beyond the paper, the mean d0 of the successes
+  mm; mean and sd over successes) and the distance to the triangle they span
+  (``final_region_error_mm``: the paper's text says both "the region defined by
+  the three predefined target-view positions" and "the nearest reference
+  target-view position", so both are given; the triangle's is never the
+  larger); beyond the paper, the mean d0 of the successes
   (actions grow with it, so this is what a comparison of actions needs), the
   executed face-centre path (``path_mm``: the sum of the executed steps' lengths;
   mean and sd over successes) and SPL (success weighted by path length, Anderson et
@@ -61,8 +65,9 @@ Definitions the paper leaves open, pinned here:
 Outputs (navigation.json last, so a failed run leaves nothing that looks
 complete): navigation.json (planner -> target -> "execute_<h>" -> "near" | "far" |
 "overall" -> {successes, trials, success_rate, actions_mean, actions_sd,
-final_error_mm_mean, final_error_mm_sd, d0_mm_mean, path_mm_mean, path_mm_sd, spl};
-success_rate and spl in %), navigation_trials.json
+final_error_mm_mean, final_error_mm_sd, final_region_error_mm_mean,
+final_region_error_mm_sd, d0_mm_mean, path_mm_mean, path_mm_sd, spl}; success_rate
+and spl in %), navigation_trials.json
 (every trial, with its executed path ``path_mm``, its lowest observed d_goal and
 how far from a target view it was seen: ``best_goal_distance``,
 ``best_view_error_mm``; a planner's trials also
@@ -90,7 +95,7 @@ from pathlib import Path
 import numpy as np
 
 from sono_drake.errors import SonoDrakeError
-from sono_drake.planning.patient_setup import target_priors
+from sono_drake.planning.patient_setup import distance_to_hull, target_priors
 from sono_drake.planning.planner import PlannerConfig, best_observed_view
 from sono_drake.planning.prior_bank import PRIORS
 
@@ -105,6 +110,8 @@ METRICS = (
     "actions_sd",
     "final_error_mm_mean",
     "final_error_mm_sd",
+    "final_region_error_mm_mean",
+    "final_region_error_mm_sd",
     "d0_mm_mean",
     "path_mm_mean",
     "path_mm_sd",
@@ -325,6 +332,10 @@ def summarize(records: list[dict], d_split_mm: float) -> dict:
         won = [r for r in chosen if r["success"]]
         actions = np.array([r["actions"] for r in won], float)
         errors = np.array([r["final_error_mm"] for r in won], float)
+        has_regions = all("final_region_error_mm" in r for r in won)
+        regions = np.array(
+            [r["final_region_error_mm"] for r in won] if has_regions else [], float
+        )
         d0 = np.array([r["d0_mm"] for r in won], float)
         has_paths = all("path_mm" in r for r in chosen)
         paths = np.array([r["path_mm"] for r in won] if has_paths else [], float)
@@ -339,6 +350,8 @@ def summarize(records: list[dict], d_split_mm: float) -> dict:
             "actions_sd": _stat(actions, np.std),
             "final_error_mm_mean": _stat(errors, np.mean),
             "final_error_mm_sd": _stat(errors, np.std),
+            "final_region_error_mm_mean": _stat(regions, np.mean),
+            "final_region_error_mm_sd": _stat(regions, np.std),
             "d0_mm_mean": _stat(d0, np.mean),
             "path_mm_mean": _stat(paths, np.mean),
             "path_mm_sd": _stat(paths, np.std),
@@ -374,7 +387,8 @@ def reference_rows(split, targets, target_names, scenes, patients, tau) -> dict:
     Each trajectory runs from a start drawn with the trials' start rule to a hidden
     target view, built knowing the view's pose.  Its first waypoint whose d_goal is
     <= tau is where a trial along it would end: ``actions`` = steps to it,
-    ``errors`` = its distance to the nearest view of the goal set (m), ``path`` =
+    ``errors`` = its distance to the nearest view of the goal set (m),
+    ``regions`` = to the triangle of the set's views (m), ``path`` =
     the face-centre path up to it (m), ``d0`` = the start's surface-path distance
     to the nearest view (m; the trials' measure).  A trajectory with no waypoint
     within tau (a looser --tau than the dataset's can change that) counts in
@@ -385,7 +399,14 @@ def reference_rows(split, targets, target_names, scenes, patients, tau) -> dict:
     out = {}
     for target in targets:
         organ = target_names.index(target)
-        values = {"paths": 0, "d0": [], "actions": [], "errors": [], "path": []}
+        values = {
+            "paths": 0,
+            "d0": [],
+            "actions": [],
+            "errors": [],
+            "regions": [],
+            "path": [],
+        }
         for p, pid in enumerate(patients):
             mine = rows[(rows[:, 2] == p) & (rows[:, 3] == organ)]
             if not len(mine) or pid not in scenes:
@@ -413,6 +434,9 @@ def reference_rows(split, targets, target_names, scenes, patients, tau) -> dict:
                             views_B[:, :3, 3] - poses_B[-1, :3, 3], axis=1
                         ).min()
                     )
+                    values["regions"].append(
+                        distance_to_hull(poses_B[-1, :3, 3], views_B[:, :3, 3])
+                    )
                     values["path"].append(executed_path_length(poses_B))
                 if starts_B:  # one skin-path computation per goal set
                     values["d0"].extend(
@@ -427,7 +451,8 @@ def reference_rows(split, targets, target_names, scenes, patients, tau) -> dict:
 
 def summarize_reference(rows: dict) -> dict:
     """``reference_rows`` -> target -> {paths, reached, d0_mm_mean, actions_mean,
-    actions_sd, final_error_mm_mean, final_error_mm_sd, path_mm_mean, path_mm_sd}
+    actions_sd, final_error_mm_mean, final_error_mm_sd, final_region_error_mm_mean,
+    final_region_error_mm_sd, path_mm_mean, path_mm_sd}
     (navigation_config.json's ``reference_paths``)."""
     return {
         target: {
@@ -438,6 +463,8 @@ def summarize_reference(rows: dict) -> dict:
             "actions_sd": _stat(v["actions"], np.std),
             "final_error_mm_mean": _stat(v["errors"], np.mean, 1e3),
             "final_error_mm_sd": _stat(v["errors"], np.std, 1e3),
+            "final_region_error_mm_mean": _stat(v["regions"], np.mean, 1e3),
+            "final_region_error_mm_sd": _stat(v["regions"], np.std, 1e3),
             "path_mm_mean": _stat(v["path"], np.mean, 1e3),
             "path_mm_sd": _stat(v["path"], np.std, 1e3),
         }
@@ -583,6 +610,11 @@ def _record(spec: TrialSpec, env, d_split_mm: float, follower=None) -> dict:
         "success": bool(env.success),
         "actions": int(env.actions),
         "final_error_mm": round(1e3 * float(error), 3),
+        # To the triangle of the target-view positions (the paper's "region
+        # defined by the three target-view positions").
+        "final_region_error_mm": round(
+            1e3 * distance_to_hull(env.X_BP[:3, 3], views), 3
+        ),
         # The executed face-centre path (sum of the steps' lengths, mm).
         "path_mm": round(1e3 * float(executed_path_length(env.poses_B)), 3),
         "final_goal_distance": round(float(env.goal_distances[-1]), 5),
@@ -1463,7 +1495,9 @@ def _write_markdown(path, result, targets, config, settings, sweep=None) -> None
         f"goals: {config.goals} (own: the test patient's target views; other: a "
         f"training patient's); observation noise P = "
         f"{config.observation_noise[0]:g}; {settings['seconds']:.0f} s. Actions and "
-        "final position error: mean ± sd over successful trials; d0: the mean start "
+        "final position error (to the nearest target-view position; beside it to "
+        "the triangle the target's view positions span: the paper's text names both "
+        "readings): mean ± sd over successful trials; d0: the mean start "
         "distance of the successful trials (actions grow with it); SPL: success "
         "weighted by path length, % (each success counts d0 / max(path, d0), a "
         "failure 0). Paper rows: held-out CT cases of the paper (own goals, exact "
@@ -1493,9 +1527,9 @@ def _write_markdown(path, result, targets, config, settings, sweep=None) -> None
             f"## {target}",
             "",
             "| planner | h | group | successes / trials | success rate (%) | "
-            "actions to goal | final position error (mm) | d0 (mm) | path (mm) | "
-            "SPL (%) |",
-            "|---|---|---|---|---|---|---|---|---|---|",
+            "actions to goal | final position error (mm) | to the views' "
+            "triangle (mm) | d0 (mm) | path (mm) | SPL (%) |",
+            "|---|---|---|---|---|---|---|---|---|---|---|",
         ]
         reference = settings.get("reference_paths", {}).get(target)
         if reference:
@@ -1503,12 +1537,16 @@ def _write_markdown(path, result, targets, config, settings, sweep=None) -> None
             error = _cell_mean_sd(
                 reference["final_error_mm_mean"], reference["final_error_mm_sd"]
             )
+            region = _cell_mean_sd(
+                reference.get("final_region_error_mm_mean"),
+                reference.get("final_region_error_mm_sd"),
+            )
             path_cell = _cell_mean_sd(
                 reference["path_mm_mean"], reference["path_mm_sd"]
             )
             lines.append(
                 f"| reference path | - | overall | {reference['reached']}/"
-                f"{reference['paths']} | - | {actions} | {error} | "
+                f"{reference['paths']} | - | {actions} | {error} | {region} | "
                 f"{_cell(reference['d0_mm_mean'])} | {path_cell} | - |"
             )
         for h in config.execute:
@@ -1522,6 +1560,10 @@ def _write_markdown(path, result, targets, config, settings, sweep=None) -> None
                     error = _cell_mean_sd(
                         e["final_error_mm_mean"], e["final_error_mm_sd"]
                     )
+                    region = _cell_mean_sd(
+                        e.get("final_region_error_mm_mean"),
+                        e.get("final_region_error_mm_sd"),
+                    )
                     rate = (
                         "-" if e["success_rate"] is None else f"{e['success_rate']:.2f}"
                     )
@@ -1529,7 +1571,7 @@ def _write_markdown(path, result, targets, config, settings, sweep=None) -> None
                     lines.append(
                         f"| {planner_name} | {h} | {group} | {e['successes']}/"
                         f"{e['trials']} | {rate} | {actions} | {error} | "
-                        f"{_cell(e['d0_mm_mean'])} | {path_cell} | "
+                        f"{region} | {_cell(e['d0_mm_mean'])} | {path_cell} | "
                         f"{_cell(e['spl'])} |"
                     )
             paper = PAPER_TABLE_II.get(target, {}).get(h)
@@ -1538,7 +1580,8 @@ def _write_markdown(path, result, targets, config, settings, sweep=None) -> None
                     n, total, rate, am, asd, em, esd = paper[group]
                     lines.append(
                         f"| paper | {h} | {group} | {n}/{total} | {rate:.2f} | "
-                        f"{am:.2f} ± {asd:.2f} | {em:.2f} ± {esd:.2f} | - | - | - |"
+                        f"{am:.2f} ± {asd:.2f} | {em:.2f} ± {esd:.2f} | - | - | - | "
+                        "- |"
                     )
         lines.append("")
     if sweep and len(sweep) > 1:

@@ -10,10 +10,13 @@
   (4, 4) in the probe frame: the pose X_BP A is projected onto the skin constraint,
   the true graph is observed there (optionally through an observation model, see
   ``evaluation.navigation``), and success (an OBSERVED graph with d_goal <= tau) is
-  checked after every executed step.  A trial ends at success or after ``budget``
-  executed actions (paper protocol: 150).  ``problem()`` gives the planner the
-  latest H observed (graph, pose) pairs with the training samples' padding (the
-  first observation repeated, masked) and the last executed action.
+  checked after every executed step.  The start's observation is never a success:
+  the protocol excludes starts whose true graph matches, and a noisy observation
+  of another start that happens to match is no navigation.  A trial ends at
+  success or after ``budget`` executed actions (paper protocol: 150).
+  ``problem()`` gives the planner the latest H observed (graph, pose) pairs with
+  the training samples' padding (the first observation repeated, masked) and the
+  last executed action.
 """
 
 from __future__ import annotations
@@ -145,14 +148,15 @@ class KinematicEnv:
 
     # ---- state --------------------------------------------------------------------
     def reset(self, X_BP: np.ndarray) -> float:
-        """Start at X_BP (projected onto the skin); returns the observed d_goal."""
+        """Start at X_BP (projected onto the skin); returns the observed d_goal
+        (not a success however low: module docstring)."""
         X = self.scene.project(X_BP)[0]
         self.poses_B: list[np.ndarray] = [X]
         self.graphs: list[GraphBatch] = [self._observe(X)]
         self.goal_distances = [self._d_goal(self.graphs[-1])]
         self.actions = 0
         self.last_action = np.zeros(6)
-        self.success = bool(self.goal_distances[-1] <= self.tau)
+        self.success = False
         return self.goal_distances[-1]
 
     @property

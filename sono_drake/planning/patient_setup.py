@@ -215,6 +215,48 @@ def final_position_error_mm(patient: PatientTarget, X_BP: np.ndarray) -> float:
     return 1e3 * float(np.linalg.norm(patient.views_B[:, :3, 3] - p, axis=1).min())
 
 
+def final_region_error_mm(patient: PatientTarget, X_BP: np.ndarray) -> float:
+    """Distance (mm) from a face centre to the triangle the target-view positions
+    span (the paper's "region defined by the three target-view positions")."""
+    return 1e3 * distance_to_hull(
+        np.asarray(X_BP, float)[:3, 3], patient.views_B[:, :3, 3]
+    )
+
+
+def distance_to_hull(point: np.ndarray, vertices: np.ndarray) -> float:
+    """Distance from ``point`` (3,) to the convex hull of 1-3 ``vertices`` (n, 3):
+    the nearest point, the nearest point of a segment, or of a triangle
+    (a degenerate triangle: of its edges)."""
+    p = np.asarray(point, float)
+    v = np.asarray(vertices, float).reshape(-1, 3)
+    if not 1 <= len(v) <= 3:
+        raise ValueError(f"1 to 3 vertices, got {len(v)}")
+
+    def segment(a, b):
+        ab = b - a
+        length2 = float(ab @ ab)
+        s = 0.0 if length2 == 0 else float(np.clip((p - a) @ ab / length2, 0.0, 1.0))
+        return float(np.linalg.norm(p - (a + s * ab)))
+
+    if len(v) == 1:
+        return float(np.linalg.norm(p - v[0]))
+    edges = min(segment(v[i], v[(i + 1) % len(v)]) for i in range(len(v)))
+    if len(v) == 2:
+        return edges
+    a, b, c = v
+    normal = np.cross(b - a, c - a)
+    area2 = float(normal @ normal)
+    if area2 <= 1e-24:  # collinear: the hull is a segment
+        return edges
+    # Barycentric coordinates of p's projection onto the triangle's plane.
+    offset = p - a
+    u = np.cross(offset, c - a) @ normal / area2  # weight of b
+    w = np.cross(b - a, offset) @ normal / area2  # weight of c
+    if u >= 0 and w >= 0 and u + w <= 1:
+        return abs(float(offset @ normal)) / np.sqrt(area2)
+    return edges
+
+
 def _tuples(data: dict) -> dict:
     """JSON lists back to the tuples the frozen config dataclasses hold."""
     return {k: tuple(v) if isinstance(v, list) else v for k, v in data.items()}

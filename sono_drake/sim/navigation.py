@@ -18,7 +18,8 @@ run`` for a navigation scenario:
 summary.json: outcome (goal_reached | no_goal | safety_stop | unfinished),
 success, executed actions, final position error (mm, from the probe's pose on the
 skin at the tick that ended the trial to the nearest target-view position;
-``final_pose_B``), contact force mean/max and the fraction of scanning time in
+``final_pose_B``; ``final_region_error_mm``: to the triangle the view positions
+span), contact force mean/max and the fraction of scanning time in
 the force band (target +- FORCE_BAND_N while the planner runs), planner wall
 latency median / max, the real-time factor with and without the planner's
 compute, safety events, and how near the arm came to its joint limits
@@ -449,7 +450,10 @@ def summarize_navigation(traces: NavigationTraces, handles, setup, scenario) -> 
     """summary.json's content (module docstring)."""
     from sono_drake.control.hybrid_force_position import STATUS_INDEX, SafetyEvent
     from sono_drake.evaluation.navigation import start_distances
-    from sono_drake.planning.patient_setup import final_position_error_mm
+    from sono_drake.planning.patient_setup import (
+        final_position_error_mm,
+        final_region_error_mm,
+    )
     from sono_drake.sim.run import true_normal_force
     from sono_drake.sim.systems.world_model_planner import MODE_ORDER
 
@@ -501,6 +505,12 @@ def summarize_navigation(traces: NavigationTraces, handles, setup, scenario) -> 
             None
             if X_BP_final is None
             else round(final_position_error_mm(setup.patient, X_BP_final), 3)
+        ),
+        # To the triangle of the target-view positions (evaluation.navigation).
+        "final_region_error_mm": (
+            None
+            if X_BP_final is None
+            else round(final_region_error_mm(setup.patient, X_BP_final), 3)
         ),
         "start_position_error_mm": round(
             final_position_error_mm(setup.patient, handles.X_BP_start), 3
@@ -764,8 +774,9 @@ def write_diagram_svg(diagram, path) -> Path:
 
 
 def _write_replay(scenario, traces, handles, setup, out_dir) -> str | None:
-    """replay.html (sim.replay), the executed path and every plan's chosen branch
-    drawn on the skin; None when the replay module is unavailable."""
+    """replay.html (sim.replay), every plan's chosen branch drawn on the skin,
+    each shown from its tick until the next plan's; None when the replay module
+    is unavailable."""
     try:
         from sono_drake.sim.replay import write_replay_html
     except ImportError:
@@ -788,6 +799,9 @@ def _write_replay(scenario, traces, handles, setup, out_dir) -> str | None:
                 "width": 2.0,
             }
         )
+    for line, following in zip(lines, lines[1:], strict=False):
+        if following["time_s"] > line["time_s"]:  # ticks have distinct times
+            line["until_s"] = following["time_s"]
     path = write_replay_html(
         scenario,
         traces.times,

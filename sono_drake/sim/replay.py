@@ -14,8 +14,10 @@ Frames: the animation has ``frame_rate`` frames per simulated second, the joint
 angles linearly interpolated at the frame times, but never more than MAX_FRAMES
 (a longer run gets a lower frame rate so the file stays a few MB); see
 ``replay_frame_times``.  A polyline with ``time_s`` after the first frame is
-hidden until that time in the animation (Meshcat animates the ``visible``
-property); outside the animation every polyline is shown.
+hidden until that time in the animation, one with ``until_s`` before the last
+frame from that time on (Meshcat animates the ``visible`` property; a run's plans
+are each shown until the next one); outside the animation every polyline is
+shown.
 """
 
 from __future__ import annotations
@@ -113,8 +115,9 @@ def write_replay_html(
         polylines_W: lines to draw, each a dict with ``points`` ((k, 3) in W, m),
             ``name`` (unique, no "/"; drawn at /plan/<name>) and optionally
             ``rgba`` ((4,), default green), ``time_s`` (s; when the line appears
-            in the animation, default: from the start) and ``width`` (pixels;
-            browsers may draw 1 px whatever the value).
+            in the animation, default: from the start), ``until_s`` (s, after
+            ``time_s``; when it disappears, default: never) and ``width``
+            (pixels; browsers may draw 1 px whatever the value).
         frame_rate: animation frames per simulated second (at most MAX_FRAMES
             frames in all).
         volume: the patient's LabelVolume if already loaded (else from
@@ -142,6 +145,23 @@ def write_replay_html(
     del station
     gc.collect()
     return atomic_write_text(out_path, html)
+
+
+def visibility_keys(
+    time_s: float, until_s: float, start: float, last: float
+) -> list[tuple[float, bool]]:
+    """(recording time, visible) keys of a polyline shown from ``time_s`` until
+    ``until_s`` in an animation whose frames run from ``start`` to ``last``: none
+    for a line shown throughout; a line due after the last frame appears on it."""
+    if until_s <= start:
+        return [(start, False)]
+    keys = []
+    if time_s > start:
+        keys += [(start, False), (min(time_s, last), True)]
+    if until_s < last:
+        keys = keys or [(start, True)]
+        keys.append((until_s, False))
+    return keys
 
 
 # ---- recording ------------------------------------------------------------------
@@ -204,11 +224,11 @@ def _record_static_html(
         # lengthen the animation past the run).
         last = start + (len(frame_times) - 0.5) / rate
         for line in lines:
-            if line["time_s"] > start:
-                path = f"{PLAN_PATH}/{line['name']}"
-                appears = min(line["time_s"], last)
-                meshcat.SetProperty(path, "visible", False, time_in_recording=start)
-                meshcat.SetProperty(path, "visible", True, time_in_recording=appears)
+            path = f"{PLAN_PATH}/{line['name']}"
+            for time, visible in visibility_keys(
+                line["time_s"], line["until_s"], start, last
+            ):
+                meshcat.SetProperty(path, "visible", visible, time_in_recording=time)
         meshcat.StopRecording()
         meshcat.PublishRecording()
         _set_camera(meshcat, station, probe_W, arm_W.reshape(-1, 3))
@@ -266,7 +286,7 @@ def _check_trajectory(times: np.ndarray, q: np.ndarray) -> None:
 def _checked_polyline(index: int, line: dict) -> dict:
     """The polyline with its defaults filled in, or ValueError naming it."""
     where = f"polylines_W[{index}]"
-    unknown = set(line) - {"points", "rgba", "time_s", "name", "width"}
+    unknown = set(line) - {"points", "rgba", "time_s", "until_s", "name", "width"}
     if unknown:
         raise ValueError(f"{where}: unknown keys {sorted(unknown)}")
     name = line.get("name")
@@ -279,13 +299,17 @@ def _checked_polyline(index: int, line: dict) -> dict:
     if rgba.shape != (4,) or np.any((rgba < 0) | (rgba > 1)):
         raise ValueError(f"{where} ({name}): rgba must be 4 values in [0, 1]")
     time_s = float(line.get("time_s", -math.inf))
+    until_s = float(line.get("until_s", math.inf))
     width = float(line.get("width", DEFAULT_LINE_WIDTH))
     if not (np.isfinite(points).all() and width > 0 and not math.isnan(time_s)):
         raise ValueError(f"{where} ({name}): non-finite points, or width <= 0")
+    if not until_s > time_s:
+        raise ValueError(f"{where} ({name}): until_s must come after time_s")
     return {
         "name": name,
         "points": points,
         "rgba": tuple(rgba),
         "time_s": time_s,
+        "until_s": until_s,
         "width": width,
     }

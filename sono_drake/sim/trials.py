@@ -330,6 +330,9 @@ def summarize_trials(rows: list[dict]) -> dict:
         "actions_sd": actions[1],
         "final_error_mm_mean": error[0],
         "final_error_mm_sd": error[1],
+        "final_region_error_mm_mean": _mean_sd(
+            [r.get("final_region_error_mm") for r in wins]
+        )[0],
         "d0_mm_mean": _mean_sd([r.get("d0_mm") for r in wins])[0],
         "path_mm_mean": _mean_sd([r.get("path_mm") for r in wins])[0],
         # Success weighted by path length over every trial run (a failed or
@@ -387,6 +390,7 @@ def trial_row(spec: TrialSpec, result) -> dict:
         success=bool(result["success"]),
         actions=int(result["actions"]),
         final_position_error_mm=result["final_position_error_mm"],
+        final_region_error_mm=result.get("final_region_error_mm"),
         start_position_error_mm=result["start_position_error_mm"],
         force_mean_n=force["scanning_mean_n"],
         force_max_n=force["scanning_max_n"],
@@ -546,14 +550,16 @@ def trials_markdown(result: dict) -> str:
         "",
         "Paths (successes; SPL: success weighted by path length over all trials):",
         "",
-        "| group | d0 mm | path mm | SPL % | local-search actions per trial |",
-        "|---|---|---|---|---|",
+        "| group | d0 mm | path mm | SPL % | local-search actions per trial | "
+        "final error to the views' triangle mm |",
+        "|---|---|---|---|---|---|",
     ]
     for name, s in result["summary"].items():
         lines.append(
             f"| {name} | {_cell(s.get('d0_mm_mean'))} | "
             f"{_cell(s.get('path_mm_mean'))} | {_cell(s.get('spl'))} | "
-            f"{_cell(s.get('local_actions_mean'))} |"
+            f"{_cell(s.get('local_actions_mean'))} | "
+            f"{_cell(s.get('final_region_error_mm_mean'))} |"
         )
     lines += ["", "Imagined branches, how they ended (% of all plans' branches):", ""]
     for name, s in result["summary"].items():

@@ -74,6 +74,27 @@ def test_success_only_when_the_observed_graph_matches(scene):
         env.step(np.eye(4))
 
 
+def test_a_matching_first_observation_is_no_success(scene):
+    """A noisy observation of the start that matches the goals (here the model
+    returns the goal graph itself at the start) does not end the trial with 0
+    actions: success needs an executed step."""
+    start = _pose(scene, np.deg2rad(-40.0), 0.3)
+    goal_pose = _pose(scene, np.deg2rad(20.0), 0.5, psi=np.pi / 2)
+    goals = scene.sense(goal_pose[None])
+    calls = []
+
+    def observe(graph, rng):
+        calls.append(1)
+        return goals if len(calls) == 1 else graph
+
+    env = KinematicEnv(scene, goals, tau=1e-6, history=4, observe=observe)
+    assert env.reset(start) <= 1e-6  # the start's observation matches...
+    assert not env.success and not env.done  # ...but is no success
+    assert not env.step(np.eye(4))  # the true graph at the start: no match
+    assert env.step(np.linalg.inv(env.X_BP) @ goal_pose)
+    assert env.actions == 2
+
+
 def test_trial_ends_at_the_budget(scene):
     start = _pose(scene, 0.0, 0.5)
     env = KinematicEnv(scene, scene.sense(start[None]), tau=-1.0, history=4, budget=3)

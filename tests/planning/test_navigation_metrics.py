@@ -108,6 +108,9 @@ def test_reference_paths_end_at_the_first_waypoint_within_tau(monkeypatch):
     assert (gall["paths"], gall["reached"]) == (2, 2)
     assert gall["actions_mean"] == 2.0 and gall["actions_sd"] == 0.0
     assert gall["final_error_mm_mean"] == pytest.approx(25.0)
+    # Two views on the x axis beyond the match: their segment's nearest point is
+    # the nearer view.
+    assert gall["final_region_error_mm_mean"] == pytest.approx(25.0)
     assert gall["path_mm_mean"] == pytest.approx(20.0)
     assert gall["d0_mm_mean"] == pytest.approx(45.0)
     pancreas = reference["pancreas"]
@@ -115,6 +118,46 @@ def test_reference_paths_end_at_the_first_waypoint_within_tau(monkeypatch):
     assert pancreas["actions_mean"] is None
     # A patient without a scene (not navigated) adds nothing.
     assert navigation.reference_rows(split, names, names, {}, ["p0"], 0.3) == {}
+
+
+def test_region_error_statistics_are_over_successes():
+    records = [
+        dict(_trial(10.0, True, 5, 4.0), final_region_error_mm=1.0),
+        dict(_trial(30.0, False, 150, 9.0), final_region_error_mm=9.0),
+        dict(_trial(40.0, True, 9, 6.0), final_region_error_mm=3.0),
+    ]
+    overall = summarize(records, d_split_mm=20.0)["overall"]
+    assert overall["final_region_error_mm_mean"] == pytest.approx(2.0)
+    assert overall["final_region_error_mm_sd"] == pytest.approx(1.0)
+    # Records from before the column: none.
+    plain = summarize([_trial(10.0, True, 5, 4.0)], d_split_mm=20.0)["overall"]
+    assert plain["final_region_error_mm_mean"] is None
+
+
+def test_distance_to_the_views_hull():
+    from sono_drake.evaluation.navigation import distance_to_hull
+
+    triangle = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0]])
+    assert distance_to_hull([0.2, 0.2, 0.5], triangle) == pytest.approx(0.5)
+    assert distance_to_hull([2.0, 0, 0], triangle) == pytest.approx(1.0)  # vertex
+    assert distance_to_hull([1.0, 1, 0], triangle) == pytest.approx(np.sqrt(0.5))
+    assert distance_to_hull([0.5, 1, 0], triangle[:2]) == pytest.approx(1.0)
+    assert distance_to_hull([0.0, 0, 3], triangle[:1]) == pytest.approx(3.0)
+    collinear = np.array([[0.0, 0, 0], [1, 0, 0], [2, 0, 0]])
+    assert distance_to_hull([1.5, 2, 0], collinear) == pytest.approx(2.0)
+    # Against the nearest of many points of random triangles: never above it,
+    # within the sampling's resolution of it.
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        vertices, point = rng.normal(size=(3, 3)), rng.normal(size=3) * 2
+        s = rng.uniform(size=(100_000, 2))
+        s[s.sum(1) > 1] = 1 - s[s.sum(1) > 1]
+        samples = vertices[0] + s @ (vertices[1:] - vertices[0])
+        sampled = np.linalg.norm(samples - point, axis=1).min()
+        exact = distance_to_hull(point, vertices)
+        assert exact <= sampled + 1e-12 and sampled - exact < 0.02
+    with pytest.raises(ValueError):
+        distance_to_hull([0.0, 0, 0], np.zeros((4, 3)))
 
 
 def test_a_group_without_successes_has_no_statistics():
@@ -142,6 +185,8 @@ def test_final_error_is_the_distance_to_the_nearest_view_position():
     Finished.poses_B[:, :3, 3] = [[0.2, 0, 0], [0.07, 0, 0], [0.09, 0, 0], [0, 0.02, 0]]
     record = _record(spec, Finished(), d_split_mm=10.0)
     assert record["final_error_mm"] == pytest.approx(10.0)
+    # On the edge between the first and third views: on the views' triangle.
+    assert record["final_region_error_mm"] == pytest.approx(0.0)
     # The executed path: 130 + 20 + sqrt(90^2 + 20^2) mm.
     assert record["path_mm"] == pytest.approx(150 + np.hypot(90, 20), abs=1e-3)
     assert record["best_goal_distance"] == pytest.approx(0.01)

@@ -227,6 +227,23 @@ def test_mcap_has_the_topics_schemas_and_monotone_times(default_run):
     assert len(metadata["checkpoint"]["weights_sha256"]) == 64
 
 
+def test_a_ticks_messages_are_stamped_at_the_tick(default_run):
+    """/planner/timing and /planner/status carry the tick's time (plan_time_s),
+    not the recorder's next publish after it (one imaging period later)."""
+    from sono_drake.logs.mcap_read import read_json_topics
+
+    topics = read_json_topics(
+        default_run / "log.mcap", ["/planner/timing", "/planner/status"]
+    )
+    timing = topics["/planner/timing"]
+    assert len(timing) >= 3
+    for t, message in timing:
+        assert t == pytest.approx(message["plan_time_s"], abs=1e-9)
+    tick_times = {round(message["plan_time_s"], 9) for _, message in timing}
+    status_times = {round(t, 9) for t, _ in topics["/planner/status"]}
+    assert status_times <= tick_times
+
+
 def test_the_log_has_torques_goal_distances_and_the_image_frame(default_run):
     from scipy.spatial.transform import Rotation
 

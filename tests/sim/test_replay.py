@@ -68,7 +68,13 @@ def replay_file(tmp_path_factory, elliptic_volume, phantom_cache):
                     "time_s": 0.5,
                     "name": "planned",
                     "width": 3.0,
-                }
+                },
+                {
+                    "points": LINE_POINTS_W + 0.01,
+                    "time_s": 0.2,
+                    "until_s": 0.6,
+                    "name": "superseded",
+                },
             ],
             frame_rate=FRAME_RATE,
             volume=elliptic_volume,
@@ -122,6 +128,9 @@ def test_bad_inputs_raise_before_anything_is_built(tmp_path):
     line = {"points": LINE_POINTS_W, "name": "same"}
     with pytest.raises(ValueError, match="unique"):
         write_replay_html(scenario, TIMES, _swing(TIMES), out, [line, line])
+    late = {"points": LINE_POINTS_W, "name": "late", "time_s": 0.5, "until_s": 0.5}
+    with pytest.raises(ValueError, match="until_s must come after"):
+        write_replay_html(scenario, TIMES, _swing(TIMES), out, [late])
     with pytest.raises(ValueError, match="frame_rate"):
         write_replay_html(scenario, TIMES, _swing(TIMES), out, frame_rate=0.0)
     assert not out.exists()
@@ -173,7 +182,21 @@ def test_polylines_are_drawn_under_plan_and_appear_at_their_time(replay_file):
     assert _msgpack_str("set_object") in line
     animation = next(c for c in commands if _msgpack_str("set_animation") in c)
     assert _msgpack_str("/plan/planned") in animation
+    assert _msgpack_str("/plan/superseded") in animation
     assert _msgpack_str(".visible") in animation
+
+
+def test_a_line_is_visible_from_its_time_until_its_end():
+    keys = replay.visibility_keys
+    # Shown throughout: no keys; from 0.5 s: hidden, then shown.
+    assert keys(-np.inf, np.inf, 0.0, 1.0) == []
+    assert keys(0.5, np.inf, 0.0, 1.0) == [(0.0, False), (0.5, True)]
+    # From 0.2 s until 0.6 s, and from the start until 0.6 s.
+    assert keys(0.2, 0.6, 0.0, 1.0) == [(0.0, False), (0.2, True), (0.6, False)]
+    assert keys(-np.inf, 0.6, 0.0, 1.0) == [(0.0, True), (0.6, False)]
+    # Gone before the first frame; due after the last frame: shown on it.
+    assert keys(-1.0, -0.5, 0.0, 1.0) == [(0.0, False)]
+    assert keys(3.0, 4.0, 0.0, 1.0) == [(0.0, False), (1.0, True)]
 
 
 def test_the_meshcat_server_is_closed_afterwards(replay_file):

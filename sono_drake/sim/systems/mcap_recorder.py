@@ -41,7 +41,8 @@ class McapRecorder(LeafSystem):
     planner tick adds
     /planner/status, its /planner/timing, /log lines and, for a new plan,
     /scene/plan (chosen branch red, the others blue) and /anatomy_graph/imagined
-    (the chosen branch's last state: presence only, the plan keeps no more).
+    (the chosen branch's last state: presence only, the plan keeps no more), all
+    stamped with the tick's time.
     /scene/phantom (the phantom's skin mesh, frame B) is written once.  What it
     remembers between publishes (the last frame and tick written) is bookkeeping
     of the log file, not simulation state: it never feeds back into the diagram.
@@ -169,14 +170,19 @@ class McapRecorder(LeafSystem):
             # period older than t), so that it lines up with /tf of that time.
             self._write_observation(observation.time_s, observation, state)
         if state.tick != self._last_tick:
+            # A publish at t sees the planner's tick at t only at the next publish
+            # (Drake publishes before the updates at the same time), so a tick's
+            # messages are stamped with the tick's own time, not the publish's.
+            stamp = t
             for tick in range(self._last_tick + 1, state.tick + 1):
                 record = self._planner.records.get(tick)
                 if record is not None:
-                    self._write_tick(t, record)
+                    stamp = float(record.time_s)
+                    self._write_tick(stamp, record)
             self._last_tick = state.tick
             log.json(
                 "/planner/status",
-                t,
+                stamp,
                 {
                     "mode": str(state.mode),
                     "actions": int(state.actions),
