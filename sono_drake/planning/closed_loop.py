@@ -21,12 +21,14 @@ One tick every ``period`` seconds of simulated time:
 3. PLANNING / EXECUTING, per tick: the latest coupled observation joins the history
    (graph + measured pose X_CP; the history keeps the latest H with the training
    samples' padding), the last executed action is the measured relative motion
-   since the previous entry.  An observed goal match (d_goal <= tau) ->
-   GOAL_REACHED (hold; terminal).  ``budget`` executed actions without a match ->
-   NO_GOAL (hold; terminal).  The lowest observed d_goal so far and where it was
-   seen are the planner's evidence (``PlannerConfig.evidence_tau_scale``).  A tick
-   without acoustic contact adds nothing and holds
-   (the controller's force loop restores contact); it counts as an idle tick.
+   since the previous entry.  An observed goal match (d_goal <= tau) after at
+   least one executed action -> GOAL_REACHED (hold; terminal; a start that
+   already shows the goal view is left and found again).  ``budget`` executed
+   actions without a match -> NO_GOAL (hold; terminal).  The lowest observed
+   d_goal so far and where it was seen are the planner's evidence
+   (``PlannerConfig.evidence_tau_scale``).  A tick without acoustic contact adds
+   nothing and holds (the controller's force loop restores contact); it counts
+   as an idle tick.
    The measured pose is first projected onto the skin constraint (the dataset's:
    face centre on the skin, beam within the tilt limit), since the probe origin
    sits a few mm inside the indented phantom.
@@ -323,6 +325,9 @@ class TickRecord:
     kept: bool = False
     # This tick's move was the local search's (PlannerConfig.local_tau_scale).
     local: bool = False
+    # The tick of the plan followed after this tick (its record holds the plan);
+    # None: none (before the first release, after a local move).
+    following: int | None = None
 
 
 class ClosedLoopPlanner:
@@ -382,6 +387,7 @@ class ClosedLoopPlanner:
                 time_s=t,
                 mode=str(new.mode),
                 events=tuple(events),
+                following=None if new.active is None else new.active.tick,
                 **defaults,
             )
 
@@ -460,7 +466,9 @@ class ClosedLoopPlanner:
             state = replace(
                 state, best_d_goal=d_goal, best_view_X_BP=np.array(inputs.X_BP, float)
             )
-        if d_goal <= self.patient.tau:
+        # A match counts after an executed action (as in the kinematic
+        # evaluation): the start's observation, exact or noisy, is no navigation.
+        if d_goal <= self.patient.tau and state.actions > 0:
             events.append(("info", f"goal view observed: d_goal {d_goal:.3f}"))
             return record(
                 replace(

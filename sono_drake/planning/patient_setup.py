@@ -224,13 +224,27 @@ def final_region_error_mm(patient: PatientTarget, X_BP: np.ndarray) -> float:
 
 
 def distance_to_hull(point: np.ndarray, vertices: np.ndarray) -> float:
-    """Distance from ``point`` (3,) to the convex hull of 1-3 ``vertices`` (n, 3):
-    the nearest point, the nearest point of a segment, or of a triangle
-    (a degenerate triangle: of its edges)."""
+    """Distance from ``point`` (3,) to the region ``vertices`` (n >= 1, 3) span:
+    the nearest vertex, the nearest point of a segment (2), of a triangle (3; a
+    degenerate one: of its edges) or, for more than three, of the union of the
+    triangles of every three (their convex hull where they lie in one plane, as
+    views on the skin nearly do)."""
     p = np.asarray(point, float)
     v = np.asarray(vertices, float).reshape(-1, 3)
-    if not 1 <= len(v) <= 3:
-        raise ValueError(f"1 to 3 vertices, got {len(v)}")
+    if len(v) == 0:
+        raise ValueError("distance_to_hull needs at least one vertex")
+    if len(v) > 3:
+        from itertools import combinations
+
+        return min(
+            _distance_to_triangle(p, v[list(three)])
+            for three in combinations(range(len(v)), 3)
+        )
+    return _distance_to_triangle(p, v)
+
+
+def _distance_to_triangle(p: np.ndarray, v: np.ndarray) -> float:
+    """``distance_to_hull`` for 1-3 vertices."""
 
     def segment(a, b):
         ab = b - a

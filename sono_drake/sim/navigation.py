@@ -773,35 +773,46 @@ def write_diagram_svg(diagram, path) -> Path:
     return dot_path
 
 
+def followed_plan_lines(records, X_WB: np.ndarray) -> list[dict]:
+    """Replay polylines (``sim.replay``) of the plans the loop FOLLOWED: each
+    plan's chosen branch in W, shown from the tick it became the followed plan
+    until another one did or a local move dropped it (``TickRecord.following``).
+    A plan set aside for the followed one (plan persistence) is not drawn."""
+    plans = {r.tick: r.plan for r in records if r.plan is not None}
+    lines: list[dict] = []
+    current, drawn = None, None  # followed plan tick, and its line (if drawn)
+    for record in records:
+        if record.following == current:
+            continue
+        if drawn is not None:
+            drawn["until_s"] = float(record.time_s)
+        current, drawn = record.following, None
+        plan = plans.get(current)
+        path = None
+        if plan is not None and plan.branch_paths_B:
+            path = plan.branch_paths_B[plan.chosen]
+        if path is not None and len(path) >= 2:
+            drawn = {
+                "points": path @ X_WB[:3, :3].T + X_WB[:3, 3],
+                "rgba": (0.95, 0.2, 0.15, 0.8),
+                "time_s": float(record.time_s),
+                "name": f"plan_{current:04d}_{record.tick:04d}",
+                "width": 2.0,
+            }
+            lines.append(drawn)
+    return lines
+
+
 def _write_replay(scenario, traces, handles, setup, out_dir) -> str | None:
-    """replay.html (sim.replay), every plan's chosen branch drawn on the skin,
-    each shown from its tick until the next plan's; None when the replay module
-    is unavailable."""
+    """replay.html (sim.replay) with the followed plans' chosen branches drawn on
+    the skin (``followed_plan_lines``); None when the replay module is
+    unavailable."""
     try:
         from sono_drake.sim.replay import write_replay_html
     except ImportError:
         return None
-    X_WB = handles.station.X_WB.GetAsMatrix4()
-    lines = []
-    for record in sorted(handles.planner.records.values(), key=lambda r: r.tick):
-        plan = record.plan
-        if plan is None:
-            continue
-        path = plan.branch_paths_B[plan.chosen] if plan.branch_paths_B else None
-        if path is None or len(path) < 2:
-            continue
-        lines.append(
-            {
-                "points": path @ X_WB[:3, :3].T + X_WB[:3, 3],
-                "rgba": (0.95, 0.2, 0.15, 0.8),
-                "time_s": float(record.time_s),
-                "name": f"plan_{record.tick:04d}",
-                "width": 2.0,
-            }
-        )
-    for line, following in zip(lines, lines[1:], strict=False):
-        if following["time_s"] > line["time_s"]:  # ticks have distinct times
-            line["until_s"] = following["time_s"]
+    records = sorted(handles.planner.records.values(), key=lambda r: r.tick)
+    lines = followed_plan_lines(records, handles.station.X_WB.GetAsMatrix4())
     path = write_replay_html(
         scenario,
         traces.times,

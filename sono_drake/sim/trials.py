@@ -308,6 +308,8 @@ def summarize_trials(rows: list[dict]) -> dict:
     wins = [r for r in done if r["success"]]
     actions = _mean_sd([r["actions"] for r in wins])
     error = _mean_sd([r["final_position_error_mm"] for r in wins])
+    regions = [r.get("final_region_error_mm") for r in wins]
+    region = (None, None) if None in regions else _mean_sd(regions)
     in_band = [r["in_band_fraction"] for r in done if r["in_band_fraction"] is not None]
     latency = [
         r["compute_ms_median"] for r in done if r["compute_ms_median"] is not None
@@ -330,9 +332,9 @@ def summarize_trials(rows: list[dict]) -> dict:
         "actions_sd": actions[1],
         "final_error_mm_mean": error[0],
         "final_error_mm_sd": error[1],
-        "final_region_error_mm_mean": _mean_sd(
-            [r.get("final_region_error_mm") for r in wins]
-        )[0],
+        # None where a reused trial's summary predates the column.
+        "final_region_error_mm_mean": region[0],
+        "final_region_error_mm_sd": region[1],
         "d0_mm_mean": _mean_sd([r.get("d0_mm") for r in wins])[0],
         "path_mm_mean": _mean_sd([r.get("path_mm") for r in wins])[0],
         # Success weighted by path length over every trial run (a failed or

@@ -234,6 +234,37 @@ def test_observed_goal_match_ends_the_trial_and_holds():
     assert later.mode == PlannerMode.GOAL_REACHED and later.actions == state.actions
 
 
+def test_a_start_that_shows_the_goal_view_is_no_success_before_an_action():
+    loop = make_loop(ScriptedPlanner())
+    state = loop.initial_state()
+    goal = goal_graphs()
+    seen = []
+    for k in range(1, 12):  # every observation shows the goal view
+        t = 0.5 * k
+        x = state.segment.pose(t)[0, 3] if k > 1 else 0.0
+        state, _ = loop.tick(state, t, inputs_at(x, graph=goal))
+        seen.append((state.mode, state.actions))
+        if state.mode == PlannerMode.GOAL_REACHED:
+            break
+    # Reached at the first observation after the first executed action.
+    assert (PlannerMode.GOAL_REACHED, 0) not in seen
+    assert state.mode == PlannerMode.GOAL_REACHED and state.actions == 1
+
+
+def test_the_followed_plan_is_recorded_per_tick():
+    loop = make_loop(ScriptedPlanner())
+    _, records = run_ticks(loop, 8)
+    planned = [r.tick for r in records if r.plan is not None]
+    following = [r.following for r in records]
+    # Latency one period: each plan is followed from the tick after its own.
+    assert following[planned[0]] == planned[0]
+    assert set(f for f in following if f is not None) <= set(planned)
+    assert all(
+        b is None or a is None or b >= a
+        for a, b in zip(following, following[1:], strict=False)
+    )
+
+
 def test_the_best_observed_view_is_the_planners_evidence():
     from sono_drake.graph.distance import batch_goal_distance
 

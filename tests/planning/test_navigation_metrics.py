@@ -156,8 +156,12 @@ def test_distance_to_the_views_hull():
         sampled = np.linalg.norm(samples - point, axis=1).min()
         exact = distance_to_hull(point, vertices)
         assert exact <= sampled + 1e-12 and sampled - exact < 0.02
+    # Four views in a plane: the square they span (0 inside, 1 beyond an edge).
+    square = np.array([[0.0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]])
+    assert distance_to_hull([0.9, 0.9, 0.0], square) == pytest.approx(0.0)
+    assert distance_to_hull([0.5, 2.0, 0.0], square) == pytest.approx(1.0)
     with pytest.raises(ValueError):
-        distance_to_hull([0.0, 0, 0], np.zeros((4, 3)))
+        distance_to_hull([0.0, 0, 0], np.zeros((0, 3)))
 
 
 def test_a_group_without_successes_has_no_statistics():

@@ -227,6 +227,35 @@ def test_mcap_has_the_topics_schemas_and_monotone_times(default_run):
     assert len(metadata["checkpoint"]["weights_sha256"]) == 64
 
 
+def test_the_replay_draws_the_followed_plans_each_until_the_next():
+    from types import SimpleNamespace
+
+    from sono_drake.sim.navigation import followed_plan_lines
+
+    def plan(x):
+        path = np.array([[x, 0.0, 0.0], [x, 0.01, 0.0]])
+        return SimpleNamespace(branch_paths_B=(path, path + 1), chosen=0)
+
+    def tick(k, following, new=None):
+        return SimpleNamespace(tick=k, time_s=0.5 * k, following=following, plan=new)
+
+    records = [
+        tick(1, None, plan(0.1)),  # computed, released one period later
+        tick(2, 1, plan(0.2)),  # plan 2 is set aside when released at tick 3
+        tick(3, 1),
+        tick(4, None),  # a local move drops the followed plan
+        tick(5, 5, plan(0.5)),  # zero latency: followed at once
+        tick(6, 5),
+    ]
+    X_WB = np.eye(4)
+    X_WB[:3, 3] = [0.0, 0.0, 1.0]
+    lines = followed_plan_lines(records, X_WB)
+    assert [line["time_s"] for line in lines] == [1.0, 2.5]
+    assert lines[0]["until_s"] == 2.0 and "until_s" not in lines[1]
+    assert lines[0]["points"][0] == pytest.approx([0.1, 0.0, 1.0])
+    assert lines[1]["points"][0] == pytest.approx([0.5, 0.0, 1.0])
+
+
 def test_a_ticks_messages_are_stamped_at_the_tick(default_run):
     """/planner/timing and /planner/status carry the tick's time (plan_time_s),
     not the recorder's next publish after it (one imaging period later)."""

@@ -221,6 +221,18 @@ def test_trial_summary_paths_and_spl():
     summary = summarize_trials(zoned)
     assert summary["soft_zone_percent_mean"] == pytest.approx(12.5)
     assert summary["soft_zone_trials"] == 1
+    # The error to the views' triangle over the successes; none where a reused
+    # trial's summary predates it.
+    regions = [
+        dict(_row(True, 1.0, 1.0), final_region_error_mm=2.0),
+        dict(_row(True, 1.0, 1.0), final_region_error_mm=4.0),
+        dict(_row(False, 1.0, 1.0), final_region_error_mm=50.0),
+    ]
+    summary = summarize_trials(regions)
+    assert summary["final_region_error_mm_mean"] == pytest.approx(3.0)
+    assert summary["final_region_error_mm_sd"] == pytest.approx(1.0)
+    mixed = summarize_trials(regions + [_row(True, 1.0, 1.0)])
+    assert mixed["final_region_error_mm_mean"] is None
 
 
 def test_the_trials_table_shows_each_trials_soft_zone_time():
