@@ -75,7 +75,10 @@ count their planning iterations, those that reached an imagined goal and the
 plans set aside for a followed one: ``plans``,
 ``goal_plans``, ``plans_set_aside``; and how their imagined branches ended:
 ``branch_ends``, "goal", "limit" or the failed check of ``planning.planner.
-INVALID_CHECKS`` -> count),
+INVALID_CHECKS`` -> count; the first observation-noise level's trials),
+with a noise sweep navigation_noise.json (noise level -> the navigation.json
+layout) and navigation_noise_trials.json (noise level -> the
+navigation_trials.json layout: every level's trials),
 navigation_config.json (the resolved settings, planner config, tau and where it
 came from, d_split, ``reference_paths``, and ``patients_left_out``: per target
 the patients without a view of it, whose share of its trials the others took),
@@ -167,6 +170,7 @@ NAVIGATION_OUTPUTS = (
     "navigation_trials.json",
     "navigation_config.json",
     "navigation_noise.json",
+    "navigation_noise_trials.json",
     "navigation_noise.png",
     "navigation.md",
     "navigation_paths.png",
@@ -1398,6 +1402,7 @@ def evaluate_navigation(
 
     sweep: dict = {}
     trials_out: dict = {}
+    noise_trials: dict = {}  # noise level -> planner -> execute_<h> -> records
     paths_out: dict = {}
     branches_out: dict = {}
     for task, output in merge_parts(tasks, outputs):
@@ -1410,6 +1415,9 @@ def evaluate_navigation(
             summary = summarize(mine, d_split_mm)
             for h in (task.horizon,) if planned else config.execute:
                 table[target][f"execute_{h}"] = summary
+        noise_trials.setdefault(f"{task.noise:g}", {}).setdefault(task.planner, {})[
+            f"execute_{task.horizon}"
+        ] = output["records"]
         if task.noise == config.observation_noise[0]:
             trials_out.setdefault(task.planner, {})[f"execute_{task.horizon}"] = output[
                 "records"
@@ -1448,6 +1456,7 @@ def evaluate_navigation(
     atomic_write_json(out_dir / "navigation_config.json", settings)
     if len(config.observation_noise) > 1:
         atomic_write_json(out_dir / "navigation_noise.json", sweep)
+        atomic_write_json(out_dir / "navigation_noise_trials.json", noise_trials)
         _write_noise_plot(out_dir / "navigation_noise.png", sweep, targets, config)
     _write_markdown(out_dir / "navigation.md", result, targets, config, settings, sweep)
     _write_paths_plot(

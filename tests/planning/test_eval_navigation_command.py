@@ -149,6 +149,24 @@ def test_end_to_end_on_a_tiny_dataset_and_model(tmp_path, capsys):
     assert all("plans" not in r for r in trials["greedy"]["execute_1"])
     for record in trials["random"]["execute_1"]:  # every move is a nominal step
         assert record["path_mm"] > 0 and record["actions"] > 0
+    # A noise sweep keeps every level's trials; its first level's are the
+    # navigation_trials.json of the run.
+    noisy = tmp_path / "nav_noise"
+    sweep_args = args[: args.index("--execute")] + ["--execute", "1"]
+    sweep_args += ["--planner", "greedy"] + args[args.index("--budget") :]
+    sweep_args += ["--observation-noise", "0", "0.5"]
+    assert main(sweep_args + ["--out", str(noisy)]) == 0
+    levels = json.loads((noisy / "navigation_noise_trials.json").read_text())
+    assert set(levels) == {"0", "0.5"}
+    assert levels["0"] == json.loads((noisy / "navigation_trials.json").read_text())
+    assert levels["0"]["greedy"]["execute_1"] == trials["greedy"]["execute_1"]
+    assert len(levels["0.5"]["greedy"]["execute_1"]) == 4  # 2 trials x 2 targets
+    sweep = json.loads((noisy / "navigation_noise.json").read_text())
+    won = sum(r["success"] for r in levels["0.5"]["greedy"]["execute_1"])
+    assert won == sum(
+        sweep["0.5"]["greedy"][t]["execute_1"]["overall"]["successes"]
+        for t in ("gallbladder", "pancreas")
+    )
     # Same seed -> same trials, with one or two worker processes.
     again = tmp_path / "nav2"
     assert main(args + ["--out", str(again), "--workers", "2"]) == 0
