@@ -105,21 +105,6 @@ from sono_drake.planning.prior_bank import PRIORS
 TARGETS = ("gallbladder", "pancreas")
 PLANNERS = ("world_model", "oracle", "greedy", "random")
 GROUPS = ("near", "far", "overall")
-METRICS = (
-    "successes",
-    "trials",
-    "success_rate",
-    "actions_mean",
-    "actions_sd",
-    "final_error_mm_mean",
-    "final_error_mm_sd",
-    "final_region_error_mm_mean",
-    "final_region_error_mm_sd",
-    "d0_mm_mean",
-    "path_mm_mean",
-    "path_mm_sd",
-    "spl",
-)
 
 # Paper Table II (held-out CT cases): target -> h -> group ->
 # (successes, trials, rate %, actions mean, sd, final error mm mean, sd).
@@ -1401,7 +1386,6 @@ def evaluate_navigation(
         raise NavigationEvalError(f"{task.planner} h={task.horizon}: {failure.reason}")
 
     sweep: dict = {}
-    trials_out: dict = {}
     noise_trials: dict = {}  # noise level -> planner -> execute_<h> -> records
     paths_out: dict = {}
     branches_out: dict = {}
@@ -1418,14 +1402,11 @@ def evaluate_navigation(
         noise_trials.setdefault(f"{task.noise:g}", {}).setdefault(task.planner, {})[
             f"execute_{task.horizon}"
         ] = output["records"]
-        if task.noise == config.observation_noise[0]:
-            trials_out.setdefault(task.planner, {})[f"execute_{task.horizon}"] = output[
-                "records"
-            ]
         if task.pictured:
             paths_out[task.planner] = output["paths"]
             branches_out[task.planner] = output["branches"]
     result = sweep[f"{config.observation_noise[0]:g}"]
+    trials_out = noise_trials[f"{config.observation_noise[0]:g}"]
     reference = reference_rows(
         navigated, targets, list(manifest["targets"]), scenes, patients, tau
     )

@@ -15,9 +15,9 @@ angles linearly interpolated at the frame times, but never more than MAX_FRAMES
 (a longer run gets a lower frame rate so the file stays a few MB); see
 ``replay_frame_times``.  A polyline with ``time_s`` after the first frame is
 hidden until that time in the animation, one with ``until_s`` before the last
-frame from that time on (Meshcat animates the ``visible`` property; a run's plans
-are each shown until the next one); outside the animation every polyline is
-shown.
+frame from that time on (Meshcat animates the ``visible`` property; a navigation
+run shows each followed plan until the next); outside the animation every
+polyline is shown.
 """
 
 from __future__ import annotations
