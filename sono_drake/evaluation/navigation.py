@@ -70,7 +70,10 @@ final_region_error_mm_sd, d0_mm_mean, path_mm_mean, path_mm_sd, spl}; success_ra
 and spl in %), navigation_trials.json
 (every trial, with its executed path ``path_mm``, its lowest observed d_goal and
 how far from a target view it was seen: ``best_goal_distance``,
-``best_view_error_mm``; a planner's trials also
+``best_view_error_mm``; how near a target view its path came,
+``nearest_view_mm``, and the lowest d_goal of the exact graphs along it,
+``best_exact_goal_distance`` (the observed one without observation noise); a
+planner's trials also
 count their planning iterations, those that reached an imagined goal and the
 plans set aside for a followed one: ``plans``,
 ``goal_plans``, ``plans_set_aside``; and how their imagined branches ended:
@@ -610,6 +613,14 @@ def _record(spec: TrialSpec, env, d_split_mm: float, follower=None) -> dict:
         "best_goal_distance": round(best_d, 5),
         "best_view_error_mm": round(1e3 * float(best_error), 3),
     }
+    # Where the executed path came nearest a target view, and the lowest d_goal
+    # of the EXACT graphs along it: under observation noise, whether the probe
+    # reached a view, or passed a matching one that its noisy observation missed.
+    poses = np.asarray(env.poses_B)[:, :3, 3]
+    nearest = np.linalg.norm(poses[:, None] - views[None], axis=-1).min()
+    record["nearest_view_mm"] = round(1e3 * float(nearest), 3)
+    exact = getattr(env, "exact_goal_distances", env.goal_distances)
+    record["best_exact_goal_distance"] = round(float(np.min(exact)), 5)
     record["prior_source"] = getattr(env, "prior_source", "none")
     if env.prior_C is not None:
         # How far the trial's prior (atlas or retrieval, shifted or not) lay from

@@ -13,7 +13,10 @@
   checked after every executed step.  The start's observation is never a success:
   the protocol excludes starts whose true graph matches, and a noisy observation
   of another start that happens to match is no navigation.  A trial ends at
-  success or after ``budget`` executed actions (paper protocol: 150).
+  success or after ``budget`` executed actions (paper protocol: 150).  Beside
+  the observed d_goal of every executed pose it keeps the exact graph's
+  (``exact_goal_distances``): under observation noise, whether the probe passed
+  a matching view that its observation missed.
   ``problem()`` gives the planner the latest H observed (graph, pose) pairs with
   the training samples' padding (the first observation repeated, masked) and the
   last executed action.
@@ -152,6 +155,7 @@ class KinematicEnv:
         (not a success however low: module docstring)."""
         X = self.scene.project(X_BP)[0]
         self.poses_B: list[np.ndarray] = [X]
+        self._exact_goal_distances: list[float] = []
         self.graphs: list[GraphBatch] = [self._observe(X)]
         self.goal_distances = [self._d_goal(self.graphs[-1])]
         self.actions = 0
@@ -168,8 +172,21 @@ class KinematicEnv:
         return self.success or self.actions >= self.budget
 
     def _observe(self, X_BP: np.ndarray) -> GraphBatch:
+        """The observed graph at X_BP; records the exact graph's d_goal too."""
         graph = self.scene.sense(X_BP[None])
-        return graph if self.observe is None else self.observe(graph, self.rng)
+        if self.observe is None:
+            return graph
+        self._exact_goal_distances.append(self._d_goal(graph))
+        return self.observe(graph, self.rng)
+
+    @property
+    def exact_goal_distances(self) -> list[float]:
+        """The d_goal of the exact graph at every executed pose (the observed
+        ``goal_distances`` themselves without an observation model): whether
+        the probe passed a matching view that a noisy observation missed."""
+        if self.observe is None:
+            return self.goal_distances
+        return self._exact_goal_distances
 
     def _d_goal(self, graph: GraphBatch) -> float:
         return float(batch_goal_distance(graph, self.goals)[0])

@@ -161,6 +161,15 @@ def test_end_to_end_on_a_tiny_dataset_and_model(tmp_path, capsys):
     assert levels["0"] == json.loads((noisy / "navigation_trials.json").read_text())
     assert levels["0"]["greedy"]["execute_1"] == trials["greedy"]["execute_1"]
     assert len(levels["0.5"]["greedy"]["execute_1"]) == 4  # 2 trials x 2 targets
+    for record in levels["0"]["greedy"]["execute_1"]:  # exact observations
+        assert record["best_exact_goal_distance"] == record["best_goal_distance"]
+    for record in levels["0.5"]["greedy"]["execute_1"]:
+        assert 0.0 <= record["nearest_view_mm"] <= record["final_error_mm"]
+        assert record["best_exact_goal_distance"] >= 0.0
+    noisy_records = levels["0.5"]["greedy"]["execute_1"]
+    assert any(  # the noise shows: observed and exact d_goal part
+        r["best_exact_goal_distance"] != r["best_goal_distance"] for r in noisy_records
+    )
     sweep = json.loads((noisy / "navigation_noise.json").read_text())
     won = sum(r["success"] for r in levels["0.5"]["greedy"]["execute_1"])
     assert won == sum(

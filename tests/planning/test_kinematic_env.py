@@ -7,6 +7,7 @@ import pytest
 
 from sono_drake.anatomy.surface import BodySurface
 from sono_drake.data.samples import decode_actions
+from sono_drake.graph.anatomy_graph import GraphBatch
 from sono_drake.graph.extract import GraphExtractor
 from sono_drake.graph.schema import DEFAULT_SCHEMA
 from sono_drake.imaging.probe import ConvexProbe
@@ -93,6 +94,31 @@ def test_a_matching_first_observation_is_no_success(scene):
     assert not env.step(np.eye(4))  # the true graph at the start: no match
     assert env.step(np.linalg.inv(env.X_BP) @ goal_pose)
     assert env.actions == 2
+
+
+def test_the_exact_goal_distances_are_kept_beside_the_observed_ones(scene):
+    """An observation model that blinds the probe (every observed graph empty):
+    the observed d_goal never matches, while the exact graphs' d_goal shows the
+    goal view was reached."""
+    start = _pose(scene, np.deg2rad(-40.0), 0.3)
+    goal_pose = _pose(scene, np.deg2rad(20.0), 0.5, psi=np.pi / 2)
+    goals = scene.sense(goal_pose[None])
+
+    def blind(graph, rng):
+        return GraphBatch.empty(1, graph.schema)
+
+    env = KinematicEnv(scene, goals, tau=1e-6, history=4, observe=blind)
+    env.reset(start)
+    assert not env.step(np.linalg.inv(env.X_BP) @ goal_pose)  # seen: no match
+    assert len(env.exact_goal_distances) == len(env.goal_distances) == 2
+    assert env.exact_goal_distances[1] <= 1e-6 < env.goal_distances[1]
+    assert env.exact_goal_distances[0] > 1e-6  # the start is no match
+    again = KinematicEnv(scene, goals, tau=1e-6, history=4, observe=blind)
+    again.reset(start)  # a second trial starts a list of its own
+    assert len(again.exact_goal_distances) == 1
+    exact = KinematicEnv(scene, goals, tau=1e-6, history=4)
+    exact.reset(start)
+    assert exact.exact_goal_distances is exact.goal_distances
 
 
 def test_trial_ends_at_the_budget(scene):

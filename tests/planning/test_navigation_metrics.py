@@ -195,6 +195,18 @@ def test_final_error_is_the_distance_to_the_nearest_view_position():
     assert record["path_mm"] == pytest.approx(150 + np.hypot(90, 20), abs=1e-3)
     assert record["best_goal_distance"] == pytest.approx(0.01)
     assert record["best_view_error_mm"] == pytest.approx(10.0)
+    # The path's nearest approach to a view; without an observation model the
+    # exact d_goal are the observed ones.
+    assert record["nearest_view_mm"] == pytest.approx(10.0)
+    assert record["best_exact_goal_distance"] == pytest.approx(0.01)
+    passed = Finished()
+    passed.poses_B = Finished.poses_B.copy()
+    passed.poses_B[1, :3, 3] = [0.052, 0.0, 0.0]  # 2 mm from the second view
+    passed.exact_goal_distances = [0.3, 0.005, 0.2, 0.01]
+    record = _record(spec, passed, d_split_mm=10.0)
+    assert record["nearest_view_mm"] == pytest.approx(2.0)
+    assert record["best_exact_goal_distance"] == pytest.approx(0.005)
+    assert record["best_goal_distance"] == pytest.approx(0.01)  # still observed
     assert record["prior_source"] == "none" and "prior_error_mm" not in record
     # A prior in C, C shifted 10 mm along x from B: 20 mm from the second view.
     with_prior = Finished()
