@@ -17,6 +17,13 @@ in its model.json, provenance.rollout_finetune):
       --threads 2
   sono-drake finetune --checkpoint out/model_ft --dataset out/dataset \\
       --out out/model_ft2 --lr 1e-4 --seed 1 --threads 2
+
+--history-noise P corrupts each sample's observed history (not its goals, not its
+targets) with the perception-noise model of `eval-navigation --observation-noise`
+at a level drawn uniformly in [0, P] per sample, so the model learns to predict
+the true future from noisy observations.  1,000 steps at P = 0.3 from the
+shipped checkpoint did not make the planner more robust to that noise
+(docs/results/navigation_noise_robustness.md).
 """
 
 from __future__ import annotations
@@ -62,6 +69,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=default.schedule,
         help=f"learning-rate schedule (default {default.schedule}: decays to 0)",
     )
+    parser.add_argument(
+        "--history-noise",
+        type=float,
+        default=default.history_noise,
+        metavar="P",
+        help="train on noisy observed histories: each sample's history graphs get "
+        "the perception-noise model of eval-navigation --observation-noise at a "
+        "level drawn uniformly in [0, P] (goals and targets stay exact; default 0: "
+        "none)",
+    )
     parser.add_argument("--seed", type=int, default=default.seed, help="default 0")
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -78,6 +95,7 @@ def main(args: argparse.Namespace) -> int:
         learning_rate=args.lr,
         schedule=args.schedule,
         seed=args.seed,
+        history_noise=args.history_noise,
     )
     with output_dir(args.out, "fine-tune output folder"):
         finetune_rollout(

@@ -12,7 +12,11 @@ as the planner runs it (``learning.rollout``):
   with its pose targets taken relative to the model's OWN predicted pose, so a
   chunk that drifted off the trajectory (and off the skin) is taught to come back;
 - loss = the sum of the chunks' world-model losses (the training loss, with the
-  checkpoint's relation positive weight).
+  checkpoint's relation positive weight);
+- optionally (``FinetuneConfig.history_noise``) the observed history of chunk 1
+  is corrupted by the evaluation's perception-noise model
+  (``planning.observation_noise``) at a level drawn per sample, so the model
+  learns the true future from noisy observations (goals and targets exact).
 
 Only the dataset's training split is read.  The result is a complete checkpoint
 folder: the input's records, with the fine-tune added to its provenance
@@ -75,6 +79,10 @@ class FinetuneConfig:
     grad_clip: float = 1.0
     seed: int = 0
     log_every: int = 50
+    # Perception noise on the observed history (planning/observation_noise.py):
+    # each sample draws its level P uniformly in [0, history_noise] and every
+    # history graph gets that noise; goals and targets stay exact.  0: none.
+    history_noise: float = 0.0
 
     def __post_init__(self) -> None:
         for name in ("steps", "batch_size", "log_every"):
@@ -91,6 +99,10 @@ class FinetuneConfig:
             )
         if self.seed < 0:
             raise FinetuneError(f"seed must be >= 0, got {self.seed}")
+        if not 0.0 <= self.history_noise <= 1.0:
+            raise FinetuneError(
+                f"history noise must lie in [0, 1], got {self.history_noise}"
+            )
         if self.schedule not in SCHEDULES:
             raise FinetuneError(
                 f"schedule {self.schedule!r} is not one of {', '.join(SCHEDULES)}"
@@ -111,6 +123,31 @@ def split_chunks(batch: dict, K: int, chunks: int) -> tuple[dict, list[dict]]:
             for c, truth in enumerate(truths, 1):
                 truth[key] = value[:, c * K : (c + 1) * K]
     return first, truths
+
+
+def noisy_history(
+    batch: dict, schema, history_noise: float, rng: np.random.Generator
+) -> dict:
+    """``batch`` (a dataset batch, full relation layout) with each sample's history
+    graphs corrupted by the observation-noise model at a level P drawn uniformly in
+    [0, history_noise] for that sample (``FinetuneConfig.history_noise``)."""
+    from sono_drake.graph.anatomy_graph import GraphBatch
+    from sono_drake.planning.observation_noise import corrupt
+
+    if history_noise == 0.0:
+        return batch
+    keys = [f"history_{k}" for k in GRAPH_KEYS]
+    out = dict(batch)
+    noisy = {key: batch[key].numpy().copy() for key in keys}
+    levels = rng.uniform(0.0, history_noise, len(batch[keys[0]]))
+    for i, P in enumerate(levels):
+        graphs = corrupt(
+            GraphBatch(*(noisy[key][i] for key in keys), schema=schema), float(P), rng
+        )
+        for key in keys:
+            noisy[key][i] = getattr(graphs, key.removeprefix("history_"))
+    out.update({key: torch.from_numpy(value) for key, value in noisy.items()})
+    return out
 
 
 def next_chunk(model, previous: dict, output: dict, truth: dict) -> dict:
@@ -235,6 +272,8 @@ def finetune_rollout(
         torch.set_num_threads(threads)
     torch.manual_seed(config.seed)
     rng = np.random.default_rng(config.seed)
+    # The history noise's own stream: the samples drawn do not depend on it.
+    noise_rng = np.random.default_rng([config.seed, 1])
     model, info = load_checkpoint(checkpoint)
     K = model.config.future
     try:
@@ -285,7 +324,9 @@ def finetune_rollout(
         for group in optimizer.param_groups:
             group["lr"] = config.learning_rate_at(step)
         index = np.sort(rng.choice(samples, config.batch_size, replace=False))
-        batch = model_batch(dataset.get_batch(index), slots)
+        batch = dataset.get_batch(index)
+        batch = noisy_history(batch, model.schema, config.history_noise, noise_rng)
+        batch = model_batch(batch, slots)
         losses = rollout_losses(model, batch, config.chunks, loss_config, pos_weight)
         loss = sum(losses)
         if not torch.isfinite(loss):

@@ -21,6 +21,7 @@ from sono_drake.learning.finetune import (
     FinetuneError,
     finetune_rollout,
     next_chunk,
+    noisy_history,
     rollout_losses,
     split_chunks,
 )
@@ -107,11 +108,43 @@ def test_rollout_losses_has_one_finite_term_per_chunk():
         ({"schedule": "step"}, "schedule"),
         ({"learning_rate": float("inf")}, "finite"),
         ({"seed": -1}, "seed must be >= 0"),
+        ({"history_noise": 1.5}, "history noise"),
+        ({"history_noise": -0.1}, "history noise"),
     ],
 )
 def test_bad_settings_are_refused_in_one_line(changes, words):
     with pytest.raises(FinetuneError, match=words):
         FinetuneConfig(**changes)
+
+
+def test_noisy_history_corrupts_only_the_history_at_the_drawn_levels():
+    batch = random_batch(batch=300, future=K, seed=6)
+    batch["history_mask"][:] = True
+    untouched = {k: v.clone() for k, v in batch.items()}
+    noisy = noisy_history(batch, DEFAULT_SCHEMA, 0.4, np.random.default_rng(0))
+    for key, value in batch.items():  # the input batch is not changed
+        torch.testing.assert_close(value, untouched[key])
+    for key in noisy:  # goals, futures, poses and actions stay exact
+        if not key.startswith("history_") or key in ("history_poses", "history_mask"):
+            torch.testing.assert_close(noisy[key], batch[key])
+    before = batch["history_presence"].bool()
+    after = noisy["history_presence"].bool()
+    assert not (after & ~before).any()  # noise drops nodes, never adds one
+    # Levels uniform in [0, 0.4]: a present node is dropped with probability 0.2.
+    dropped = (before & ~after).sum().item() / before.sum().item()
+    assert dropped == pytest.approx(0.2, abs=0.02)
+    # The extractor's rules hold: nothing of an absent node survives.
+    assert not noisy["history_attributes"][~after].any()
+    pairs = torch.as_tensor(DEFAULT_SCHEMA.pairs).reshape(-1, 2)
+    both = after[..., pairs[:, 0]] & after[..., pairs[:, 1]]
+    assert not noisy["history_pair_features"][~both].any()
+    # Each sample has one level: its drop rate spreads over [0, 0.4].
+    per_sample = (before & ~after).sum((1, 2)) / before.sum((1, 2)).clamp(min=1)
+    assert per_sample.min() < 0.05 and per_sample.max() > 0.3
+    again = noisy_history(batch, DEFAULT_SCHEMA, 0.4, np.random.default_rng(0))
+    for key in noisy:
+        torch.testing.assert_close(again[key], noisy[key])
+    assert noisy_history(batch, DEFAULT_SCHEMA, 0.0, np.random.default_rng(0)) is batch
 
 
 def test_cosine_schedule_decays_from_the_peak_to_zero():
@@ -202,6 +235,22 @@ def test_a_fine_tune_is_a_complete_deterministic_checkpoint(
     chain = load_checkpoint(tmp_path / "c")[1]["provenance"]["rollout_finetune"]
     assert chain["chunks"] == 2 and chain["from"] == "a"
     assert chain["after"]["from_weights_sha256"] == base_info["weights_sha256"]
+    # Noisy histories: other weights, recorded, and deterministic too.
+    noisy = replace(config, history_noise=0.3)
+    for name in ("n1", "n2"):
+        finetune_rollout(
+            tiny_checkpoint,
+            tiny_dataset,
+            tmp_path / name,
+            noisy,
+            threads=1,
+            progress=False,
+        )
+    n1 = (tmp_path / "n1" / "model.safetensors").read_bytes()
+    assert n1 == (tmp_path / "n2" / "model.safetensors").read_bytes()
+    assert n1 != (a / "model.safetensors").read_bytes()
+    record = load_checkpoint(tmp_path / "n1")[1]["provenance"]["rollout_finetune"]
+    assert record["history_noise"] == 0.3
 
 
 def test_the_command_refuses_its_own_input_and_a_missing_dataset(
