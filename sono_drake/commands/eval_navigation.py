@@ -19,8 +19,10 @@ models/checkpoints/small when it exists.  Example:
 
 Beyond the paper: --goals other conditions on a training patient's goal graphs;
 --observation-noise 0 0.1 0.2 corrupts every observed graph (the noise model of
-sono_drake/planning/observation_noise.py) and adds a sweep table and
-DIR/navigation_noise.json + DIR/navigation_noise.png.
+sono_drake/planning/observation_noise.py) and adds a sweep table (success per
+level, and where the failed trials ended: near a view, past an exact match that
+the noisy observation missed), DIR/navigation_noise.json,
+DIR/navigation_noise_trials.json and DIR/navigation_noise.png.
 
 Choosing planner settings: --patients train navigates the TRAINING patients
 instead (same protocol; each patient's atlas prior leaves its own views out), so

@@ -86,10 +86,12 @@ navigation_config.json (the resolved settings, planner config, tau and where it
 came from, d_split, ``reference_paths``, and ``patients_left_out``: per target
 the patients without a view of it, whose share of its trials the others took),
 navigation.md (beside the paper's
-Table II), navigation_paths.png (executed paths and imagined branches on the skin
-map), navigation_success.png (success rate vs d0 per planner) and
-navigation_efficiency.png (the successes' executed path vs d0, beside the
-reference paths).
+Table II; with a noise sweep also its success rates and, per level, how many
+failed trials came within 10 mm of a view and how many passed an exactly
+matching pose: ``failure_ends``), navigation_paths.png (executed paths and
+imagined branches on the skin map), navigation_success.png (success rate vs d0
+per planner) and navigation_efficiency.png (the successes' executed path vs d0,
+beside the reference paths).
 """
 
 from __future__ import annotations
@@ -1450,7 +1452,15 @@ def evaluate_navigation(
         atomic_write_json(out_dir / "navigation_noise.json", sweep)
         atomic_write_json(out_dir / "navigation_noise_trials.json", noise_trials)
         _write_noise_plot(out_dir / "navigation_noise.png", sweep, targets, config)
-    _write_markdown(out_dir / "navigation.md", result, targets, config, settings, sweep)
+    _write_markdown(
+        out_dir / "navigation.md",
+        result,
+        targets,
+        config,
+        settings,
+        sweep,
+        noise_trials if len(config.observation_noise) > 1 else None,
+    )
     _write_paths_plot(
         out_dir / "navigation_paths.png",
         specs,
@@ -1478,7 +1488,23 @@ def _cell_mean_sd(mean, sd) -> str:
     return "-" if mean is None else f"{mean:.2f} ± {sd:.2f}"
 
 
-def _write_markdown(path, result, targets, config, settings, sweep=None) -> None:
+def failure_ends(records: list[dict], tau: float, near_mm: float = 10.0) -> dict:
+    """Where a group's failed trials ended: {failed, near_view (their path came
+    within ``near_mm`` of a target view), passed_match (the exact graph matched
+    somewhere on their path: a noisy observation missed it)}; the last two None
+    for records without ``nearest_view_mm`` / ``best_exact_goal_distance``."""
+    failed = [r for r in records if not r["success"]]
+    out = {"failed": len(failed), "near_view": None, "passed_match": None}
+    if all("nearest_view_mm" in r for r in failed):
+        out["near_view"] = sum(r["nearest_view_mm"] <= near_mm for r in failed)
+    if all("best_exact_goal_distance" in r for r in failed):
+        out["passed_match"] = sum(r["best_exact_goal_distance"] <= tau for r in failed)
+    return out
+
+
+def _write_markdown(
+    path, result, targets, config, settings, sweep=None, noise_trials=None
+) -> None:
     from sono_drake.atomic import atomic_write_text
 
     lines = [
@@ -1607,6 +1633,37 @@ def _write_markdown(path, result, targets, config, settings, sweep=None) -> None
                     lines.append(
                         f"| {target} | {planner_name} | {h} | {' | '.join(cells)} |"
                     )
+        lines.append("")
+    if sweep and noise_trials:
+        lines += [
+            "Where the failed trials ended: how many of them came within 10 mm of a "
+            "target view, and how many passed a pose whose EXACT graph matches "
+            "(a noisy observation missed it).",
+            "",
+            "| target | planner | h | P | failed | within 10 mm of a view | "
+            "passed an exact match |",
+            "|---|---|---|---|---|---|---|",
+        ]
+        for target in targets:
+            for planner_name in result:
+                for h in config.execute:
+                    for p in sweep:
+                        records = noise_trials.get(p, {}).get(planner_name, {})
+                        records = records.get(f"execute_{h}")
+                        if records is None:  # a baseline: one run for every h
+                            records = next(iter(noise_trials[p][planner_name].values()))
+                        ends = failure_ends(
+                            [r for r in records if r["target"] == target],
+                            settings["tau"],
+                        )
+                        near, passed = (
+                            "-" if ends[k] is None else str(ends[k])
+                            for k in ("near_view", "passed_match")
+                        )
+                        lines.append(
+                            f"| {target} | {planner_name} | {h} | {p} | "
+                            f"{ends['failed']} | {near} | {passed} |"
+                        )
         lines.append("")
     atomic_write_text(path, "\n".join(lines) + "\n")
 

@@ -166,6 +166,11 @@ def test_end_to_end_on_a_tiny_dataset_and_model(tmp_path, capsys):
     for record in levels["0.5"]["greedy"]["execute_1"]:
         assert 0.0 <= record["nearest_view_mm"] <= record["final_error_mm"]
         assert record["best_exact_goal_distance"] >= 0.0
+    report = (noisy / "navigation.md").read_text()
+    assert "| target | planner | h | P | failed | within 10 mm of a view |" in report
+    failed = sum(not r["success"] for r in levels["0.5"]["greedy"]["execute_1"])
+    rows = [line for line in report.splitlines() if "| greedy | 1 | 0.5 |" in line]
+    assert sum(int(row.split("|")[5]) for row in rows) == failed
     noisy_records = levels["0.5"]["greedy"]["execute_1"]
     assert any(  # the noise shows: observed and exact d_goal part
         r["best_exact_goal_distance"] != r["best_goal_distance"] for r in noisy_records

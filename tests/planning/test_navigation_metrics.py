@@ -8,6 +8,7 @@ import pytest
 from sono_drake.evaluation.navigation import (
     TrialSpec,
     _record,
+    failure_ends,
     summarize,
     target_priors,
 )
@@ -532,3 +533,29 @@ def test_a_new_context_never_gets_a_freed_splits_goal_graphs():
     finally:
         nav._CONTEXT.clear()
         nav._GOAL_BATCHES.clear()
+
+
+def test_failure_ends_count_the_failed_trials_near_a_view_and_past_a_match():
+    def trial(success, nearest_mm, best_exact):
+        return {
+            "success": success,
+            "nearest_view_mm": nearest_mm,
+            "best_exact_goal_distance": best_exact,
+        }
+
+    records = [
+        trial(True, 2.0, 0.1),  # successes are not counted
+        trial(False, 4.0, 0.2),  # near, and passed a match (0.2 <= tau)
+        trial(False, 10.0, 0.5),  # near (on the bound), no match
+        trial(False, 30.0, 0.25),  # far, passed a match
+        trial(False, 50.0, 0.9),
+    ]
+    ends = failure_ends(records, tau=0.25)
+    assert ends == {"failed": 4, "near_view": 2, "passed_match": 2}
+    assert failure_ends(records, tau=0.25, near_mm=40.0)["near_view"] == 3
+    old = [{"success": False}, {"success": True}]  # records from before the fields
+    assert failure_ends(old, tau=0.25) == {
+        "failed": 1,
+        "near_view": None,
+        "passed_match": None,
+    }
