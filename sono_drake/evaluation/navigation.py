@@ -615,8 +615,8 @@ def _record(spec: TrialSpec, env, d_split_mm: float, follower=None) -> dict:
         "best_goal_distance": round(best_d, 5),
         "best_view_error_mm": round(1e3 * float(best_error), 3),
     }
-    # Where the executed path came nearest a target view, and the lowest d_goal
-    # of the EXACT graphs along it: under observation noise, whether the probe
+    # How near a target view the executed poses came, and the lowest d_goal of
+    # the EXACT graphs at them: under observation noise, whether the probe
     # reached a view, or passed a matching one that its noisy observation missed.
     poses = np.asarray(env.poses_B)[:, :3, 3]
     nearest = np.linalg.norm(poses[:, None] - views[None], axis=-1).min()

@@ -152,7 +152,7 @@ def test_end_to_end_on_a_tiny_dataset_and_model(tmp_path, capsys):
     # A noise sweep keeps every level's trials; its first level's are the
     # navigation_trials.json of the run.
     noisy = tmp_path / "nav_noise"
-    sweep_args = args[: args.index("--execute")] + ["--execute", "1"]
+    sweep_args = args[: args.index("--execute")] + ["--execute", "1", "5"]
     sweep_args += ["--planner", "greedy"] + args[args.index("--budget") :]
     sweep_args += ["--observation-noise", "0", "0.5"]
     assert main(sweep_args + ["--out", str(noisy)]) == 0
@@ -163,15 +163,23 @@ def test_end_to_end_on_a_tiny_dataset_and_model(tmp_path, capsys):
     assert len(levels["0.5"]["greedy"]["execute_1"]) == 4  # 2 trials x 2 targets
     for record in levels["0"]["greedy"]["execute_1"]:  # exact observations
         assert record["best_exact_goal_distance"] == record["best_goal_distance"]
-    for record in levels["0.5"]["greedy"]["execute_1"]:
+    noisy_records = levels["0.5"]["greedy"]["execute_1"]
+    for record in noisy_records:
         assert 0.0 <= record["nearest_view_mm"] <= record["final_error_mm"]
         assert record["best_exact_goal_distance"] >= 0.0
     report = (noisy / "navigation.md").read_text()
     assert "| target | planner | h | P | failed | within 10 mm of a view |" in report
-    failed = sum(not r["success"] for r in levels["0.5"]["greedy"]["execute_1"])
-    rows = [line for line in report.splitlines() if "| greedy | 1 | 0.5 |" in line]
-    assert sum(int(row.split("|")[5]) for row in rows) == failed
-    noisy_records = levels["0.5"]["greedy"]["execute_1"]
+    from sono_drake.evaluation.navigation import failure_ends
+
+    tau = json.loads((noisy / "navigation_config.json").read_text())["tau"]
+    for target in ("gallbladder", "pancreas"):
+        mine = [r for r in noisy_records if r["target"] == target]
+        ends = failure_ends(mine, tau)
+        cells = [ends["failed"], ends["near_view"], ends["passed_match"]]
+        row = f"| {target} | greedy | 1 | 0.5 | " + " | ".join(map(str, cells)) + " |"
+        assert row in report.splitlines()
+        # A baseline runs once for every h: its h = 5 row is the same trials'.
+        assert row.replace("| 1 | 0.5 |", "| 5 | 0.5 |") in report.splitlines()
     assert any(  # the noise shows: observed and exact d_goal part
         r["best_exact_goal_distance"] != r["best_goal_distance"] for r in noisy_records
     )

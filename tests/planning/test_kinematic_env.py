@@ -113,9 +113,8 @@ def test_the_exact_goal_distances_are_kept_beside_the_observed_ones(scene):
     assert len(env.exact_goal_distances) == len(env.goal_distances) == 2
     assert env.exact_goal_distances[1] <= 1e-6 < env.goal_distances[1]
     assert env.exact_goal_distances[0] > 1e-6  # the start is no match
-    again = KinematicEnv(scene, goals, tau=1e-6, history=4, observe=blind)
-    again.reset(start)  # a second trial starts a list of its own
-    assert len(again.exact_goal_distances) == 1
+    env.reset(start)  # a new trial on the same environment starts a new list
+    assert len(env.exact_goal_distances) == len(env.goal_distances) == 1
     exact = KinematicEnv(scene, goals, tau=1e-6, history=4)
     exact.reset(start)
     assert exact.exact_goal_distances is exact.goal_distances
