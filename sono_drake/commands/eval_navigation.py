@@ -20,9 +20,10 @@ models/checkpoints/small when it exists.  Example:
 Beyond the paper: --goals other conditions on a training patient's goal graphs;
 --observation-noise 0 0.1 0.2 corrupts every observed graph (the noise model of
 sono_drake/planning/observation_noise.py) and adds a sweep table (success per
-level, and where the failed trials ended: near a view, past an exact match that
-the noisy observation missed), DIR/navigation_noise.json,
-DIR/navigation_noise_trials.json and DIR/navigation_noise.png.
+level), DIR/navigation_noise.json, DIR/navigation_noise_trials.json and
+DIR/navigation_noise.png.  navigation.md also says where the failed trials
+ended, per level: near a view, past an exact match that a noisy observation
+missed.
 
 Choosing planner settings: --patients train navigates the TRAINING patients
 instead (same protocol; each patient's atlas prior leaves its own views out), so

@@ -86,9 +86,9 @@ navigation_config.json (the resolved settings, planner config, tau and where it
 came from, d_split, ``reference_paths``, and ``patients_left_out``: per target
 the patients without a view of it, whose share of its trials the others took),
 navigation.md (beside the paper's
-Table II; with a noise sweep also its success rates and, per level, how many
-failed trials came within 10 mm of a view and how many passed an exactly
-matching pose: ``failure_ends``), navigation_paths.png (executed paths and
+Table II; where the failed trials ended, per noise level: how many came within
+10 mm of a view and how many passed an exactly matching pose, ``failure_ends``;
+with a noise sweep also its success rates), navigation_paths.png (executed paths and
 imagined branches on the skin map), navigation_success.png (success rate vs d0
 per planner) and navigation_efficiency.png (the successes' executed path vs d0,
 beside the reference paths).
@@ -1459,7 +1459,7 @@ def evaluate_navigation(
         config,
         settings,
         sweep,
-        noise_trials if len(config.observation_noise) > 1 else None,
+        noise_trials,
     )
     _write_paths_plot(
         out_dir / "navigation_paths.png",
@@ -1634,11 +1634,13 @@ def _write_markdown(
                         f"| {target} | {planner_name} | {h} | {' | '.join(cells)} |"
                     )
         lines.append("")
-    if sweep and noise_trials:
+    if noise_trials:
         lines += [
-            "Where the failed trials ended: how many of them came within 10 mm of a "
-            "target view, and how many passed a pose whose EXACT graph matches "
-            "(a noisy observation missed it).",
+            "## Where the failed trials ended",
+            "",
+            "How many failed trials came within 10 mm of a target view, and how "
+            "many passed a pose whose EXACT graph matches (only under observation "
+            "noise: a noisy observation missed the match).",
             "",
             "| target | planner | h | P | failed | within 10 mm of a view | "
             "passed an exact match |",
@@ -1647,8 +1649,8 @@ def _write_markdown(
         for target in targets:
             for planner_name in result:
                 for h in config.execute:
-                    for p in sweep:
-                        records = noise_trials.get(p, {}).get(planner_name, {})
+                    for p in noise_trials:
+                        records = noise_trials[p].get(planner_name, {})
                         records = records.get(f"execute_{h}")
                         if records is None:  # a baseline: one run for every h
                             records = next(iter(noise_trials[p][planner_name].values()))

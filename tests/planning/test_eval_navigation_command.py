@@ -137,6 +137,18 @@ def test_end_to_end_on_a_tiny_dataset_and_model(tmp_path, capsys):
         assert reference[target]["paths"] == int((test_rows[:, 3] == organ).sum())
         assert 0 < reference[target]["reached"] <= reference[target]["paths"]
     assert (out / "navigation.md").read_text().count("| reference path |") == 2
+    # Where the failed trials ended: one row per target, planner and h (P = 0:
+    # exact observations, so no failure passed an exact match).
+    ended = [
+        line.split(" | ")
+        for line in (out / "navigation.md").read_text().splitlines()
+        if line.startswith("| ")
+        and line.endswith(" |")
+        and " | 0 | " in line
+        and line.split(" | ")[1] in ("world_model", "oracle", "greedy", "random")
+    ]
+    assert len(ended) == 2 * 4 * 2
+    assert all(row[-1] == "0 |" for row in ended)
     # The planners' trials count their plans (at least one each); the baselines'
     # do not plan.
     trials = json.loads((out / "navigation_trials.json").read_text())
