@@ -621,8 +621,9 @@ def _record(spec: TrialSpec, env, d_split_mm: float, follower=None) -> dict:
     poses = np.asarray(env.poses_B)[:, :3, 3]
     nearest = np.linalg.norm(poses[:, None] - views[None], axis=-1).min()
     record["nearest_view_mm"] = round(1e3 * float(nearest), 3)
-    exact = getattr(env, "exact_goal_distances", env.goal_distances)
-    record["best_exact_goal_distance"] = round(float(np.min(exact)), 5)
+    record["best_exact_goal_distance"] = round(
+        float(np.min(env.exact_goal_distances)), 5
+    )
     record["prior_source"] = getattr(env, "prior_source", "none")
     if env.prior_C is not None:
         # How far the trial's prior (atlas or retrieval, shifted or not) lay from

@@ -39,6 +39,7 @@ from sono_drake.atomic import atomic_write, atomic_write_csv, atomic_write_json
 from sono_drake.data.torch_dataset import SGPoseDataset
 from sono_drake.errors import SonoDrakeError
 from sono_drake.graph.anatomy_graph import TENSOR_KEYS as GRAPH_KEYS
+from sono_drake.graph.anatomy_graph import GraphBatch
 from sono_drake.learning.checkpoint import (
     check_compatible,
     git_revision,
@@ -54,6 +55,7 @@ from sono_drake.learning.dataset import (
 )
 from sono_drake.learning.losses import world_model_loss
 from sono_drake.learning.rollout import advance, decode_graphs
+from sono_drake.planning.observation_noise import corrupt
 from sono_drake.planning.patient_setup import navigation_record
 from sono_drake.planning.prior_bank import write_checkpoint_bank
 
@@ -131,9 +133,6 @@ def noisy_history(
     """``batch`` (a dataset batch, full relation layout) with each sample's history
     graphs corrupted by the observation-noise model at a level P drawn uniformly in
     [0, history_noise] for that sample (``FinetuneConfig.history_noise``)."""
-    from sono_drake.graph.anatomy_graph import GraphBatch
-    from sono_drake.planning.observation_noise import corrupt
-
     if history_noise == 0.0:
         return batch
     keys = [f"history_{k}" for k in GRAPH_KEYS]

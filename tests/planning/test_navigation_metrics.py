@@ -182,6 +182,7 @@ def test_final_error_is_the_distance_to_the_nearest_view_position():
         success = True
         actions = 7
         goal_distances = [0.3, 0.2, 0.2, 0.01]
+        exact_goal_distances = goal_distances  # exact observations
         poses_B = np.repeat(np.eye(4)[None], 4, 0)
         prior_C = None
 
@@ -196,8 +197,8 @@ def test_final_error_is_the_distance_to_the_nearest_view_position():
     assert record["path_mm"] == pytest.approx(150 + np.hypot(90, 20), abs=1e-3)
     assert record["best_goal_distance"] == pytest.approx(0.01)
     assert record["best_view_error_mm"] == pytest.approx(10.0)
-    # The path's nearest approach to a view; without an observation model the
-    # exact d_goal are the observed ones.
+    # The path's nearest approach to a view; with exact observations the exact
+    # d_goal are the observed ones.
     assert record["nearest_view_mm"] == pytest.approx(10.0)
     assert record["best_exact_goal_distance"] == pytest.approx(0.01)
     passed = Finished()
@@ -468,6 +469,7 @@ def _finished(env):
             "X_BP": env.X_BP,
             "success": env.goal_distances[-1] <= 0.02,
             "actions": env.actions,
+            "exact_goal_distances": env.goal_distances,
             "goal_distances": env.goal_distances,
             "poses_B": np.stack(env.poses),
             "prior_C": None,
