@@ -140,6 +140,12 @@ PLANNER_TIMING_SCHEMA = _object(
             "description": "the plan released this tick was set aside for the goal "
             "plan being followed (plan persistence)",
         },
+        "followed_plan_tick": {
+            "type": ["integer", "null"],
+            "description": "tick whose plan the probe follows after this tick, the "
+            "one /scene/plan shows (null: none, before the first release or after "
+            "a local move)",
+        },
         "local_move": {
             "type": "boolean",
             "description": "this tick's move was the local search's (polling the "

@@ -256,6 +256,92 @@ def test_the_replay_draws_the_followed_plans_each_until_the_next():
     assert lines[1]["points"][0] == pytest.approx([0.5, 0.0, 1.0])
 
 
+def test_the_log_draws_the_followed_plan_not_one_set_aside():
+    """/scene/plan shows the plan the probe follows, from the tick it is released,
+    the same plans and times as the replay's lines; a set-aside plan is never
+    drawn and a local move clears the scene."""
+    from types import SimpleNamespace
+
+    from pydrake.math import RigidTransform
+
+    from sono_drake.graph.schema import DEFAULT_SCHEMA
+    from sono_drake.sim.navigation import followed_plan_lines
+    from sono_drake.sim.systems.mcap_recorder import McapRecorder
+
+    class Log:
+        def __init__(self):
+            self.calls = []
+
+        def json(self, topic, t, data):
+            self.calls.append((topic, t, data))
+
+        def scene_update(self, topic, t, entities, deletions_all=False):
+            self.calls.append((topic, t, (list(entities), deletions_all)))
+
+        def log(self, t, level, name, message):
+            pass
+
+    def plan(x):
+        path = np.array([[x, 0.0, 0.0], [x, 0.01, 0.0]])
+        return SimpleNamespace(
+            release_time=0.0,
+            branch_paths_B=(path + 1, path),
+            chosen=1,
+            branch_ends=("limit", "goal"),
+            length_m=0.01,
+            final_presence=np.zeros(0),
+            final_d_goal=0.1,
+            actions=np.zeros((2, 4, 4)),
+        )
+
+    def tick(k, following, new=None, kept=False, local=False):
+        return SimpleNamespace(
+            tick=k,
+            time_s=0.5 * k,
+            following=following,
+            plan=new,
+            kept=kept,
+            local=local,
+            events=(),
+            compute_ms=None,
+            status="NONE",
+        )
+
+    records = [
+        tick(1, None, plan(0.1)),  # computed, released one period later
+        tick(2, 1, plan(0.2)),  # plan 2 is set aside when released at tick 3
+        tick(3, 1, kept=True),
+        tick(4, None, local=True),  # a local move drops the followed plan
+        tick(5, 5, plan(0.5)),  # zero latency: followed at once
+        tick(6, 5),
+    ]
+    X_WB = RigidTransform([0.0, 0.0, 1.0])
+    log = Log()
+    planner = SimpleNamespace(records={r.tick: r for r in records})
+    recorder = McapRecorder(
+        log, 0.05, X_WB, 0, RigidTransform(), planner, DEFAULT_SCHEMA, None,
+        "gallbladder", 0.3, 6.0, 2.0,
+    )  # fmt: skip
+    for record in records:
+        recorder._write_tick(record.time_s, record)
+    timing = [data for topic, _, data in log.calls if topic == "/planner/timing"]
+    assert [m["followed_plan_tick"] for m in timing] == [None, 1, 1, None, 5, 5]
+    scenes = [(t, data) for topic, t, data in log.calls if topic == "/scene/plan"]
+    assert [t for t, _ in scenes] == [1.0, 2.0, 2.5]
+    assert all(deletions_all for _, (_, deletions_all) in scenes)
+    (drawn_1,), (), (drawn_5,) = (entities for _, (entities, _) in scenes)
+    # The chosen branch (red) of plans 1 and 5, in W.
+    for drawn, x in ((drawn_1, 0.1), (drawn_5, 0.5)):
+        chosen = drawn.lines[1]
+        colour = [chosen.color.r, chosen.color.g, chosen.color.b]
+        assert colour == pytest.approx([0.95, 0.2, 0.15])
+        assert [chosen.points[0].x, chosen.points[0].z] == pytest.approx([x, 1.0])
+    # The replay draws the same plans from the same times.
+    lines = followed_plan_lines(records, X_WB.GetAsMatrix4())
+    drawn_times = [t for t, (entities, _) in scenes if entities]
+    assert [line["time_s"] for line in lines] == drawn_times
+
+
 def test_a_ticks_messages_are_stamped_at_the_tick(default_run):
     """/planner/timing and /planner/status carry the tick's time (plan_time_s),
     not the recorder's next publish after it (one imaging period later)."""
@@ -271,6 +357,16 @@ def test_a_ticks_messages_are_stamped_at_the_tick(default_run):
     tick_times = {round(message["plan_time_s"], 9) for _, message in timing}
     status_times = {round(t, 9) for t, _ in topics["/planner/status"]}
     assert status_times <= tick_times
+    # /scene/plan is redrawn exactly when the followed plan changes.
+    from sono_drake.logs.mcap_read import read_protobuf_topic
+
+    followed = [m["followed_plan_tick"] for _, m in timing]
+    before = [None] + followed[:-1]
+    changes = [
+        t for (t, _), f, g in zip(timing, followed, before, strict=True) if f != g
+    ]
+    scenes = read_protobuf_topic(default_run / "log.mcap", "/scene/plan")
+    assert changes and [t for t, _ in scenes] == pytest.approx(changes, abs=1e-9)
 
 
 def test_the_log_has_torques_goal_distances_and_the_image_frame(default_run):

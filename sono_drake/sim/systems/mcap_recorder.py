@@ -39,13 +39,15 @@ class McapRecorder(LeafSystem):
     the probe poses, joint states and /probe/wrench; a new ultrasound frame adds
     /us/sector and /anatomy_graph/observed (with its d_goal to ``goals``); a new
     planner tick adds
-    /planner/status, its /planner/timing, /log lines and, for a new plan,
-    /scene/plan (chosen branch red, the others blue) and /anatomy_graph/imagined
-    (the chosen branch's last state: presence only, the plan keeps no more), all
-    stamped with the tick's time.
+    /planner/status, its /planner/timing, /log lines, for a new plan
+    /anatomy_graph/imagined (the chosen branch's last state: presence only, the
+    plan keeps no more) and, when the followed plan changes, /scene/plan (the
+    followed plan's branches, chosen red, the others blue; cleared when none is
+    followed), all stamped with the tick's time.
     /scene/phantom (the phantom's skin mesh, frame B) is written once.  What it
-    remembers between publishes (the last frame and tick written) is bookkeeping
-    of the log file, not simulation state: it never feeds back into the diagram.
+    remembers between publishes (the last frame, tick and followed plan written)
+    is bookkeeping of the log file, not simulation state: it never feeds back
+    into the diagram.
     """
 
     def __init__(
@@ -82,6 +84,7 @@ class McapRecorder(LeafSystem):
         self._X_B_image = X_P_IMAGE  # until the first frame
         self._last_frame = -1
         self._last_tick = 0
+        self._followed = None  # tick of the plan drawn on /scene/plan
         self._wrote_phantom = False
         self._poses = self.DeclareAbstractInputPort(
             "body_poses", AbstractValue.Make([RigidTransform()])
@@ -234,6 +237,7 @@ class McapRecorder(LeafSystem):
                 "compute_ms": record.compute_ms,
                 "status": record.status,
                 "kept_followed_plan": bool(record.kept),
+                "followed_plan_tick": record.following,
                 "local_move": bool(record.local),
                 "branches": len(plan.branch_paths_B) if plan else 0,
                 "branch_ends": list(plan.branch_ends) if plan else [],
@@ -241,20 +245,12 @@ class McapRecorder(LeafSystem):
                 "chosen_length_mm": None if plan is None else 1e3 * plan.length_m,
             },
         )
+        if record.following != self._followed:
+            self._followed = record.following
+            followed = self._planner.records.get(record.following)
+            self._write_followed_plan(t, None if followed is None else followed.plan)
         if plan is None:
             return
-        X_WB = self._X_WB
-        paths_W = [p @ X_WB[:3, :3].T + X_WB[:3, 3] for p in plan.branch_paths_B]
-        colours = [
-            CHOSEN_RGBA if i == plan.chosen else BRANCH_RGBA
-            for i in range(len(paths_W))
-        ]
-        log.scene_update(
-            "/scene/plan",
-            t,
-            [lines_entity("plan", "world", paths_W, colours, 0.002)],
-            deletions_all=True,
-        )
         graph = GraphBatch.empty(1, self._schema)
         if len(plan.final_presence) == graph.presence.shape[1]:
             graph.presence[0] = plan.final_presence > 0.5
@@ -271,3 +267,19 @@ class McapRecorder(LeafSystem):
                 "step": int(len(plan.actions)),
             },
         )
+
+    def _write_followed_plan(self, t, plan) -> None:
+        """/scene/plan: the branches of the plan followed from t (chosen red, the
+        others blue), replacing the drawn one; nothing drawn when none is followed
+        (a local move dropped it).  A plan set aside for the followed one (plan
+        persistence) is never drawn: the robot does not follow it."""
+        entities = []
+        if plan is not None and plan.branch_paths_B:
+            X_WB = self._X_WB
+            paths_W = [p @ X_WB[:3, :3].T + X_WB[:3, 3] for p in plan.branch_paths_B]
+            colours = [
+                CHOSEN_RGBA if i == plan.chosen else BRANCH_RGBA
+                for i in range(len(paths_W))
+            ]
+            entities = [lines_entity("plan", "world", paths_W, colours, 0.002)]
+        self._log.scene_update("/scene/plan", t, entities, deletions_all=True)
