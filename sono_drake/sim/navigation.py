@@ -430,6 +430,18 @@ def scan_path_mm(traces: NavigationTraces, handles, records, scene) -> float | N
     return None if poses is None else 1e3 * executed_path_length(poses)
 
 
+def nearest_view_mm(traces: NavigationTraces, handles, records, patient):
+    """How near (mm) the probe's face centre came to a target-view position at the
+    planner ticks (``tick_poses_B``; the kinematic evaluation's
+    ``nearest_view_mm``); None before the trial started."""
+    from sono_drake.planning.patient_setup import final_position_error_mm
+
+    poses, _ = tick_poses_B(traces, handles, records, patient.scene)
+    if poses is None:
+        return None
+    return min(final_position_error_mm(patient, X_BP) for X_BP in poses)
+
+
 def final_pose_B(traces: NavigationTraces, handles, records, scene):
     """Where the trial ended, on the skin: the probe's pose at the tick that ended
     it, projected onto the skin as the loop reads it, so that the ~7 mm the
@@ -476,6 +488,7 @@ def summarize_navigation(traces: NavigationTraces, handles, setup, scenario) -> 
     latched = int(traces.status[-1, STATUS_INDEX["safety_events"]]) if len(t) else 0
     statuses = [r.status for r in records if r.planned]
     path_mm = scan_path_mm(traces, handles, records, setup.patient.scene)
+    nearest = nearest_view_mm(traces, handles, records, setup.patient)
     events = [
         {"time_s": round(r.time_s, 4), "level": level, "message": message}
         for r in records
@@ -529,6 +542,8 @@ def summarize_navigation(traces: NavigationTraces, handles, setup, scenario) -> 
             3,
         ),
         "path_mm": path_mm if path_mm is None else round(path_mm, 3),
+        # How near a target-view position the probe came (nearest_view_mm).
+        "nearest_view_mm": None if nearest is None else round(nearest, 3),
         "end_time_s": next(
             (
                 r.time_s

@@ -415,6 +415,8 @@ def trial_row(spec: TrialSpec, result) -> dict:
         soft_zone_fraction=result.get("joints", {}).get("zone_share"),
         soft_zone_joints=result.get("joints", {}).get("joints_in_zone"),
         path_mm=result.get("path_mm"),
+        # None in a trial folder from before it was measured.
+        nearest_view_mm=result.get("nearest_view_mm"),
         # A trial folder reused from before branch ends were counted has none.
         branch_ends=dict(result.get("branch_ends", {})),
     )

@@ -143,6 +143,37 @@ def test_the_final_position_error_is_measured_on_the_skin(default_run, setup):
     assert surface.closest_points(p[None])[2][0] < 1e-4
 
 
+def test_the_nearest_approach_is_taken_over_the_ticks_poses(default_run, setup):
+    """nearest_view_mm: the least distance from the probe's poses at the planner
+    ticks to a target-view position; the first tick's pose is the start's."""
+    from pydrake.common.eigen_geometry import Quaternion
+    from pydrake.math import RotationMatrix
+
+    from sono_drake.logs.mcap_read import read_json_topics, read_protobuf_topic
+
+    summary = json.loads((default_run / "summary.json").read_text())
+    nearest = summary["nearest_view_mm"]
+    assert 0.0 < nearest <= summary["start_position_error_mm"] + 1.0
+    # The same from the log: the probe's poses (W) nearest each scanning tick.
+    ticks = read_json_topics(default_run / "log.mcap", ["/planner/status"])
+    times = [t for t, m in ticks["/planner/status"] if m["mode"] != "approaching"]
+    poses = read_protobuf_topic(default_run / "log.mcap", "/probe/pose")
+    pose_times = np.array([t for t, _ in poses])
+    p_W = np.array([[m.pose.position.x, m.pose.position.y, m.pose.position.z]
+                    for _, m in poses])  # fmt: skip
+    (_, tf), *_ = read_protobuf_topic(default_run / "log.mcap", "/tf")
+    (B,) = [x for x in tf.transforms if x.child_frame_id == "B"]
+    q, t = B.rotation, B.translation
+    R_WB = RotationMatrix(Quaternion(q.w, q.x, q.y, q.z)).matrix()
+    p_B = (p_W - [t.x, t.y, t.z]) @ R_WB
+    at_ticks = p_B[np.abs(pose_times[:, None] - np.array(times)).argmin(0)]
+    views = setup.patient.views_B[:, :3, 3]
+    from_log = 1e3 * np.linalg.norm(at_ticks[:, None] - views, axis=2).min()
+    # The log's poses are the pressed ones, the summary's projected onto the skin:
+    # the indentation is along the normal, nearly square to the way to a view.
+    assert nearest == pytest.approx(from_log, abs=2.0)
+
+
 def test_a_trial_that_ends_without_a_hold_is_summarised_at_its_end(
     setup, tmp_path, phantom_cache
 ):

@@ -79,6 +79,7 @@ def test_a_tiny_trial_run_writes_tables_and_resumes(tmp_path, phantom_cache):
     # one dataset step (5 mm) per action plus the probe's tracking slack.
     for r in rows:
         assert r["d0_mm"] > 0 and 0 <= r["path_mm"] <= 5.0 * r["actions"] + 5.0
+        assert 0 < r["nearest_view_mm"] <= r["start_position_error_mm"] + 1.0
         assert 0.0 <= r["soft_zone_fraction"] <= 1.0
     assert "joint soft zone % mean (trials)" in table
     assert "| overall |" in table.split("Paths (successes")[1]
