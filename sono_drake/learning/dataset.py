@@ -10,9 +10,14 @@
   computed from the training split and stored in the checkpoint.
 - The patient-disjoint validation split of the TRAINING patients
   (``validation_split``); the test patients are never read for training.
+- ``training_fingerprint``: a digest of the bytes a training run reads, so that
+  resuming refuses a dataset rebuilt with other contents under the same counts.
 """
 
 from __future__ import annotations
+
+import hashlib
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -96,6 +101,23 @@ def dataset_summary(manifest: dict) -> dict:
         },
         "seed": manifest.get("config", {}).get("seed"),
     }
+
+
+def training_fingerprint(root: str | Path) -> str:
+    """Hex SHA-256 over what training reads from a dataset directory: the
+    manifest, the normalisation statistics and every file of the train split:
+    each one's name, size and bytes (about 0.1 s per 50 MB)."""
+    root = Path(root)
+    files = [root / "manifest.json", root / "normalization.json"]
+    files += sorted(p for p in (root / "train").iterdir() if p.is_file())
+    digest = hashlib.sha256()
+    for path in files:
+        name = path.relative_to(root).as_posix()
+        digest.update(f"{name}\0{path.stat().st_size}\0".encode())
+        with open(path, "rb") as handle:
+            for block in iter(lambda h=handle: h.read(1 << 20), b""):
+                digest.update(block)
+    return digest.hexdigest()
 
 
 def model_batch(

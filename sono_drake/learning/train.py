@@ -61,6 +61,7 @@ from sono_drake.learning.dataset import (
     relation_slots_from_manifest,
     schema_from_manifest,
     sensing_from_manifest,
+    training_fingerprint,
     training_statistics,
     validation_split,
 )
@@ -344,7 +345,11 @@ def train(
         "dataset": summary,
         "precision": chosen_precision,
     }
-    key = _run_key({"preset": preset, **run})
+    # The data's bytes too: a dataset rebuilt with other contents but the same
+    # counts (other label maps, another probe) is not this run's.
+    key = _run_key(
+        {"preset": preset, **run, "dataset_bytes": training_fingerprint(dataset_dir)}
+    )
     epoch_done, rows, elapsed_before = 0, [], 0.0
     state_json = out / "train_state.json"
     state_tensors = out / "train_state.safetensors"

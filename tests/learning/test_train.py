@@ -195,6 +195,29 @@ def test_a_folder_with_another_run_is_refused(tiny_dataset, tmp_path):
         run(tiny_dataset, tmp_path, tiny_config(epochs=1, seed=4))
 
 
+def test_a_dataset_rebuilt_with_other_contents_is_not_resumed(tiny_dataset, tmp_path):
+    """Same counts, manifest and settings, other bytes in the train split: the
+    saved state is another run's; an unchanged copy of the data resumes."""
+    import shutil
+
+    import numpy as np
+
+    data = tmp_path / "data"
+    shutil.copytree(tiny_dataset, data)
+    config = tiny_config(epochs=1, max_train_samples=32)
+    run(data, tmp_path / "out", config)
+    copy = tmp_path / "copy"
+    shutil.copytree(data, copy)
+    attributes = np.load(data / "train" / "attributes.npy")
+    np.save(data / "train" / "attributes.npy", attributes * 1.01)
+    with pytest.raises(train_module.TrainingError, match="other settings or data"):
+        run(data, tmp_path / "out", config)
+    # The finished run's own data: nothing left to train, nothing refused.
+    weights = (tmp_path / "out" / "model.safetensors").read_bytes()
+    run(copy, tmp_path / "out", config)
+    assert (tmp_path / "out" / "model.safetensors").read_bytes() == weights
+
+
 def test_train_command_runs_and_refuses_a_missing_dataset(
     tiny_dataset, tmp_path, capsys
 ):
