@@ -185,12 +185,29 @@ def navigation_lines(summary: dict, out: Path) -> list[str]:
         return "n/a" if value is None else format(value, fmt)
 
     in_band = force["in_band_fraction"]
+    d_goal, tau = summary.get("final_d_goal"), summary.get("tau")
+    match = (
+        f"the observed scene graph matched the goal graphs (d_goal "
+        f"{number(d_goal, '.3f')} <= tau {number(tau, '.3f')})"
+        if summary["success"]
+        else f"last observed d_goal {number(d_goal, '.3f')}, tau {number(tau, '.3f')}"
+    )
     return [
         f"outcome {summary['outcome']} ({summary['target']}): "
         f"{'success' if summary['success'] else 'no success'} after "
-        f"{summary['actions']} actions, final position error "
-        f"{number(summary['final_position_error_mm'], '.1f')} mm "
-        f"(start {summary['start_position_error_mm']:.1f} mm)",
+        f"{summary['actions']} actions: {match}",
+        f"position: {number(summary['final_position_error_mm'], '.1f')} mm from the "
+        f"nearest target-view position at the end (start "
+        f"{summary['start_position_error_mm']:.1f} mm, "
+        f"{number(summary.get('d0_mm'), '.0f')} mm along the skin; nearest on the "
+        f"way {number(summary.get('nearest_view_mm'), '.1f')} mm; path "
+        f"{number(summary.get('path_mm'), '.0f')} mm)"
+        + (
+            ". Success is the graph match (the paper's test); views that match can "
+            "lie tens of mm from the target views"
+            if summary["success"]
+            else ""
+        ),
         f"contact force mean {number(force['scanning_mean_n'], '.2f')} N, max "
         f"{number(force['scanning_max_n'], '.2f')} N; "
         f"{number(None if in_band is None else 100 * in_band, '.1f')} % of "

@@ -198,3 +198,56 @@ def test_out_that_cannot_be_created_is_one_line_and_exit_2(capsys):
     code, err = _run_into(Path("/proc") / "sono_drake_out", capsys)
     assert code == 2
     assert len(err) == 1 and "cannot create" in err[0]
+
+
+def _summary(success: bool) -> dict:
+    return {
+        "outcome": "goal_reached" if success else "no_goal",
+        "target": "gallbladder",
+        "success": success,
+        "actions": 48 if success else 150,
+        "final_d_goal": 0.25 if success else 0.61,
+        "tau": 0.2898,
+        "final_position_error_mm": 47.9,
+        "start_position_error_mm": 49.5,
+        "d0_mm": 60.2,
+        "nearest_view_mm": 30.4,
+        "path_mm": 212.0,
+        "force": {
+            "in_band_fraction": 0.97,
+            "scanning_mean_n": 6.0,
+            "scanning_max_n": 7.5,
+            "band_n": [4.0, 8.0],
+        },
+        "planner": {
+            "compute_ms_median": 21.0,
+            "compute_ms_max": 70.0,
+            "latency_s": 0.5,
+        },
+        "timing": {
+            "real_time_factor": 1.1,
+            "real_time_factor_excluding_planner": 1.2,
+            "simulated_s": 37.5,
+            "wall_s": 34.0,
+        },
+        "joints": None,
+        "safety": {"events_latched": [], "safety_stop": False},
+    }
+
+
+def test_the_printed_outcome_says_success_is_the_graph_match():
+    from sono_drake.commands.run import navigation_lines
+
+    won, position, *_ = navigation_lines(_summary(True), Path("out/default"))
+    assert won.startswith("outcome goal_reached (gallbladder): success after 48")
+    assert "matched the goal graphs (d_goal 0.250 <= tau 0.290)" in won
+    assert position.startswith("position: 47.9 mm from the nearest target-view")
+    assert "start 49.5 mm, 60 mm along the skin" in position
+    assert "nearest on the way 30.4 mm; path 212 mm" in position
+    assert "Success is the graph match" in position
+    lost, position, *_ = navigation_lines(_summary(False), Path("out/default"))
+    assert "no success after 150 actions: last observed d_goal 0.610, tau 0.290" in lost
+    assert "Success is" not in position
+    # A summary from before the path was measured.
+    old = {k: v for k, v in _summary(True).items() if k != "nearest_view_mm"}
+    assert "nearest on the way n/a mm" in navigation_lines(old, Path("o"))[1]
