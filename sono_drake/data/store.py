@@ -283,6 +283,8 @@ class DatasetSplit:
                 f"{folder}: missing {', '.join(m + '.npy' for m in missing)} "
                 "(the dataset is incomplete; rebuild it with `sono-drake dataset`)"
             )
+        # The files this split reads (learning.dataset.training_fingerprint).
+        self.files = [folder / f"{name}.npy" for name in names]
         for name in names:
             path = folder / f"{name}.npy"
             try:

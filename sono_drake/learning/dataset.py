@@ -103,17 +103,21 @@ def dataset_summary(manifest: dict) -> dict:
     }
 
 
-def training_fingerprint(root: str | Path) -> str:
+def training_fingerprint(root: str | Path, split_files) -> str:
     """Hex SHA-256 over what training reads from a dataset directory: the
-    manifest, the normalisation statistics and every file of the train split:
-    each one's name, size and bytes (about 0.1 s per 50 MB)."""
+    manifest, the normalisation statistics and the train split's arrays
+    (``split_files``: ``DatasetSplit.files``), each one's name, size and bytes
+    (about 0.1 s per 50 MB).
+
+    Raises:
+        OSError: a file that cannot be read.
+    """
     root = Path(root)
-    files = [root / "manifest.json", root / "normalization.json"]
-    files += sorted(p for p in (root / "train").iterdir() if p.is_file())
+    files = [root / "manifest.json", root / "normalization.json", *split_files]
     digest = hashlib.sha256()
     for path in files:
-        name = path.relative_to(root).as_posix()
-        digest.update(f"{name}\0{path.stat().st_size}\0".encode())
+        name = Path(path).relative_to(root).as_posix()
+        digest.update(f"{name}\0{Path(path).stat().st_size}\0".encode())
         with open(path, "rb") as handle:
             for block in iter(lambda h=handle: h.read(1 << 20), b""):
                 digest.update(block)

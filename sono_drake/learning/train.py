@@ -345,11 +345,15 @@ def train(
         "dataset": summary,
         "precision": chosen_precision,
     }
-    # The data's bytes too: a dataset rebuilt with other contents but the same
-    # counts (other label maps, another probe) is not this run's.
-    key = _run_key(
-        {"preset": preset, **run, "dataset_bytes": training_fingerprint(dataset_dir)}
-    )
+    key = _run_key({"preset": preset, **run})
+    # The data's bytes: a dataset rebuilt with other contents under the same
+    # counts (other label maps, another probe) is not this run's data.
+    try:
+        data_sha256 = training_fingerprint(dataset_dir, dataset.split.files)
+    except OSError as error:
+        raise TrainingError(
+            f"cannot read the dataset {dataset_dir}: {error.strerror or error}"
+        ) from None
     epoch_done, rows, elapsed_before = 0, [], 0.0
     state_json = out / "train_state.json"
     state_tensors = out / "train_state.safetensors"
@@ -360,7 +364,18 @@ def train(
                 f"{out} holds a training run with other settings or data; use "
                 "another --out (or delete it)"
             )
-        if (out / "model.json").is_file() and not _own_checkpoint(out, run):
+        saved_sha256 = state.get("data_sha256")
+        if saved_sha256 is not None and saved_sha256 != data_sha256:
+            raise TrainingError(
+                f"{out} holds a training run on other data (the bytes of "
+                f"{dataset_dir.name}'s manifest, normalisation or train split "
+                "differ); use another --out (or delete it)"
+            )
+        if saved_sha256 is None:
+            say(f"{out}: its training state predates data checksums; not checked")
+        if (out / "model.json").is_file() and not _own_checkpoint(
+            out, run, data_sha256
+        ):
             raise TrainingError(
                 f"{out}: its model.json is not this training run's (a fine-tune or "
                 "another model was written over it); use another --out"
@@ -383,7 +398,7 @@ def train(
                 "delete train_state.* to train from the start"
             ) from None
         say(f"resuming {out} after epoch {epoch_done} of {config.epochs}")
-    elif (out / "model.json").is_file() and not _own_checkpoint(out, run):
+    elif (out / "model.json").is_file() and not _own_checkpoint(out, run, data_sha256):
         raise TrainingError(
             f"{out} holds a checkpoint that is not a resumable training run (a "
             "shipped or fine-tuned model, or one trained with other settings or "
@@ -517,7 +532,11 @@ def train(
         rows.append(row)
         if main_process:
             provenance = {
-                "dataset": {**summary, "path_name": dataset_dir.name},
+                "dataset": {
+                    **summary,
+                    "path_name": dataset_dir.name,
+                    "train_sha256": data_sha256,
+                },
                 "validation_patients": val_patients,
                 "seed": config.seed,
                 "epochs": epoch,
@@ -552,6 +571,7 @@ def train(
             state = {
                 "format": STATE_FORMAT,
                 "run_key": key,
+                "data_sha256": data_sha256,
                 "epoch": epoch,
                 "seconds": seconds,
                 "optimizer": optimizer_meta,
@@ -581,13 +601,13 @@ def train(
     return row
 
 
-def _own_checkpoint(out: Path, entries: dict) -> bool:
+def _own_checkpoint(out: Path, entries: dict, data_sha256: str) -> bool:
     """Whether ``out/model.json`` is this run's own checkpoint, saved before its
     first training state (an interruption between the two): then the run starts
     again.  It is when the settings and data of the run (``entries``: model,
-    train, dataset, precision) are the ones it records; a fine-tuned
-    model never is (its provenance copies the base run's), nor is an unreadable
-    model.json."""
+    train, dataset, precision; the data's checksum where the checkpoint has one)
+    are the ones it records; a fine-tuned model never is (its provenance copies
+    the base run's), nor is an unreadable model.json."""
     try:
         info = json.loads((out / "model.json").read_text())
         provenance = info["provenance"]
@@ -595,6 +615,8 @@ def _own_checkpoint(out: Path, entries: dict) -> bool:
             return False
         dataset = dict(provenance["dataset"])
         dataset.pop("path_name", None)
+        if dataset.pop("train_sha256", data_sha256) != data_sha256:
+            return False
         recorded = {
             "model": info["model_config"],
             "train": info["train_config"],

@@ -421,25 +421,23 @@ def tick_poses_B(traces: NavigationTraces, handles, records, scene):
     return scene.project(poses), ended
 
 
-def scan_path_mm(traces: NavigationTraces, handles, records, scene) -> float | None:
-    """The probe's face-centre path (mm) through ``tick_poses_B`` (None before the
-    trial started)."""
+def scan_path_mm(poses_B) -> float | None:
+    """The probe's face-centre path (mm) through its poses at the planner ticks
+    (``tick_poses_B``; None before the trial started)."""
     from sono_drake.evaluation.navigation import executed_path_length
 
-    poses, _ = tick_poses_B(traces, handles, records, scene)
-    return None if poses is None else 1e3 * executed_path_length(poses)
+    return None if poses_B is None else 1e3 * executed_path_length(poses_B)
 
 
-def nearest_view_mm(traces: NavigationTraces, handles, records, patient):
+def nearest_view_mm(poses_B, patient) -> float | None:
     """How near (mm) the probe's face centre came to a target-view position at the
     planner ticks (``tick_poses_B``; the kinematic evaluation's
     ``nearest_view_mm``); None before the trial started."""
     from sono_drake.planning.patient_setup import final_position_error_mm
 
-    poses, _ = tick_poses_B(traces, handles, records, patient.scene)
-    if poses is None:
+    if poses_B is None:
         return None
-    return min(final_position_error_mm(patient, X_BP) for X_BP in poses)
+    return min(final_position_error_mm(patient, X_BP) for X_BP in poses_B)
 
 
 def final_pose_B(traces: NavigationTraces, handles, records, scene):
@@ -487,8 +485,9 @@ def summarize_navigation(traces: NavigationTraces, handles, setup, scenario) -> 
     X_BP_final = final_pose_B(traces, handles, records, setup.patient.scene)
     latched = int(traces.status[-1, STATUS_INDEX["safety_events"]]) if len(t) else 0
     statuses = [r.status for r in records if r.planned]
-    path_mm = scan_path_mm(traces, handles, records, setup.patient.scene)
-    nearest = nearest_view_mm(traces, handles, records, setup.patient)
+    poses_B, _ = tick_poses_B(traces, handles, records, setup.patient.scene)
+    path_mm = scan_path_mm(poses_B)
+    nearest = nearest_view_mm(poses_B, setup.patient)
     events = [
         {"time_s": round(r.time_s, 4), "level": level, "message": message}
         for r in records

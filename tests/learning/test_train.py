@@ -195,9 +195,13 @@ def test_a_folder_with_another_run_is_refused(tiny_dataset, tmp_path):
         run(tiny_dataset, tmp_path, tiny_config(epochs=1, seed=4))
 
 
-def test_a_dataset_rebuilt_with_other_contents_is_not_resumed(tiny_dataset, tmp_path):
+def test_a_dataset_rebuilt_with_other_contents_is_not_resumed(
+    tiny_dataset, tmp_path, capsys
+):
     """Same counts, manifest and settings, other bytes in the train split: the
-    saved state is another run's; an unchanged copy of the data resumes."""
+    saved state is another run's.  An unchanged copy of the data, with a stray
+    temporary file of an interrupted write beside its arrays, is the run's own;
+    so is any data for a state saved before data checksums were kept."""
     import shutil
 
     import numpy as np
@@ -208,14 +212,36 @@ def test_a_dataset_rebuilt_with_other_contents_is_not_resumed(tiny_dataset, tmp_
     run(data, tmp_path / "out", config)
     copy = tmp_path / "copy"
     shutil.copytree(data, copy)
+    (copy / "train" / ".attributes.npy.123.tmp.npy").write_bytes(b"partial")
     attributes = np.load(data / "train" / "attributes.npy")
     np.save(data / "train" / "attributes.npy", attributes * 1.01)
-    with pytest.raises(train_module.TrainingError, match="other settings or data"):
+    with pytest.raises(train_module.TrainingError, match="on other data"):
         run(data, tmp_path / "out", config)
     # The finished run's own data: nothing left to train, nothing refused.
     weights = (tmp_path / "out" / "model.safetensors").read_bytes()
     run(copy, tmp_path / "out", config)
     assert (tmp_path / "out" / "model.safetensors").read_bytes() == weights
+    info = json.loads((tmp_path / "out" / "model.json").read_text())
+    assert len(info["provenance"]["dataset"]["train_sha256"]) == 64
+    # A run from before the checksum (neither its state nor its model.json has
+    # one): resumed on any data, and said so.
+    del info["provenance"]["dataset"]["train_sha256"]
+    (tmp_path / "out" / "model.json").write_text(json.dumps(info))
+    from safetensors import safe_open
+    from safetensors.torch import save_file
+
+    path = tmp_path / "out" / "train_state.safetensors"
+    with safe_open(str(path), framework="pt") as handle:
+        metadata = handle.metadata()
+        tensors = {name: handle.get_tensor(name) for name in handle.keys()}
+    state = json.loads(metadata[train_module.STATE_KEY])
+    del state["data_sha256"]
+    save_file(
+        tensors, str(path), {**metadata, train_module.STATE_KEY: json.dumps(state)}
+    )
+    capsys.readouterr()
+    run(data, tmp_path / "out", config)
+    assert "predates data checksums" in capsys.readouterr().out
 
 
 def test_train_command_runs_and_refuses_a_missing_dataset(

@@ -45,7 +45,7 @@ class McapRecorder(LeafSystem):
     followed plan's branches, chosen red, the others blue; cleared when none is
     followed), all stamped with the tick's time.
     /scene/phantom (the phantom's skin mesh, frame B) is written once.  What it
-    remembers between publishes (the last frame, tick and followed plan written)
+    remembers between publishes (the last frame and tick written)
     is bookkeeping of the log file, not simulation state: it never feeds back
     into the diagram.
     """
@@ -84,7 +84,6 @@ class McapRecorder(LeafSystem):
         self._X_B_image = X_P_IMAGE  # until the first frame
         self._last_frame = -1
         self._last_tick = 0
-        self._followed = None  # tick of the plan drawn on /scene/plan
         self._wrote_phantom = False
         self._poses = self.DeclareAbstractInputPort(
             "body_poses", AbstractValue.Make([RigidTransform()])
@@ -245,8 +244,8 @@ class McapRecorder(LeafSystem):
                 "chosen_length_mm": None if plan is None else 1e3 * plan.length_m,
             },
         )
-        if record.following != self._followed:
-            self._followed = record.following
+        previous = self._planner.records.get(record.tick - 1)
+        if record.following != (None if previous is None else previous.following):
             followed = self._planner.records.get(record.following)
             self._write_followed_plan(t, None if followed is None else followed.plan)
         if plan is None:
