@@ -578,6 +578,14 @@ def _make_env(
     return env
 
 
+def nearest_view_m(poses, views) -> float:
+    """Least distance (m) from the poses' positions (n, 4, 4) to the views'
+    positions (m, 4, 4): how near a target view a path came."""
+    positions = np.asarray(poses)[:, :3, 3]
+    targets = np.asarray(views)[:, :3, 3]
+    return float(np.linalg.norm(positions[:, None] - targets[None], axis=-1).min())
+
+
 def executed_path_length(poses) -> float:
     """Length (m) of the polyline through the poses' positions."""
     positions = np.asarray(poses)[:, :3, 3]
@@ -618,9 +626,8 @@ def _record(spec: TrialSpec, env, d_split_mm: float, follower=None) -> dict:
     # How near a target view the executed poses came, and the lowest d_goal of
     # the EXACT graphs at them: under observation noise, whether the probe
     # reached a view, or passed a matching one that its noisy observation missed.
-    poses = np.asarray(env.poses_B)[:, :3, 3]
-    nearest = np.linalg.norm(poses[:, None] - views[None], axis=-1).min()
-    record["nearest_view_mm"] = round(1e3 * float(nearest), 3)
+    nearest = nearest_view_m(env.poses_B, spec.X_BP_views)
+    record["nearest_view_mm"] = round(1e3 * nearest, 3)
     record["best_exact_goal_distance"] = round(
         float(np.min(env.exact_goal_distances)), 5
     )

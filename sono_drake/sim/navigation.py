@@ -433,26 +433,24 @@ def nearest_view_mm(poses_B, patient) -> float | None:
     """How near (mm) the probe's face centre came to a target-view position at the
     planner ticks (``tick_poses_B``; the kinematic evaluation's
     ``nearest_view_mm``); None before the trial started."""
-    from sono_drake.planning.patient_setup import final_position_error_mm
+    from sono_drake.evaluation.navigation import nearest_view_m
 
-    if poses_B is None:
-        return None
-    return min(final_position_error_mm(patient, X_BP) for X_BP in poses_B)
+    return None if poses_B is None else 1e3 * nearest_view_m(poses_B, patient.views_B)
 
 
-def final_pose_B(traces: NavigationTraces, handles, records, scene):
+def final_pose_B(traces: NavigationTraces, handles, scene, poses_B, ended: bool):
     """Where the trial ended, on the skin: the probe's pose at the tick that ended
-    it, projected onto the skin as the loop reads it, so that the ~7 mm the
-    phantom indents under the probe is not counted as position error (the target
-    views, d0 and the kinematic evaluation's poses all lie on the skin).  For a
+    it (``poses_B, ended`` from ``tick_poses_B``), projected onto the skin as the
+    loop reads it, so that the ~7 mm the phantom indents under the probe is not
+    counted as position error (the target views, d0 and the kinematic
+    evaluation's poses all lie on the skin).  For a
     success the matching frame was sliced one imaging period before that tick
     (docs/closed_loop.md), under 0.5 mm of travel at the loop's speed.  An
     unfinished run: its last logged pose, projected.  None with no samples."""
     if not len(traces.times):
         return None
-    poses, ended = tick_poses_B(traces, handles, records, scene)
     if ended:
-        return poses[-1]
+        return poses_B[-1]
     return scene.project(_probe_pose_B(handles, traces.state[-1, :7])[None])[0]
 
 
@@ -482,10 +480,11 @@ def summarize_navigation(traces: NavigationTraces, handles, setup, scenario) -> 
     outcome = modes[-1] if modes else "unfinished"
     if outcome in ("approaching", "planning", "executing"):
         outcome = "unfinished"
-    X_BP_final = final_pose_B(traces, handles, records, setup.patient.scene)
+    scene = setup.patient.scene
+    poses_B, ended = tick_poses_B(traces, handles, records, scene)
+    X_BP_final = final_pose_B(traces, handles, scene, poses_B, ended)
     latched = int(traces.status[-1, STATUS_INDEX["safety_events"]]) if len(t) else 0
     statuses = [r.status for r in records if r.planned]
-    poses_B, _ = tick_poses_B(traces, handles, records, setup.patient.scene)
     path_mm = scan_path_mm(poses_B)
     nearest = nearest_view_mm(poses_B, setup.patient)
     events = [

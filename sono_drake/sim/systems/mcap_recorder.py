@@ -45,9 +45,8 @@ class McapRecorder(LeafSystem):
     followed plan's branches, chosen red, the others blue; cleared when none is
     followed), all stamped with the tick's time.
     /scene/phantom (the phantom's skin mesh, frame B) is written once.  What it
-    remembers between publishes (the last frame and tick written)
-    is bookkeeping of the log file, not simulation state: it never feeds back
-    into the diagram.
+    remembers between publishes (the last frame and tick written) is bookkeeping
+    of the log file, not simulation state: it never feeds back into the diagram.
     """
 
     def __init__(
