@@ -177,6 +177,22 @@ def _joint_line(joints: dict | None) -> str:
     )
 
 
+def _posture_lines(posture: dict | None) -> list[str]:
+    """The start posture's twist room (none for a summary that predates it)."""
+    if not posture:
+        return []
+    low, high = posture["twist_range_deg"]
+    expected = (
+        f"the array prior expects {posture['expected_twist_deg']:+.0f} deg"
+        if posture["array_prior"]
+        else "the checkpoint has no array prior"
+    )
+    return [
+        f"start posture ({posture['rule']}): the probe may turn {low:+.0f} .. "
+        f"{high:+.0f} deg about its axis; {expected}"
+    ]
+
+
 def navigation_lines(summary: dict, out: Path) -> list[str]:
     """The printed outcome of a navigation trial."""
     force, planner, timing = summary["force"], summary["planner"], summary["timing"]
@@ -220,6 +236,7 @@ def navigation_lines(summary: dict, out: Path) -> list[str]:
         f"compute; {timing['simulated_s']:.1f} s simulated in "
         f"{timing['wall_s']:.1f} s)",
         _joint_line(summary.get("joints")),
+        *_posture_lines(summary.get("start_posture")),
         "safety events: "
         + (", ".join(summary["safety"]["events_latched"]) or "none")
         + ("; SAFETY STOP" if summary["safety"]["safety_stop"] else ""),

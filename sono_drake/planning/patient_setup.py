@@ -14,7 +14,10 @@ the canonical-frame band):
   only for the final position error: they never reach the planner;
 - the target's atlas prior (``target_priors``: the mean target-view position of
   the dataset's training patients in C), which the checkpoint carries too, for
-  the planner's prior-guided fallback;
+  the planner's prior-guided fallback, and its array prior
+  (``target_array_priors``: the mean array direction of the same views), with
+  which the Drake loop picks a start posture that leaves the wrist room for the
+  twist the target view will likely need;
 - start poses (``draw_start_poses``): the dataset's start-region rule
   (``trajectories.paths.sample_start_poses``), minus starts whose observed graph
   already matches the goal set.
@@ -45,7 +48,8 @@ def navigation_record(manifest: dict, train=None) -> dict:
     """The dataset settings a closed-loop trial needs, from a dataset manifest
     (stored in every checkpoint's provenance by ``learning.train``); with the
     training split ``train`` also its atlas priors (``target_priors``, as lists
-    in metres under "target_priors_C_m")."""
+    in metres under "target_priors_C_m") and array priors
+    (``target_array_priors``, unit vectors under "target_array_priors_C")."""
     config = manifest["config"]
     record = {
         "tau": float(manifest["tau"]["tau"]),
@@ -60,25 +64,56 @@ def navigation_record(manifest: dict, train=None) -> dict:
     priors = {} if train is None else target_priors(train, manifest)
     if priors:
         record["target_priors_C_m"] = {k: v.tolist() for k, v in priors.items()}
+    arrays = {} if train is None else target_array_priors(train, manifest)
+    if arrays:
+        record["target_array_priors_C"] = {k: v.tolist() for k, v in arrays.items()}
     return record
 
 
-def target_priors(train, manifest, leave_out: int | None = None) -> dict:
-    """{target: (3,) mean target-view position (m, frame C) of the TRAINING
-    patients}: the atlas prior of ``PlannerConfig.prior_radius_mm``.  Goal set g
-    of a split is patient g // n_targets, target g % n_targets; ``leave_out``:
+def _training_views(train, manifest, leave_out: int | None):
+    """{target: (n, 4, 4) X_CP of the TRAINING patients' target views}.  Goal set
+    g of a split is patient g // n_targets, target g % n_targets; ``leave_out``:
     a training patient index whose views do not count."""
     targets = list(manifest["targets"])
     mask = np.asarray(train.goal_mask, bool)
-    positions = np.asarray(train.goal_poses)[..., :3, 3]  # (G, M, 3)
-    priors = {}
+    poses = np.asarray(train.goal_poses)  # (G, M, 4, 4)
+    views = {}
     for organ, target in enumerate(targets):
         sets = np.arange(organ, len(mask), len(targets))
         if leave_out is not None:
             sets = sets[sets // len(targets) != leave_out]
-        views = positions[sets][mask[sets]]
-        if len(views):
-            priors[target] = views.mean(axis=0)
+        chosen = poses[sets][mask[sets]]
+        if len(chosen):
+            views[target] = chosen
+    return views
+
+
+def target_priors(train, manifest, leave_out: int | None = None) -> dict:
+    """{target: (3,) mean target-view position (m, frame C) of the TRAINING
+    patients}: the atlas prior of ``PlannerConfig.prior_radius_mm``
+    (``leave_out``: as ``_training_views``)."""
+    views = _training_views(train, manifest, leave_out)
+    return {target: X[:, :3, 3].mean(axis=0) for target, X in views.items()}
+
+
+# Length of the mean of unit array directions below which they carry no
+# direction worth a posture choice (1 = all alike; 0.5: the views' directions
+# spread about 60 degrees around their mean, or split between opposites).
+MIN_ARRAY_RESULTANT = 0.5
+
+
+def target_array_priors(train, manifest, leave_out: int | None = None) -> dict:
+    """{target: (3,) unit mean array direction x_P (frame C) of the TRAINING
+    patients' target views}: which way the probe's array will likely point at the
+    goal, for the Drake loop's start posture (``sim.diagram.expected_twist``).
+    A target whose views point every way (a mean shorter than
+    ``MIN_ARRAY_RESULTANT``) has none."""
+    priors = {}
+    for target, X in _training_views(train, manifest, leave_out).items():
+        mean = X[:, :3, 0].mean(axis=0)
+        length = float(np.linalg.norm(mean))
+        if length >= MIN_ARRAY_RESULTANT:
+            priors[target] = mean / length
     return priors
 
 
@@ -112,6 +147,9 @@ class PatientTarget:
     # The target's atlas prior in C (m; the checkpoint's "target_priors_C_m"),
     # for PlannerConfig.prior_radius_mm; None when the checkpoint has none.
     prior_C: np.ndarray | None = None
+    # The target's array prior in C (unit; "target_array_priors_C"), for the
+    # Drake loop's start posture; None when the checkpoint has none.
+    array_prior_C: np.ndarray | None = None
 
 
 def prepare_patient_target(
@@ -174,6 +212,11 @@ def prepare_patient_target(
         prior_C=(
             np.asarray(settings["target_priors_C_m"][target], float)
             if target in settings.get("target_priors_C_m", {})
+            else None
+        ),
+        array_prior_C=(
+            np.asarray(settings["target_array_priors_C"][target], float)
+            if target in settings.get("target_array_priors_C", {})
             else None
         ),
     )

@@ -421,6 +421,11 @@ class NavigationDiagram(_ControlledDiagram):
     q_initial: np.ndarray
     loggers: dict[str, VectorLogSink] = field(default_factory=dict)
     recorder: object = None
+    # The twist about the probe axis the array prior expects from the start
+    # (``expected_twist``; 0 without a prior) and the loop's twist bound from the
+    # start posture (``ClosedLoopSettings.twist_range_rad``), rad.
+    expected_twist_rad: float = 0.0
+    twist_range_rad: tuple[float, float] = (0.0, 0.0)
 
 
 def build_navigation_diagram(
@@ -532,6 +537,8 @@ def build_navigation_diagram(
         X_BP_start=np.asarray(X_BP_start),
         q_initial=q_initial,
         loggers=loggers,
+        expected_twist_rad=expected_twist(setup.patient, X_BP_start),
+        twist_range_rad=settings.twist_range_rad,
     )
     if recorder_factory is not None:
         handles.recorder = recorder_factory(builder, handles)
@@ -548,18 +555,25 @@ START_JOINT_MARGIN = 0.3
 def _reachable_start(controlled: ControlledStation, scenario: Scenario, setup):
     """(X_BP, q) of the ``navigation.start_index``-th start candidate of ``setup``
     the arm reaches with the probe hovering ``scan_path.hover_height`` above it,
-    at least START_JOINT_MARGIN from every joint limit.  With
-    ``navigation.start_posture`` "roomiest" (the default) the posture is the one
-    with the most room to turn the probe about its axis (``_roomiest_wrist``) and
-    a start needs ``navigation.start_twist_room_deg`` of it either way.  An
-    explicit ``start_q`` is the only candidate, and only its joint margin is
+    at least START_JOINT_MARGIN from every joint limit.
+
+    ``navigation.start_posture``:
+    - "roomiest": of the postures reaching the start (``_wrist_postures``), the
+      one with the most room to turn the probe about its axis either way
+      (``twist_room``); a start needs ``navigation.start_twist_room_deg`` of it;
+    - "twist_prior" (the default): the same starts, in the roomiest posture
+      unless that leaves less than ``start_twist_room_deg`` around the twist the
+      target view will likely need (``_posture_for_twist``);
+    - "first": the IK's first posture, no room required.
+
+    An explicit ``start_q`` is the only candidate, and only its joint margin is
     required."""
     X_WB = controlled.station.X_WB.GetAsMatrix4()
     nav = scenario.navigation
     explicit = bool(nav.start_q)
     wanted = 0 if explicit else nav.start_index
-    roomiest = nav.start_posture == "roomiest"
-    room = 0.0 if explicit or not roomiest else np.deg2rad(nav.start_twist_room_deg)
+    choose = nav.start_posture != "first"
+    room = 0.0 if explicit or not choose else np.deg2rad(nav.start_twist_room_deg)
     reachable = 0
     error = None
     for X_BP in setup.start_candidates:
@@ -571,13 +585,22 @@ def _reachable_start(controlled: ControlledStation, scenario: Scenario, setup):
         except ValueError as exc:
             error = error or exc
             continue
-        if roomiest:
-            q = _roomiest_wrist(controlled, X_WP, q)
+        if choose:
+            postures = _wrist_postures(controlled, X_WP, q)
+            q = _best_posture(controlled, postures, 0.0)
         if controlled.joint_margin(q) < START_JOINT_MARGIN:
             continue  # reachable, but with no room to move
         if room > 0 and twist_room(controlled, q) < room:
             continue  # the probe could barely turn about its axis one way
         if reachable == wanted:
+            if nav.start_posture == "twist_prior":
+                q = _posture_for_twist(
+                    controlled,
+                    q,
+                    postures,
+                    expected_twist(setup.patient, X_BP),
+                    np.deg2rad(nav.start_twist_room_deg),
+                )
             return np.asarray(X_BP), q
         reachable += 1
     raise SetupError(
@@ -603,30 +626,85 @@ def wrist_flipped(q: np.ndarray) -> np.ndarray:
     return flipped
 
 
+def _posture_for_twist(
+    controlled: ControlledStation,
+    roomiest: np.ndarray,
+    postures: list[np.ndarray],
+    expected: float,
+    needed: float,
+) -> np.ndarray:
+    """The start posture for an expected twist (rad, ``expected_twist``): the
+    roomiest posture while it keeps ``needed`` rad around the turn from 0 to
+    ``expected`` (``twist_slack``), else the posture of ``postures`` (those clear
+    of the joint limits by START_JOINT_MARGIN) with the most, the roomiest on
+    ties.
+
+    The prediction is uncertain (within 31 degrees on the seed-0 phantom trials,
+    and a start's first moves can go either way), so it overrides the room both
+    ways only where that room would not hold the expected twist.
+    """
+    if twist_slack(controlled, roomiest, expected) >= needed:
+        return roomiest
+    clear = [p for p in postures if controlled.joint_margin(p) >= START_JOINT_MARGIN]
+    return _best_posture(controlled, [roomiest, *clear], expected)
+
+
 def twist_room(controlled: ControlledStation, q: np.ndarray) -> float:
     """How far (rad) the probe can turn about its axis from q in its tighter
     direction (``_twist_range``)."""
+    return twist_slack(controlled, q, 0.0)
+
+
+def twist_slack(controlled: ControlledStation, q: np.ndarray, expected: float) -> float:
+    """The room (rad) the probe keeps beyond a turn from the start to ``expected``
+    (rad about its axis) in posture q: the least margin of the interval between 0
+    and ``expected`` inside ``_twist_range`` (negative when it does not fit).
+    With ``expected`` 0 it is ``twist_room``."""
     low, high = _twist_range(controlled, q)
-    return min(-low, high)
+    return min(high - max(expected, 0.0), min(expected, 0.0) - low)
 
 
-# Elbow (joint 3) angles tried per wrist posture by _roomiest_wrist.
+# Below this in-plane share of the array prior (sine of its angle to the start's
+# beam: 30 degrees) the prior says nothing about the twist.
+MIN_PRIOR_IN_PLANE = 0.5
+
+
+def expected_twist(patient, X_BP: np.ndarray) -> float:
+    """The turn (rad, in (-pi, pi]) about the probe axis from the start pose
+    X_BP's array direction to the target's array prior
+    (``PatientTarget.array_prior_C``, mapped to B and projected onto the start's
+    face plane), signed as ``closed_loop.twist_angle``; 0 without a prior or when
+    the prior lies within 30 degrees of the beam (``MIN_PRIOR_IN_PLANE``).  A
+    turn beyond the loop's +-175 degree bound fits no posture; the start posture
+    rule then keeps the roomiest unless another holds more of it.
+
+    Across the 20 seed-0 phantom trials of the default scenario this predicted the
+    twist at the trial's end to within 31 degrees (median 5).  Only the training
+    views' mean direction enters, never the trial patient's view poses."""
+    if patient.array_prior_C is None:
+        return 0.0
+    R_CB = patient.scene.X_CB[:3, :3]
+    direction = R_CB.T @ np.asarray(patient.array_prior_C, float)
+    z, x = X_BP[:3, 2], X_BP[:3, 0]
+    projected = direction - np.dot(direction, z) * z
+    if np.linalg.norm(projected) < MIN_PRIOR_IN_PLANE * np.linalg.norm(direction):
+        return 0.0  # the prior's array points along the beam: no direction
+    return float(np.arctan2(np.dot(z, np.cross(x, projected)), np.dot(x, projected)))
+
+
+# Elbow (joint 3) angles tried per wrist posture by _wrist_postures.
 ELBOW_SEEDS = 5
 
 
-def _roomiest_wrist(
+def _wrist_postures(
     controlled: ControlledStation, X_WP: RigidTransform, q: np.ndarray
-) -> np.ndarray:
-    """The posture reaching X_WP that leaves the probe the most room to turn about
-    its axis (``twist_room``) at least START_JOINT_MARGIN from every limit: q, or
-    the IK from q's flipped wrist (``wrist_flipped``) or from either with the
-    elbow swung (joint 3) over its range, whichever turns farthest (ties: q;
-    deterministic).
+) -> list[np.ndarray]:
+    """Postures reaching X_WP: q, then the IK from q's flipped wrist
+    (``wrist_flipped``) and from either with the elbow swung (joint 3) over its
+    range, those at least START_JOINT_MARGIN from every limit (deterministic).
 
-    A navigation trial turns the probe about its axis as the plan asks, within the
-    last joint's range (``ClosedLoopSettings.twist_range_rad``); a start posture
-    with the last joint near a limit leaves the planner a few degrees one way, and
-    the target view may lie the other way.
+    They differ in where the last joint sits in its range, so in how far the probe
+    can turn about its axis each way (``_twist_range``).
     """
     lower = controlled.limits.position_lower + 0.15
     upper = controlled.limits.position_upper - 0.15
@@ -637,7 +715,7 @@ def _roomiest_wrist(
             swung = base.copy()
             swung[2] = elbow
             seeds.append(swung)
-    best, best_room = q, twist_room(controlled, q) + 1e-6
+    postures = [q]
     for seed in seeds:
         try:
             other = solve_probe_ik(
@@ -649,11 +727,28 @@ def _roomiest_wrist(
             )
         except ValueError:
             continue
-        if controlled.joint_margin(other) < START_JOINT_MARGIN:
-            continue
-        room = twist_room(controlled, other)
-        if room > best_room:
-            best, best_room = other, room + 1e-6
+        if controlled.joint_margin(other) >= START_JOINT_MARGIN:
+            postures.append(other)
+    return postures
+
+
+def _best_posture(
+    controlled: ControlledStation, postures: list[np.ndarray], expected: float
+) -> np.ndarray:
+    """The posture with the most ``twist_slack`` around ``expected`` (with 0: the
+    roomiest either way); a later one must beat an earlier by more than 1e-6 rad
+    (ties: the earlier).
+
+    A navigation trial turns the probe about its axis as the plan asks, within the
+    last joint's range (``ClosedLoopSettings.twist_range_rad``); a start posture
+    with the last joint near a limit leaves the planner a few degrees one way, and
+    the target view may lie the other way.
+    """
+    best, best_slack = postures[0], twist_slack(controlled, postures[0], expected)
+    for other in postures[1:]:
+        slack = twist_slack(controlled, other, expected)
+        if slack > best_slack + 1e-6:
+            best, best_slack = other, slack
     return best
 
 

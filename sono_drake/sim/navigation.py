@@ -29,6 +29,7 @@ which joints, each joint's least room; ``joint_room``).
 
 from __future__ import annotations
 
+import math
 import sys
 import time
 from collections import Counter
@@ -604,6 +605,16 @@ def summarize_navigation(traces: NavigationTraces, handles, setup, scenario) -> 
             "C_m": None
             if setup.patient.prior_C is None
             else np.round(setup.patient.prior_C, 6).tolist(),
+        },
+        "start_posture": {
+            "rule": scenario.navigation.start_posture,
+            # The twist the array prior expects from the start (0 without one)
+            # and the twist the start posture allows (the loop's bound), deg.
+            "expected_twist_deg": round(math.degrees(handles.expected_twist_rad), 2),
+            "twist_range_deg": [
+                round(math.degrees(a), 2) for a in handles.twist_range_rad
+            ],
+            "array_prior": setup.patient.array_prior_C is not None,
         },
         "X_BP_start": np.round(handles.X_BP_start, 9).tolist(),
         "X_BP_final": None if X_BP_final is None else np.round(X_BP_final, 9).tolist(),

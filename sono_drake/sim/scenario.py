@@ -131,6 +131,8 @@ def check_plant_config(
 # The largest navigation.start_index: each index draws 3 (n + 1) + 8 free starts
 # and may try every one of them for the arm's reach.
 MAX_START_INDEX = 999
+# navigation.start_posture rules (sim/diagram.py, _reachable_start).
+START_POSTURES = ("twist_prior", "roomiest", "first")
 
 
 def _check_simulator_config(config) -> None:
@@ -377,15 +379,20 @@ class NavigationConfig:
     start_q: list[float] = field(default_factory=list)
     start_seed: int = 0
     start_index: int = 0
-    # The arm's start posture (sim/diagram.py, _reachable_start).  "roomiest": of
-    # the IK's posture, its flipped wrist and elbow variants, the one that lets the
-    # probe turn farthest about its axis (the last joint's room); a drawn start
-    # from which it turns less than start_twist_room_deg either way is skipped.
-    # "first": the IK's first posture, no room required (the earlier rule: 12 of
-    # the 13 failing seed-0 phantom trials spent most of their scanning time at
-    # the end of a twist range of 7-38 deg;
+    # The arm's start posture (sim/diagram.py, _reachable_start).  A drawn start
+    # needs a posture (of the IK's, its flipped wrist and elbow variants) that
+    # turns the probe at least start_twist_room_deg about its axis either way.
+    # "roomiest": the trial starts in the posture with the most room either way;
+    # "twist_prior": in that one too, unless it leaves less than
+    # start_twist_room_deg around the twist the target view will likely need
+    # (from the checkpoint's array prior, the training views' mean array
+    # direction); then in the posture with the most room around it
+    # (docs/station.md);
+    # "first": the IK's first posture, no room required (the earliest rule:
+    # 12 of the 13 failing seed-0 phantom trials spent most of their scanning
+    # time at the end of a twist range of 7-38 deg;
     # docs/results/phantom_trials_wrist_room_20.md).
-    start_posture: str = "roomiest"
+    start_posture: str = "twist_prior"
     start_twist_room_deg: float = 45.0
     # Imaging rate (Hz) of the observer: its period must be an exact multiple of the
     # plant step (20 Hz = 25 steps of 2 ms).
@@ -465,9 +472,9 @@ class NavigationConfig:
             )
         if self.start_seed < 0:
             raise ValueError(f"start_seed must be >= 0, got {self.start_seed}")
-        if self.start_posture not in ("roomiest", "first"):
+        if self.start_posture not in START_POSTURES:
             raise ValueError(
-                "start_posture must be 'roomiest' or 'first', got "
+                "start_posture must be 'twist_prior', 'roomiest' or 'first', got "
                 f"{self.start_posture!r}"
             )
         _check_range(self, "start_twist_room_deg", 0.0, 100.0)

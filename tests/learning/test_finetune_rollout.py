@@ -214,6 +214,17 @@ def test_a_fine_tune_is_a_complete_deterministic_checkpoint(
     assert set(priors) == set(expected) and expected
     for target, position in expected.items():
         np.testing.assert_allclose(priors[target], position)
+    # ... and their array priors (the Drake loop's start posture).
+    from sono_drake.planning.patient_setup import target_array_priors
+
+    arrays = target_array_priors(
+        DatasetSplit(Path(tiny_dataset), "train"), read_manifest(tiny_dataset)
+    )
+    assert arrays  # the tiny dataset's views agree on a direction
+    stored = info["provenance"]["navigation"].get("target_array_priors_C", {})
+    assert set(stored) == set(arrays)
+    for target, direction in arrays.items():
+        np.testing.assert_allclose(stored[target], direction)
     # The retrieval prior's bank, from the same training split.
     from sono_drake.planning.prior_bank import PriorBank, build_prior_bank
 

@@ -3,6 +3,8 @@ default dataset is."""
 
 from __future__ import annotations
 
+import pytest
+
 from sono_drake.graph.sensing import SensingConfig
 from sono_drake.learning.checkpoint import (
     check_compatible,
@@ -40,6 +42,20 @@ def test_the_shipped_checkpoint_carries_the_atlas_priors_of_both_targets():
         assert position[1] > 0.05
     # The gallbladder lies on the patient's right of the pancreas (+x is right).
     assert priors["gallbladder"][0] > priors["pancreas"][0]
+
+
+def test_the_shipped_checkpoint_carries_unit_array_priors_of_both_targets():
+    import numpy as np
+
+    _, info = load_checkpoint(shipped_checkpoint_dir())
+    navigation = info["provenance"]["navigation"]
+    arrays = navigation["target_array_priors_C"]
+    assert set(arrays) == set(navigation["targets"])
+    for direction in arrays.values():
+        assert np.linalg.norm(direction) == pytest.approx(1.0)
+        # Target views look from the anterior skin into the body, so the array
+        # lies across the anterior-posterior axis (y of C).
+        assert abs(direction[1]) < 0.3
 
 
 def test_the_shipped_checkpoint_carries_a_small_prior_bank():

@@ -310,6 +310,64 @@ def test_target_priors_average_the_training_views_of_each_target():
     np.testing.assert_allclose(alone["pancreas"], positions[1].mean(0))
 
 
+def test_array_priors_are_the_mean_array_direction_of_each_targets_views():
+    from types import SimpleNamespace
+
+    from sono_drake.planning.patient_setup import target_array_priors
+
+    def turned(angle_deg):
+        """A view whose array x_P lies in C's x-y plane at angle_deg from +x."""
+        X = np.eye(4)
+        a = np.deg2rad(angle_deg)
+        X[:3, 0] = [np.cos(a), np.sin(a), 0.0]
+        X[:3, 1] = [-np.sin(a), np.cos(a), 0.0]
+        return X
+
+    # Two patients x two targets (goal set g: patient g // 2, target g % 2).
+    # Gallbladder: arrays at 30 +- 20 deg (and a masked view pointing away);
+    # pancreas: two opposite pairs, no direction at all.
+    angles = [[10, 50, 200], [0, 180, 90], [30, 30, 30], [90, 270, 0]]
+    poses = np.array([[turned(a) for a in row] for row in angles])
+    mask = np.array([[1, 1, 0], [1, 1, 0], [1, 0, 0], [1, 1, 0]], bool)
+    train = SimpleNamespace(goal_poses=poses, goal_mask=mask)
+    manifest = {"targets": ["gallbladder", "pancreas"]}
+    priors = target_array_priors(train, manifest)
+    # The mean of unit vectors at 10, 50 and 30 deg points at 30 deg.
+    a = np.deg2rad(30.0)
+    np.testing.assert_allclose(priors["gallbladder"], [np.cos(a), np.sin(a), 0.0])
+    # Opposite arrays cancel: no prior rather than an arbitrary one.
+    assert "pancreas" not in priors
+    # Leaving patient 0 out: patient 1's lone 30-degree view; pancreas keeps its
+    # cancelling pair (90 and 270 deg).
+    alone = target_array_priors(train, manifest, leave_out=0)
+    np.testing.assert_allclose(alone["gallbladder"], [np.cos(a), np.sin(a), 0.0])
+    assert "pancreas" not in alone
+
+
+@pytest.mark.parametrize("spread_deg, kept", [(110.0, True), (130.0, False)])
+def test_an_array_prior_needs_views_that_agree_on_a_direction(spread_deg, kept):
+    from types import SimpleNamespace
+
+    from sono_drake.planning.patient_setup import (
+        MIN_ARRAY_RESULTANT,
+        target_array_priors,
+    )
+
+    # One target, two views spread_deg apart: their mean unit vector is
+    # cos(spread / 2) long (0.57 at 110 deg, 0.42 at 130), about their bisector.
+    poses = np.repeat(np.eye(4)[None, None], 1, 0).repeat(2, 1)
+    a = np.deg2rad(spread_deg)
+    poses[0, 1, :3, 0] = [np.cos(a), np.sin(a), 0.0]
+    train = SimpleNamespace(goal_poses=poses, goal_mask=np.ones((1, 2), bool))
+    priors = target_array_priors(train, {"targets": ["gallbladder"]})
+    assert (np.cos(a / 2) >= MIN_ARRAY_RESULTANT) == kept
+    assert ("gallbladder" in priors) == kept
+    if kept:
+        np.testing.assert_allclose(
+            priors["gallbladder"], [np.cos(a / 2), np.sin(a / 2), 0]
+        )
+
+
 @pytest.mark.parametrize(
     "fields, message",
     [

@@ -12,10 +12,16 @@ from pydrake.systems.framework import DiagramBuilder
 from sono_drake.control.hybrid_force_position import STATUS_FIELDS, Mode
 from sono_drake.sim.diagram import (
     START_JOINT_MARGIN,
-    _roomiest_wrist,
+    TWIST_JOINT_MARGIN,
+    _best_posture,
+    _posture_for_twist,
+    _twist_range,
+    _wrist_postures,
     build_controlled_station,
     build_scan_diagram,
+    expected_twist,
     twist_room,
+    twist_slack,
     wrist_flipped,
 )
 from sono_drake.sim.scenario import (
@@ -157,7 +163,9 @@ def test_a_start_posture_with_the_last_joint_near_its_limit_gets_room_to_turn(
     q[6] = upper - 0.45  # 0.1 rad of twist left one way past the 0.35 rad margin
     assert twist_room(controlled, q) == pytest.approx(0.1, abs=1e-6)
     X_WP = controlled.probe_pose_W(q)
-    roomy = _roomiest_wrist(controlled, RigidTransform(X_WP), q)
+    roomy = _best_posture(
+        controlled, _wrist_postures(controlled, RigidTransform(X_WP), q), 0.0
+    )
     # The same probe pose (the IK's tolerance: 1 mm, 0.01 rad) ...
     X = controlled.probe_pose_W(roomy)
     assert np.linalg.norm(X[:3, 3] - X_WP[:3, 3]) < 1e-3
@@ -171,7 +179,120 @@ def test_a_start_posture_with_the_last_joint_near_its_limit_gets_room_to_turn(
     expected = min(upper, -controlled.limits.position_lower[6]) - 0.35
     assert twist_room(controlled, q) == pytest.approx(expected)
     X_WP = RigidTransform(controlled.probe_pose_W(q))
-    np.testing.assert_array_equal(_roomiest_wrist(controlled, X_WP, q), q)
+    np.testing.assert_array_equal(
+        _best_posture(controlled, _wrist_postures(controlled, X_WP, q), 0.0), q
+    )
+
+
+def test_the_posture_for_an_expected_twist_keeps_room_on_that_side(small_scan):
+    controlled = small_scan.controlled
+    lower, upper = (
+        controlled.limits.position_lower[6],
+        controlled.limits.position_upper[6],
+    )
+    cap = np.deg2rad(175.0)  # closed_loop.MAX_TWIST_RAD
+    q = np.array(small_scan.q_initial)
+    q[6] = upper - 0.45  # 0.1 rad past the margin toward the upper limit
+    flipped = wrist_flipped(q)  # the last joint half a turn lower
+    # q's twist range: 0.1 rad one way; the other way the joint has
+    # q7 - lower - margin > 175 deg, so the cap.
+    ends = sorted(_twist_range(controlled, q), key=abs)
+    assert abs(ends[0]) == pytest.approx(0.1) and abs(ends[1]) == pytest.approx(cap)
+    assert twist_room(controlled, q) < twist_room(controlled, flipped)
+    # A turn of 0.95 x 175 deg toward q's free side: q keeps the 0.1 rad behind
+    # it and 0.05 x 175 deg ahead ...
+    expected = 0.95 * ends[1]
+    assert twist_slack(controlled, q, expected) == pytest.approx(min(0.1, 0.05 * cap))
+    # ... while the flipped wrist, its last joint q7 - pi, has only
+    # q7 - pi - lower - margin that way: the turn does not fit.
+    room = flipped[6] - lower - TWIST_JOINT_MARGIN
+    assert twist_slack(controlled, flipped, expected) == pytest.approx(
+        room - abs(expected)
+    )
+    assert twist_slack(controlled, flipped, expected) < 0
+    assert twist_slack(controlled, q, 0.0) == pytest.approx(twist_room(controlled, q))
+    # The choice: q for the expected turn, the flipped wrist with no expectation.
+    np.testing.assert_array_equal(_best_posture(controlled, [flipped, q], expected), q)
+    np.testing.assert_array_equal(_best_posture(controlled, [q, flipped], 0.0), flipped)
+    # The start rule keeps the roomiest posture (flipped) while it holds the
+    # expected twist with 45 deg to spare, and takes q only when it does not.
+    needed = np.deg2rad(45.0)
+    small = np.sign(expected) * 0.2
+    assert twist_slack(controlled, flipped, small) >= needed
+    for wanted, turn in ((flipped, small), (q, expected)):
+        chosen = _posture_for_twist(controlled, flipped, [q, flipped], turn, needed)
+        np.testing.assert_array_equal(chosen, wanted)
+    # Where no other posture has more room around the turn, the roomiest stays
+    # even short of the 45 deg: toward q's cramped side the flipped wrist holds
+    # the turn with a few degrees to spare, q not at all.
+    hard = -expected
+    assert twist_slack(controlled, q, hard) < twist_slack(controlled, flipped, hard)
+    chosen = _posture_for_twist(controlled, flipped, [q, flipped], hard, needed)
+    np.testing.assert_array_equal(chosen, flipped)
+
+
+def test_the_roomiest_posture_stays_while_it_holds_the_expected_twist(small_scan):
+    controlled = small_scan.controlled
+    cap = np.deg2rad(175.0)
+    roomiest = np.array(small_scan.q_initial)
+    roomiest[6] = 0.0  # 175 - 20 deg either way
+    other = roomiest.copy()
+    other[6] = -1.0  # the cap (175 deg) one way, 155 - 57 deg the other
+    assert twist_room(controlled, roomiest) > twist_room(controlled, other)
+    far = max(_twist_range(controlled, other), key=abs)
+    assert abs(far) == pytest.approx(cap)
+    expected = np.sign(far) * 1.5  # 86 deg toward the other posture's far side
+    # Hand-derived: roomiest keeps 155 - 86 = 69 deg, the other 175 - 86 = 89.
+    limits = controlled.limits
+    room = min(limits.position_upper[6], -limits.position_lower[6])
+    room -= TWIST_JOINT_MARGIN
+    assert twist_slack(controlled, roomiest, expected) == pytest.approx(room - 1.5)
+    assert twist_slack(controlled, other, expected) == pytest.approx(cap - 1.5)
+    # The most room around the turn is the other posture's, but the roomiest
+    # holds the turn with more than 45 deg to spare, so it stays.
+    postures = [roomiest, other]
+    np.testing.assert_array_equal(_best_posture(controlled, postures, expected), other)
+    needed = np.deg2rad(45.0)
+    kept = _posture_for_twist(controlled, roomiest, postures, expected, needed)
+    np.testing.assert_array_equal(kept, roomiest)
+    # Asked for 75 deg to spare, it gives way.
+    moved = _posture_for_twist(controlled, roomiest, postures, expected, 1.3)
+    np.testing.assert_array_equal(moved, other)
+
+
+def test_the_expected_twist_turns_the_start_array_onto_the_prior():
+    from types import SimpleNamespace
+
+    # C is B turned 90 deg about z; the start pose's beam along -y_B, array along
+    # +x_B (docs/architecture.md's anterior view).
+    X_CB = np.eye(4)
+    X_CB[:3, :3] = [[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]
+    X_BP = np.eye(4)
+    X_BP[:3, :3] = np.column_stack([[1.0, 0, 0], [0, 0, 1.0], [0, -1.0, 0]])
+
+    def patient(direction_C):
+        scene = SimpleNamespace(X_CB=X_CB)
+        return SimpleNamespace(scene=scene, array_prior_C=direction_C)
+
+    # The prior +z_C = +z_B = y_P: about the beam z_P, x_P turns onto y_P by +90 deg.
+    z_C = np.array([0.0, 0.0, 1.0])
+    assert expected_twist(patient(z_C), X_BP) == pytest.approx(np.deg2rad(90.0))
+    # Its tilt toward the beam does not count (projected onto the face plane).
+    tilted = np.array([0.0, 0.0, 1.0]) + 0.5 * (X_CB[:3, :3] @ [0.0, -1.0, 0.0])
+    assert expected_twist(patient(tilted), X_BP) == pytest.approx(np.deg2rad(90.0))
+    # +x_B is +y_C: no turn; -y_C: half a turn.
+    assert expected_twist(patient(np.array([0.0, 1.0, 0.0])), X_BP) == pytest.approx(0)
+    assert abs(expected_twist(patient(np.array([0.0, -1.0, 0.0])), X_BP)) == (
+        pytest.approx(np.pi)
+    )
+    # No prior, or one along the beam or within 30 deg of it: no expectation.
+    assert expected_twist(patient(None), X_BP) == 0.0
+    beam_C = X_CB[:3, :3] @ [0.0, -1.0, 0.0]
+    assert expected_twist(patient(beam_C), X_BP) == 0.0
+    near_beam = beam_C + np.tan(np.deg2rad(25.0)) * z_C  # 25 deg off the beam
+    assert expected_twist(patient(near_beam), X_BP) == 0.0
+    off_beam = beam_C + np.tan(np.deg2rad(35.0)) * z_C  # 35 deg off: it counts
+    assert expected_twist(patient(off_beam), X_BP) == pytest.approx(np.pi / 2)
 
 
 @pytest.mark.parametrize("path,name", NAMED, ids=[n for _, n in NAMED])

@@ -629,14 +629,20 @@ def test_the_retrieval_prior_comes_from_the_checkpoints_bank(
 
 
 def test_the_start_posture_leaves_the_probe_room_to_turn(setup, phantom_cache):
+    from dataclasses import replace
+
     from pydrake.math import RigidTransform
     from pydrake.systems.framework import DiagramBuilder
 
+    from sono_drake.imaging.poses import rotation_matrix_from_vector
     from sono_drake.sim.diagram import (
         START_JOINT_MARGIN,
         _reachable_start,
+        _twist_range,
         build_controlled_station,
+        expected_twist,
         twist_room,
+        twist_slack,
     )
 
     controlled = build_controlled_station(
@@ -644,9 +650,12 @@ def test_the_start_posture_leaves_the_probe_room_to_turn(setup, phantom_cache):
     )
     X_WB = controlled.station.X_WB.GetAsMatrix4()
     first = fast_scenario(text="{navigation: {start_posture: first}}")
+    roomiest = fast_scenario(text="{navigation: {start_posture: roomiest}}")
     hover = first.scan_path.hover_height
-    for scenario in (first, fast_scenario()):
+    chosen = {}
+    for scenario in (first, roomiest, fast_scenario()):
         X_BP, q = _reachable_start(controlled, scenario, setup)
+        chosen[scenario.navigation.start_posture] = X_BP, q
         # The probe hovers above the start pose, clear of every joint limit.
         X_WP = X_WB @ X_BP
         X_WP[:3, 3] -= hover * X_WP[:3, 2]
@@ -655,18 +664,43 @@ def test_the_start_posture_leaves_the_probe_room_to_turn(setup, phantom_cache):
         assert controlled.joint_margin(q) >= START_JOINT_MARGIN
         if scenario is first:
             # The earlier rule: the IK's first posture for the first reachable start.
-            X_first, q_first = X_BP, q
             np.testing.assert_array_equal(
                 q,
                 controlled.solve_configuration(
                     RigidTransform(X_WP), scenario.robot.posture_seed
                 ),
             )
-    # The default posture turns the probe at least 45 deg either way, and no less
+    # The roomiest posture turns the probe at least 45 deg either way, and no less
     # than the first posture does from the same start.
+    X_first, q_first = chosen["first"]
+    X_BP, q = chosen["roomiest"]
     assert twist_room(controlled, q) >= np.deg2rad(45.0) - 1e-9
     if np.allclose(X_BP, X_first):
         assert twist_room(controlled, q) >= twist_room(controlled, q_first) - 1e-9
+    # The default starts from the same pose, in a posture with no less room
+    # around the twist the array prior expects.
+    assert setup.patient.array_prior_C is not None  # the shipped checkpoint's
+    X_prior, q_prior = chosen["twist_prior"]
+    np.testing.assert_array_equal(X_prior, X_BP)
+    expected = expected_twist(setup.patient, X_BP)
+    assert twist_slack(controlled, q_prior, expected) >= (
+        twist_slack(controlled, q, expected) - 1e-9
+    )
+    # A prior 150 deg toward the roomiest posture's tighter side, where it cannot
+    # turn that far (asserted below: its slack is negative): the default starts
+    # in another posture that can.
+    low, high = _twist_range(controlled, q)
+    toward = -1.0 if -low < high else 1.0
+    d_B = X_BP[:3, :3] @ rotation_matrix_from_vector([0, 0, toward * np.radians(150)])
+    d_C = setup.patient.scene.X_CB[:3, :3] @ d_B[:, 0]
+    turned = replace(setup, patient=replace(setup.patient, array_prior_C=d_C))
+    X_turned, q_turned = _reachable_start(controlled, fast_scenario(), turned)
+    np.testing.assert_array_equal(X_turned, X_BP)  # the same start
+    expected = expected_twist(turned.patient, X_BP)
+    assert expected == pytest.approx(toward * np.radians(150))
+    assert twist_slack(controlled, q, expected) < 0  # the roomiest cannot
+    assert twist_slack(controlled, q_turned, expected) > 0  # the chosen one can
+    assert controlled.joint_margin(q_turned) >= START_JOINT_MARGIN
 
 
 def test_periods_must_be_multiples_of_the_plant_step():

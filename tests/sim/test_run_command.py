@@ -251,3 +251,30 @@ def test_the_printed_outcome_says_success_is_the_graph_match():
     # A summary from before the path was measured.
     old = {k: v for k, v in _summary(True).items() if k != "nearest_view_mm"}
     assert "nearest on the way n/a mm" in navigation_lines(old, Path("o"))[1]
+
+
+def test_the_printed_outcome_gives_the_start_postures_twist_room():
+    from sono_drake.commands.run import navigation_lines
+
+    summary = _summary(True)
+    summary["start_posture"] = {
+        "rule": "twist_prior",
+        "expected_twist_deg": -96.4,
+        "twist_range_deg": [-175.0, 41.2],
+        "array_prior": True,
+    }
+    lines = navigation_lines(summary, Path("o"))
+    posture = [line for line in lines if line.startswith("start posture")]
+    assert posture == [
+        "start posture (twist_prior): the probe may turn -175 .. +41 deg about its "
+        "axis; the array prior expects -96 deg"
+    ]
+    summary["start_posture"].update(array_prior=False, expected_twist_deg=0.0)
+    assert "the checkpoint has no array prior" in "\n".join(
+        navigation_lines(summary, Path("o"))
+    )
+    # A summary from before the start posture was recorded: no such line.
+    assert not any(
+        line.startswith("start posture")
+        for line in navigation_lines(_summary(True), Path("o"))
+    )

@@ -149,15 +149,17 @@ def test_start_posture_fields_are_read_and_checked(tmp_path):
         "s:\n  navigation: {target: pancreas, start_posture: first, "
         "start_twist_room_deg: 30}\n"
         "t:\n  navigation: {target: pancreas, start_posture: widest}\n"
+        "r:\n  navigation: {target: pancreas, start_posture: roomiest}\n"
         "u:\n  navigation: {target: pancreas, start_twist_room_deg: 120}\n",
     )
     nav = load_scenario(path, "s").navigation
     assert (nav.start_posture, nav.start_twist_room_deg) == ("first", 30.0)
     defaults = Scenario().navigation
     assert (defaults.start_posture, defaults.start_twist_room_deg) == (
-        "roomiest",
+        "twist_prior",
         45.0,
     )
+    assert load_scenario(path, "r").navigation.start_posture == "roomiest"
     with pytest.raises(ValueError, match="start_posture must be"):
         load_scenario(path, "t")
     with pytest.raises(ValueError, match="start_twist_room_deg"):
