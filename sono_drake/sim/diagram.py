@@ -421,10 +421,8 @@ class NavigationDiagram(_ControlledDiagram):
     q_initial: np.ndarray
     loggers: dict[str, VectorLogSink] = field(default_factory=dict)
     recorder: object = None
-    # The twist about the probe axis the array prior expects from the start
-    # (``expected_twist``; 0 without a prior) and the loop's twist bound from the
-    # start posture (``ClosedLoopSettings.twist_range_rad``), rad.
-    expected_twist_rad: float = 0.0
+    # The loop's twist bound from the start posture (rad;
+    # ``ClosedLoopSettings.twist_range_rad``).
     twist_range_rad: tuple[float, float] = (0.0, 0.0)
 
 
@@ -537,7 +535,6 @@ def build_navigation_diagram(
         X_BP_start=np.asarray(X_BP_start),
         q_initial=q_initial,
         loggers=loggers,
-        expected_twist_rad=expected_twist(setup.patient, X_BP_start),
         twist_range_rad=settings.twist_range_rad,
     )
     if recorder_factory is not None:
@@ -699,9 +696,10 @@ ELBOW_SEEDS = 5
 def _wrist_postures(
     controlled: ControlledStation, X_WP: RigidTransform, q: np.ndarray
 ) -> list[np.ndarray]:
-    """Postures reaching X_WP: q, then the IK from q's flipped wrist
-    (``wrist_flipped``) and from either with the elbow swung (joint 3) over its
-    range, those at least START_JOINT_MARGIN from every limit (deterministic).
+    """Postures reaching X_WP: q itself (not checked: the caller checks the
+    posture it keeps), then those of the IK seeded with q's flipped wrist
+    (``wrist_flipped``) or with either's elbow (joint 3) swung over its range
+    that keep START_JOINT_MARGIN from every limit (deterministic).
 
     They differ in where the last joint sits in its range, so in how far the probe
     can turn about its axis each way (``_twist_range``).

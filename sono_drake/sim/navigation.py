@@ -463,6 +463,7 @@ def summarize_navigation(traces: NavigationTraces, handles, setup, scenario) -> 
         final_position_error_mm,
         final_region_error_mm,
     )
+    from sono_drake.sim.diagram import expected_twist
     from sono_drake.sim.run import true_normal_force
     from sono_drake.sim.systems.world_model_planner import MODE_ORDER
 
@@ -610,7 +611,9 @@ def summarize_navigation(traces: NavigationTraces, handles, setup, scenario) -> 
             "rule": scenario.navigation.start_posture,
             # The twist the array prior expects from the start (0 without one)
             # and the twist the start posture allows (the loop's bound), deg.
-            "expected_twist_deg": round(math.degrees(handles.expected_twist_rad), 2),
+            "expected_twist_deg": round(
+                math.degrees(expected_twist(setup.patient, handles.X_BP_start)), 2
+            ),
             "twist_range_deg": [
                 round(math.degrees(a), 2) for a in handles.twist_range_rad
             ],
