@@ -143,8 +143,8 @@ PLANNER_TIMING_SCHEMA = _object(
         "followed_plan_tick": {
             "type": ["integer", "null"],
             "description": "tick whose plan the probe follows after this tick, the "
-            "one /scene/plan shows (null: none, before the first release or after "
-            "a local move)",
+            "one /scene/plan shows (null: none, before the first release, after "
+            "a local move or once the trial has ended)",
         },
         "local_move": {
             "type": "boolean",

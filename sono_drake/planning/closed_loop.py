@@ -326,7 +326,8 @@ class TickRecord:
     # This tick's move was the local search's (PlannerConfig.local_tau_scale).
     local: bool = False
     # The tick of the plan followed after this tick (its record holds the plan);
-    # None: none (before the first release, after a local move).
+    # None: none (before the first release, after a local move, once the trial
+    # has ended).
     following: int | None = None
 
 
@@ -387,7 +388,10 @@ class ClosedLoopPlanner:
                 time_s=t,
                 mode=str(new.mode),
                 events=tuple(events),
-                following=None if new.active is None else new.active.tick,
+                # An ended trial follows no plan (its log clears the drawn one).
+                following=None
+                if new.active is None or new.terminal
+                else new.active.tick,
                 **defaults,
             )
 

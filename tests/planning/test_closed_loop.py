@@ -227,11 +227,14 @@ def test_observed_goal_match_ends_the_trial_and_holds():
     state, record = loop.tick(state, t, inputs_at(0.01, graph=goal_graphs()))
     assert state.mode == PlannerMode.GOAL_REACHED and state.end_time == t
     assert state.d_goal == pytest.approx(0.0)
+    # The probe followed a plan until now; the ended trial follows none.
+    assert state.active is not None and record.following is None
     held = state.segment.pose(t + 10.0)
     assert held[0, 3] == pytest.approx(0.01)
     # Later ticks change nothing but the counter.
-    later, _ = loop.tick(state, t + 0.5, inputs_at(0.02))
+    later, record = loop.tick(state, t + 0.5, inputs_at(0.02))
     assert later.mode == PlannerMode.GOAL_REACHED and later.actions == state.actions
+    assert record.following is None
 
 
 def test_a_start_that_shows_the_goal_view_is_no_success_before_an_action():

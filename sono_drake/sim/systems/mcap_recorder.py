@@ -43,7 +43,8 @@ class McapRecorder(LeafSystem):
     /anatomy_graph/imagined (the chosen branch's last state: presence only, the
     plan keeps no more) and, when the followed plan changes, /scene/plan (the
     followed plan's branches, chosen red, the others blue; cleared when none is
-    followed), all stamped with the tick's time.
+    followed: after a local move, at the trial's end), all stamped with the
+    tick's time.
     /scene/phantom (the phantom's skin mesh, frame B) is written once.  What it
     remembers between publishes (the last frame and tick written) is bookkeeping
     of the log file, not simulation state: it never feeds back into the diagram.
