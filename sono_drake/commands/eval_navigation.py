@@ -17,7 +17,8 @@ models/checkpoints/small when it exists.  Example:
   sono-drake eval-navigation --dataset out/dataset --out out/navigation \\
       --planner world_model oracle greedy random --trials 120 --execute 1 5 10
 
-Beyond the paper: --goals other conditions on a training patient's goal graphs;
+Beyond the paper: --goals other conditions on one training patient's goal graphs,
+--goals others on each training patient's in turn (every pairing measured);
 --observation-noise 0 0.1 0.2 corrupts every observed graph (the noise model of
 sono_drake/planning/observation_noise.py) and adds a sweep table (success per
 level), DIR/navigation_noise.json, DIR/navigation_noise_trials.json and
@@ -81,10 +82,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--goals",
-        choices=["own", "other"],
+        choices=["own", "other", "others"],
         default="own",
-        help="goal graphs of the test patient (own, default) or of a training "
-        "patient (other)",
+        help="goal graphs of the test patient (own, default), of one training "
+        "patient (other: test patient i gets training patient i mod n_train) or "
+        "of the training patients in turn, trial by trial (others)",
     )
     parser.add_argument(
         "--patients",

@@ -22,7 +22,8 @@ Definitions the paper leaves open, pinned here:
   patients' trajectories (their start waypoint to the nearest view of their goal
   set, the same measure), fixed before any trial runs; near: d0 <= d_split.
 - Goal poses never reach a planner: it gets the goal graphs (the patient's own goal
-  set for the target) and tau from the manifest (``NavigationConfig.tau``, when
+  set for the target; with ``goals`` other / others a training patient's,
+  ``goal_sets``) and tau from the manifest (``NavigationConfig.tau``, when
   set, replaces it); the poses are used for starts, d0
   and the final position error only.  The planner's atlas prior
   (``PlannerConfig.prior_radius_mm``) is the mean target-view position of the
@@ -153,6 +154,9 @@ PAPER_TABLE_II = {
 # Seed stream of the navigation starts (kept apart from the dataset's own draws).
 _START_STREAM = 7919
 
+# Where a trial's goal graphs come from (NavigationConfig.goals).
+GOAL_SOURCES = ("own", "other", "others")
+
 
 # What evaluate_navigation writes (navigation.json last).
 NAVIGATION_OUTPUTS = (
@@ -191,8 +195,11 @@ class NavigationConfig:
     start_spacing_mm: float = 10.0
     # Trials whose executed paths and imagined branches are drawn (per target).
     pictures_per_target: int = 3
-    # Goal graphs: the test patient's "own" target views, or "other": those of a
-    # training patient (test patient i gets training patient i mod n_train).
+    # Goal graphs: the test patient's "own" target views; "other": those of one
+    # training patient (test patient i gets training patient i mod n_train);
+    # "others": the training patients in turn (test patient i's k-th trial of a
+    # target gets the (i + k)-th training patient with goal graphs for it, mod
+    # their number), so every pairing is measured, not four.
     goals: str = "own"
     # Perception-noise levels P (planning.observation_noise); the first one fills
     # navigation.json, all of them the sweep (navigation_noise.json).
@@ -234,18 +241,18 @@ class NavigationConfig:
             )
         if not self.execute or min(self.execute) < 1:
             raise ValueError(f"NavigationConfig.execute must be >= 1: {self.execute}")
-        if self.goals not in ("own", "other"):
+        if self.goals not in GOAL_SOURCES:
             raise ValueError(
-                f"NavigationConfig.goals must be own or other: {self.goals}"
+                f"NavigationConfig.goals must be own, other or others: {self.goals}"
             )
         if self.patients not in ("test", "train"):
             raise ValueError(
                 f"NavigationConfig.patients must be test or train: {self.patients}"
             )
-        if self.patients == "train" and self.goals == "other":
+        if self.patients == "train" and self.goals != "own":
             raise ValueError(
-                "NavigationConfig: goals 'other' (a training patient's goals) needs "
-                "the test patients"
+                f"NavigationConfig: goals {self.goals!r} (training patients' goals) "
+                "needs the test patients"
             )
         if not self.observation_noise or not all(
             0.0 <= p <= 1.0 for p in self.observation_noise
@@ -481,6 +488,8 @@ class TrialSpec:
     d0_mm: float
     # The split whose goal arrays hold the trial's goal graphs ("test" or "train").
     goal_split: str = "test"
+    # The patient whose target views gave the goal graphs ("" : not recorded).
+    goal_patient: str = ""
 
 
 _GOAL_BATCHES: dict = {}
@@ -605,6 +614,8 @@ def _record(spec: TrialSpec, env, d_split_mm: float, follower=None) -> dict:
     record = {
         "index": spec.index,
         "patient": spec.patient,
+        # Whose target views gave the goal graphs (the patient itself with own goals).
+        "goal_patient": spec.goal_patient or spec.patient,
         "target": spec.target,
         "d0_mm": round(spec.d0_mm, 3),
         # From the recorded d0, as ``summarize`` groups the records.
@@ -810,33 +821,55 @@ def training_d_split(dataset, manifest, sensing, tilt, cache_dir) -> float:
     return float(np.median(np.concatenate(d0)))
 
 
-def _used_goal_set(manifest, config, p: int, organ: int) -> tuple[str, int]:
+def used_goal_set(manifest, config, p: int, organ: int) -> tuple[str, int]:
     """(split name, goal set index) of the goal graphs navigated patient p's
-    trials for target ``organ`` use (``config.goals``)."""
+    trials for target ``organ`` use (``config.goals`` own or other; with
+    "others" the first of ``goal_sets``)."""
     n_targets = len(manifest["targets"])
-    if config.goals == "other":
+    if config.goals in ("other", "others"):
         n_train = len(manifest["splits"]["train"]["patients"])
         return "train", (p % n_train) * n_targets + organ
     return config.patients, p * n_targets + organ
+
+
+def goal_sets(manifest, config, p: int, organ: int, train=None) -> list:
+    """[(split name, goal set index)] that navigated patient p's trials for
+    target ``organ`` take in turn (trial k: entry k mod the length).  One entry
+    for goals own and other; for "others" every training patient's goal set of
+    the target that is not empty (``train``: the training split's arrays), from
+    training patient p mod n_train on."""
+    if config.goals != "others":
+        return [used_goal_set(manifest, config, p, organ)]
+    n_targets = len(manifest["targets"])
+    n_train = len(manifest["splits"]["train"]["patients"])
+    order = [(p + k) % n_train for k in range(n_train)]
+    return [
+        ("train", q * n_targets + organ)
+        for q in order
+        if train is None or np.any(train.goal_mask[q * n_targets + organ])
+    ]
 
 
 def trial_patients(manifest, split, targets, config, train=None) -> dict:
     """{target: [index of each navigated patient its trials are spread over]}:
     the patients with a target view of it (its trials need a goal set and the
     views' poses for d0 and the final error) whose goal graphs, with ``--goals
-    other`` those of the training patient it is paired with, are not empty.  A
-    label map without the organ, or with no view of it that qualified, leaves a
-    patient out for that target (the dataset build warns about it)."""
+    other`` those of the training patient it is paired with (with ``others``:
+    those of at least one training patient), are not empty.  A label map
+    without the organ, or with no view of it that qualified, leaves a patient
+    out for that target (the dataset build warns about it)."""
     patients = manifest["splits"][config.patients]["patients"]
     out = {}
     for target in targets:
         organ = manifest["targets"].index(target)
         eligible = []
         for p in range(len(patients)):
-            goal_split, used_set = _used_goal_set(manifest, config, p, organ)
-            used = train if goal_split == "train" else split
             own = p * len(manifest["targets"]) + organ
-            if np.any(split.goal_mask[own]) and np.any(used.goal_mask[used_set]):
+            used = [
+                np.any((train if goal_split == "train" else split).goal_mask[index])
+                for goal_split, index in goal_sets(manifest, config, p, organ, train)
+            ]
+            if np.any(split.goal_mask[own]) and any(used):
                 eligible.append(p)
         out[target] = eligible
     return out
@@ -856,9 +889,11 @@ def draw_trials(
     ``split`` (``config.patients``: the test patients, or the training ones)
     that have a view of it (``trial_patients``).
 
-    With ``config.goals == "other"`` the goal graphs come from the training split
-    ``train`` (test patient i: training patient i mod n_train); starts whose
-    observed graph already matches the goals used are excluded either way."""
+    With ``config.goals`` "other" or "others" the goal graphs come from the
+    training split ``train`` (``goal_sets``: test patient i gets training patient
+    i mod n_train, or the training patients in turn); a start whose observed
+    graph already matches the goals its trial would use is skipped (the next
+    start takes that trial's goals)."""
     from sono_drake.graph.distance import batch_goal_distance
     from sono_drake.trajectories.paths import PathConfig, sample_start_poses
 
@@ -901,19 +936,39 @@ def draw_trials(
                 continue
             organ = manifest["targets"].index(target)
             goal_set = p * n_targets + organ
-            goal_split, used_set = _used_goal_set(manifest, config, p, organ)
-            goals = _goal_batch(
-                train if goal_split == "train" else split,
-                used_set,
-                scene.extractor.schema,
-            )
-            d_goal = batch_goal_distance(observed, goals)
-            usable = np.flatnonzero(d_goal > tau)[: wants[target]]
+            sources = [
+                (goal_split, used_set)
+                for goal_split, used_set in goal_sets(manifest, config, p, organ, train)
+                if np.any(
+                    (train if goal_split == "train" else split).goal_mask[used_set]
+                )
+            ]
+            d_goal = {
+                source: batch_goal_distance(
+                    observed,
+                    _goal_batch(
+                        train if source[0] == "train" else split,
+                        source[1],
+                        scene.extractor.schema,
+                    ),
+                )
+                for source in sources
+            }
+            # Each start in turn takes the next trial's goals, unless it already
+            # shows them.
+            chosen: list = []
+            for s in range(len(X_starts)):
+                if len(chosen) == wants[target]:
+                    break
+                source = sources[len(chosen) % len(sources)]
+                if d_goal[source][s] > tau:
+                    chosen.append((s, source))
             views = (
                 X_BC @ np.asarray(split.goal_poses[goal_set])[split.goal_mask[goal_set]]
             )
-            d0 = start_distances(scene.surface, X_starts[usable], views)
-            for k, s in enumerate(usable):
+            d0 = start_distances(scene.surface, X_starts[[s for s, _ in chosen]], views)
+            for k, (s, (goal_split, used_set)) in enumerate(chosen):
+                goal_patients = manifest["splits"][goal_split]["patients"]
                 specs.append(
                     TrialSpec(
                         index=len(specs),
@@ -925,6 +980,7 @@ def draw_trials(
                         X_BP_views=views,
                         d0_mm=1e3 * float(d0[k]),
                         goal_split=goal_split,
+                        goal_patient=goal_patients[used_set // n_targets],
                     )
                 )
     return specs
@@ -1295,8 +1351,8 @@ def evaluate_navigation(
     targets = [t for t in TARGETS if t in manifest["targets"]]
     if not targets:
         raise NavigationEvalError("the dataset has neither gallbladder nor pancreas")
-    if config.goals == "other" and not manifest["splits"]["train"]["patients"]:
-        raise NavigationEvalError("--goals other needs training patients")
+    if config.goals != "own" and not manifest["splits"]["train"]["patients"]:
+        raise NavigationEvalError(f"--goals {config.goals} needs training patients")
     out_dir = prepare_output_dir(out_dir, "output folder")
     # E.g. a noise sweep's files after a run without one.
     remove_earlier_outputs(out_dir, NAVIGATION_OUTPUTS)
@@ -1332,8 +1388,8 @@ def evaluate_navigation(
             raise NavigationEvalError(
                 f"no {config.patients} patient has a {target} view"
                 + (
-                    " (nor its training patient's goal graphs)"
-                    if config.goals == "other"
+                    " (nor its training patients' goal graphs)"
+                    if config.goals != "own"
                     else ""
                 )
                 + ": nothing to navigate to"
@@ -1527,8 +1583,10 @@ def _write_markdown(
         "near: d0 <= "
         f"d_split = {settings['d_split_mm']:.1f} mm (median of the training "
         f"trajectories); planner: {config.planner.to_dict()}; "
-        f"goals: {config.goals} (own: the test patient's target views; other: a "
-        f"training patient's); observation noise P = "
+        f"goals: {config.goals} (own: the test patient's target views; other: "
+        "one training patient's; others: the training patients' in turn, trial by "
+        "trial; the final error is to the test patient's own views either way); "
+        "observation noise P = "
         f"{config.observation_noise[0]:g}; {settings['seconds']:.0f} s. Actions and "
         "final position error (to the nearest target-view position; beside it to "
         "the triangle the target's view positions span: the paper's text names both "

@@ -424,6 +424,54 @@ def test_a_patient_without_a_view_of_a_target_leaves_its_trials_to_the_others(
     assert settings["trials_per_target"] == {"gallbladder": 4, "pancreas": 4}
 
 
+def test_goals_others_takes_the_training_patients_in_turn(tmp_path, capsys):
+    """--goals others: the k-th trial of a target is conditioned on the k-th
+    training patient's goal graphs (from the test patient's index on, mod their
+    number); --goals other on one; own on the patient's own.  Trials say whose
+    goals they had, and the final error is to the test patient's own views."""
+    from dataclasses import replace
+
+    from sono_drake.anatomy.synthetic import write_cohort
+    from sono_drake.data.build import DatasetConfig, build_dataset
+    from sono_drake.trajectories.paths import PathConfig
+
+    cohort, dataset, cache = tmp_path / "c", tmp_path / "d", str(tmp_path / "s")
+    write_cohort(cohort, 4, seed=11, spacing_mm=3.0, workers=1, progress=False)
+    config = DatasetConfig(
+        test_patient_ids=("patient_002",),
+        seed=5,
+        paths=replace(PathConfig(), starts_per_patient=2),
+        pictures=False,
+    )
+    build_dataset(cohort, dataset, config, workers=1, cache_dir=cache, progress=False)
+    manifest = json.loads((dataset / "manifest.json").read_text())
+    train = manifest["splits"]["train"]["patients"]
+    assert train == ["patient_000", "patient_001", "patient_003"]
+    args = ["eval-navigation", "--dataset", str(dataset), "--trials", "5"]
+    args += ["--execute", "1", "--planner", "random", "--budget", "2"]
+    args += ["--cache-dir", cache, "--no-progress"]
+    records = {}
+    for goals in ("own", "other", "others"):
+        out = tmp_path / goals
+        assert main(args + ["--out", str(out), "--goals", goals]) == 0
+        trials = json.loads((out / "navigation_trials.json").read_text())
+        records[goals] = trials["random"]["execute_1"]
+        assert goals in (out / "navigation.md").read_text()
+    capsys.readouterr()
+    for target in ("gallbladder", "pancreas"):
+        used = {
+            goals: [r["goal_patient"] for r in rows if r["target"] == target]
+            for goals, rows in records.items()
+        }
+        assert used["own"] == ["patient_002"] * 5
+        assert used["other"] == ["patient_000"] * 5  # test patient 0 -> train 0
+        assert used["others"] == train + train[:2]
+        # Starts and views are the test patient's whatever the goals.
+        for goals in ("other", "others"):
+            rows = [r for r in records[goals] if r["target"] == target]
+            assert {r["patient"] for r in rows} == {"patient_002"}
+
+
 def test_a_negative_seed_and_an_infinite_step_are_refused():
     from sono_drake.evaluation.navigation import NavigationConfig
     from sono_drake.planning.planner import PlannerConfig
