@@ -197,9 +197,8 @@ class NavigationConfig:
     pictures_per_target: int = 3
     # Goal graphs: the test patient's "own" target views; "other": those of one
     # training patient (test patient i gets training patient i mod n_train);
-    # "others": the training patients in turn (test patient i's k-th trial of a
-    # target gets the (i + k)-th training patient with goal graphs for it, mod
-    # their number), so every pairing is measured, not four.
+    # "others": the training patients in turn, trial by trial (``goal_sets``),
+    # so every pairing is measured, not four.
     goals: str = "own"
     # Perception-noise levels P (planning.observation_noise); the first one fills
     # navigation.json, all of them the sweep (navigation_noise.json).
@@ -837,12 +836,16 @@ def goal_sets(manifest, config, p: int, organ: int, train=None) -> list:
     target ``organ`` take in turn (trial k: entry k mod the length).  One entry
     for goals own and other; for "others" every training patient's goal set of
     the target that is not empty (``train``: the training split's arrays), from
-    training patient p mod n_train on."""
+    training patient p n_train / n_navigated on: with equal trials per patient
+    the training patients' goals are used equally often (4 test patients x 30
+    trials over 20 training patients: 6 each, every one by every test patient)."""
     if config.goals != "others":
         return [used_goal_set(manifest, config, p, organ)]
     n_targets = len(manifest["targets"])
     n_train = len(manifest["splits"]["train"]["patients"])
-    order = [(p + k) % n_train for k in range(n_train)]
+    n_navigated = len(manifest["splits"][config.patients]["patients"])
+    first = (p * n_train) // max(n_navigated, 1)
+    order = [(first + k) % n_train for k in range(n_train)]
     return [
         ("train", q * n_targets + organ)
         for q in order

@@ -621,3 +621,31 @@ def test_failure_ends_count_the_failed_trials_near_a_view_and_past_a_match():
         "near_view": None,
         "passed_match": None,
     }
+
+
+def test_goals_others_uses_every_training_patients_goals_equally_often():
+    """4 test patients x 30 trials over 20 training patients: each training
+    patient's goal set 6 times, and every test patient meets every one; own and
+    other give one goal set (other: test patient i -> training patient i)."""
+    from collections import Counter
+
+    from sono_drake.evaluation.navigation import NavigationConfig, goal_sets
+
+    manifest = {
+        "targets": ["gallbladder", "pancreas"],
+        "splits": {
+            "test": {"patients": [f"t{i}" for i in range(4)]},
+            "train": {"patients": [f"r{i}" for i in range(20)]},
+        },
+    }
+    others = NavigationConfig(goals="others")
+    used = Counter()
+    for p in range(4):
+        sets = goal_sets(manifest, others, p, 1)
+        assert all(split == "train" and index % 2 == 1 for split, index in sets)
+        trials = [sets[k % len(sets)][1] // 2 for k in range(30)]
+        assert set(trials) == set(range(20))
+        used.update(trials)
+    assert set(used.values()) == {6}
+    assert goal_sets(manifest, NavigationConfig(goals="other"), 3, 0) == [("train", 6)]
+    assert goal_sets(manifest, NavigationConfig(), 3, 1) == [("test", 7)]
