@@ -106,7 +106,11 @@ def main(argv=None) -> int:
 
     from sono_drake.data.store import DatasetSplit, dataset_sensing, read_manifest
     from sono_drake.errors import SonoDrakeError
-    from sono_drake.evaluation.navigation import NavigationConfig, used_goal_set
+    from sono_drake.evaluation.navigation import (
+        NavigationConfig,
+        _goal_batch,
+        used_goal_set,
+    )
     from sono_drake.graph.anatomy_graph import GraphBatch
     from sono_drake.graph.distance import batch_goal_distance
 
@@ -131,16 +135,6 @@ def main(argv=None) -> int:
     trains = manifest["splits"]["train"]["patients"]
     other = NavigationConfig(goals="other")
 
-    def goal_batch(split, index):
-        mask = np.asarray(split.goal_mask[index], bool)
-        return GraphBatch(
-            *[
-                np.asarray(getattr(split, f"goal_{a}")[index])[mask]
-                for a in GRAPH_ARRAYS
-            ],
-            schema=schema,
-        )
-
     tables = {} if trials is None else {h: trial_table(t) for h, t in trials.items()}
     print(f"tau {tau:.4f}; waypoints: the test split's trajectories on each patient")
     for p, patient in enumerate(patients):
@@ -157,7 +151,7 @@ def main(argv=None) -> int:
                 ("own", test, own_set),
                 (f"other ({paired})", splits["train"], other_set),
             ):
-                goals = goal_batch(split, index)
+                goals = _goal_batch(split, index, schema)
                 if not len(goals.presence) or not len(rows):
                     print(f"  {label:22s} no goal graphs or no waypoints")
                     continue

@@ -822,34 +822,40 @@ def training_d_split(dataset, manifest, sensing, tilt, cache_dir) -> float:
 
 def used_goal_set(manifest, config, p: int, organ: int) -> tuple[str, int]:
     """(split name, goal set index) of the goal graphs navigated patient p's
-    trials for target ``organ`` use (``config.goals`` own or other; with
-    "others" the first of ``goal_sets``)."""
+    trials for target ``organ`` use with ``config.goals`` own or other (for
+    "others": ``goal_sets``)."""
     n_targets = len(manifest["targets"])
-    if config.goals in ("other", "others"):
+    if config.goals == "other":
         n_train = len(manifest["splits"]["train"]["patients"])
         return "train", (p % n_train) * n_targets + organ
     return config.patients, p * n_targets + organ
 
 
-def goal_sets(manifest, config, p: int, organ: int, train=None) -> list:
+def goal_sets(manifest, config, p: int, organ: int, split=None, train=None) -> list:
     """[(split name, goal set index)] that navigated patient p's trials for
     target ``organ`` take in turn (trial k: entry k mod the length).  One entry
     for goals own and other; for "others" every training patient's goal set of
-    the target that is not empty (``train``: the training split's arrays), from
-    training patient p n_train / n_navigated on: with equal trials per patient
-    the training patients' goals are used equally often (4 test patients x 30
-    trials over 20 training patients: 6 each, every one by every test patient)."""
+    the target, from training patient p n_train / n_navigated on: with equal
+    trials per patient the training patients' goals are used equally often (4
+    test patients x 30 trials over 20 training patients: 6 each, every one by
+    every test patient).  Given the arrays of the navigated ``split`` and the
+    ``train`` split, empty goal sets are left out (no entry: nothing to use)."""
     if config.goals != "others":
-        return [used_goal_set(manifest, config, p, organ)]
-    n_targets = len(manifest["targets"])
-    n_train = len(manifest["splits"]["train"]["patients"])
-    n_navigated = len(manifest["splits"][config.patients]["patients"])
-    first = (p * n_train) // max(n_navigated, 1)
-    order = [(first + k) % n_train for k in range(n_train)]
+        sets = [used_goal_set(manifest, config, p, organ)]
+    else:
+        n_targets = len(manifest["targets"])
+        n_train = len(manifest["splits"]["train"]["patients"])
+        n_navigated = len(manifest["splits"][config.patients]["patients"])
+        first = (p * n_train) // max(n_navigated, 1)
+        sets = [
+            ("train", ((first + k) % n_train) * n_targets + organ)
+            for k in range(n_train)
+        ]
+    arrays = {"train": train, config.patients: split}
     return [
-        ("train", q * n_targets + organ)
-        for q in order
-        if train is None or np.any(train.goal_mask[q * n_targets + organ])
+        (name, index)
+        for name, index in sets
+        if arrays.get(name) is None or np.any(arrays[name].goal_mask[index])
     ]
 
 
@@ -868,11 +874,8 @@ def trial_patients(manifest, split, targets, config, train=None) -> dict:
         eligible = []
         for p in range(len(patients)):
             own = p * len(manifest["targets"]) + organ
-            used = [
-                np.any((train if goal_split == "train" else split).goal_mask[index])
-                for goal_split, index in goal_sets(manifest, config, p, organ, train)
-            ]
-            if np.any(split.goal_mask[own]) and any(used):
+            used = goal_sets(manifest, config, p, organ, split, train)
+            if np.any(split.goal_mask[own]) and used:
                 eligible.append(p)
         out[target] = eligible
     return out
@@ -939,13 +942,7 @@ def draw_trials(
                 continue
             organ = manifest["targets"].index(target)
             goal_set = p * n_targets + organ
-            sources = [
-                (goal_split, used_set)
-                for goal_split, used_set in goal_sets(manifest, config, p, organ, train)
-                if np.any(
-                    (train if goal_split == "train" else split).goal_mask[used_set]
-                )
-            ]
+            sources = goal_sets(manifest, config, p, organ, split, train)
             d_goal = {
                 source: batch_goal_distance(
                     observed,
