@@ -26,7 +26,8 @@ the world-model planner, and writes into DIR:
   scenario.yaml  the resolved scenario (loadable again with --scenario_name)
 
 A scan scenario (diagrams/scan.yaml) runs the controller along its scan path and
-writes summary.json, traces.png, replay.html and scenario.yaml.
+writes summary.json, traces.csv (force, tracking error, indentation, mode, joint
+angles and torques per log period), traces.png, replay.html and scenario.yaml.
 
 summary.json is written last; a run that fails leaves none (log.mcap is still
 finalized and readable).  --scenario_text merges YAML over the named scenario,
@@ -287,7 +288,7 @@ def _run_scan(args, scenario, out: Path) -> int:
         + (", ".join(f"{e} at {t:.3f} s" for e, t in firsts.items()) or "none")
         + (f"; max force {force['max_n']:.2f} N" if force["max_n"] else "")
     )
-    written = ["summary.json", "traces.png", "scenario.yaml"]
+    written = ["summary.json", "traces.csv", "traces.png", "scenario.yaml"]
     if (out / "replay.html").exists():
         written.append("replay.html")
     lines.append(f"wrote {out}/{', '.join(written)}")

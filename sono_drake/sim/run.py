@@ -9,7 +9,8 @@
    wall clock;
 3. summarise the logged traces (force statistics per phase, tracking error,
    real-time factor, safety events) and plot them;
-4. write scenario.yaml, traces.png, replay.html (a Meshcat animation of the logged
+4. write scenario.yaml, traces.csv (the logged signals, one row per log period:
+   ``TRACE_COLUMNS``), traces.png, replay.html (a Meshcat animation of the logged
    joint angles with the desired scan path drawn on the skin, sim/replay.py;
    unless ``scenario.write_replay`` is false or ``replay=False``) and, last,
    summary.json into ``out_dir``, each through a temporary file renamed into place
@@ -34,6 +35,7 @@ from pydrake.systems.analysis import ApplySimulatorConfig, Simulator
 
 from sono_drake.atomic import (
     atomic_write,
+    atomic_write_csv,
     atomic_write_json,
     atomic_write_text,
     prepare_output_dir,
@@ -330,6 +332,53 @@ def summarize(traces: Traces, scan: ScanDiagram, scenario: Scenario) -> dict:
     return summary
 
 
+# ---- traces.csv -------------------------------------------------------------------
+# The columns of traces.csv, in order (units in the names; the force is the true
+# contact force along z_P, as in the summary, beside what the F/T sensor read).
+TRACE_COLUMNS: tuple[str, ...] = (
+    "time_s",
+    "mode",
+    "normal_force_n",
+    "normal_force_measured_n",
+    "normal_force_reference_n",
+    "tangential_error_mm",
+    "orientation_error_deg",
+    "indentation_mm",
+    "safety_flags",
+    "arm_contact",
+    *(f"q{j}_rad" for j in range(1, 8)),
+    *(f"torque{j}_nm" for j in range(1, 8)),
+)
+
+
+def write_traces_csv(traces: Traces, scan: ScanDiagram, path: Path) -> Path:
+    """traces.csv: one row per logged sample (``TRACE_COLUMNS``); mode by name."""
+    force = true_normal_force(traces, scan)
+    status = traces.column
+    numeric = np.column_stack(
+        [
+            traces.times,
+            force,
+            status("normal_force_measured"),
+            status("normal_force_reference"),
+            1e3 * status("tangential_error"),
+            np.rad2deg(status("orientation_error")),
+            1e3 * status("indentation"),
+            status("safety_flags"),
+            traces.arm_contact,
+            traces.state[:, :7],
+            traces.torque,
+        ]
+    )
+    modes = [Mode(int(m)).name for m in status("mode")]
+    names = [c for c in TRACE_COLUMNS if c != "mode"]
+    rows = []
+    for mode, row in zip(modes, numeric + 0.0, strict=True):  # + 0.0: no "-0"
+        values = dict(zip(names, (f"{v:.9g}" for v in row), strict=True))
+        rows.append({c: mode if c == "mode" else values[c] for c in TRACE_COLUMNS})
+    return atomic_write_csv(path, rows)
+
+
 # ---- plot -----------------------------------------------------------------------
 def plot_traces(traces: Traces, scan: ScanDiagram, scenario: Scenario, path: Path):
     """traces.png: normal force, tangential tracking error, joint torques vs time."""
@@ -433,8 +482,8 @@ def run_scenario(
     progress: bool = False,
     replay: bool | None = None,
 ) -> dict:
-    """Build, simulate and write summary.json, traces.png, scenario.yaml and
-    replay.html.
+    """Build, simulate and write summary.json, traces.csv, traces.png,
+    scenario.yaml and replay.html.
 
     Args:
         replay: write replay.html (default: ``scenario.write_replay``).
@@ -463,6 +512,7 @@ def run_scenario(
     summary = summarize(traces, scan, scenario)
     summary = {"scenario_name": name, **summary}
     atomic_write_text(out_dir / "scenario.yaml", dump_scenario(scenario, name))
+    write_traces_csv(traces, scan, out_dir / "traces.csv")
     plot_traces(traces, scan, scenario, out_dir / "traces.png")
     if replay:
         say("writing replay.html...")

@@ -654,7 +654,7 @@ def load_scenario(
             raise ValueError(f"--scenario_text is not valid YAML: {error}") from None
         if overrides is not None and not isinstance(overrides, dict):
             raise ValueError("--scenario_text must be a YAML mapping of fields")
-        entry = _merge(entry, overrides or {})
+        entry = merge_mappings(entry, overrides or {})
     _check_known_fields(entry, Scenario, name)
     try:
         if scenario_text:
@@ -701,12 +701,13 @@ def scenario_from_yaml(text: str, name: str) -> Scenario:
     return scenario
 
 
-def _merge(base: dict, overrides: dict) -> dict:
-    """``overrides`` over ``base``, recursing into mappings present in both."""
+def merge_mappings(base: dict, overrides: dict) -> dict:
+    """``overrides`` over ``base``, recursing into mappings present in both (how
+    ``--scenario_text`` applies to a scenario entry)."""
     merged = dict(base)
     for key, value in overrides.items():
         if isinstance(value, dict) and isinstance(merged.get(key), dict):
-            merged[key] = _merge(merged[key], value)
+            merged[key] = merge_mappings(merged[key], value)
         else:
             merged[key] = value
     return merged

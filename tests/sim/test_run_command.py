@@ -13,6 +13,7 @@ from pathlib import Path
 import pytest
 
 from sono_drake.cli import build_parser, main
+from sono_drake.sim.run import TRACE_COLUMNS
 from sono_drake.sim.scenario import DIAGRAMS_DIR, load_scenario
 
 SCENARIOS = str(DIAGRAMS_DIR / "scan.yaml")
@@ -42,6 +43,11 @@ def test_run_writes_summary_traces_and_the_resolved_scenario(tmp_path, phantom_c
     assert summary["real_time_factor"] > 0
     assert {"force", "tracking", "safety", "phantom"} <= set(summary)
     assert (out / "traces.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    # traces.csv: a row per 5 ms log period over the 0.3 s, t = 0 included.
+    rows = (out / "traces.csv").read_text().splitlines()
+    assert rows[0].split(",") == list(TRACE_COLUMNS)
+    times = [float(row.split(",")[0]) for row in rows[1:]]
+    assert len(times) == 61 and times[-1] == pytest.approx(0.3)
     assert "set_animation" in _decoded_commands(out / "replay.html")
     again = load_scenario(out / "scenario.yaml", "approach")
     assert again.scan_path.waypoints == [[0.05, 0.0]]

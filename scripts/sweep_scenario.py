@@ -1,0 +1,403 @@
+"""Run one Drake scenario once per value of one of its fields, and compare the runs.
+
+A sensitivity study in one command: how does the force control hold up on a
+softer phantom, under F/T sensor noise, with a payload the controller
+mis-models; how does a navigation trial fare under perception noise or with
+another target?  For each VALUE of the dotted scenario field KEY (any field of
+diagrams/*.yaml: `phantom.hydroelastic_modulus`, `force_torque_sensor.force_noise_std`,
+`robot.payload_mass_error`, `navigation.observation_noise`, `random_seed`, ...)
+the scenario runs as `sono-drake run` would run it (a navigation scenario: the
+closed loop with its MCAP log; a scan scenario: the controller along its scan
+path), each in its own folder DIR/NN_VALUE/ with that run's usual outputs.
+Then, in DIR:
+
+  sweep.md     a table: per value, the outcome (navigation: success, actions,
+               final position error) and the force control (contact force mean
+               and max, share of the scanning / sliding time within 2 N of the
+               target, tangential tracking error), safety events, real-time factor
+  sweep_traces.png  the contact force and the tracking error against time, one
+               line per value (navigation runs: read back from log.mcap; scan
+               runs: from traces.csv)
+  sweep.json   the same figures per value, the key, the base scenario; written
+               last, so its presence marks a finished sweep
+
+Every value is checked against the scenario's own validation before the first
+run starts (an unknown field or a value out of range is one line and exit 2).
+A run that fails (a start out of the arm's reach, ...) is reported on its row and
+the sweep goes on.  A rerun with the same arguments keeps every finished run
+whose folder holds its summary.json and the same resolved scenario, and runs the
+rest.  The same seed gives the same runs.
+
+  python scripts/sweep_scenario.py phantom.hydroelastic_modulus 1e5 2e5 4e5 \\
+      --scenario-file diagrams/scan.yaml --scenario-name scan --out out/sweep_modulus
+  python scripts/sweep_scenario.py navigation.observation_noise 0 0.1 0.2 \\
+      --out out/sweep_noise            # the default navigation trial
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import math
+import re
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+from sono_drake.atomic import atomic_write, atomic_write_json, atomic_write_text
+from sono_drake.errors import SonoDrakeError
+
+# FORCE_BAND_N: the band (N) either side of the force target that both kinds of
+# summary count (navigation: in_band_fraction; scan: slide_within_2n_fraction).
+from sono_drake.sim.navigation import FORCE_BAND_N
+
+
+@dataclass
+class SweepRun:
+    """One value of the sweep: its scenario, folder and, once run, its figures."""
+
+    value: object
+    text: str  # the VALUE as given on the command line
+    folder: Path
+    scenario_text: str  # the resolved scenario (dump_scenario), as run
+    scenario: object = field(repr=False, default=None)
+    status: str = "pending"  # pending | done | kept | failed
+    error: str | None = None
+    summary: dict | None = field(repr=False, default=None)
+
+
+def parse_value(text: str):
+    """A command-line VALUE as YAML (0.2 -> float, true -> bool, [1, 2] -> list,
+    pancreas -> str); "1e5", which YAML 1.1 reads as a string, is a number."""
+    value = yaml.safe_load(text)
+    if isinstance(value, str):
+        try:
+            return float(value)
+        except ValueError:
+            return value
+    return value
+
+
+def nested(key: str, value) -> dict:
+    """{"a": {"b": value}} from "a.b"."""
+    parts = key.split(".")
+    if not all(re.fullmatch(r"[A-Za-z_][A-Za-z0-9_]*", p) for p in parts):
+        raise SonoDrakeError(f"KEY {key!r} is not a dotted scenario field name")
+    out: object = value
+    for part in reversed(parts):
+        out = {part: out}
+    return out  # type: ignore[return-value]
+
+
+def folder_name(index: int, text: str) -> str:
+    """NN_VALUE, with every character outside [A-Za-z0-9.+-] replaced by '_'."""
+    return f"{index:02d}_" + (re.sub(r"[^A-Za-z0-9.+-]+", "_", text).strip("_") or "v")
+
+
+def plan_runs(args) -> list[SweepRun]:
+    """Every value's scenario, loaded and validated before anything runs."""
+    from sono_drake.sim.scenario import dump_scenario, load_scenario, merge_mappings
+
+    try:
+        base = yaml.safe_load(args.scenario_text) if args.scenario_text else {}
+    except yaml.YAMLError as error:
+        raise SonoDrakeError(f"--scenario-text is not valid YAML: {error}") from None
+    if not isinstance(base, dict):
+        raise SonoDrakeError("--scenario-text must be a YAML mapping of fields")
+    if args.duration is not None:
+        base = merge_mappings(base, {"simulation_duration": args.duration})
+    values = [parse_value(v) for v in args.values]
+    seen = [yaml.safe_dump(v) for v in values]
+    if len(set(seen)) != len(seen):
+        raise SonoDrakeError(f"VALUES repeat a value: {' '.join(args.values)}")
+    runs = []
+    for index, (value, given) in enumerate(zip(values, args.values, strict=True)):
+        text = yaml.safe_dump(merge_mappings(base, nested(args.key, value)))
+        try:
+            scenario = load_scenario(args.scenario_file, args.scenario_name, text)
+        except (FileNotFoundError, ValueError) as error:
+            raise SonoDrakeError(f"{args.key} = {given}: {error}") from None
+        runs.append(
+            SweepRun(
+                value=value,
+                text=given,
+                folder=args.out / folder_name(index, given),
+                scenario_text=dump_scenario(scenario, args.scenario_name),
+                scenario=scenario,
+            )
+        )
+    return runs
+
+
+def finished(run: SweepRun) -> bool:
+    """The folder holds a complete run of exactly this scenario."""
+    scenario_file = run.folder / "scenario.yaml"
+    return (
+        (run.folder / "summary.json").is_file()
+        and scenario_file.is_file()
+        and scenario_file.read_text() == run.scenario_text
+    )
+
+
+def execute(run: SweepRun, name: str, cache_dir, replay: bool) -> None:
+    """Run one value as `sono-drake run` does; a SonoDrakeError fails this run only."""
+    import json
+
+    if finished(run):
+        run.summary = json.loads((run.folder / "summary.json").read_text())
+        run.status = "kept"
+        return
+    from sono_drake.atomic import output_dir
+
+    scenario = run.scenario
+    try:
+        # A run that fails before writing anything leaves no empty folder.
+        with output_dir(run.folder, "run folder") as folder:
+            if scenario.navigation.enabled:
+                from sono_drake.sim.navigation import run_navigation
+
+                run.summary = run_navigation(
+                    scenario, folder, name, cache_dir=cache_dir, replay=replay
+                )
+            else:
+                from sono_drake.sim.run import run_scenario
+
+                run.summary = run_scenario(
+                    scenario, folder, name, cache_dir=cache_dir, replay=replay
+                )
+        run.status = "done"
+    except SonoDrakeError as error:
+        run.status, run.error = "failed", str(error)
+
+
+# ---- figures --------------------------------------------------------------------
+def _get(data: dict | None, *path, default=None):
+    for key in path:
+        if not isinstance(data, dict) or key not in data:
+            return default
+        data = data[key]
+    return data
+
+
+def figures(run: SweepRun) -> dict:
+    """The compared figures of one run (None where its kind has no such figure)."""
+    s = run.summary
+    if run.scenario.navigation.enabled:
+        row = {
+            "outcome": _get(s, "outcome"),
+            "success": _get(s, "success"),
+            "actions": _get(s, "actions"),
+            "final_error_mm": _get(s, "final_position_error_mm"),
+            "force_mean_n": _get(s, "force", "scanning_mean_n"),
+            "force_max_n": _get(s, "force", "scanning_max_n"),
+            "force_in_band": _get(s, "force", "in_band_fraction"),
+            "real_time_factor": _get(s, "timing", "real_time_factor"),
+        }
+    else:
+        row = {
+            "outcome": _get(s, "safety", "final_mode"),
+            "success": None,
+            "actions": None,
+            "final_error_mm": None,
+            "force_mean_n": _get(s, "force", "slide_n", "mean"),
+            "force_max_n": _get(s, "force", "max_n"),
+            "force_in_band": _get(s, "force", "slide_within_2n_fraction"),
+            "real_time_factor": _get(s, "real_time_factor"),
+        }
+    row["safety_events"] = list(_get(s, "safety", "events_latched", default=[]))
+    return row
+
+
+def traces(run: SweepRun) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """(time s, contact force N, tracking error mm) of a finished run."""
+    if run.status not in ("done", "kept"):
+        return None
+    if run.scenario.navigation.enabled:
+        from sono_drake.logs.plots import read_traces
+
+        t = read_traces(run.folder / "log.mcap")
+        return t.wrench_t_s, t.normal_force_n, t.tracking_error_mm
+    with open(run.folder / "traces.csv", newline="") as handle:
+        rows = list(csv.DictReader(handle))
+    column = lambda name: np.array([float(r[name]) for r in rows])  # noqa: E731
+    return column("time_s"), column("normal_force_n"), column("tangential_error_mm")
+
+
+def _cell(value, fmt: str) -> str:
+    if value is None or (isinstance(value, float) and not math.isfinite(value)):
+        return "-"
+    return format(value, fmt)
+
+
+def table(key: str, runs: list[SweepRun]) -> list[str]:
+    """sweep.md's table rows."""
+    lines = [
+        f"| {key} | run | outcome | actions | final error (mm) | force mean / max (N) "
+        f"| within {FORCE_BAND_N:g} N of the target | safety events | real time |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for run in runs:
+        if run.status == "failed":
+            lines.append(
+                f"| {run.text} | {run.folder.name} | FAILED: {run.error} | | | | | | |"
+            )
+            continue
+        f = figures(run)
+        band = f["force_in_band"]
+        lines.append(
+            f"| {run.text} | {run.folder.name} | {f['outcome'] or '-'} "
+            f"| {_cell(f['actions'], 'd')} | {_cell(f['final_error_mm'], '.1f')} "
+            f"| {_cell(f['force_mean_n'], '.2f')} / {_cell(f['force_max_n'], '.2f')} "
+            f"| {'-' if band is None else format(100 * band, '.1f') + ' %'} "
+            f"| {', '.join(f['safety_events']) or 'none'} "
+            f"| {_cell(f['real_time_factor'], '.2f')}x |"
+        )
+    return lines
+
+
+def plot(key: str, runs: list[SweepRun], target_n: float, path: Path) -> Path:
+    """sweep_traces.png: force and tracking error per value against time."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(
+        2, 1, figsize=(9, 6.5), sharex=True, constrained_layout=True
+    )
+    axes[0].axhspan(
+        target_n - FORCE_BAND_N,
+        target_n + FORCE_BAND_N,
+        color="tab:green",
+        alpha=0.08,
+        label=f"target ±{FORCE_BAND_N:g} N",
+    )
+    for run in runs:
+        series = traces(run)
+        if series is None:
+            continue
+        t, force, error = series
+        label = f"{key} = {run.text}"
+        line = axes[0].plot(t, force, lw=0.9, label=label)[0]
+        axes[1].plot(t, error, lw=0.9, color=line.get_color(), label=label)
+    axes[0].set_ylabel("contact force (N)")
+    axes[1].set_ylabel("tracking error (mm)")
+    axes[1].set_xlabel("simulated time (s)")
+    axes[0].legend(loc="upper right", fontsize=8)
+    for ax in axes:
+        ax.grid(alpha=0.3)
+    fig.suptitle(f"sweep of {key}", fontsize=10)
+    atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=110, format="png"))
+    plt.close(fig)
+    return path
+
+
+def report(args, runs: list[SweepRun]) -> None:
+    """sweep.md, sweep_traces.png and, last, sweep.json."""
+    kind = "navigation" if runs[0].scenario.navigation.enabled else "scan"
+    target_n = runs[0].scenario.controller.force_target
+    header = [
+        f"# Sweep of `{args.key}` ({kind} scenario `{args.scenario_name}` of "
+        f"{Path(args.scenario_file).name})",
+        "",
+        f"Values {', '.join(r.text for r in runs)}; "
+        + (f"--scenario-text `{args.scenario_text}`; " if args.scenario_text else "")
+        + "force: the true contact force along the probe axis while scanning "
+        "(navigation) or sliding (scan); each run's own outputs are in its folder.",
+        "",
+    ]
+    lines = header + table(args.key, runs) + ["", "![traces](sweep_traces.png)", ""]
+    plot(args.key, runs, target_n, args.out / "sweep_traces.png")
+    atomic_write_text(args.out / "sweep.md", "\n".join(lines))
+    atomic_write_json(
+        args.out / "sweep.json",
+        {
+            "key": args.key,
+            "kind": kind,
+            "scenario_file": str(args.scenario_file),
+            "scenario_name": args.scenario_name,
+            "scenario_text": args.scenario_text,
+            "runs": [
+                {
+                    "value": r.value,
+                    "folder": r.folder.name,
+                    "status": r.status,
+                    "error": r.error,
+                    **({} if r.status == "failed" else figures(r)),
+                }
+                for r in runs
+            ],
+        },
+        indent=2,
+    )
+
+
+def main(argv: list[str] | None = None) -> int:
+    from sono_drake.sim.scenario import DIAGRAMS_DIR
+
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("key", metavar="KEY", help="dotted scenario field")
+    parser.add_argument("values", metavar="VALUE", nargs="+", help="its values (YAML)")
+    parser.add_argument("--out", type=Path, required=True, help="the sweep's folder")
+    parser.add_argument(
+        "--scenario-file",
+        "--scenario_file",
+        type=Path,
+        default=DIAGRAMS_DIR / "navigation.yaml",
+        help="scenario file (default: diagrams/navigation.yaml)",
+    )
+    parser.add_argument(
+        "--scenario-name",
+        "--scenario_name",
+        default="default",
+        help="scenario in it (default: default, the embedded navigation trial)",
+    )
+    parser.add_argument(
+        "--scenario-text",
+        "--scenario_text",
+        default="",
+        help="YAML merged over the scenario for every run, before KEY",
+    )
+    parser.add_argument(
+        "--duration",
+        type=float,
+        default=None,
+        help="simulated seconds per run (default: the scenario's own)",
+    )
+    parser.add_argument("--cache-dir", type=Path, default=None, help="phantom cache")
+    parser.add_argument(
+        "--replay", action="store_true", help="also write each run's replay.html"
+    )
+    args = parser.parse_args(argv)
+    from tqdm import tqdm
+
+    from sono_drake.atomic import prepare_output_dir
+
+    try:
+        runs = plan_runs(args)
+        prepare_output_dir(args.out, "--out folder")
+    except SonoDrakeError as error:
+        print(f"sweep_scenario: error: {error}", file=sys.stderr)
+        return 2
+    (args.out / "sweep.json").unlink(missing_ok=True)  # this sweep is not finished
+    for run in tqdm(runs, desc="sweep", unit="run"):
+        execute(run, args.scenario_name, args.cache_dir, args.replay)
+        if run.status == "failed":
+            tqdm.write(f"{args.key} = {run.text}: FAILED: {run.error}")
+    report(args, runs)
+    print("\n".join(table(args.key, runs)))
+    failed = sum(r.status == "failed" for r in runs)
+    print(
+        f"wrote {args.out}/sweep.md, sweep_traces.png, sweep.json"
+        + (f"; {failed} of {len(runs)} runs failed" if failed else "")
+    )
+    return 1 if failed == len(runs) else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
