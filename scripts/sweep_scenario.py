@@ -21,6 +21,13 @@ Then, in DIR:
   sweep.json   the same figures per value, the key, the base scenario; written
                last, so its presence marks a finished sweep
 
+With `--trials N` (navigation scenarios) each value runs N phantom trials
+instead of one run, as `sono-drake trials` does (random free starts on the
+checkpoint's held-out patients, split over the targets; the same starts for every
+value, drawn from --seed), and the table compares their success rate, actions,
+final error, SPL, force band and safety stops; sweep_trials.png plots the success
+rate, the actions and the final error per value.
+
 Every value is checked against the scenario's own validation before the first
 run starts (an unknown field or a value out of range is one line and exit 2).
 A run that fails (a start out of the arm's reach, ...) is reported on its row and
@@ -32,6 +39,8 @@ rest.  The same seed gives the same runs.
       --scenario-file diagrams/scan.yaml --scenario-name scan --out out/sweep_modulus
   python scripts/sweep_scenario.py navigation.observation_noise 0 0.1 0.2 \\
       --out out/sweep_noise            # the default navigation trial
+  python scripts/sweep_scenario.py phantom.hydroelastic_modulus 1e5 4e5 \\
+      --trials 20 --workers 2 --out out/sweep_modulus_trials
 """
 
 from __future__ import annotations
@@ -132,6 +141,18 @@ def plan_runs(args) -> list[SweepRun]:
     return runs
 
 
+def check_trials(args, scenario) -> None:
+    """--trials settings that would fail every value, refused before any run."""
+    if not scenario.navigation.enabled:
+        raise SonoDrakeError("--trials needs a navigation scenario")
+    from sono_drake.learning.checkpoint import read_checkpoint_info
+    from sono_drake.sim.navigation import checkpoint_directory
+    from sono_drake.sim.trials import make_specs
+
+    info = read_checkpoint_info(checkpoint_directory(scenario))
+    make_specs(scenario, info, args.trials, args.seed, args.targets)
+
+
 def finished(run: SweepRun) -> bool:
     """The folder holds a complete run of exactly this scenario."""
     scenario_file = run.folder / "scenario.yaml"
@@ -142,10 +163,32 @@ def finished(run: SweepRun) -> bool:
     )
 
 
-def execute(run: SweepRun, name: str, cache_dir, replay: bool) -> None:
-    """Run one value as `sono-drake run` does; a SonoDrakeError fails this run only."""
+def execute(run: SweepRun, name: str, cache_dir, replay: bool, trials=None) -> None:
+    """Run one value as `sono-drake run` does, or as `sono-drake trials` does with
+    ``trials`` = (N, seed, workers, targets); a SonoDrakeError fails this value
+    only."""
     import json
 
+    if trials is not None:
+        from sono_drake.sim.trials import run_trials
+
+        count, seed, workers, targets = trials
+        try:
+            # Finished trials of the same scenario are reused by run_trials.
+            run.summary = run_trials(
+                run.scenario,
+                run.folder,
+                trials=count,
+                seed=seed,
+                workers=workers,
+                targets=targets,
+                cache_dir=cache_dir,
+                replay=replay,
+            )
+            run.status = "done"
+        except SonoDrakeError as error:
+            run.status, run.error = "failed", str(error)
+        return
     if finished(run):
         run.summary = json.loads((run.folder / "summary.json").read_text())
         run.status = "kept"
@@ -209,6 +252,102 @@ def figures(run: SweepRun) -> dict:
         }
     row["safety_events"] = list(_get(s, "safety", "events_latched", default=[]))
     return row
+
+
+def trial_figures(run: SweepRun) -> dict:
+    """The compared figures of one value's phantom trials (trials.json "overall")."""
+    s = run.summary["summary"]["overall"]
+    keys = (
+        "successes",
+        "trials",
+        "not_run",
+        "success_rate",
+        "actions_mean",
+        "actions_sd",
+        "final_error_mm_mean",
+        "final_error_mm_sd",
+        "spl",
+        "in_band_percent_mean",
+        "safety_stops",
+        "real_time_factor_median",
+    )
+    return {key: s.get(key) for key in keys}
+
+
+def _mean_sd(mean, sd) -> str:
+    if mean is None:
+        return "-"
+    return format(mean, ".1f") + ("" if sd is None else f" ± {sd:.1f}")
+
+
+def trials_table(key: str, runs: list[SweepRun]) -> list[str]:
+    """sweep.md's table rows with --trials."""
+    lines = [
+        f"| {key} | folder | successes | success rate | actions to goal "
+        "| final error (mm) | SPL | force in band | safety stops | real time |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for run in runs:
+        if run.status == "failed":
+            lines.append(
+                f"| {run.text} | {run.folder.name} | FAILED: {run.error} "
+                "| | | | | | | |"
+            )
+            continue
+        f = trial_figures(run)
+        ran = f["trials"] - f["not_run"]
+        lines.append(
+            f"| {run.text} | {run.folder.name} | {f['successes']}/{ran} "
+            f"| {_cell(f['success_rate'], '.1f')} % "
+            f"| {_mean_sd(f['actions_mean'], f['actions_sd'])} "
+            f"| {_mean_sd(f['final_error_mm_mean'], f['final_error_mm_sd'])} "
+            f"| {_cell(f['spl'], '.1f')} % "
+            f"| {_cell(f['in_band_percent_mean'], '.1f')} % "
+            f"| {f['safety_stops']} | {_cell(f['real_time_factor_median'], '.2f')}x |"
+        )
+    return lines
+
+
+def plot_trials(key: str, runs: list[SweepRun], path: Path) -> Path:
+    """sweep_trials.png: success rate, actions and final error per value."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    done = [r for r in runs if r.status != "failed"]
+    labels = [r.text for r in done]
+    f = [trial_figures(r) for r in done]
+    x = np.arange(len(done))
+
+    def series(name):
+        return np.array([np.nan if v[name] is None else v[name] for v in f], float)
+
+    fig, axes = plt.subplots(1, 3, figsize=(11, 3.6), constrained_layout=True)
+    axes[0].bar(x, series("success_rate"), color="tab:blue")
+    axes[0].set_ylim(0, 100)
+    axes[0].set_ylabel("success rate (%)")
+    axes[1].errorbar(
+        x, series("actions_mean"), series("actions_sd"), fmt="o", capsize=4
+    )
+    axes[1].set_ylabel("actions to goal (successes)")
+    axes[2].errorbar(
+        x,
+        series("final_error_mm_mean"),
+        series("final_error_mm_sd"),
+        fmt="o",
+        capsize=4,
+        color="tab:orange",
+    )
+    axes[2].set_ylabel("final position error (mm)")
+    for ax in axes:
+        ax.set_xticks(x, labels)
+        ax.set_xlabel(key)
+        ax.grid(alpha=0.3)
+    fig.suptitle(f"phantom trials per value of {key}", fontsize=10)
+    atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=110, format="png"))
+    plt.close(fig)
+    return path
 
 
 def traces(run: SweepRun) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
@@ -296,21 +435,34 @@ def plot(key: str, runs: list[SweepRun], target_n: float, path: Path) -> Path:
 
 
 def report(args, runs: list[SweepRun]) -> None:
-    """sweep.md, sweep_traces.png and, last, sweep.json."""
+    """sweep.md, sweep_traces.png (sweep_trials.png with --trials) and, last,
+    sweep.json."""
     kind = "navigation" if runs[0].scenario.navigation.enabled else "scan"
     target_n = runs[0].scenario.controller.force_target
+    trials = (
+        f"{args.trials} phantom trials per value (seed {args.seed}); "
+        if args.trials
+        else ""
+    )
     header = [
         f"# Sweep of `{args.key}` ({kind} scenario `{args.scenario_name}` of "
         f"{Path(args.scenario_file).name})",
         "",
-        f"Values {', '.join(r.text for r in runs)}; "
+        f"Values {', '.join(r.text for r in runs)}; {trials}"
         + (f"--scenario-text `{args.scenario_text}`; " if args.scenario_text else "")
         + "force: the true contact force along the probe axis while scanning "
-        "(navigation) or sliding (scan); each run's own outputs are in its folder.",
+        "(navigation) or sliding (scan); each value's own outputs are in its folder.",
         "",
     ]
-    lines = header + table(args.key, runs) + ["", "![traces](sweep_traces.png)", ""]
-    plot(args.key, runs, target_n, args.out / "sweep_traces.png")
+    if args.trials:
+        picture = "sweep_trials.png"
+        plot_trials(args.key, runs, args.out / picture)
+        rows = trials_table(args.key, runs)
+    else:
+        picture = "sweep_traces.png"
+        plot(args.key, runs, target_n, args.out / picture)
+        rows = table(args.key, runs)
+    lines = header + rows + ["", f"![{picture}]({picture})", ""]
     atomic_write_text(args.out / "sweep.md", "\n".join(lines))
     atomic_write_json(
         args.out / "sweep.json",
@@ -320,13 +472,19 @@ def report(args, runs: list[SweepRun]) -> None:
             "scenario_file": str(args.scenario_file),
             "scenario_name": args.scenario_name,
             "scenario_text": args.scenario_text,
+            "trials": args.trials,
+            "seed": args.seed if args.trials else None,
             "runs": [
                 {
                     "value": r.value,
                     "folder": r.folder.name,
                     "status": r.status,
                     "error": r.error,
-                    **({} if r.status == "failed" else figures(r)),
+                    **(
+                        {}
+                        if r.status == "failed"
+                        else (trial_figures(r) if args.trials else figures(r))
+                    ),
                 }
                 for r in runs
             ],
@@ -373,27 +531,58 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--replay", action="store_true", help="also write each run's replay.html"
     )
+    parser.add_argument(
+        "--trials",
+        type=int,
+        default=0,
+        metavar="N",
+        help="N phantom trials per value instead of one run (navigation scenarios)",
+    )
+    parser.add_argument(
+        "--seed", type=int, default=0, help="with --trials: the start draw's seed"
+    )
+    parser.add_argument(
+        "--workers", type=int, default=1, help="with --trials: worker processes"
+    )
+    parser.add_argument(
+        "--targets",
+        nargs="+",
+        default=None,
+        help="with --trials: target organs (default: the checkpoint's)",
+    )
     args = parser.parse_args(argv)
+    if args.trials < 0 or args.seed < 0 or args.workers < 1:
+        parser.error("--trials and --seed must be >= 0, --workers >= 1")
     from tqdm import tqdm
 
     from sono_drake.atomic import prepare_output_dir
 
     try:
         runs = plan_runs(args)
+        if args.trials:
+            check_trials(args, runs[0].scenario)
         prepare_output_dir(args.out, "--out folder")
     except SonoDrakeError as error:
         print(f"sweep_scenario: error: {error}", file=sys.stderr)
         return 2
     (args.out / "sweep.json").unlink(missing_ok=True)  # this sweep is not finished
-    for run in tqdm(runs, desc="sweep", unit="run"):
-        execute(run, args.scenario_name, args.cache_dir, args.replay)
+    trials = (
+        (args.trials, args.seed, args.workers, args.targets) if args.trials else None
+    )
+    # With --trials every value shows its own trial progress bar instead.
+    for run in tqdm(runs, desc="sweep", unit="value", disable=bool(trials)):
+        if trials:
+            print(f"{args.key} = {run.text}:", file=sys.stderr)
+        execute(run, args.scenario_name, args.cache_dir, args.replay, trials)
         if run.status == "failed":
             tqdm.write(f"{args.key} = {run.text}: FAILED: {run.error}")
     report(args, runs)
-    print("\n".join(table(args.key, runs)))
+    rows = trials_table(args.key, runs) if trials else table(args.key, runs)
+    print("\n".join(rows))
     failed = sum(r.status == "failed" for r in runs)
+    picture = "sweep_trials.png" if trials else "sweep_traces.png"
     print(
-        f"wrote {args.out}/sweep.md, sweep_traces.png, sweep.json"
+        f"wrote {args.out}/sweep.md, {picture}, sweep.json"
         + (f"; {failed} of {len(runs)} runs failed" if failed else "")
     )
     return 1 if failed == len(runs) else 0

@@ -135,6 +135,69 @@ def test_a_navigation_sweep_compares_the_closed_loop_runs(tmp_path, phantom_cach
     assert len(t) > 10 and np.nanmax(force) > 1.0  # the probe pressed the phantom
 
 
+def test_with_trials_each_value_runs_phantom_trials_from_the_same_starts(
+    tmp_path, phantom_cache
+):
+    out = tmp_path / "sweep"
+    values = ["0", "0.2"]
+    code = run_sweep(
+        out,
+        "navigation.observation_noise",
+        values,
+        "--trials",
+        "1",
+        "--targets",
+        "gallbladder",
+        "--duration",
+        "2.5",
+        "--cache-dir",
+        str(phantom_cache),
+    )
+    assert code == 0
+    report = json.loads((out / "sweep.json").read_text())
+    assert report["trials"] == 1 and report["seed"] == 0
+    starts = []
+    for run, value in zip(report["runs"], values, strict=True):
+        trials = json.loads((out / run["folder"] / "trials.json").read_text())
+        overall = trials["summary"]["overall"]
+        assert run["status"] == "done"
+        assert run["successes"] == overall["successes"]
+        assert run["trials"] == overall["trials"] == 1
+        (row,) = trials["trials"]
+        summary = json.loads(
+            (out / run["folder"] / row["folder"] / "summary.json").read_text()
+        )
+        starts.append(summary["X_BP_start"])
+        scenario = load_scenario(
+            out / run["folder"] / row["folder"] / "scenario.yaml", row["folder"]
+        )
+        assert scenario.navigation.observation_noise == float(value)
+    assert starts[0] == starts[1]  # the same draw of starts for every value
+    assert "| 0.2 | 01_0.2 | " in (out / "sweep.md").read_text()
+    assert (out / "sweep_trials.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+@pytest.mark.parametrize(
+    "extra, message",
+    [
+        (
+            ["--scenario-file", SCAN_FILE, "--scenario-name", "approach"],
+            "--trials needs a navigation scenario",
+        ),
+        (["--targets", "spleen"], "unknown target organ(s) 'spleen'"),
+        (["--trials", "1"], "--trials must be >= 2 (one per target)"),
+    ],
+)
+def test_trial_settings_that_fail_every_value_are_refused_first(
+    tmp_path, capsys, extra, message
+):
+    code = run_sweep(tmp_path / "sweep", "random_seed", ["1"], "--trials", "2", *extra)
+    assert code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and message in err[0]
+    assert not (tmp_path / "sweep").exists()
+
+
 @pytest.mark.parametrize(
     "key, values, message",
     [
