@@ -11,10 +11,10 @@ closed loop with its MCAP log; a scan scenario: the controller along its scan
 path), each in its own folder DIR/NN_VALUE/ with that run's usual outputs.
 Then, in DIR:
 
-  sweep.md     a table: per value, the outcome (navigation: success, actions,
-               final position error) and the force control (contact force mean
-               and max, share of the scanning / sliding time within 2 N of the
-               target, tangential tracking error), safety events, real-time factor
+  sweep.md     a table: per value, the outcome (navigation: outcome, actions,
+               final position error; scan: the controller's final mode), the
+               contact force mean and max, the share of the scanning / sliding
+               time within 2 N of the target, safety events, real-time factor
   sweep_traces.png  the contact force and the tracking error against time, one
                line per value (navigation runs: read back from log.mcap; scan
                runs: from traces.csv)
