@@ -262,12 +262,19 @@ def _sha256(path: Path) -> str:
 
 
 def default_duration(scenario) -> float:
-    """Sim seconds that cover a trial: the approach, twice the ticks the budget
-    needs (ticks without a move, waiting for contact or a plan, add no action),
-    the hold."""
+    """Sim seconds that cover a trial: the approach, the ticks the budget needs
+    and the hold.  Ticks without a move (waiting for contact or a plan) add no
+    action: a plan released ``latency`` after its inputs were read can cost up to
+    latency / planner_period waiting ticks per executed action (h = 1, nothing
+    persisted), so each action is given 1 + that many ticks, and at least 2."""
     nav = scenario.navigation
     approach = 6.0
-    return approach + 2 * (nav.budget + 4) * nav.planner_period + nav.hold_after_end
+    ticks_per_action = max(2.0, 1.0 + round(nav.latency_s / nav.planner_period))
+    return (
+        approach
+        + ticks_per_action * (nav.budget + 4) * nav.planner_period
+        + nav.hold_after_end
+    )
 
 
 # ---- simulation -------------------------------------------------------------------

@@ -553,7 +553,8 @@ class Scenario:
     # Seed of Drake's RandomGenerator for everything random in a run (sensor
     # noise); the same seed gives identical traces.
     random_seed: int = 0
-    # Simulated time (s); 0 = the scan path's own length (dwell + path + dwell).
+    # Simulated time (s); 0 = the scan path's own length (dwell + path + dwell),
+    # or for navigation enough for the budget (sim.navigation.default_duration).
     simulation_duration: float = 0.0
     # Period (s) of the logged traces (status, torques, wrench, state); logging
     # every 1 ms step costs ~7 % of the real-time rate.

@@ -551,6 +551,25 @@ def test_an_aborted_run_leaves_a_readable_log(tmp_path, phantom_cache, monkeypat
     assert counts["/probe/wrench"] >= 20
 
 
+@pytest.mark.parametrize(
+    "latency, ticks_per_action",
+    [(-1.0, 2), (0.0, 2), (0.5, 2), (1.0, 3), (2.0, 5)],
+)
+def test_the_default_duration_gives_every_action_its_latency(latency, ticks_per_action):
+    # A plan waits latency / period ticks after its inputs; at h = 1 that can
+    # come on top of every executed action's own tick (2.0 s at 0.5 s periods:
+    # 4 waiting ticks + 1).  Budget 150 (+ 4 spare), 6 s approach, 1 s hold.
+    from sono_drake.sim.navigation import default_duration
+
+    scenario = load_scenario(
+        NAVIGATION_FILE, "default", f"{{navigation: {{latency: {latency}}}}}"
+    )
+    nav = scenario.navigation
+    assert (nav.budget, nav.planner_period, nav.hold_after_end) == (150, 0.5, 1.0)
+    expected = 6.0 + ticks_per_action * 154 * 0.5 + 1.0
+    assert default_duration(scenario) == pytest.approx(expected)
+
+
 def test_scenario_text_overrides_fields():
     scenario = fast_scenario(text="{navigation: {target: pancreas}}")
     assert scenario.navigation.target == "pancreas"
