@@ -169,14 +169,21 @@ def execute(run: SweepRun, name: str, cache_dir, replay: bool, trials=None) -> N
     only."""
     import json
 
-    if trials is not None:
-        from sono_drake.sim.trials import run_trials
+    from sono_drake.atomic import output_dir
 
-        count, seed, workers, targets = trials
-        try:
+    if trials is None and finished(run):
+        run.summary = json.loads((run.folder / "summary.json").read_text())
+        run.status = "kept"
+        return
+    scenario = run.scenario
+    try:
+        if trials is not None:
+            from sono_drake.sim.trials import run_trials
+
+            count, seed, workers, targets = trials
             # Finished trials of the same scenario are reused by run_trials.
             run.summary = run_trials(
-                run.scenario,
+                scenario,
                 run.folder,
                 trials=count,
                 seed=seed,
@@ -185,30 +192,14 @@ def execute(run: SweepRun, name: str, cache_dir, replay: bool, trials=None) -> N
                 cache_dir=cache_dir,
                 replay=replay,
             )
-            run.status = "done"
-        except SonoDrakeError as error:
-            run.status, run.error = "failed", str(error)
-        return
-    if finished(run):
-        run.summary = json.loads((run.folder / "summary.json").read_text())
-        run.status = "kept"
-        return
-    from sono_drake.atomic import output_dir
-
-    scenario = run.scenario
-    try:
-        # A run that fails before writing anything leaves no empty folder.
-        with output_dir(run.folder, "run folder") as folder:
-            if scenario.navigation.enabled:
-                from sono_drake.sim.navigation import run_navigation
-
-                run.summary = run_navigation(
-                    scenario, folder, name, cache_dir=cache_dir, replay=replay
-                )
-            else:
-                from sono_drake.sim.run import run_scenario
-
-                run.summary = run_scenario(
+        else:
+            # A run that fails before writing anything leaves no empty folder.
+            with output_dir(run.folder, "run folder") as folder:
+                if scenario.navigation.enabled:
+                    from sono_drake.sim.navigation import run_navigation as run_one
+                else:
+                    from sono_drake.sim.run import run_scenario as run_one
+                run.summary = run_one(
                     scenario, folder, name, cache_dir=cache_dir, replay=replay
                 )
         run.status = "done"
@@ -494,7 +485,7 @@ def report(args, runs: list[SweepRun]) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from sono_drake.sim.scenario import DIAGRAMS_DIR
+    from sono_drake.commands.run import add_scenario_arguments, default_scenario_file
 
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -502,25 +493,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("key", metavar="KEY", help="dotted scenario field")
     parser.add_argument("values", metavar="VALUE", nargs="+", help="its values (YAML)")
     parser.add_argument("--out", type=Path, required=True, help="the sweep's folder")
-    parser.add_argument(
-        "--scenario-file",
-        "--scenario_file",
-        type=Path,
-        default=DIAGRAMS_DIR / "navigation.yaml",
-        help="scenario file (default: diagrams/navigation.yaml)",
-    )
-    parser.add_argument(
-        "--scenario-name",
-        "--scenario_name",
-        default="default",
-        help="scenario in it (default: default, the embedded navigation trial)",
-    )
-    parser.add_argument(
-        "--scenario-text",
-        "--scenario_text",
-        default="",
-        help="YAML merged over the scenario for every run, before KEY",
-    )
+    add_scenario_arguments(parser)  # the scenario every value is merged over
     parser.add_argument(
         "--duration",
         type=float,
@@ -551,6 +524,7 @@ def main(argv: list[str] | None = None) -> int:
         help="with --trials: target organs (default: the checkpoint's)",
     )
     args = parser.parse_args(argv)
+    args.scenario_file = Path(args.scenario_file or default_scenario_file())
     if args.trials < 0 or args.seed < 0 or args.workers < 1:
         parser.error("--trials and --seed must be >= 0, --workers >= 1")
     from tqdm import tqdm

@@ -351,9 +351,9 @@ TRACE_COLUMNS: tuple[str, ...] = (
 )
 
 
-def write_traces_csv(traces: Traces, scan: ScanDiagram, path: Path) -> Path:
-    """traces.csv: one row per logged sample (``TRACE_COLUMNS``); mode by name."""
-    force = true_normal_force(traces, scan)
+def write_traces_csv(traces: Traces, force: np.ndarray, path: Path) -> Path:
+    """traces.csv: one row per logged sample (``TRACE_COLUMNS``); mode by name;
+    ``force`` is ``true_normal_force(traces, scan)``."""
     status = traces.column
     numeric = np.column_stack(
         [
@@ -371,17 +371,19 @@ def write_traces_csv(traces: Traces, scan: ScanDiagram, path: Path) -> Path:
         ]
     )
     modes = [Mode(int(m)).name for m in status("mode")]
-    names = [c for c in TRACE_COLUMNS if c != "mode"]
     rows = []
     for mode, row in zip(modes, numeric + 0.0, strict=True):  # + 0.0: no "-0"
-        values = dict(zip(names, (f"{v:.9g}" for v in row), strict=True))
-        rows.append({c: mode if c == "mode" else values[c] for c in TRACE_COLUMNS})
+        time, *rest = (f"{v:.9g}" for v in row)  # "mode" is the second column
+        rows.append(dict(zip(TRACE_COLUMNS, [time, mode, *rest], strict=True)))
     return atomic_write_csv(path, rows)
 
 
 # ---- plot -----------------------------------------------------------------------
-def plot_traces(traces: Traces, scan: ScanDiagram, scenario: Scenario, path: Path):
-    """traces.png: normal force, tangential tracking error, joint torques vs time."""
+def plot_traces(
+    traces: Traces, scan: ScanDiagram, scenario: Scenario, path: Path, force
+):
+    """traces.png: normal force, tangential tracking error, joint torques vs time
+    (``force``: ``true_normal_force(traces, scan)``)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -391,7 +393,7 @@ def plot_traces(traces: Traces, scan: ScanDiagram, scenario: Scenario, path: Pat
     target = scenario.controller.force_target
     fig, axes = plt.subplots(3, 1, figsize=(9, 8), sharex=True, constrained_layout=True)
     ax = axes[0]
-    ax.plot(t, true_normal_force(traces, scan), lw=1, label="contact (true)")
+    ax.plot(t, force, lw=1, label="contact (true)")
     ax.plot(
         t, traces.column("normal_force_measured"), lw=0.6, alpha=0.6, label="sensor"
     )
@@ -512,8 +514,9 @@ def run_scenario(
     summary = summarize(traces, scan, scenario)
     summary = {"scenario_name": name, **summary}
     atomic_write_text(out_dir / "scenario.yaml", dump_scenario(scenario, name))
-    write_traces_csv(traces, scan, out_dir / "traces.csv")
-    plot_traces(traces, scan, scenario, out_dir / "traces.png")
+    force = true_normal_force(traces, scan)  # once, for the CSV and the plot
+    write_traces_csv(traces, force, out_dir / "traces.csv")
+    plot_traces(traces, scan, scenario, out_dir / "traces.png", force)
     if replay:
         say("writing replay.html...")
         write_scan_replay(traces, scan, scenario, out_dir / "replay.html", cache_dir)
