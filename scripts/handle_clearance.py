@@ -1,9 +1,11 @@
 """How close did the probe's handle come to the phantom?  Read from navigation logs.
 
-The probe model (models/probe/convex_probe.sdf) gives collision shapes to the face
-and the holder only. The handle between them, a 40 x 28 x 80 mm box from 20 to 100 mm
-behind the face, has none. So a handle that reaches into the phantom feels no
-force, and raises no ARM_CONTACT. This script measures how deep it reached.
+The handle between the probe's face and its holder is a 40 x 28 x 80 mm box from 20
+to 100 mm behind the face (the visual "handle" of models/probe/convex_probe.sdf; the
+station gives it a rigid hydroelastic collision, docs/station.md). This script
+measures how deep the box went into the undeformed skin: with the collision, how
+far it pressed into the phantom; in logs from before the handle collided, how far
+it passed through it unopposed.
 
 For each log.mcap (a `sono-drake run` folder, or every trial folder of a `sono-drake
 trials` DIR) it places the handle's box, read from the SDF, at every ``--every``-th
@@ -12,7 +14,8 @@ surface are compared with the phantom's undeformed skin mesh (/scene/phantom). I
 prints the deepest point inside the skin (mm; negative: the clearance left) and the
 share of sampled poses with some point inside. The last line sums the logs up.
 Hydroelastic contact pushes back wherever a shape enters the undeformed compliant
-surface, so a positive depth is a contact that the simulation left out.
+surface, so a positive depth is a handle contact (summary.json's
+force.handle_contact_fraction says for how long).
 
   python scripts/handle_clearance.py out/trials [more folders or log.mcap files]
       [--every 5]

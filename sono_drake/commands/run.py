@@ -194,6 +194,13 @@ def _posture_lines(posture: dict | None) -> list[str]:
     ]
 
 
+def _handle_note(fraction: float | None) -> str:
+    """The printout's note when the probe's handle touched the phantom too."""
+    if not fraction:
+        return ""
+    return f"; the handle touched the skin too in {100 * fraction:.1f} % of it"
+
+
 def navigation_lines(summary: dict, out: Path) -> list[str]:
     """The printed outcome of a navigation trial."""
     force, planner, timing = summary["force"], summary["planner"], summary["timing"]
@@ -228,7 +235,8 @@ def navigation_lines(summary: dict, out: Path) -> list[str]:
         f"contact force mean {number(force['scanning_mean_n'], '.2f')} N, max "
         f"{number(force['scanning_max_n'], '.2f')} N; "
         f"{number(None if in_band is None else 100 * in_band, '.1f')} % of "
-        f"scanning time in {force['band_n'][0]:g}..{force['band_n'][1]:g} N",
+        f"scanning time in {force['band_n'][0]:g}..{force['band_n'][1]:g} N"
+        + _handle_note(force.get("handle_contact_fraction")),
         f"planner wall latency median {number(planner['compute_ms_median'], '.0f')} "
         f"ms, max {number(planner['compute_ms_max'], '.0f')} ms "
         f"(simulated latency {planner['latency_s']:g} s)",
@@ -279,6 +287,12 @@ def _run_scan(args, scenario, out: Path) -> int:
             f"sliding: force {slide['min']:.2f}..{slide['max']:.2f} N "
             f"(mean {slide['mean']:.2f}), tangential error rms "
             f"{summary['tracking']['slide_tangential_error_rms_m'] * 1e3:.2f} mm"
+        )
+    handle = force.get("handle_contact_fraction")
+    if handle:
+        lines.append(
+            f"the probe's handle touched the phantom in {100 * handle:.1f} % of the "
+            "contact time"
         )
     firsts = {}
     for event in summary["safety"]["events"]:

@@ -118,9 +118,9 @@ def _triplet(description: str) -> dict:
 
 PROBE_WRENCH_SCHEMA = _object(
     "sono_drake.ProbeWrench",
-    "Contact wrench on the probe face and force tracking, expressed in P.",
+    "Contact wrench on the probe (face and handle) and force tracking, in P.",
     {
-        "force_n": _vector3("force on the probe face, in P, N"),
+        "force_n": _vector3("force on the probe (face and handle), in P, N"),
         "torque_nm": _vector3("torque on the probe about P's origin, in P, N m"),
         "normal_force_n": _number(
             "pressing force along z_P, positive into the body, N"
@@ -139,6 +139,11 @@ PROBE_WRENCH_SCHEMA = _object(
         "coupled": {
             "type": "boolean",
             "description": "acoustic contact: the face is coupled to the skin",
+        },
+        "handle_contact": {
+            "type": "boolean",
+            "description": "the probe's handle touches the phantom too (its force "
+            "is in force_n)",
         },
         "patch_offset_mm": _number(
             "contact patch centroid's offset from the face centre in the face "

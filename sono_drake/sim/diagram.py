@@ -8,6 +8,7 @@ every diagram shares, and leaves the controller's targets unconnected:
         [optional: --> ft_sensor (noise <- ft_noise RandomSource) -->]    |
                                          --probe_wrench_measured-------> controller
     station --contact_results--> arm_contact --arm_contact-----------> controller
+    station --contact_results--> face_contact, handle_contact (logged only)
     controller --iiwa_torque_commanded--> station
     (open: controller.probe_pose_desired, controller.probe_force_desired)
 
@@ -29,12 +30,13 @@ every diagram shares, and leaves the controller's targets unconnected:
     station --query_object--> visualizer (MeshcatVisualizer)
 
 Systems are added by name (station, controller, probe_wrench, arm_contact,
-ft_sensor + ft_noise when the sensor is not ideal, scan_path); loggers record
-controller_status, iiwa_torque_commanded and iiwa_state_measured every
-``scenario.log_period``, and the signals computed from the contact results (the true
-probe wrench, the wrench the controller sees, arm_contact) every plant step
-(``CONTACT_SIGNALS``; sim/run.py picks the samples at the log times: a logger
-between two plant steps would make the plant solve the contact problem once more).
+face_contact, handle_contact, ft_sensor + ft_noise when the sensor is not ideal,
+scan_path); loggers record controller_status, iiwa_torque_commanded and
+iiwa_state_measured every ``scenario.log_period``, and the signals computed from
+the contact results (the true probe wrench, the wrench the controller sees, the
+arm's, face's and handle's contact counts) every plant step (``CONTACT_SIGNALS``;
+sim/run.py picks the samples at the log times: a logger between two plant steps
+would make the plant solve the contact problem once more).
 A navigation diagram also logs the planner's status vector.
 """
 
@@ -65,7 +67,7 @@ from sono_drake.sim.station import (
     robot_limits,
 )
 from sono_drake.sim.systems.anatomy_observer import AnatomyGraphObserver
-from sono_drake.sim.systems.arm_contact import ArmContactMonitor
+from sono_drake.sim.systems.contact_monitor import ContactMonitor
 from sono_drake.sim.systems.force_torque_sensor import ForceTorqueSensorModel
 from sono_drake.sim.systems.hybrid_controller import HybridForcePositionController
 from sono_drake.sim.systems.probe_pose_source import ProbePoseSource
@@ -80,7 +82,11 @@ class ControlledStation:
     station: Station
     controller: HybridForcePositionController
     probe_wrench: ProbeWrenchSensor
-    arm_contact: ArmContactMonitor
+    # Contact counts: arm links + holder (the controller's ARM_CONTACT input),
+    # the probe's face and its handle (logged).
+    arm_contact: ContactMonitor
+    face_contact: ContactMonitor
+    handle_contact: ContactMonitor
     # The F/T sensor model (None when the scenario's sensor is ideal).
     ft_sensor: ForceTorqueSensorModel | None
     # The controller's own model of the arm + probe (kinematics, gravity) and its
@@ -203,13 +209,18 @@ def build_controlled_station(
             plant,
             probe_body,
             station.probe_frame,
-            geometries=[station.probe_face_geometry],
+            geometries=[station.probe_face_geometry, station.probe_handle_geometry],
         ),
     )
-    arm_contact = builder.AddNamedSystem(
-        "arm_contact", ArmContactMonitor(station.arm_contact_geometries)
-    )
-    for system in (probe_wrench, arm_contact):
+    monitors = {
+        name: builder.AddNamedSystem(name, ContactMonitor(geometries, name))
+        for name, geometries in (
+            ("arm_contact", station.arm_contact_geometries),
+            ("face_contact", [station.probe_face_geometry]),
+            ("handle_contact", [station.probe_handle_geometry]),
+        )
+    }
+    for system in (probe_wrench, *monitors.values()):
         builder.Connect(
             station.diagram.GetOutputPort("contact_results"),
             system.GetInputPort("contact_results"),
@@ -250,7 +261,9 @@ def build_controlled_station(
         station=station,
         controller=controller,
         probe_wrench=probe_wrench,
-        arm_contact=arm_contact,
+        arm_contact=monitors["arm_contact"],
+        face_contact=monitors["face_contact"],
+        handle_contact=monitors["handle_contact"],
         ft_sensor=ft_sensor,
         controller_plant=controller_plant,
         controller_plant_context=controller_plant_context,
@@ -261,7 +274,7 @@ def build_controlled_station(
         controller.GetInputPort("probe_wrench_measured"),
     )
     builder.Connect(
-        arm_contact.GetOutputPort("arm_contact"),
+        monitors["arm_contact"].GetOutputPort("arm_contact"),
         controller.GetInputPort("arm_contact"),
     )
     builder.Connect(
@@ -281,7 +294,13 @@ def build_controlled_station(
 # time, and the next step solves it again; at a step's own time they share that
 # step's solve.  Between steps the plant state, and so each of these signals, is
 # constant.
-CONTACT_SIGNALS = ("wrench", "wrench_measured", "arm_contact")
+CONTACT_SIGNALS = (
+    "wrench",
+    "wrench_measured",
+    "arm_contact",
+    "face_contact",
+    "handle_contact",
+)
 
 
 class _ControlledDiagram:
@@ -312,7 +331,8 @@ class ScanDiagram(_ControlledDiagram):
     # Start joint angles (rad): the probe hovering above the first skin point.
     q_initial: np.ndarray
     # Logged signals by name: status, torque, state (every log period) and the
-    # CONTACT_SIGNALS wrench, wrench_measured, arm_contact (every plant step).
+    # CONTACT_SIGNALS wrench, wrench_measured and the contact counts (every
+    # plant step).
     loggers: dict[str, VectorLogSink] = field(default_factory=dict)
 
     @property
@@ -399,9 +419,12 @@ def _add_station_loggers(
         "wrench_measured": LogVectorOutput(
             controlled.probe_wrench_measured, builder, step
         ),
-        "arm_contact": LogVectorOutput(
-            controlled.arm_contact.GetOutputPort("arm_contact"), builder, step
-        ),
+        **{
+            name: LogVectorOutput(
+                getattr(controlled, name).GetOutputPort(name), builder, step
+            )
+            for name in ("arm_contact", "face_contact", "handle_contact")
+        },
     }
     for name, logger in loggers.items():
         logger.set_name(f"log_{name}")
@@ -789,6 +812,10 @@ def add_mcap_recorder(builder, handles: NavigationDiagram, log, setup, scenario)
         (
             handles.controlled.probe_wrench.GetOutputPort("probe_wrench_measured"),
             "probe_wrench",
+        ),
+        (
+            handles.controlled.handle_contact.GetOutputPort("handle_contact"),
+            "handle_contact",
         ),
         (handles.controller.GetOutputPort("controller_status"), "controller_status"),
         (handles.observer.GetOutputPort("observation"), "observation"),

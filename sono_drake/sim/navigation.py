@@ -285,10 +285,12 @@ class NavigationTraces:
     times: np.ndarray
     status: np.ndarray  # controller_status
     torque: np.ndarray
-    wrench: np.ndarray  # true probe wrench, W, about P
+    wrench: np.ndarray  # true probe wrench (face and handle), W, about P
     wrench_measured: np.ndarray
     state: np.ndarray  # (N, 14)
-    arm_contact: np.ndarray
+    arm_contact: np.ndarray  # contact counts, as sim.run.Traces
+    face_contact: np.ndarray
+    handle_contact: np.ndarray
     planner: np.ndarray  # (N, 4) PLANNER_STATUS_FIELDS
     simulated_s: float
     wall_s: float
@@ -376,6 +378,8 @@ def simulate_navigation(
         wrench_measured=contact["wrench_measured"],
         state=logs["state"].data().T.copy(),
         arm_contact=contact["arm_contact"][:, 0],
+        face_contact=contact["face_contact"][:, 0],
+        handle_contact=contact["handle_contact"][:, 0],
         planner=logs["planner"].data().T.copy(),
         simulated_s=float(t),
         wall_s=float(wall),
@@ -471,7 +475,7 @@ def summarize_navigation(traces: NavigationTraces, handles, setup, scenario) -> 
         final_region_error_mm,
     )
     from sono_drake.sim.diagram import expected_twist
-    from sono_drake.sim.run import true_normal_force
+    from sono_drake.sim.run import handle_fraction, true_normal_force
     from sono_drake.sim.systems.world_model_planner import MODE_ORDER
 
     planner = handles.planner
@@ -571,6 +575,8 @@ def summarize_navigation(traces: NavigationTraces, handles, setup, scenario) -> 
                 else None
             ),
             "max_n": float(force.max()) if len(force) else None,
+            # Of the scanning time: the probe's handle touched the phantom too.
+            "handle_contact_fraction": handle_fraction(traces.handle_contact, scanning),
         },
         "planner": {
             "latency_s": scenario.navigation.latency_s,

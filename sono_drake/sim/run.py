@@ -17,9 +17,11 @@
    (sono_drake.atomic), so a run that fails leaves no summary.json (the marker of a
    complete run).
 
-Force figures in the summary are of the true contact force on the probe face (the
-ideal wrench along z_P); ``force.sensor_slide_n`` is what the controller's F/T
-sensor reported, noise and bias included.
+Force figures in the summary are of the true contact force on the probe (face and
+handle: the ideal wrench along z_P); ``force.sensor_slide_n`` is what the
+controller's F/T sensor reported, noise and bias included, and
+``force.handle_contact_fraction`` the part of the contact time in which the handle
+touched the phantom too.
 """
 
 from __future__ import annotations
@@ -65,12 +67,17 @@ class Traces:
     times: np.ndarray  # (N,) s
     status: np.ndarray  # (N, len(STATUS_FIELDS))
     torque: np.ndarray  # (N, 7) N m
-    # (N, 6) [torque N m; force N] the environment exerts on the probe face, about
-    # P, in W: the true (ideal) wrench, and what the F/T sensor reports.
+    # (N, 6) [torque N m; force N] the environment exerts on the probe (face and
+    # handle), about P, in W: the true (ideal) wrench, and what the F/T sensor
+    # reports.
     wrench: np.ndarray
     wrench_measured: np.ndarray
     state: np.ndarray  # (N, 14) q rad, v rad/s
-    arm_contact: np.ndarray  # (N,) contacts of wrist links / holder with the phantom
+    # (N,) contacts with the phantom of the wrist links / holder, of the probe's
+    # face and of its handle.
+    arm_contact: np.ndarray
+    face_contact: np.ndarray
+    handle_contact: np.ndarray
     simulated_s: float
     wall_s: float
 
@@ -144,6 +151,8 @@ def simulate(
         wrench_measured=signals["wrench_measured"],
         state=signals["state"],
         arm_contact=signals["arm_contact"][:, 0].copy(),
+        face_contact=signals["face_contact"][:, 0].copy(),
+        handle_contact=signals["handle_contact"][:, 0].copy(),
         simulated_s=float(duration),
         wall_s=float(wall),
     )
@@ -242,6 +251,14 @@ def true_normal_force(traces: Traces, scan: ScanDiagram) -> np.ndarray:
     return force
 
 
+def handle_fraction(handle_contact: np.ndarray, during: np.ndarray) -> float | None:
+    """The fraction of the samples ``during`` (a mask) in which the probe's handle
+    touched the phantom; None when there are none."""
+    if not during.any():
+        return None
+    return float(np.mean(handle_contact[during] > 0))
+
+
 def summarize(traces: Traces, scan: ScanDiagram, scenario: Scenario) -> dict:
     """The run's summary.json content (see module docstring)."""
     t = traces.times
@@ -281,6 +298,9 @@ def summarize(traces: Traces, scan: ScanDiagram, scenario: Scenario) -> dict:
                 else None
             ),
             "in_contact_n": _stats(force[in_contact]),
+            "handle_contact_fraction": handle_fraction(
+                traces.handle_contact, in_contact
+            ),
             # The controller's F/T reading while sliding (noise, bias, filter).
             "sensor_slide_n": _stats(sensed[slide]),
             "max_n": float(force.max()) if len(force) else None,
@@ -346,6 +366,8 @@ TRACE_COLUMNS: tuple[str, ...] = (
     "indentation_mm",
     "safety_flags",
     "arm_contact",
+    "face_contact",
+    "handle_contact",
     *(f"q{j}_rad" for j in range(1, 8)),
     *(f"torque{j}_nm" for j in range(1, 8)),
 )
@@ -366,6 +388,8 @@ def write_traces_csv(traces: Traces, force: np.ndarray, path: Path) -> Path:
             1e3 * status("indentation"),
             status("safety_flags"),
             traces.arm_contact,
+            traces.face_contact,
+            traces.handle_contact,
             traces.state[:, :7],
             traces.torque,
         ]

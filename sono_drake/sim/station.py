@@ -19,7 +19,8 @@ mesh; the observer slices the same LabelVolume with the same X_WB.
 
 Contact with the phantom (all hydroelastic, strict): the probe's curved face
 (sim/probe_face.py, generated from the sensing config's ConvexProbe) is the rigid
-contact geometry that scans; the wrist links 5-7 and the probe holder are rigid
+contact geometry that scans, and the probe's handle behind it is rigid too (the
+probe wrench reads both); the wrist links 5-7 and the probe holder are rigid
 hydroelastic too, so they push on the phantom physically when they touch it and
 ``Station.arm_contact_geometries`` lets a monitor raise ARM_CONTACT
 (docs/station.md).  Links 0-4 are filtered against the phantom (the workspace guard
@@ -77,6 +78,9 @@ TABLE_THICKNESS = 0.05
 # links and the probe holder, by (model instance name, body name, geometry name).
 ARM_CONTACT_BODIES = ("iiwa_link_5", "iiwa_link_6", "iiwa_link_7")
 HOLDER_GEOMETRY = "holder"
+# The probe's handle (between face and holder): it collides like the face, and the
+# probe's wrench sensor reads both (docs/station.md).
+HANDLE_GEOMETRY = "handle"
 # Colour of the phantom's skin visual (the .obj Meshcat draws).
 PHANTOM_VISUAL_RGBA = (0.93, 0.76, 0.65, 1.0)
 
@@ -96,9 +100,10 @@ class Station:
     volume: LabelVolume
     phantom_mesh: PhantomMesh
     surface: PhantomSurface
-    # The probe face (the only geometry a probe wrench sensor reads) and the
-    # geometries whose contact with the phantom is an ARM_CONTACT event.
+    # The probe's face and handle (the geometries the probe wrench sensor reads)
+    # and the geometries whose contact with the phantom is an ARM_CONTACT event.
     probe_face_geometry: GeometryId
+    probe_handle_geometry: GeometryId
     arm_contact_geometries: list[GeometryId]
     # The transducer geometry the face mesh was generated from.
     probe_geometry: ConvexProbe
@@ -238,6 +243,7 @@ def build_station(
     iiwa, probe = add_robot_and_probe(plant)
     probe_geometry = ConvexProbe()
     face = _add_probe_face(plant, probe, probe_geometry, scenario, cache_dir)
+    handle = _add_probe_handle(plant, scene_graph, probe, scenario)
 
     phantom = plant.AddModelInstance("phantom")
     body = plant.AddRigidBody(
@@ -281,6 +287,7 @@ def build_station(
         phantom_mesh=mesh,
         surface=surface,
         probe_face_geometry=face,
+        probe_handle_geometry=handle,
         arm_contact_geometries=arm_contact,
         probe_geometry=probe_geometry,
     )
@@ -305,6 +312,32 @@ def _add_probe_face(
         body, X_BodyP, shape, "face_visual", np.array([0.1, 0.3, 0.8, 1.0])
     )
     return plant.RegisterCollisionGeometry(body, X_BodyP, shape, "face", props)
+
+
+def _add_probe_handle(plant, scene_graph, probe, scenario: Scenario) -> GeometryId:
+    """Register the handle's collision: the shape and pose of the probe model's
+    visual "handle", rigid hydroelastic, with the face's (the gel's) friction."""
+    inspector = scene_graph.model_inspector()
+    body = plant.GetBodyByName("probe", probe)
+    visuals = [
+        g
+        for g in plant.GetVisualGeometriesForBody(body)
+        if inspector.GetName(g).endswith(HANDLE_GEOMETRY)
+    ]
+    if len(visuals) != 1:
+        raise RuntimeError(f"the probe model needs one visual '{HANDLE_GEOMETRY}'")
+    props = ProximityProperties()
+    AddRigidHydroelasticProperties(properties=props)
+    friction = CoulombFriction(scenario.phantom.friction, scenario.phantom.friction)
+    AddContactMaterial(friction=friction, properties=props)
+    (visual,) = visuals
+    return plant.RegisterCollisionGeometry(
+        body,
+        inspector.GetPoseInFrame(visual),
+        inspector.GetShape(visual),
+        HANDLE_GEOMETRY,
+        props,
+    )
 
 
 def _add_table(plant, X_WB: RigidTransform, vertices_B: np.ndarray, config) -> None:

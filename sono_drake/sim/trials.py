@@ -326,6 +326,11 @@ def summarize_trials(rows: list[dict]) -> dict:
     zone = [
         r["soft_zone_fraction"] for r in done if r.get("soft_zone_fraction") is not None
     ]
+    handle = [
+        r["handle_contact_fraction"]
+        for r in done
+        if r.get("handle_contact_fraction") is not None
+    ]
     return {
         "trials": len(rows),
         # Trials that could not be posed on their patient (not in the rate).
@@ -361,6 +366,10 @@ def summarize_trials(rows: list[dict]) -> dict:
         # run, mean over the trials, and how many trials had any.
         "soft_zone_percent_mean": 100 * float(np.mean(zone)) if zone else None,
         "soft_zone_trials": sum(1 for z in zone if z > 0) if zone else None,
+        # Scanning time with the probe's handle touching the phantom too: % of each
+        # run, mean over the trials, and how many trials had any.
+        "handle_contact_percent_mean": 100 * float(np.mean(handle)) if handle else None,
+        "handle_contact_trials": sum(1 for h in handle if h > 0) if handle else None,
         "planner_latency_ms_median": float(np.median(latency)) if latency else None,
         "planner_latency_ms_max": float(np.max(latency_max)) if latency_max else None,
         "safety_stops": sum(1 for r in done if r["safety_stop"]),
@@ -406,6 +415,8 @@ def trial_row(spec: TrialSpec, result) -> dict:
         force_mean_n=force["scanning_mean_n"],
         force_max_n=force["scanning_max_n"],
         in_band_fraction=force["in_band_fraction"],
+        # None in a trial folder from before the handle collided.
+        handle_contact_fraction=force.get("handle_contact_fraction"),
         compute_ms_median=planner["compute_ms_median"],
         compute_ms_max=planner["compute_ms_max"],
         safety_stop=bool(result["safety"]["safety_stop"]),
@@ -530,9 +541,9 @@ def trials_markdown(result: dict) -> str:
         "| group | successes | rate % | actions (successes) | final error mm "
         "(successes) | final error mm (all trials: the paper's reading, 30.8) | "
         "force mean / max N | in band % mean (min) | joint soft zone "
-        "% mean (trials) | planner ms median / max | safety stops | RTF (excl. "
-        "planner) |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "% mean (trials) | handle touching % mean (trials) | planner ms median / "
+        "max | safety stops | RTF (excl. planner) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for name, s in result["summary"].items():
         run = s["trials"] - s.get("not_run", 0)
@@ -546,6 +557,8 @@ def trials_markdown(result: dict) -> str:
             f"{_cell(s['in_band_percent_mean'])} ({_cell(s['in_band_percent_min'])}) | "
             f"{_cell(s.get('soft_zone_percent_mean'))} "
             f"({_cell(s.get('soft_zone_trials'), 'd')}) | "
+            f"{_cell(s.get('handle_contact_percent_mean'))} "
+            f"({_cell(s.get('handle_contact_trials'), 'd')}) | "
             f"{_cell(s['planner_latency_ms_median'], '.0f')} / "
             f"{_cell(s['planner_latency_ms_max'], '.0f')} | {s['safety_stops']} | "
             f"{_cell(s['real_time_factor_median'], '.2f')} "
@@ -589,8 +602,9 @@ def trials_markdown(result: dict) -> str:
     lines += [
         "",
         "| trial | target | patient | start | outcome | actions | final error mm | "
-        "force max N | in band % | joint soft zone % (joints) | safety |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "force max N | in band % | handle touching % | joint soft zone % (joints) | "
+        "safety |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in result["trials"]:
         head = (
@@ -598,15 +612,17 @@ def trials_markdown(result: dict) -> str:
         )
         if r.get("failed") or r.get("not_run"):
             what = "NOT RUN" if r.get("not_run") else "FAILED"
-            lines.append(head + f"{what}: {r['reason']} | | | | | | |")
+            lines.append(head + f"{what}: {r['reason']} | | | | | | | |")
             continue
         band, zone = r["in_band_fraction"], r.get("soft_zone_fraction")
+        handle = r.get("handle_contact_fraction")
         zone_joints = ", ".join(map(str, r.get("soft_zone_joints") or [])) or "none"
         lines.append(
             head + f"{r['outcome']} | {r['actions']} | "
             f"{_cell(r['final_position_error_mm'])} | "
             f"{_cell(r['force_max_n'], '.2f')} | "
             f"{_cell(None if band is None else 100 * band)} | "
+            f"{_cell(None if handle is None else 100 * handle)} | "
             + ("n/a" if zone is None else f"{100 * zone:.1f} ({zone_joints})")
             + f" | {', '.join(r['safety_events']) or 'none'} |"
         )

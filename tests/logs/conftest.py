@@ -33,6 +33,7 @@ WRENCH = {
     "force_band_n": [5.0, 7.0],
     "tracking_error_mm": 1.25,
     "coupled": True,
+    "handle_contact": False,
     "patch_offset_mm": 3.5,
 }
 METADATA = {"scenario": {"name": "scan", "seed": "7"}, "sensing": {"probe": "c5"}}

@@ -1,5 +1,6 @@
 """Arm-contact safety: the wrist_contact scenario lays the probe down until its
-holder meets the skin; ARM_CONTACT must fire and the arm retract clear."""
+holder meets the skin (its handle first); ARM_CONTACT must fire and the arm
+retract clear."""
 
 from __future__ import annotations
 
@@ -25,9 +26,23 @@ def test_the_holder_touches_the_phantom_before_the_face(wrist_run):
     _, _, traces = wrist_run
     touching = np.flatnonzero(traces.arm_contact > 0)
     assert len(touching) > 0
-    # The face never pressed on the skin: this is the holder's contact.
-    first = touching[0]
-    assert np.all(np.abs(traces.wrench[: first + 1, 3:]) < 1e-9)
+    # The face never touched the skin: this is the holder's contact.
+    assert np.all(traces.face_contact == 0)
+
+
+def test_the_handle_meets_the_skin_first_and_its_force_is_sensed(wrist_run):
+    # Leaning 78 degrees in elevation, the handle's edge (14 mm out in elevation,
+    # 20 mm behind the face) is lower than the holder's (30 mm out, 100 mm behind):
+    # 20 cos 78 - 14 sin 78 = -9.5 mm against 100 cos 78 - 30 sin 78 = -8.5 mm.
+    _, _, traces = wrist_run
+    handle = np.flatnonzero(traces.handle_contact > 0)
+    arm = np.flatnonzero(traces.arm_contact > 0)
+    assert len(handle) > 0 and handle[0] <= arm[0]
+    force = np.linalg.norm(traces.wrench[:, 3:], axis=1)
+    # The probe's wrench is the handle's alone here: none without its contact,
+    # some with it (the phantom pushes back on the handle).
+    assert np.all(force[traces.handle_contact == 0] == 0.0)
+    assert np.all(force[handle] > 0.0)
 
 
 def test_arm_contact_raises_the_event_and_retracts(wrist_run):

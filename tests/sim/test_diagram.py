@@ -57,12 +57,53 @@ def test_station_exports_the_documented_ports(small_scan):
     assert {"contact_results", "body_poses", "query_object"} <= set(outputs)
 
 
+def test_the_probe_handle_collides_and_its_contact_is_probe_force(small_scan):
+    # The handle's collision is the probe model's handle box (40 x 28 x 80 mm,
+    # 20-100 mm behind P), rigid hydroelastic with the gel's friction; it is not
+    # an ARM_CONTACT geometry, and the probe wrench reads it with the face.
+    station = small_scan.station
+    plant, inspector = station.plant, station.scene_graph.model_inspector()
+    body = plant.GetBodyByName("probe", station.probe)
+    names = {inspector.GetName(g): g for g in plant.GetCollisionGeometriesForBody(body)}
+    assert sorted(name.split("::")[-1] for name in names) == [
+        "face",
+        "handle",
+        "holder",
+    ]
+    handle = station.probe_handle_geometry
+    assert handle in names.values() and handle not in station.arm_contact_geometries
+    box = inspector.GetShape(handle)
+    assert (box.width(), box.depth(), box.height()) == pytest.approx(
+        (0.040, 0.028, 0.080)
+    )
+    X_BodyP = station.probe_frame.GetFixedPoseInBodyFrame()
+    p_P = X_BodyP.inverse().multiply(inspector.GetPoseInFrame(handle).translation())
+    assert p_P[2] + box.height() / 2 == pytest.approx(-0.020)
+    assert p_P[2] - box.height() / 2 == pytest.approx(-0.100)
+    props = inspector.GetProximityProperties(handle)
+    # Hydroelastic and rigid: a compliant one would carry a modulus.
+    assert props.HasProperty("hydroelastic", "compliance_type")
+    assert not props.HasProperty("hydroelastic", "hydroelastic_modulus")
+    friction = props.GetProperty("material", "coulomb_friction")
+    assert friction.dynamic_friction() == pytest.approx(Scenario().phantom.friction)
+    assert small_scan.probe_wrench._probe_geometries == {
+        station.probe_face_geometry,
+        handle,
+    }
+
+
 def test_systems_are_named_and_wired(small_scan):
     diagram = small_scan.diagram
     names = {system.get_name() for system in diagram.GetSystems()}
-    assert {"station", "scan_path", "controller", "probe_wrench", "arm_contact"} <= (
-        names
-    )
+    assert {
+        "station",
+        "scan_path",
+        "controller",
+        "probe_wrench",
+        "arm_contact",
+        "face_contact",
+        "handle_contact",
+    } <= names
     # An ideal F/T sensor adds no sensor model.
     assert not {"ft_sensor", "ft_noise"} & names
     assert (

@@ -82,7 +82,9 @@ def test_a_tiny_trial_run_writes_tables_and_resumes(tmp_path, phantom_cache):
         assert r["d0_mm"] > 0 and 0 <= r["path_mm"] <= 5.0 * r["actions"] + 5.0
         assert 0 < r["nearest_view_mm"] <= r["start_position_error_mm"] + 1.0
         assert 0.0 <= r["soft_zone_fraction"] <= 1.0
+        assert 0.0 <= r["handle_contact_fraction"] <= 1.0
     assert "joint soft zone % mean (trials)" in table
+    assert "handle touching % mean (trials)" in table
     assert "| overall |" in table.split("Paths (successes")[1]
     overall = result["summary"]["overall"]["branch_ends"]
     assert sum(overall.values()) == 8 * sum(r["plans"] for r in rows)
@@ -286,6 +288,32 @@ def test_the_trials_table_shows_each_trials_soft_zone_time():
     assert next(x for x in lines if x.startswith("| 1 |")).endswith("| n/a | none |")
     overall = next(x for x in lines if x.startswith("| overall |"))
     assert "| 25.0 (1) |" in overall
+
+
+def test_the_trials_table_shows_the_handles_contact_time():
+    # Per trial its share of the scanning time; per group the mean over the
+    # trials that measured it (a reused folder from before the handle collided
+    # has none) and how many trials had any.
+    from sono_drake.sim.trials import summarize_trials, trials_markdown
+
+    head = dict(target="gallbladder", patient="patient_004", start_index=0)
+    extra = dict(outcome="goal_reached", safety_events=[], branch_ends={})
+    rows = [
+        dict(_row(True, 1.0, 1.0), **head, **extra, index=i, handle_contact_fraction=f)
+        for i, f in enumerate((0.1, 0.0, 0.5))
+    ] + [dict(_row(True, 1.0, 1.0), **head, **extra, index=3)]
+    summary = summarize_trials(rows)
+    assert summary["handle_contact_percent_mean"] == pytest.approx(20.0)
+    assert summary["handle_contact_trials"] == 2
+    assert summarize_trials(rows[3:])["handle_contact_percent_mean"] is None
+    table = trials_markdown({"summary": {"overall": summary}, "trials": rows})
+    lines = table.splitlines()
+    cells = {i: next(x for x in lines if x.startswith(f"| {i} |")) for i in range(4)}
+    assert "| 100.0 | 10.0 | n/a | none |" in cells[0]
+    assert "| 100.0 | 0.0 | n/a | none |" in cells[1]
+    assert "| 100.0 | n/a | n/a | none |" in cells[3]
+    overall = next(x for x in lines if x.startswith("| overall |"))
+    assert "| 20.0 (2) |" in overall
 
 
 def test_tick_samples_are_the_last_trace_sample_at_or_before_each_tick():

@@ -31,7 +31,7 @@ class HybridForcePositionController(LeafSystem):
       probe_force_desired    [1]   desired normal force (N); optional, default
                                    config.force_target when unconnected
       arm_contact            [1]   > 0 while an arm link or the probe holder
-                                   touches the phantom (ArmContactMonitor):
+                                   touches the phantom (ContactMonitor):
                                    ARM_CONTACT, retract; optional
     Output ports:
       iiwa_torque_commanded  [7]   joint torques (N m), gravity compensation included

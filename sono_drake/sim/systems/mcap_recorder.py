@@ -30,7 +30,9 @@ class McapRecorder(LeafSystem):
       body_poses           abstract vector of RigidTransform (the plant's)
       iiwa_state           [14] q, v
       iiwa_torque          [7] commanded joint torques (N m)
-      probe_wrench         [6] true [torque; force] on the probe face, about P, in W
+      probe_wrench         [6] true [torque; force] on the probe (face and handle),
+                               about P, in W
+      handle_contact       [1] > 0 while the probe's handle touches the phantom
       controller_status    [len(STATUS_FIELDS)]
       observation          abstract Observation (AnatomyGraphObserver)
       planner_state        abstract LoopState (WorldModelPlanner)
@@ -93,6 +95,7 @@ class McapRecorder(LeafSystem):
         self._state = self.DeclareVectorInputPort("iiwa_state", BasicVector(14))
         self._torque = self.DeclareVectorInputPort("iiwa_torque", BasicVector(7))
         self._wrench = self.DeclareVectorInputPort("probe_wrench", BasicVector(6))
+        self._handle = self.DeclareVectorInputPort("handle_contact", BasicVector(1))
         self._status = self.DeclareVectorInputPort(
             "controller_status", BasicVector(len(STATUS_FIELDS))
         )
@@ -170,6 +173,7 @@ class McapRecorder(LeafSystem):
                 "tracking_error_mm": 1e3
                 * float(status[STATUS_INDEX["tangential_error"]]),
                 "coupled": bool(observation.coupled),
+                "handle_contact": bool(self._handle.Eval(context)[0] > 0),
                 "patch_offset_mm": (
                     1e3 * observation.patch_offset_m
                     if np.isfinite(observation.patch_offset_m)

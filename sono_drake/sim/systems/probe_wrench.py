@@ -41,7 +41,8 @@ class ProbeWrenchSensor(LeafSystem):
     ):
         super().__init__()
         self._probe_body_index = probe_body.index()
-        # The sensed geometries (the transducer face); default: all of the body's.
+        # The sensed geometries (the diagram: face and handle); default: all of
+        # the body's.
         if geometries is None:
             geometries = plant.GetCollisionGeometriesForBody(probe_body)
         self._probe_geometries = set(geometries)

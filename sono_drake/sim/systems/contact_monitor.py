@@ -1,4 +1,5 @@
-"""ArmContactMonitor: does any arm link or the probe holder touch the phantom?"""
+"""ContactMonitor: does a group of geometries (the wrist links and the probe
+holder, the probe's face, its handle) touch the phantom?"""
 
 from __future__ import annotations
 
@@ -10,36 +11,38 @@ from pydrake.multibody.plant import ContactResults
 from pydrake.systems.framework import BasicVector, LeafSystem
 
 
-class ArmContactMonitor(LeafSystem):
-    """Counts the contacts of the watched geometries (wrist links, probe holder).
+class ContactMonitor(LeafSystem):
+    """Counts the contacts of the watched geometries.
 
     Input ports:
       contact_results  abstract ContactResults (the plant's contact_results port)
     Output ports:
-      arm_contact      [1]  number of hydroelastic contact surfaces (or point
-                            pairs) that involve a watched geometry; > 0 is an
-                            ARM_CONTACT event for the controller
+      <output_name>    [1]  number of hydroelastic contact surfaces (or point
+                            pairs) that involve a watched geometry.  The diagram
+                            has three: ``arm_contact`` (wrist links, holder; > 0 is
+                            an ARM_CONTACT event for the controller),
+                            ``face_contact`` and ``handle_contact``
 
     The output is a direct function of the contact results of the current plant
     state; the controller reads it at every control period (docs/station.md).
     """
 
-    def __init__(self, geometries: Iterable[GeometryId]):
+    def __init__(self, geometries: Iterable[GeometryId], output_name: str):
         super().__init__()
         self._watched = set(geometries)
         if not self._watched:
-            raise ValueError("ArmContactMonitor needs at least one geometry")
+            raise ValueError("ContactMonitor needs at least one geometry")
         self._contact_port = self.DeclareAbstractInputPort(
             "contact_results", AbstractValue.Make(ContactResults())
         )
         self.DeclareVectorOutputPort(
-            "arm_contact",
+            output_name,
             BasicVector(1),
-            self._calc_arm_contact,
+            self._calc_count,
             prerequisites_of_calc={self._contact_port.ticket()},
         )
 
-    def _calc_arm_contact(self, context, output) -> None:
+    def _calc_count(self, context, output) -> None:
         results: ContactResults = self._contact_port.Eval(context)
         watched = self._watched
         count = 0
