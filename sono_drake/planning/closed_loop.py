@@ -41,7 +41,8 @@ One tick every ``period`` seconds of simulated time:
    it is released when it is due), and sooner when the followed plan has fewer
    steps left than that (a plan shorter than h, a hold plan with none: it is
    released as the last one is done, instead of leaving the probe idle); ticks
-   spent waiting for the first plan do not count as idle;
+   spent waiting for a plan that will move the probe (the first one, or one with
+   steps left) do not count as idle;
    with plan persistence (``PlannerConfig.persist_actions``) a released plan
    replaces the goal plan being followed only as ``keeps_followed_plan`` allows
    (``TickRecord.kept`` marks the plans set aside).
@@ -580,9 +581,10 @@ class ClosedLoopPlanner:
         if failures >= s.max_planner_failures:
             return no_goal()
         step = self._next_step(active, state.actions)
-        if step is None and pending is not None and active is None:
-            # Waiting for the first plan (or the first after a local search):
-            # its latency, not idleness.
+        if step is None and self._will_move(pending, active, state.actions):
+            # Waiting for a plan that will move the probe (the first plan, the
+            # first after a local search, or the next one when the followed plan
+            # ran out): its latency, not idleness.
             state = replace(
                 state, mode=PlannerMode.PLANNING, segment=self._hold_segment(state, t)
             )
@@ -741,6 +743,17 @@ class ClosedLoopPlanner:
             self.config.persist_fallback_actions,
         )
         return (active, True) if keep else (new, False)
+
+    @classmethod
+    def _will_move(
+        cls, pending: LoopPlan | None, active: LoopPlan | None, actions: int
+    ) -> bool:
+        """Whether the pending plan, once released, has a step to execute: the
+        first plan always counts (its wait is the latency), a later one when it
+        has steps left (a hold plan has none: waiting for it is idleness)."""
+        if pending is None:
+            return False
+        return active is None or cls._steps_left(pending, actions) > 0
 
     @staticmethod
     def _steps_left(active: LoopPlan, actions: int) -> int:

@@ -246,6 +246,23 @@ def test_waiting_for_the_first_plan_is_not_idleness():
     assert state.idle_ticks == 0
 
 
+@pytest.mark.parametrize(("latency", "states"), [(3.0, 2), (5.0, 8)])
+def test_waiting_for_a_later_plan_with_steps_is_not_idleness(latency, states):
+    """A long latency with plans shorter than it: once the followed plan ran out,
+    the wait for the next one counted as idle ticks, and the trial ended no_goal
+    after its first plan (2 and 8 actions) although every pending plan would move
+    the probe.  A plan whose steps the latency used up still counts as idle."""
+    loop = make_loop(ScriptedPlanner(states=states), latency=latency, max_idle_ticks=10)
+    state, idle = loop.initial_state(), []
+    for k in range(1, 81):
+        t = k * loop.settings.period
+        state, _ = loop.tick(state, t, inputs_at(state.segment.pose(t)[0, 3]))
+        idle.append(state.idle_ticks)
+    assert not state.terminal and state.mode != PlannerMode.NO_GOAL
+    assert state.actions > 3 * states
+    assert max(idle) < 10
+
+
 def test_every_mode_change_is_logged_with_the_mode_it_left():
     loop = make_loop(ScriptedPlanner(), settle_ticks=1)
     state, records = run_ticks(loop, 3)
