@@ -217,6 +217,8 @@ def test_the_foxglove_layout_names_logged_topics_and_fields():
         "/probe/wrench.normal_force_n",
         "/probe/wrench.force_desired_n",
         "/planner/status.mode",
+        "/probe/wrench.coupled",
+        "/probe/wrench.handle_contact",
     ]
     for path in paths:
         topic, field = path.split(".")
