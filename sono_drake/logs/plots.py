@@ -1,7 +1,8 @@
 """Traces of a run, drawn from its MCAP log alone.
 
 Four stacked panels against simulation time: the pressing force with its desired
-value and accepted band (/probe/wrench), the tangential tracking error
+value and accepted band, and grey where the probe's handle touched the phantom
+too (/probe/wrench), the tangential tracking error
 (/probe/wrench), the planner's compute time per tick (/planner/timing, at the
 tick's plan time) and the navigation mode (/planner/status, a step plot).  A
 panel whose topic has no messages says "no data".
@@ -32,6 +33,9 @@ class Traces:
     force_band_low_n: np.ndarray
     force_band_high_n: np.ndarray
     tracking_error_mm: np.ndarray
+    # 1 where the probe's handle touched the phantom, 0 where not, NaN in a log
+    # from before the field.
+    handle_contact: np.ndarray
     # /planner/timing: each tick's plan time and wall-clock compute time.
     plan_time_s: np.ndarray
     compute_ms: np.ndarray
@@ -62,6 +66,7 @@ def read_traces(path: str | Path) -> Traces:
         force_band_low_n=band[:, 0],
         force_band_high_n=band[:, 1],
         tracking_error_mm=_column(wrench, "tracking_error_mm"),
+        handle_contact=_column(wrench, "handle_contact"),
         plan_time_s=_column(timing, "plan_time_s"),
         compute_ms=_column(timing, "compute_ms"),
         status_t_s=np.array([t for t, _ in status], float),
@@ -114,6 +119,19 @@ def plot_traces(path_or_traces: str | Path | Traces, out_png: str | Path) -> Pat
             t, traces.force_desired_n, where="post", color="tab:green", label="desired"
         )
         force_ax.plot(t, traces.normal_force_n, color="tab:blue", label="measured")
+        touching = traces.handle_contact == 1.0
+        if touching.any():
+            force_ax.fill_between(
+                t,
+                0.0,
+                1.0,
+                where=touching,
+                step="post",
+                transform=force_ax.get_xaxis_transform(),
+                color="0.5",
+                alpha=0.25,
+                label="handle touching",
+            )
         force_ax.legend(loc="upper right", fontsize="small")
     else:
         _no_data(force_ax)

@@ -4,6 +4,9 @@ error line with exit code 2 for a file that is no log."""
 from __future__ import annotations
 
 import json
+from dataclasses import replace
+
+import numpy as np
 
 from sono_drake.cli import main
 from sono_drake.logs.mcap_io import McapLog
@@ -98,3 +101,25 @@ def test_traces_come_from_the_log_alone(every_method_log):
     assert list(traces.force_band_low_n) == [5.0] * 3
     assert list(traces.compute_ms) == [181.5]
     assert traces.mode == ("planning",)
+
+
+def test_the_handles_contact_is_read_and_drawn(tmp_path):
+    """True / false per /probe/wrench message as 1 / 0, NaN in a log from before
+    the field; the force panel shades the times the handle touched."""
+    from .conftest import WRENCH
+
+    path = tmp_path / "handle.mcap"
+    old = {k: v for k, v in WRENCH.items() if k != "handle_contact"}
+    with McapLog(path) as log:
+        for t, touching in ((0.0, False), (0.05, True), (0.1, True), (0.15, False)):
+            log.json("/probe/wrench", t, dict(WRENCH, handle_contact=touching))
+        log.json("/probe/wrench", 0.2, old)
+    traces = read_traces(path)
+    assert traces.handle_contact[:4].tolist() == [0.0, 1.0, 1.0, 0.0]
+    assert np.isnan(traces.handle_contact[4])
+    out = plot_traces(traces, tmp_path / "handle.png")
+    assert out.read_bytes().startswith(PNG_MAGIC)
+    # The same log with the handle never touching draws a different picture.
+    clear = replace(traces, handle_contact=np.zeros(5))
+    unshaded = plot_traces(clear, tmp_path / "clear.png")
+    assert unshaded.read_bytes() != out.read_bytes()
