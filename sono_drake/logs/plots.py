@@ -121,11 +121,15 @@ def plot_traces(path_or_traces: str | Path | Traces, out_png: str | Path) -> Pat
         force_ax.plot(t, traces.normal_force_n, color="tab:blue", label="measured")
         touching = traces.handle_contact == 1.0
         if touching.any():
+            # A sample holds until the next (step "post"): fill from a touching
+            # sample to the one after it.
+            shade = touching.copy()
+            shade[1:] |= touching[:-1]
             force_ax.fill_between(
                 t,
                 0.0,
                 1.0,
-                where=touching,
+                where=shade,
                 step="post",
                 transform=force_ax.get_xaxis_transform(),
                 color="0.5",

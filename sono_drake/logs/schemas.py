@@ -142,8 +142,8 @@ PROBE_WRENCH_SCHEMA = _object(
         },
         "handle_contact": {
             "type": "boolean",
-            "description": "the probe's handle touches the phantom too (its force "
-            "is in force_n)",
+            "description": "the probe's handle touches the phantom (its force is "
+            "in force_n)",
         },
         "patch_offset_mm": _number(
             "contact patch centroid's offset from the face centre in the face "

@@ -27,8 +27,9 @@ One tick every ``period`` seconds of simulated time:
    actions without a match -> NO_GOAL (hold; terminal).  The lowest observed
    d_goal so far and where it was seen are the planner's evidence
    (``PlannerConfig.evidence_tau_scale``).  A tick without acoustic contact adds
-   nothing and holds (the controller's force loop restores contact); it counts
-   as an idle tick.
+   nothing and holds (the controller's force loop restores contact, unless the
+   probe's handle carries the force while the face is off the skin: then the
+   idle ticks end the trial); it counts as an idle tick.
    The measured pose is first projected onto the skin constraint (the dataset's:
    face centre on the skin, beam within the tilt limit), since the probe origin
    sits a few mm inside the indented phantom.

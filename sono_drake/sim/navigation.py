@@ -264,12 +264,14 @@ def _sha256(path: Path) -> str:
 def default_duration(scenario) -> float:
     """Sim seconds that cover a trial: the approach, the ticks the budget needs
     and the hold.  Ticks without a move (waiting for contact or a plan) add no
-    action: a plan released ``latency`` after its inputs were read can cost up to
-    latency / planner_period waiting ticks per executed action (h = 1, nothing
-    persisted), so each action is given 1 + that many ticks, and at least 2."""
+    action.  A plan is released L = latency / planner_period ticks after its
+    inputs were read, and the actions executed meanwhile use up its steps: with
+    1-step plans at h = 1 the plan read as an action is executed comes with no
+    step left, and the one after it L ticks later, so an action can cost 2 L
+    ticks.  Each action is given that many, and at least 2."""
     nav = scenario.navigation
     approach = 6.0
-    ticks_per_action = max(2.0, 1.0 + round(nav.latency_s / nav.planner_period))
+    ticks_per_action = max(2.0, 2.0 * round(nav.latency_s / nav.planner_period))
     return (
         approach
         + ticks_per_action * (nav.budget + 4) * nav.planner_period

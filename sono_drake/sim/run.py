@@ -237,8 +237,8 @@ def safety_events(traces: Traces) -> list[dict]:
 
 
 def true_normal_force(traces: Traces, scan: ScanDiagram) -> np.ndarray:
-    """-(f_face . z_P) per sample from the true wrench, z_P by forward kinematics
-    of the logged joint angles (N)."""
+    """-(f . z_P) per sample from the true probe wrench (face and handle), z_P by
+    forward kinematics of the logged joint angles (N)."""
     plant = scan.controlled.controller_plant
     context = plant.CreateDefaultContext()
     frame_P = plant.GetFrameByName(PROBE_FRAME)

@@ -367,7 +367,8 @@ def _filter_arm_collisions(
     plant, scene_graph, iiwa, probe, phantom_body
 ) -> list[GeometryId]:
     """Filter robot self-contact and links 0-4 against the phantom; return the
-    geometries left to touch it besides the face (wrist links and holder)."""
+    geometries left to touch it besides the probe's face and handle (wrist links
+    and holder)."""
     inspector = scene_graph.model_inspector()
 
     def geometries(instance):

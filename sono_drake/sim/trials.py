@@ -13,8 +13,8 @@ closed loops.  ``run_trials(base, out_dir, trials, ...)``:
   from ``seed``: deterministic, and the same starts for every target.
 - Each trial is ``sim.navigation.run_navigation`` in ``out_dir/trial_XXX_<target>/``
   (summary.json, log.mcap, traces.png, scenario.yaml); a trial folder whose
-  summary.json records the same trial spec, base scenario and checkpoint
-  (``trial_key``) is reused (resumable); any other is run again.  The trials'
+  summary.json records the same trial spec, base scenario, checkpoint and results
+  version (``trial_key``) is reused (resumable); any other is run again.  The trials'
   ``seed`` seeds their start poses and is each trial's ``random_seed`` (sensor
   noise, the planner's candidates) in place of the base scenario's.  Trials run in a
   local process pool or on Ray (``sono_drake.parallel``).  A trial that cannot
@@ -150,10 +150,18 @@ def checkpoint_identity(folder) -> str:
     return digest.hexdigest()
 
 
+# The version of what a trial's outcome depends on in the code (the station, the
+# controller, the loop): part of ``trial_key``, so that a folder from before a
+# change that alters outcomes is run again rather than reused.  Bump it with
+# such a change.  2026-12-25: the probe's handle collides, and the wait for a
+# pending plan with steps is no longer idleness.
+TRIAL_RESULTS_VERSION = "2026-12-25"
+
+
 def trial_key(task) -> str:
     """What a trial's result depends on besides its spec: the base scenario (as
-    YAML) and the checkpoint's identity."""
-    text = f"{task.base_yaml}\n{task.checkpoint_id}"
+    YAML), the checkpoint's identity and ``TRIAL_RESULTS_VERSION``."""
+    text = f"{task.base_yaml}\n{task.checkpoint_id}\n{TRIAL_RESULTS_VERSION}"
     return hashlib.sha256(text.encode()).hexdigest()
 
 

@@ -78,5 +78,5 @@ def test_the_retraction_backs_off_along_the_probe_axis_and_clears(wrist_run):
     backed_off = -(X_end.translation() - X_start.translation()) @ z_P
     safety = scenario.controller.safety
     assert backed_off >= safety.retract_distance - 0.002
-    # Clear of the phantom at the end.
-    assert traces.arm_contact[-1] == 0
+    # Clear of the phantom at the end, the handle too.
+    assert traces.arm_contact[-1] == 0 and traces.handle_contact[-1] == 0

@@ -576,12 +576,13 @@ def test_an_aborted_run_leaves_a_readable_log(tmp_path, phantom_cache, monkeypat
 
 @pytest.mark.parametrize(
     "latency, ticks_per_action",
-    [(-1.0, 2), (0.0, 2), (0.5, 2), (1.0, 3), (2.0, 5)],
+    [(-1.0, 2), (0.0, 2), (0.5, 2), (1.0, 4), (2.0, 8)],
 )
 def test_the_default_duration_gives_every_action_its_latency(latency, ticks_per_action):
-    # A plan waits latency / period ticks after its inputs; at h = 1 that can
-    # come on top of every executed action's own tick (2.0 s at 0.5 s periods:
-    # 4 waiting ticks + 1).  Budget 150 (+ 4 spare), 6 s approach, 1 s hold.
+    # A plan waits L = latency / period ticks after its inputs; with 1-step plans
+    # at h = 1 the plan read while an action executes has no step left at its
+    # release, and the next one comes L ticks later: 2 L ticks per action (2.0 s
+    # at 0.5 s periods: 8).  Budget 150 (+ 4 spare), 6 s approach, 1 s hold.
     from sono_drake.sim.navigation import default_duration
 
     scenario = load_scenario(

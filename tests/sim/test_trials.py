@@ -126,7 +126,7 @@ def test_trial_tasks_travel_to_worker_processes():
 
 
 def test_a_trial_folder_is_reused_only_for_the_same_scenario_and_checkpoint(
-    tmp_path,
+    tmp_path, monkeypatch
 ):
     """A finished trial used to be reused after the base scenario changed (a
     larger budget, another imaginer): its old summary passed for the new run's."""
@@ -154,6 +154,14 @@ def test_a_trial_folder_is_reused_only_for_the_same_scenario_and_checkpoint(
     )
     assert reusable_trial(replace(task, checkpoint_id="b")) is None
     assert reusable_trial(replace(task, spec=replace(spec, start_index=1))) is None
+    # A folder from before a change to what outcomes depend on (the results
+    # version: the handle's collision, the idle rule) is run again.
+    import sono_drake.sim.trials as trials
+
+    with monkeypatch.context() as patch:
+        patch.setattr(trials, "TRIAL_RESULTS_VERSION", "before")
+        assert reusable_trial(task) is None
+    assert reusable_trial(task) == summary
     # A folder written before the key was recorded is run again.
     del summary["trial_key"]
     (folder / "summary.json").write_text(json.dumps(summary))
