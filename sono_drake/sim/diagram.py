@@ -74,6 +74,10 @@ from sono_drake.sim.systems.probe_pose_source import ProbePoseSource
 from sono_drake.sim.systems.probe_wrench import ProbeWrenchSensor
 from sono_drake.sim.systems.world_model_planner import WorldModelPlanner
 
+# The contact monitors (ContactMonitor), each named after its one output port and
+# held by ControlledStation under that name: arm links + holder, face, handle.
+CONTACT_COUNTS = ("arm_contact", "face_contact", "handle_contact")
+
 
 @dataclass
 class ControlledStation:
@@ -212,13 +216,14 @@ def build_controlled_station(
             geometries=[station.probe_face_geometry, station.probe_handle_geometry],
         ),
     )
+    watched = (
+        station.arm_contact_geometries,
+        [station.probe_face_geometry],
+        [station.probe_handle_geometry],
+    )
     monitors = {
         name: builder.AddNamedSystem(name, ContactMonitor(geometries, name))
-        for name, geometries in (
-            ("arm_contact", station.arm_contact_geometries),
-            ("face_contact", [station.probe_face_geometry]),
-            ("handle_contact", [station.probe_handle_geometry]),
-        )
+        for name, geometries in zip(CONTACT_COUNTS, watched, strict=True)
     }
     for system in (probe_wrench, *monitors.values()):
         builder.Connect(
@@ -294,13 +299,7 @@ def build_controlled_station(
 # time, and the next step solves it again; at a step's own time they share that
 # step's solve.  Between steps the plant state, and so each of these signals, is
 # constant.
-CONTACT_SIGNALS = (
-    "wrench",
-    "wrench_measured",
-    "arm_contact",
-    "face_contact",
-    "handle_contact",
-)
+CONTACT_SIGNALS = ("wrench", "wrench_measured", *CONTACT_COUNTS)
 
 
 class _ControlledDiagram:
@@ -423,7 +422,7 @@ def _add_station_loggers(
             name: LogVectorOutput(
                 getattr(controlled, name).GetOutputPort(name), builder, step
             )
-            for name in ("arm_contact", "face_contact", "handle_contact")
+            for name in CONTACT_COUNTS
         },
     }
     for name, logger in loggers.items():
