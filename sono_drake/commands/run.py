@@ -194,11 +194,20 @@ def _posture_lines(posture: dict | None) -> list[str]:
     ]
 
 
-def _handle_note(fraction: float | None) -> str:
-    """The printout's note when the probe's handle touched the phantom too."""
+def handle_note(force: dict, of: str) -> str:
+    """The printout's note when the probe's handle touched the phantom too ("" when
+    it did not), from a summary's ``force``; ``of`` names the time it is a share
+    of."""
+    fraction = force.get("handle_contact_fraction")
     if not fraction:
         return ""
-    return f"; the handle touched the skin too in {100 * fraction:.1f} % of it"
+    note = (
+        f"the probe's handle touched the phantom too in {100 * fraction:.1f} % of {of}"
+    )
+    share = force.get("handle_touching_normal_mean_n")
+    if share is not None:
+        note += f", carrying {share:.2f} N of the pressing force meanwhile"
+    return note
 
 
 def navigation_lines(summary: dict, out: Path) -> list[str]:
@@ -236,7 +245,7 @@ def navigation_lines(summary: dict, out: Path) -> list[str]:
         f"{number(force['scanning_max_n'], '.2f')} N; "
         f"{number(None if in_band is None else 100 * in_band, '.1f')} % of "
         f"scanning time in {force['band_n'][0]:g}..{force['band_n'][1]:g} N"
-        + _handle_note(force.get("handle_contact_fraction")),
+        + (f"; {note}" if (note := handle_note(force, "it")) else ""),
         f"planner wall latency median {number(planner['compute_ms_median'], '.0f')} "
         f"ms, max {number(planner['compute_ms_max'], '.0f')} ms "
         f"(simulated latency {planner['latency_s']:g} s)",
@@ -288,12 +297,8 @@ def _run_scan(args, scenario, out: Path) -> int:
             f"(mean {slide['mean']:.2f}), tangential error rms "
             f"{summary['tracking']['slide_tangential_error_rms_m'] * 1e3:.2f} mm"
         )
-    handle = force.get("handle_contact_fraction")
-    if handle:
-        lines.append(
-            f"the probe's handle touched the phantom in {100 * handle:.1f} % of the "
-            "contact time"
-        )
+    if note := handle_note(force, "the contact time"):
+        lines.append(note)
     firsts = {}
     for event in summary["safety"]["events"]:
         firsts.setdefault(event["event"], event["time_s"])

@@ -2,7 +2,8 @@
 
 Four stacked panels against simulation time: the pressing force with its desired
 value and accepted band, and grey where the probe's handle touched the phantom
-too (/probe/wrench), the tangential tracking error
+too, with the handle's share of the force (/probe/wrench), the tangential
+tracking error
 (/probe/wrench), the planner's compute time per tick (/planner/timing, at the
 tick's plan time) and the navigation mode (/planner/status, a step plot).  A
 panel whose topic has no messages says "no data".
@@ -36,6 +37,8 @@ class Traces:
     # 1 where the probe's handle touched the phantom, 0 where not, NaN in a log
     # from before the field.
     handle_contact: np.ndarray
+    # The handle's share of normal_force_n (NaN in a log from before the field).
+    handle_normal_force_n: np.ndarray
     # /planner/timing: each tick's plan time and wall-clock compute time.
     plan_time_s: np.ndarray
     compute_ms: np.ndarray
@@ -67,6 +70,7 @@ def read_traces(path: str | Path) -> Traces:
         force_band_high_n=band[:, 1],
         tracking_error_mm=_column(wrench, "tracking_error_mm"),
         handle_contact=_column(wrench, "handle_contact"),
+        handle_normal_force_n=_column(wrench, "handle_normal_force_n"),
         plan_time_s=_column(timing, "plan_time_s"),
         compute_ms=_column(timing, "compute_ms"),
         status_t_s=np.array([t for t, _ in status], float),
@@ -136,6 +140,14 @@ def plot_traces(path_or_traces: str | Path | Traces, out_png: str | Path) -> Pat
                 alpha=0.25,
                 label="handle touching",
             )
+            if np.isfinite(traces.handle_normal_force_n).any():
+                force_ax.plot(
+                    t,
+                    traces.handle_normal_force_n,
+                    color="0.3",
+                    lw=0.8,
+                    label="handle's share",
+                )
         force_ax.legend(loc="upper right", fontsize="small")
     else:
         _no_data(force_ax)

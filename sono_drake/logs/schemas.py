@@ -145,6 +145,10 @@ PROBE_WRENCH_SCHEMA = _object(
             "description": "the probe's handle touches the phantom (its force is "
             "in force_n)",
         },
+        "handle_force_n": _vector3(
+            "the handle's share of force_n (the face's is the rest), in P, N"
+        ),
+        "handle_normal_force_n": _number("the handle's share of normal_force_n, N"),
         "patch_offset_mm": _number(
             "contact patch centroid's offset from the face centre in the face "
             "plane, mm (absent without contact)"

@@ -7,6 +7,7 @@ every diagram shares, and leaves the controller's targets unconnected:
     station --contact_results, body_poses--> probe_wrench --probe_wrench--+
         [optional: --> ft_sensor (noise <- ft_noise RandomSource) -->]    |
                                          --probe_wrench_measured-------> controller
+    station --contact_results, body_poses--> handle_wrench (logged only)
     station --contact_results--> arm_contact --arm_contact-----------> controller
     station --contact_results--> face_contact, handle_contact (logged only)
     controller --iiwa_torque_commanded--> station
@@ -29,12 +30,13 @@ every diagram shares, and leaves the controller's targets unconnected:
 
     station --query_object--> visualizer (MeshcatVisualizer)
 
-Systems are added by name (station, controller, probe_wrench, arm_contact,
-face_contact, handle_contact, ft_sensor + ft_noise when the sensor is not ideal,
-scan_path); loggers record controller_status, iiwa_torque_commanded and
+Systems are added by name (station, controller, probe_wrench, handle_wrench,
+arm_contact, face_contact, handle_contact, ft_sensor + ft_noise when the sensor is
+not ideal, scan_path); loggers record controller_status, iiwa_torque_commanded and
 iiwa_state_measured every ``scenario.log_period``, and the signals computed from
-the contact results (the true probe wrench, the wrench the controller sees, the
-arm's, face's and handle's contact counts) every plant step (``CONTACT_SIGNALS``;
+the contact results (the true probe wrench, the handle's share of it, the wrench
+the controller sees, the arm's, face's and handle's contact counts) every plant
+step (``CONTACT_SIGNALS``;
 sim/run.py picks the samples at the log times: a logger between two plant steps
 would make the plant solve the contact problem once more).
 A navigation diagram also logs the planner's status vector.
@@ -86,6 +88,9 @@ class ControlledStation:
     station: Station
     controller: HybridForcePositionController
     probe_wrench: ProbeWrenchSensor
+    # The same sensor on the handle alone (logged): the handle's share of
+    # probe_wrench, which a flange F/T sensor cannot tell apart.
+    handle_wrench: ProbeWrenchSensor
     # Contact counts: arm links + holder (the controller's ARM_CONTACT input),
     # the probe's face and its handle (logged).
     arm_contact: ContactMonitor
@@ -216,6 +221,15 @@ def build_controlled_station(
             geometries=[station.probe_face_geometry, station.probe_handle_geometry],
         ),
     )
+    handle_wrench = builder.AddNamedSystem(
+        "handle_wrench",
+        ProbeWrenchSensor(
+            plant,
+            probe_body,
+            station.probe_frame,
+            geometries=[station.probe_handle_geometry],
+        ),
+    )
     watched = (
         station.arm_contact_geometries,
         [station.probe_face_geometry],
@@ -225,15 +239,16 @@ def build_controlled_station(
         name: builder.AddNamedSystem(name, ContactMonitor(geometries, name))
         for name, geometries in zip(CONTACT_COUNTS, watched, strict=True)
     }
-    for system in (probe_wrench, *monitors.values()):
+    for system in (probe_wrench, handle_wrench, *monitors.values()):
         builder.Connect(
             station.diagram.GetOutputPort("contact_results"),
             system.GetInputPort("contact_results"),
         )
-    builder.Connect(
-        station.diagram.GetOutputPort("body_poses"),
-        probe_wrench.GetInputPort("body_poses"),
-    )
+    for system in (probe_wrench, handle_wrench):
+        builder.Connect(
+            station.diagram.GetOutputPort("body_poses"),
+            system.GetInputPort("body_poses"),
+        )
 
     ft_sensor = None
     sensor_config = scenario.force_torque_sensor
@@ -266,6 +281,7 @@ def build_controlled_station(
         station=station,
         controller=controller,
         probe_wrench=probe_wrench,
+        handle_wrench=handle_wrench,
         arm_contact=monitors["arm_contact"],
         face_contact=monitors["face_contact"],
         handle_contact=monitors["handle_contact"],
@@ -299,7 +315,7 @@ def build_controlled_station(
 # time, and the next step solves it again; at a step's own time they share that
 # step's solve.  Between steps the plant state, and so each of these signals, is
 # constant.
-CONTACT_SIGNALS = ("wrench", "wrench_measured", *CONTACT_COUNTS)
+CONTACT_SIGNALS = ("wrench", "handle_wrench", "wrench_measured", *CONTACT_COUNTS)
 
 
 class _ControlledDiagram:
@@ -330,8 +346,8 @@ class ScanDiagram(_ControlledDiagram):
     # Start joint angles (rad): the probe hovering above the first skin point.
     q_initial: np.ndarray
     # Logged signals by name: status, torque, state (every log period) and the
-    # CONTACT_SIGNALS wrench, wrench_measured and the contact counts (every
-    # plant step).
+    # CONTACT_SIGNALS wrench, handle_wrench, wrench_measured and the contact
+    # counts (every plant step).
     loggers: dict[str, VectorLogSink] = field(default_factory=dict)
 
     @property
@@ -412,6 +428,11 @@ def _add_station_loggers(
         ),
         "wrench": LogVectorOutput(
             controlled.probe_wrench.GetOutputPort("probe_wrench_measured"),
+            builder,
+            step,
+        ),
+        "handle_wrench": LogVectorOutput(
+            controlled.handle_wrench.GetOutputPort("probe_wrench_measured"),
             builder,
             step,
         ),
@@ -811,6 +832,10 @@ def add_mcap_recorder(builder, handles: NavigationDiagram, log, setup, scenario)
         (
             handles.controlled.probe_wrench.GetOutputPort("probe_wrench_measured"),
             "probe_wrench",
+        ),
+        (
+            handles.controlled.handle_wrench.GetOutputPort("probe_wrench_measured"),
+            "handle_wrench",
         ),
         (
             handles.controlled.handle_contact.GetOutputPort("handle_contact"),

@@ -289,6 +289,7 @@ class NavigationTraces:
     torque: np.ndarray
     wrench: np.ndarray  # true probe wrench (face and handle), W, about P
     wrench_measured: np.ndarray
+    handle_wrench: np.ndarray  # the handle's share of wrench (as sim.run.Traces)
     state: np.ndarray  # (N, 14)
     arm_contact: np.ndarray  # contact counts, as sim.run.Traces
     face_contact: np.ndarray
@@ -378,6 +379,7 @@ def simulate_navigation(
         torque=logs["torque"].data().T.copy(),
         wrench=contact["wrench"],
         wrench_measured=contact["wrench_measured"],
+        handle_wrench=contact["handle_wrench"],
         state=logs["state"].data().T.copy(),
         arm_contact=contact["arm_contact"][:, 0],
         face_contact=contact["face_contact"][:, 0],
@@ -477,7 +479,11 @@ def summarize_navigation(traces: NavigationTraces, handles, setup, scenario) -> 
         final_region_error_mm,
     )
     from sono_drake.sim.diagram import expected_twist
-    from sono_drake.sim.run import handle_fraction, true_normal_force
+    from sono_drake.sim.run import (
+        handle_force_figures,
+        handle_fraction,
+        true_normal_force,
+    )
     from sono_drake.sim.systems.world_model_planner import MODE_ORDER
 
     planner = handles.planner
@@ -579,6 +585,9 @@ def summarize_navigation(traces: NavigationTraces, handles, setup, scenario) -> 
             "max_n": float(force.max()) if len(force) else None,
             # Of the scanning time: the probe's handle touched the phantom too.
             "handle_contact_fraction": handle_fraction(traces.handle_contact, scanning),
+            # Of the scanning time: the handle's mean share of the pressing
+            # force while it touched, and the largest force on it.
+            **handle_force_figures(traces, handles, scanning),
         },
         "planner": {
             "latency_s": scenario.navigation.latency_s,

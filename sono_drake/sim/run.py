@@ -19,9 +19,12 @@
 
 Force figures in the summary are of the true contact force on the probe (face and
 handle: the ideal wrench along z_P); ``force.sensor_slide_n`` is what the
-controller's F/T sensor reported, noise and bias included, and
+controller's F/T sensor reported, noise and bias included,
 ``force.handle_contact_fraction`` the part of the contact time in which the handle
-touched the phantom too.
+touched the phantom too, ``force.handle_touching_normal_mean_n`` the handle's mean
+share of the pressing force while it touched (the face's is the rest) and
+``force.handle_force_max_n`` the largest force on the handle (a second, ideal
+sensor on the handle alone: a flange F/T sensor cannot tell it from the face's).
 """
 
 from __future__ import annotations
@@ -72,6 +75,9 @@ class Traces:
     # reports.
     wrench: np.ndarray
     wrench_measured: np.ndarray
+    # (N, 6) the handle's share of ``wrench`` (a second ideal sensor on the
+    # handle alone; the face's share is the difference).
+    handle_wrench: np.ndarray
     state: np.ndarray  # (N, 14) q rad, v rad/s
     # (N,) contacts with the phantom of the wrist links / holder, of the probe's
     # face and of its handle.
@@ -149,6 +155,7 @@ def simulate(
         torque=signals["torque"],
         wrench=signals["wrench"],
         wrench_measured=signals["wrench_measured"],
+        handle_wrench=signals["handle_wrench"],
         state=signals["state"],
         arm_contact=signals["arm_contact"][:, 0].copy(),
         face_contact=signals["face_contact"][:, 0].copy(),
@@ -236,19 +243,43 @@ def safety_events(traces: Traces) -> list[dict]:
     return sorted(events, key=lambda e: e["time_s"])
 
 
-def true_normal_force(traces: Traces, scan: ScanDiagram) -> np.ndarray:
-    """-(f . z_P) per sample from the true probe wrench (face and handle), z_P by
-    forward kinematics of the logged joint angles (N)."""
+def true_normal_force(
+    traces: Traces, scan: ScanDiagram, wrench: np.ndarray | None = None
+) -> np.ndarray:
+    """-(f . z_P) per sample from the true probe wrench (face and handle; or the
+    given (N, 6) ``wrench``, e.g. ``traces.handle_wrench``), z_P by forward
+    kinematics of the logged joint angles (N)."""
     plant = scan.controlled.controller_plant
     context = plant.CreateDefaultContext()
     frame_P = plant.GetFrameByName(PROBE_FRAME)
     world = plant.world_frame()
+    wrenches = traces.wrench if wrench is None else wrench
     force = np.empty(len(traces.times))
-    for i, (state, wrench) in enumerate(zip(traces.state, traces.wrench, strict=True)):
+    for i, (state, w) in enumerate(zip(traces.state, wrenches, strict=True)):
+        if not w[3:].any():  # no contact: no kinematics needed
+            force[i] = 0.0
+            continue
         plant.SetPositions(context, state[:7])
         z_P = plant.CalcRelativeTransform(context, world, frame_P).rotation().col(2)
-        force[i] = -float(np.dot(wrench[3:], z_P))
+        force[i] = -float(np.dot(w[3:], z_P))
     return force
+
+
+def handle_force_figures(traces: Traces, scan: ScanDiagram, during: np.ndarray) -> dict:
+    """The handle's share of the probe's force over the samples ``during`` (a
+    mask): ``handle_touching_normal_mean_n``, its mean pressing force (along z_P,
+    as the total's) over those samples in which it touched (None: it never did),
+    and ``handle_force_max_n``, the largest magnitude of its force (None: no
+    samples)."""
+    touching = during & (traces.handle_contact > 0)
+    normal = true_normal_force(traces, scan, traces.handle_wrench)[touching]
+    magnitude = np.linalg.norm(traces.handle_wrench[during, 3:], axis=1)
+    return {
+        "handle_touching_normal_mean_n": (
+            float(normal.mean()) if len(normal) else None
+        ),
+        "handle_force_max_n": float(magnitude.max()) if len(magnitude) else None,
+    }
 
 
 def handle_fraction(handle_contact: np.ndarray, during: np.ndarray) -> float | None:
@@ -301,6 +332,7 @@ def summarize(traces: Traces, scan: ScanDiagram, scenario: Scenario) -> dict:
             "handle_contact_fraction": handle_fraction(
                 traces.handle_contact, in_contact
             ),
+            **handle_force_figures(traces, scan, in_contact),
             # The controller's F/T reading while sliding (noise, bias, filter).
             "sensor_slide_n": _stats(sensed[slide]),
             "max_n": float(force.max()) if len(force) else None,
@@ -368,14 +400,19 @@ TRACE_COLUMNS: tuple[str, ...] = (
     "arm_contact",
     "face_contact",
     "handle_contact",
+    "handle_normal_force_n",
     *(f"q{j}_rad" for j in range(1, 8)),
     *(f"torque{j}_nm" for j in range(1, 8)),
 )
 
 
-def write_traces_csv(traces: Traces, force: np.ndarray, path: Path) -> Path:
+def write_traces_csv(
+    traces: Traces, force: np.ndarray, handle_force: np.ndarray, path: Path
+) -> Path:
     """traces.csv: one row per logged sample (``TRACE_COLUMNS``); mode by name;
-    ``force`` is ``true_normal_force(traces, scan)``."""
+    ``force`` is ``true_normal_force(traces, scan)``, ``handle_force`` the
+    handle's share of it (``true_normal_force(traces, scan,
+    traces.handle_wrench)``)."""
     status = traces.column
     numeric = np.column_stack(
         [
@@ -390,6 +427,7 @@ def write_traces_csv(traces: Traces, force: np.ndarray, path: Path) -> Path:
             traces.arm_contact,
             traces.face_contact,
             traces.handle_contact,
+            handle_force,
             traces.state[:, :7],
             traces.torque,
         ]
@@ -404,10 +442,16 @@ def write_traces_csv(traces: Traces, force: np.ndarray, path: Path) -> Path:
 
 # ---- plot -----------------------------------------------------------------------
 def plot_traces(
-    traces: Traces, scan: ScanDiagram, scenario: Scenario, path: Path, force
+    traces: Traces,
+    scan: ScanDiagram,
+    scenario: Scenario,
+    path: Path,
+    force,
+    handle_force=None,
 ):
     """traces.png: normal force, tangential tracking error, joint torques vs time
-    (``force``: ``true_normal_force(traces, scan)``)."""
+    (``force``: ``true_normal_force(traces, scan)``; ``handle_force``, the
+    handle's share of it, drawn when the handle touched)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -418,6 +462,8 @@ def plot_traces(
     fig, axes = plt.subplots(3, 1, figsize=(9, 8), sharex=True, constrained_layout=True)
     ax = axes[0]
     ax.plot(t, force, lw=1, label="contact (true)")
+    if handle_force is not None and np.any(traces.handle_contact > 0):
+        ax.plot(t, handle_force, lw=0.8, color="0.35", label="handle's share")
     ax.plot(
         t, traces.column("normal_force_measured"), lw=0.6, alpha=0.6, label="sensor"
     )
@@ -538,9 +584,11 @@ def run_scenario(
     summary = summarize(traces, scan, scenario)
     summary = {"scenario_name": name, **summary}
     atomic_write_text(out_dir / "scenario.yaml", dump_scenario(scenario, name))
-    force = true_normal_force(traces, scan)  # once, for the CSV and the plot
-    write_traces_csv(traces, force, out_dir / "traces.csv")
-    plot_traces(traces, scan, scenario, out_dir / "traces.png", force)
+    # Once, for the CSV and the plot.
+    force = true_normal_force(traces, scan)
+    handle_force = true_normal_force(traces, scan, traces.handle_wrench)
+    write_traces_csv(traces, force, handle_force, out_dir / "traces.csv")
+    plot_traces(traces, scan, scenario, out_dir / "traces.png", force, handle_force)
     if replay:
         say("writing replay.html...")
         write_scan_replay(traces, scan, scenario, out_dir / "replay.html", cache_dir)

@@ -34,6 +34,8 @@ WRENCH = {
     "tracking_error_mm": 1.25,
     "coupled": True,
     "handle_contact": False,
+    "handle_force_n": [0.0, 0.0, 0.0],
+    "handle_normal_force_n": 0.0,
     "patch_offset_mm": 3.5,
 }
 METADATA = {"scenario": {"name": "scan", "seed": "7"}, "sensing": {"probe": "c5"}}

@@ -43,6 +43,32 @@ def test_the_handle_meets_the_skin_first_and_its_force_is_sensed(wrist_run):
     # some with it (the phantom pushes back on the handle).
     assert np.all(force[traces.handle_contact == 0] == 0.0)
     assert np.all(force[handle] > 0.0)
+    # The handle's own sensor reads all of it: the face never touched.
+    np.testing.assert_array_equal(traces.handle_wrench, traces.wrench)
+
+
+def test_the_handles_share_of_the_force_is_summarised(wrist_run):
+    from sono_drake.sim.run import handle_force_figures, true_normal_force
+
+    _, scan, traces = wrist_run
+    everything = np.ones(len(traces.times), bool)
+    figures = handle_force_figures(traces, scan, everything)
+    # The face never touched, so the handle's share is the probe's whole force:
+    # its mean over the touching samples, and the largest force of the run.
+    touching = traces.handle_contact > 0
+    total = true_normal_force(traces, scan)
+    assert figures["handle_touching_normal_mean_n"] == pytest.approx(
+        total[touching].mean()
+    )
+    largest = np.linalg.norm(traces.wrench[:, 3:], axis=1).max()
+    assert figures["handle_force_max_n"] == pytest.approx(largest)
+    assert largest > 0.0
+    # Over samples without the handle's contact: no mean, a zero largest force.
+    clear = handle_force_figures(traces, scan, ~touching)
+    assert clear == {"handle_touching_normal_mean_n": None, "handle_force_max_n": 0.0}
+    # Over no samples at all: nothing.
+    none = handle_force_figures(traces, scan, ~everything)
+    assert none == {"handle_touching_normal_mean_n": None, "handle_force_max_n": None}
 
 
 def test_arm_contact_raises_the_event_and_retracts(wrist_run):

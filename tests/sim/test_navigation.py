@@ -377,6 +377,70 @@ def test_the_log_draws_the_followed_plan_not_one_set_aside():
     assert [line["time_s"] for line in lines] == drawn_times
 
 
+def test_the_recorder_writes_the_handles_share_of_the_wrench_in_P():
+    """/probe/wrench gives the probe's and the handle's forces in P: with P
+    turned 90 degrees about x_W (y_P = z_W, z_P = -y_W), a force of (1, 2, 3) N
+    in W is (1, 3, -2) N in P, and its pressing component -f . z_P is 2 N."""
+    from types import SimpleNamespace
+
+    from pydrake.common.value import AbstractValue
+    from pydrake.math import RigidTransform, RollPitchYaw
+
+    from sono_drake.control.hybrid_force_position import STATUS_FIELDS
+    from sono_drake.graph.schema import DEFAULT_SCHEMA
+    from sono_drake.sim.systems.mcap_recorder import McapRecorder
+
+    class Log:
+        closed = False
+
+        def __init__(self):
+            self.wrench = []
+
+        def json(self, topic, t, data):
+            if topic == "/probe/wrench":
+                self.wrench.append(data)
+
+        def __getattr__(self, name):  # poses, transforms, joint states
+            return lambda *args, **kwargs: None
+
+    log = Log()
+    planner = SimpleNamespace(records={})
+    recorder = McapRecorder(
+        log, 0.05, RigidTransform(), 0, RigidTransform(), planner, DEFAULT_SCHEMA,
+        None, "gallbladder", 0.3, 6.0, 2.0,
+    )  # fmt: skip
+    context = recorder.CreateDefaultContext()
+    X_WP = RigidTransform(RollPitchYaw(np.pi / 2, 0.0, 0.0), [0.1, 0.2, 0.3])
+    total = np.array([0.0, 0.0, 0.0, 1.0, 2.0, 3.0])
+    handle = np.array([0.0, 0.0, 0.0, 0.5, 0.0, -1.0])
+    for name, value in (
+        ("iiwa_state", np.zeros(14)),
+        ("iiwa_torque", np.zeros(7)),
+        ("probe_wrench", total),
+        ("handle_wrench", handle),
+        ("handle_contact", [1.0]),
+        ("controller_status", np.zeros(len(STATUS_FIELDS))),
+    ):
+        recorder.GetInputPort(name).FixValue(context, value)
+    recorder.GetInputPort("body_poses").FixValue(context, [X_WP])
+    recorder.GetInputPort("probe_pose_desired").FixValue(context, X_WP)
+    observation = SimpleNamespace(frame=-1, coupled=True, patch_offset_m=np.nan)
+    recorder.GetInputPort("observation").FixValue(
+        context, AbstractValue.Make(observation)
+    )
+    recorder.GetInputPort("planner_state").FixValue(
+        context, AbstractValue.Make(SimpleNamespace(tick=0))
+    )
+    recorder._publish(context)
+    (message,) = log.wrench
+    assert message["force_n"] == pytest.approx([1.0, 3.0, -2.0])
+    assert message["normal_force_n"] == pytest.approx(2.0)
+    # The handle's (0.5, 0, -1) N in W is (0.5, -1, 0) in P: no pressing part.
+    assert message["handle_force_n"] == pytest.approx([0.5, -1.0, 0.0])
+    assert message["handle_normal_force_n"] == pytest.approx(0.0)
+    assert message["handle_contact"] is True
+
+
 def test_a_ticks_messages_are_stamped_at_the_tick(default_run):
     """/planner/timing and /planner/status carry the tick's time (plan_time_s),
     not the recorder's next publish after it (one imaging period later)."""

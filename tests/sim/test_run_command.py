@@ -284,3 +284,29 @@ def test_the_printed_outcome_gives_the_start_postures_twist_room():
         line.startswith("start posture")
         for line in navigation_lines(_summary(True), Path("o"))
     )
+
+
+def test_the_printed_force_line_gives_the_handles_time_and_share():
+    from sono_drake.commands.run import navigation_lines
+
+    def force_line(**force):
+        summary = _summary(True)
+        summary["force"].update(force)
+        return next(
+            line
+            for line in navigation_lines(summary, Path("o"))
+            if line.startswith("contact force")
+        )
+
+    # No note while the handle stays clear, or in a summary from before it.
+    assert force_line().endswith("% of scanning time in 4..8 N")
+    assert force_line(handle_contact_fraction=0.0).endswith("in 4..8 N")
+    touched = force_line(
+        handle_contact_fraction=0.033, handle_touching_normal_mean_n=0.4567
+    )
+    assert touched.endswith(
+        "in 4..8 N; the probe's handle touched the phantom too in 3.3 % of it, "
+        "carrying 0.46 N of the pressing force meanwhile"
+    )
+    # A summary from before the handle had its own sensor: the time alone.
+    assert force_line(handle_contact_fraction=0.5).endswith("in 50.0 % of it")

@@ -88,6 +88,15 @@ def test_sliding_keeps_the_force_in_band_and_never_loses_contact(scan_run):
     assert traces.column("safety_events")[-1] == 0
 
 
+def test_the_face_alone_carries_the_force_of_an_upright_scan(scan_run):
+    # An upright probe on the flank: the handle (20 mm behind the face) stays
+    # clear, so its own sensor reads nothing while the probe's reads 6 N.
+    _, scan, traces, force = scan_run
+    assert np.all(traces.handle_contact == 0)
+    assert not traces.handle_wrench.any()
+    assert force.max() > 5.0
+
+
 def test_probe_actually_moves_along_the_skin(scan_run):
     _, scan, traces, _ = scan_run
     plant = reference_arm_plant()

@@ -83,6 +83,9 @@ def test_a_tiny_trial_run_writes_tables_and_resumes(tmp_path, phantom_cache):
         assert 0 < r["nearest_view_mm"] <= r["start_position_error_mm"] + 1.0
         assert 0.0 <= r["soft_zone_fraction"] <= 1.0
         assert 0.0 <= r["handle_contact_fraction"] <= 1.0
+        # The handle's share of the force exactly when it touched.
+        touched = r["handle_contact_fraction"] > 0
+        assert (r["handle_force_mean_n"] is not None) == touched
     assert "joint soft zone % mean (trials)" in table
     assert "handle touching % mean (trials)" in table
     assert "| overall |" in table.split("Paths (successes")[1]
@@ -306,22 +309,35 @@ def test_the_trials_table_shows_the_handles_contact_time():
 
     head = dict(target="gallbladder", patient="patient_004", start_index=0)
     extra = dict(outcome="goal_reached", safety_events=[], branch_ends={})
+    # The handle's share of the pressing force while it touched: none where it
+    # never did (trial 1) or where the folder predates it (trial 3).
+    shares = (1.5, None, 0.25)
     rows = [
-        dict(_row(True, 1.0, 1.0), **head, **extra, index=i, handle_contact_fraction=f)
-        for i, f in enumerate((0.1, 0.0, 0.5))
+        dict(
+            _row(True, 1.0, 1.0),
+            **head,
+            **extra,
+            index=i,
+            handle_contact_fraction=f,
+            handle_force_mean_n=n,
+        )
+        for i, (f, n) in enumerate(zip((0.1, 0.0, 0.5), shares, strict=True))
     ] + [dict(_row(True, 1.0, 1.0), **head, **extra, index=3)]
     summary = summarize_trials(rows)
     assert summary["handle_contact_percent_mean"] == pytest.approx(20.0)
     assert summary["handle_contact_trials"] == 2
+    assert summary["handle_force_mean_n"] == pytest.approx(0.875)
     assert summarize_trials(rows[3:])["handle_contact_percent_mean"] is None
+    assert summarize_trials(rows[3:])["handle_force_mean_n"] is None
     table = trials_markdown({"summary": {"overall": summary}, "trials": rows})
     lines = table.splitlines()
     cells = {i: next(x for x in lines if x.startswith(f"| {i} |")) for i in range(4)}
-    assert "| 100.0 | 10.0 | n/a | none |" in cells[0]
+    assert "| 100.0 | 10.0 (1.50) | n/a | none |" in cells[0]
     assert "| 100.0 | 0.0 | n/a | none |" in cells[1]
+    assert "| 100.0 | 50.0 (0.25) | n/a | none |" in cells[2]
     assert "| 100.0 | n/a | n/a | none |" in cells[3]
     overall = next(x for x in lines if x.startswith("| overall |"))
-    assert "| 20.0 (2) |" in overall
+    assert "| 20.0 (2), 0.88 |" in overall
 
 
 def test_tick_samples_are_the_last_trace_sample_at_or_before_each_tick():

@@ -32,6 +32,7 @@ class McapRecorder(LeafSystem):
       iiwa_torque          [7] commanded joint torques (N m)
       probe_wrench         [6] true [torque; force] on the probe (face and handle),
                                about P, in W
+      handle_wrench        [6] the handle's share of probe_wrench, about P, in W
       handle_contact       [1] > 0 while the probe's handle touches the phantom
       controller_status    [len(STATUS_FIELDS)]
       observation          abstract Observation (AnatomyGraphObserver)
@@ -95,6 +96,9 @@ class McapRecorder(LeafSystem):
         self._state = self.DeclareVectorInputPort("iiwa_state", BasicVector(14))
         self._torque = self.DeclareVectorInputPort("iiwa_torque", BasicVector(7))
         self._wrench = self.DeclareVectorInputPort("probe_wrench", BasicVector(6))
+        self._handle_wrench = self.DeclareVectorInputPort(
+            "handle_wrench", BasicVector(6)
+        )
         self._handle = self.DeclareVectorInputPort("handle_contact", BasicVector(1))
         self._status = self.DeclareVectorInputPort(
             "controller_status", BasicVector(len(STATUS_FIELDS))
@@ -161,6 +165,7 @@ class McapRecorder(LeafSystem):
         wrench = self._wrench.Eval(context)
         R_WP = X_WP[:3, :3]
         force_P = R_WP.T @ wrench[3:]
+        handle_P = R_WP.T @ self._handle_wrench.Eval(context)[3:]
         log.json(
             "/probe/wrench",
             t,
@@ -174,6 +179,8 @@ class McapRecorder(LeafSystem):
                 * float(status[STATUS_INDEX["tangential_error"]]),
                 "coupled": bool(observation.coupled),
                 "handle_contact": bool(self._handle.Eval(context)[0] > 0),
+                "handle_force_n": handle_P.tolist(),
+                "handle_normal_force_n": float(-handle_P[2]),
                 "patch_offset_mm": (
                     1e3 * observation.patch_offset_m
                     if np.isfinite(observation.patch_offset_m)
