@@ -1,11 +1,10 @@
 """Traces of a run, drawn from its MCAP log alone.
 
 Four stacked panels against simulation time: the pressing force with its desired
-value and accepted band, and grey where the probe's handle touched the phantom
-too, with the handle's share of the force (/probe/wrench), the tangential
-tracking error
-(/probe/wrench), the planner's compute time per tick (/planner/timing, at the
-tick's plan time) and the navigation mode (/planner/status, a step plot).  A
+value and accepted band, grey where the probe's handle touched the phantom too,
+and the handle's part of that force (/probe/wrench); the tangential tracking
+error (/probe/wrench); the planner's compute time per tick (/planner/timing, at
+the tick's plan time); and the navigation mode (/planner/status, a step plot).  A
 panel whose topic has no messages says "no data".
 """
 

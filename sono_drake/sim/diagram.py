@@ -23,7 +23,8 @@ every diagram shares, and leaves the controller's targets unconnected:
     observer --observation--> planner (WorldModelPlanner)
     controller --controller_status--> planner
     planner --probe_pose_desired, probe_force_desired--> controller
-    [optional recorder (McapRecorder) <-- station, controller, observer, planner]
+    [optional recorder (McapRecorder) <-- station, probe_wrench, handle_wrench,
+        handle_contact, controller, observer, planner]
 
 ``build_replay_diagram(station, meshcat, publish_period)`` shows a station
 (uncontrolled; sim/replay.py sets its joint angles) in Meshcat:
@@ -36,9 +37,8 @@ not ideal, scan_path); loggers record controller_status, iiwa_torque_commanded a
 iiwa_state_measured every ``scenario.log_period``, and the signals computed from
 the contact results (the true probe wrench, the handle's share of it, the wrench
 the controller sees, the arm's, face's and handle's contact counts) every plant
-step (``CONTACT_SIGNALS``;
-sim/run.py picks the samples at the log times: a logger between two plant steps
-would make the plant solve the contact problem once more).
+step (``CONTACT_SIGNALS``; sim/run.py picks the samples at the log times: a logger
+between two plant steps would make the plant solve the contact problem once more).
 A navigation diagram also logs the planner's status vector.
 """
 

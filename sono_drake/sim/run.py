@@ -23,7 +23,7 @@ controller's F/T sensor reported, noise and bias included,
 ``force.handle_contact_fraction`` the part of the contact time in which the handle
 touched the phantom too, ``force.handle_touching_normal_mean_n`` the handle's mean
 share of the pressing force while it touched (the face's is the rest) and
-``force.handle_force_max_n`` the largest force on the handle (a second, ideal
+``force.handle_force_magnitude_max_n`` the largest force on the handle (a second, ideal
 sensor on the handle alone: a flange F/T sensor cannot tell it from the face's).
 """
 
@@ -269,7 +269,7 @@ def handle_force_figures(traces: Traces, scan: ScanDiagram, during: np.ndarray) 
     """The handle's share of the probe's force over the samples ``during`` (a
     mask): ``handle_touching_normal_mean_n``, its mean pressing force (along z_P,
     as the total's) over those samples in which it touched (None: it never did),
-    and ``handle_force_max_n``, the largest magnitude of its force (None: no
+    and ``handle_force_magnitude_max_n``, the largest magnitude of its force (None: no
     samples)."""
     touching = during & (traces.handle_contact > 0)
     normal = true_normal_force(traces, scan, traces.handle_wrench)[touching]
@@ -278,7 +278,9 @@ def handle_force_figures(traces: Traces, scan: ScanDiagram, during: np.ndarray) 
         "handle_touching_normal_mean_n": (
             float(normal.mean()) if len(normal) else None
         ),
-        "handle_force_max_n": float(magnitude.max()) if len(magnitude) else None,
+        "handle_force_magnitude_max_n": float(magnitude.max())
+        if len(magnitude)
+        else None,
     }
 
 

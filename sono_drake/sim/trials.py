@@ -340,9 +340,9 @@ def summarize_trials(rows: list[dict]) -> dict:
         if r.get("handle_contact_fraction") is not None
     ]
     handle_force = [
-        r["handle_force_mean_n"]
+        r["handle_normal_mean_n"]
         for r in done
-        if r.get("handle_force_mean_n") is not None
+        if r.get("handle_normal_mean_n") is not None
     ]
     return {
         "trials": len(rows),
@@ -385,7 +385,9 @@ def summarize_trials(rows: list[dict]) -> dict:
         "handle_contact_trials": sum(1 for h in handle if h > 0) if handle else None,
         # The handle's share of the pressing force while it touched (N), mean
         # over the trials in which it did.
-        "handle_force_mean_n": (float(np.mean(handle_force)) if handle_force else None),
+        "handle_normal_mean_n": (
+            float(np.mean(handle_force)) if handle_force else None
+        ),
         "planner_latency_ms_median": float(np.median(latency)) if latency else None,
         "planner_latency_ms_max": float(np.max(latency_max)) if latency_max else None,
         "safety_stops": sum(1 for r in done if r["safety_stop"]),
@@ -435,7 +437,7 @@ def trial_row(spec: TrialSpec, result) -> dict:
         handle_contact_fraction=force.get("handle_contact_fraction"),
         # None when the handle never touched (or in a folder from before the
         # handle's own sensor).
-        handle_force_mean_n=force.get("handle_touching_normal_mean_n"),
+        handle_normal_mean_n=force.get("handle_touching_normal_mean_n"),
         compute_ms_median=planner["compute_ms_median"],
         compute_ms_max=planner["compute_ms_max"],
         safety_stop=bool(result["safety"]["safety_stop"]),
@@ -560,7 +562,7 @@ def trials_markdown(result: dict) -> str:
         "| group | successes | rate % | actions (successes) | final error mm "
         "(successes) | final error mm (all trials: the paper's reading, 30.8) | "
         "force mean / max N | in band % mean (min) | joint soft zone "
-        "% mean (trials) | handle touching % mean (trials), its force N | "
+        "% mean (trials) | handle touching % mean (trials), its pressing force N | "
         "planner ms median / "
         "max | safety stops | RTF (excl. planner) |",
         "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
@@ -579,7 +581,7 @@ def trials_markdown(result: dict) -> str:
             f"({_cell(s.get('soft_zone_trials'), 'd')}) | "
             f"{_cell(s.get('handle_contact_percent_mean'))} "
             f"({_cell(s.get('handle_contact_trials'), 'd')}), "
-            f"{_cell(s.get('handle_force_mean_n'), '.2f')} | "
+            f"{_cell(s.get('handle_normal_mean_n'), '.2f')} | "
             f"{_cell(s['planner_latency_ms_median'], '.0f')} / "
             f"{_cell(s['planner_latency_ms_max'], '.0f')} | {s['safety_stops']} | "
             f"{_cell(s['real_time_factor_median'], '.2f')} "
@@ -623,7 +625,7 @@ def trials_markdown(result: dict) -> str:
     lines += [
         "",
         "| trial | target | patient | start | outcome | actions | final error mm | "
-        "force max N | in band % | handle touching % (its force N) | "
+        "force max N | in band % | handle touching % (its pressing force N) | "
         "joint soft zone % (joints) | "
         "safety |",
         "|---|---|---|---|---|---|---|---|---|---|---|---|",
@@ -646,8 +648,8 @@ def trials_markdown(result: dict) -> str:
             f"{_cell(None if band is None else 100 * band)} | "
             f"{_cell(None if handle is None else 100 * handle)}"
             + (
-                f" ({r['handle_force_mean_n']:.2f})"
-                if r.get("handle_force_mean_n") is not None
+                f" ({r['handle_normal_mean_n']:.2f})"
+                if r.get("handle_normal_mean_n") is not None
                 else ""
             )
             + " | "

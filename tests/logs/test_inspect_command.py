@@ -109,14 +109,28 @@ def test_the_handles_contact_is_read_and_drawn(tmp_path):
     from .conftest import WRENCH
 
     path = tmp_path / "handle.mcap"
-    old = {k: v for k, v in WRENCH.items() if k != "handle_contact"}
+    new = ("handle_contact", "handle_force_n", "handle_normal_force_n")
+    old = {k: v for k, v in WRENCH.items() if k not in new}
     with McapLog(path) as log:
-        for t, touching in ((0.0, False), (0.05, True), (0.1, True), (0.15, False)):
-            log.json("/probe/wrench", t, dict(WRENCH, handle_contact=touching))
+        for t, touching, share in (
+            (0.0, False, 0.0),
+            (0.05, True, 0.5),
+            (0.1, True, 1.25),
+            (0.15, False, 0.0),
+        ):
+            message = dict(
+                WRENCH,
+                handle_contact=touching,
+                handle_force_n=[0.0, 0.0, -share],
+                handle_normal_force_n=share,
+            )
+            log.json("/probe/wrench", t, message)
         log.json("/probe/wrench", 0.2, old)
     traces = read_traces(path)
     assert traces.handle_contact[:4].tolist() == [0.0, 1.0, 1.0, 0.0]
+    assert traces.handle_normal_force_n[:4].tolist() == [0.0, 0.5, 1.25, 0.0]
     assert np.isnan(traces.handle_contact[4])
+    assert np.isnan(traces.handle_normal_force_n[4])
     out = plot_traces(traces, tmp_path / "handle.png")
     assert out.read_bytes().startswith(PNG_MAGIC)
     # The same log with the handle never touching draws a different picture.

@@ -48,27 +48,41 @@ def test_the_handle_meets_the_skin_first_and_its_force_is_sensed(wrist_run):
 
 
 def test_the_handles_share_of_the_force_is_summarised(wrist_run):
-    from sono_drake.sim.run import handle_force_figures, true_normal_force
+    from sono_drake.sim.run import handle_force_figures
 
     _, scan, traces = wrist_run
     everything = np.ones(len(traces.times), bool)
     figures = handle_force_figures(traces, scan, everything)
     # The face never touched, so the handle's share is the probe's whole force:
-    # its mean over the touching samples, and the largest force of the run.
-    touching = traces.handle_contact > 0
-    total = true_normal_force(traces, scan)
-    assert figures["handle_touching_normal_mean_n"] == pytest.approx(
-        total[touching].mean()
-    )
+    # its mean pressing force (-f . z_P, z_P from the reference arm's forward
+    # kinematics) over the touching samples, and the largest force of the run.
+    touching = np.flatnonzero(traces.handle_contact > 0)
+    plant = reference_arm_plant()
+    context = plant.CreateDefaultContext()
+    frame_P = plant.GetFrameByName("probe_face")
+
+    def pressing(index):
+        plant.SetPositions(context, traces.state[index, :7])
+        X_WP = plant.CalcRelativeTransform(context, plant.world_frame(), frame_P)
+        return -traces.wrench[index, 3:] @ X_WP.rotation().matrix()[:, 2]
+
+    total = np.array([pressing(i) for i in touching])
+    assert figures["handle_touching_normal_mean_n"] == pytest.approx(total.mean())
     largest = np.linalg.norm(traces.wrench[:, 3:], axis=1).max()
-    assert figures["handle_force_max_n"] == pytest.approx(largest)
+    assert figures["handle_force_magnitude_max_n"] == pytest.approx(largest)
     assert largest > 0.0
     # Over samples without the handle's contact: no mean, a zero largest force.
-    clear = handle_force_figures(traces, scan, ~touching)
-    assert clear == {"handle_touching_normal_mean_n": None, "handle_force_max_n": 0.0}
+    clear = handle_force_figures(traces, scan, traces.handle_contact == 0)
+    assert clear == {
+        "handle_touching_normal_mean_n": None,
+        "handle_force_magnitude_max_n": 0.0,
+    }
     # Over no samples at all: nothing.
     none = handle_force_figures(traces, scan, ~everything)
-    assert none == {"handle_touching_normal_mean_n": None, "handle_force_max_n": None}
+    assert none == {
+        "handle_touching_normal_mean_n": None,
+        "handle_force_magnitude_max_n": None,
+    }
 
 
 def test_arm_contact_raises_the_event_and_retracts(wrist_run):

@@ -90,6 +90,8 @@ def test_the_probe_handle_collides_and_its_contact_is_probe_force(small_scan):
         station.probe_face_geometry,
         handle,
     }
+    # The handle's own sensor reads the handle alone.
+    assert small_scan.controlled.handle_wrench._probe_geometries == {handle}
 
 
 def test_systems_are_named_and_wired(small_scan):
@@ -100,6 +102,7 @@ def test_systems_are_named_and_wired(small_scan):
         "scan_path",
         "controller",
         "probe_wrench",
+        "handle_wrench",
         "arm_contact",
         "face_contact",
         "handle_contact",

@@ -27,7 +27,9 @@ from sono_drake.sim.systems.probe_wrench import ProbeWrenchSensor
 MASS, RADIUS, LENGTH = 0.6, 0.008, 0.036
 
 
-def test_resting_probe_wrench_is_its_weight_about_p():
+def _plant_on_a_soft_block() -> tuple[DiagramBuilder, object]:
+    """A hydroelastic plant (lagged, 2 ms) with a compliant 30 x 30 x 10 cm block
+    whose top face is the world's z = 0 plane."""
     builder = DiagramBuilder()
     plant, _ = AddMultibodyPlant(
         MultibodyPlantConfig(
@@ -47,12 +49,50 @@ def test_resting_probe_wrench_is_its_weight_about_p():
         "block",
         soft,
     )
-    probe = plant.AddRigidBody(
-        "probe", SpatialInertia.SolidCapsuleWithMass(MASS, RADIUS, LENGTH, [1, 0, 0])
-    )
+    return builder, plant
+
+
+def _rigid_properties() -> ProximityProperties:
+    """Rigid hydroelastic properties with the block's friction."""
     rigid = ProximityProperties()
     AddRigidHydroelasticProperties(0.004, rigid)
     AddContactMaterial(None, None, CoulombFriction(0.5, 0.5), rigid)
+    return rigid
+
+
+def _rest(builder, plant, probe, sensors) -> tuple[list[np.ndarray], object]:
+    """Add and connect the (finalized) plant's wrench ``sensors``, drop ``probe``
+    from RADIUS above the block and let it rest for 1.5 s; each sensor's wrench
+    then, and the root context."""
+    for sensor in sensors:
+        builder.AddSystem(sensor)
+        builder.Connect(
+            plant.get_contact_results_output_port(), sensor.get_input_port(0)
+        )
+        builder.Connect(plant.get_body_poses_output_port(), sensor.get_input_port(1))
+    simulator = Simulator(builder.Build())
+    context = simulator.get_mutable_context()
+    plant.SetFreeBodyPose(
+        plant.GetMyMutableContextFromRoot(context),
+        probe,
+        RigidTransform([0, 0, RADIUS]),
+    )
+    simulator.AdvanceTo(1.5)
+    wrenches = [
+        sensor.GetOutputPort("probe_wrench_measured").Eval(
+            sensor.GetMyContextFromRoot(context)
+        )
+        for sensor in sensors
+    ]
+    return wrenches, context
+
+
+def test_resting_probe_wrench_is_its_weight_about_p():
+    builder, plant = _plant_on_a_soft_block()
+    probe = plant.AddRigidBody(
+        "probe", SpatialInertia.SolidCapsuleWithMass(MASS, RADIUS, LENGTH, [1, 0, 0])
+    )
+    rigid = _rigid_properties()
     plant.RegisterCollisionGeometry(
         probe,
         RigidTransform(RotationMatrix.MakeYRotation(np.pi / 2)),
@@ -69,20 +109,8 @@ def test_resting_probe_wrench_is_its_weight_about_p():
         )
     )
     plant.Finalize()
-    sensor = builder.AddSystem(ProbeWrenchSensor(plant, probe, face))
-    builder.Connect(plant.get_contact_results_output_port(), sensor.get_input_port(0))
-    builder.Connect(plant.get_body_poses_output_port(), sensor.get_input_port(1))
-    diagram = builder.Build()
-    simulator = Simulator(diagram)
-    context = simulator.get_mutable_context()
-    plant.SetFreeBodyPose(
-        plant.GetMyMutableContextFromRoot(context),
-        probe,
-        RigidTransform([0, 0, RADIUS]),
-    )
-    simulator.AdvanceTo(1.5)
-    wrench = sensor.GetOutputPort("probe_wrench_measured").Eval(
-        sensor.GetMyContextFromRoot(context)
+    (wrench,), context = _rest(
+        builder, plant, probe, [ProbeWrenchSensor(plant, probe, face)]
     )
     weight = MASS * 9.81
     np.testing.assert_allclose(wrench[3:], [0.0, 0.0, weight], atol=1e-3 * weight)
@@ -96,3 +124,41 @@ def test_resting_probe_wrench_is_its_weight_about_p():
     expected = np.cross(p_WCoM - p_WP, wrench[3:])
     np.testing.assert_allclose(wrench[:3], expected, atol=1e-3 * weight * RADIUS)
     assert np.linalg.norm(p_WCoM - p_WP) == pytest.approx(RADIUS)
+
+
+def test_a_sensor_on_some_geometries_reads_their_share_by_the_lever_rule():
+    """A body resting on two parallel capsules, 10 mm and 30 mm either side of its
+    centre of mass: at rest the moments about the centre of mass balance, so the
+    far capsule carries a quarter of the weight and the near one three quarters.
+    A sensor on one capsule reads its share; the two shares sum to the whole."""
+    builder, plant = _plant_on_a_soft_block()
+    probe = plant.AddRigidBody(
+        "probe", SpatialInertia.SolidBoxWithMass(MASS, 0.04, 0.05, 0.01)
+    )
+    rigid = _rigid_properties()
+    near_y, far_y = -0.010, 0.030
+    near, far = (
+        plant.RegisterCollisionGeometry(
+            probe,
+            RigidTransform(RotationMatrix.MakeYRotation(np.pi / 2), [0, y, 0]),
+            Capsule(RADIUS, LENGTH),
+            name,
+            rigid,
+        )
+        for name, y in (("near", near_y), ("far", far_y))
+    )
+    plant.Finalize()
+    sensors = {
+        name: ProbeWrenchSensor(plant, probe, probe.body_frame(), geometries=ids)
+        for name, ids in (("both", None), ("near", [near]), ("far", [far]))
+    }
+    wrenches, _ = _rest(builder, plant, probe, list(sensors.values()))
+    force = {name: w[3:] for name, w in zip(sensors, wrenches, strict=True)}
+    weight = MASS * 9.81
+    np.testing.assert_allclose(force["both"], [0, 0, weight], atol=1e-3 * weight)
+    share = weight * (0.0 - near_y) / (far_y - near_y)  # a quarter
+    assert force["far"][2] == pytest.approx(share, rel=0.02)
+    assert force["near"][2] == pytest.approx(weight - share, rel=0.02)
+    np.testing.assert_allclose(
+        force["near"] + force["far"], force["both"], atol=1e-9 * weight
+    )

@@ -48,6 +48,9 @@ def test_run_writes_summary_traces_and_the_resolved_scenario(tmp_path, phantom_c
     assert rows[0].split(",") == list(TRACE_COLUMNS)
     times = [float(row.split(",")[0]) for row in rows[1:]]
     assert len(times) == 61 and times[-1] == pytest.approx(0.3)
+    # The handle stays clear of the skin on the way down: its column is zero.
+    share = TRACE_COLUMNS.index("handle_normal_force_n")
+    assert {row.split(",")[share] for row in rows[1:]} == {"0"}
     assert "set_animation" in _decoded_commands(out / "replay.html")
     again = load_scenario(out / "scenario.yaml", "approach")
     assert again.scan_path.waypoints == [[0.05, 0.0]]

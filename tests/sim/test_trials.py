@@ -85,7 +85,7 @@ def test_a_tiny_trial_run_writes_tables_and_resumes(tmp_path, phantom_cache):
         assert 0.0 <= r["handle_contact_fraction"] <= 1.0
         # The handle's share of the force exactly when it touched.
         touched = r["handle_contact_fraction"] > 0
-        assert (r["handle_force_mean_n"] is not None) == touched
+        assert (r["handle_normal_mean_n"] is not None) == touched
     assert "joint soft zone % mean (trials)" in table
     assert "handle touching % mean (trials)" in table
     assert "| overall |" in table.split("Paths (successes")[1]
@@ -319,16 +319,16 @@ def test_the_trials_table_shows_the_handles_contact_time():
             **extra,
             index=i,
             handle_contact_fraction=f,
-            handle_force_mean_n=n,
+            handle_normal_mean_n=n,
         )
         for i, (f, n) in enumerate(zip((0.1, 0.0, 0.5), shares, strict=True))
     ] + [dict(_row(True, 1.0, 1.0), **head, **extra, index=3)]
     summary = summarize_trials(rows)
     assert summary["handle_contact_percent_mean"] == pytest.approx(20.0)
     assert summary["handle_contact_trials"] == 2
-    assert summary["handle_force_mean_n"] == pytest.approx(0.875)
+    assert summary["handle_normal_mean_n"] == pytest.approx(0.875)
     assert summarize_trials(rows[3:])["handle_contact_percent_mean"] is None
-    assert summarize_trials(rows[3:])["handle_force_mean_n"] is None
+    assert summarize_trials(rows[3:])["handle_normal_mean_n"] is None
     table = trials_markdown({"summary": {"overall": summary}, "trials": rows})
     lines = table.splitlines()
     cells = {i: next(x for x in lines if x.startswith(f"| {i} |")) for i in range(4)}

@@ -180,7 +180,7 @@ class McapRecorder(LeafSystem):
                 "coupled": bool(observation.coupled),
                 "handle_contact": bool(self._handle.Eval(context)[0] > 0),
                 "handle_force_n": handle_P.tolist(),
-                "handle_normal_force_n": float(-handle_P[2]),
+                "handle_normal_force_n": float(-handle_P[2]) + 0.0,  # no -0.0
                 "patch_offset_mm": (
                     1e3 * observation.patch_offset_m
                     if np.isfinite(observation.patch_offset_m)
