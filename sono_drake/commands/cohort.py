@@ -19,10 +19,17 @@ from sono_drake.errors import SonoDrakeError as UserError
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", required=True, help="output directory")
-    parser.add_argument("--patients", type=int, default=24, help="number of patients")
-    parser.add_argument("--seed", type=int, default=0, help="random seed (>= 0)")
     parser.add_argument(
-        "--spacing-mm", type=float, default=1.5, help="voxel size (mm, 0.75..5)"
+        "--patients", type=int, default=24, help="number of patients (default 24)"
+    )
+    parser.add_argument(
+        "--seed", type=int, default=0, help="random seed (>= 0; default 0)"
+    )
+    parser.add_argument(
+        "--spacing-mm",
+        type=float,
+        default=1.5,
+        help="voxel size (mm, 0.75..5; default 1.5)",
     )
     parser.add_argument(
         "--workers",

@@ -125,7 +125,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "the retrieved prior lies beyond the default goal radius (90 mm) from it "
         "(sono_drake/planning/prior_bank.py; default atlas)",
     )
-    parser.add_argument("--budget", type=int, default=150, help="actions per trial")
+    parser.add_argument(
+        "--budget", type=int, default=150, help="actions per trial (default 150)"
+    )
     parser.add_argument(
         "--tau",
         type=float,

@@ -14,9 +14,12 @@ convex probe + hydroelastic phantom of the scenario's patient, meshed once and
 cached under --cache-dir), closes the loop through the scene-graph observer and
 the world-model planner, and writes into DIR:
 
-  summary.json   outcome (goal_reached / no_goal / safety_stop), actions, final
-                 position error, contact force and time in the force band,
-                 planner wall latency, real-time factor (with and without the
+  summary.json   outcome (goal_reached / no_goal / safety_stop, or unfinished
+                 when the simulated time ran out), actions, final position
+                 error and the nearest approach to a target view, contact force
+                 and time in the force band, the handle's contact time and its
+                 part of the force, planner wall latency, how the imagined
+                 branches ended, real-time factor (with and without the
                  planner's compute), safety events
   log.mcap       the whole trial for Foxglove / Rerun (docs/logs.md); inspect it
                  with `sono-drake inspect DIR/log.mcap`
@@ -26,8 +29,9 @@ the world-model planner, and writes into DIR:
   scenario.yaml  the resolved scenario (loadable again with --scenario_name)
 
 A scan scenario (diagrams/scan.yaml) runs the controller along its scan path and
-writes summary.json, traces.csv (force, tracking error, indentation, mode, joint
-angles and torques per log period), traces.png, replay.html and scenario.yaml.
+writes summary.json, traces.csv (force and the handle's part of it, tracking
+error, indentation, mode, contact counts, joint angles and torques per log
+period), traces.png, replay.html and scenario.yaml.
 
 summary.json is written last; a run that fails leaves none (log.mcap is still
 finalized and readable).  --scenario_text merges YAML over the named scenario,
@@ -206,7 +210,8 @@ def handle_note(force: dict, of: str) -> str:
     )
     share = force.get("handle_touching_normal_mean_n")
     if share is not None:
-        note += f", carrying {share:.2f} N of the pressing force meanwhile"
+        amount = f"{share:.2f} N" if abs(share) >= 0.005 else "under 0.01 N"
+        note += f", carrying {amount} of the pressing force meanwhile"
     return note
 
 

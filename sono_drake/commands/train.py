@@ -17,7 +17,7 @@ import argparse
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from sono_drake.learning.config import PRESETS
+    from sono_drake.learning.config import PRESETS, TRAIN_PRESETS
 
     parser.add_argument("--dataset", required=True, help="SG-pose dataset directory")
     parser.add_argument("--out", required=True, help="checkpoint and log directory")
@@ -27,11 +27,28 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default="small",
         help="model size (default small; tiny is for smoke tests)",
     )
-    parser.add_argument("--epochs", type=int, default=None, help="default: preset")
+
+    def by_preset(key: str) -> str:
+        return ", ".join(
+            f"{name} {values[key]:g}" for name, values in sorted(TRAIN_PRESETS.items())
+        )
+
+    parser.add_argument(
+        "--epochs",
+        type=int,
+        default=None,
+        help=f"default: the preset's ({by_preset('epochs')})",
+    )
     parser.add_argument(
         "--batch-size", type=int, default=None, help="global batch (default: preset)"
     )
-    parser.add_argument("--lr", type=float, default=None, help="peak learning rate")
+    parser.add_argument(
+        "--lr",
+        type=float,
+        default=None,
+        help="peak learning rate (default: the preset's, "
+        f"{by_preset('learning_rate')})",
+    )
     parser.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     parser.add_argument(
         "--device", choices=("auto", "cpu", "cuda"), default="auto", help="default auto"

@@ -44,7 +44,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     from sono_drake.commands.run import add_scenario_arguments
 
     add_scenario_arguments(parser)  # the base navigation scenario
-    parser.add_argument("--trials", type=int, default=20, help="number of trials")
+    parser.add_argument(
+        "--trials",
+        type=int,
+        default=20,
+        help="number of trials, split evenly over the targets (default 20)",
+    )
     parser.add_argument("--out", required=True, help="output folder")
     parser.add_argument(
         "--seed",
@@ -61,7 +66,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "cluster's CPUs)",
     )
     parser.add_argument(
-        "--targets", nargs="+", default=None, help="target organs (default: all)"
+        "--targets",
+        nargs="+",
+        default=None,
+        help="target organs (default: the checkpoint's dataset targets)",
     )
     parser.add_argument(
         "--cache-dir",

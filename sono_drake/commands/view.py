@@ -83,13 +83,23 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--bmode", action="store_true", help="add a B-mode-like panel (figures only)"
     )
-    parser.add_argument("--seed", type=int, default=0, help="speckle seed (--bmode)")
-    parser.add_argument("--depth-mm", type=float, default=160.0, help="imaging depth")
     parser.add_argument(
-        "--sector-angle-deg", type=float, default=70.0, help="sector opening angle"
+        "--seed", type=int, default=0, help="speckle seed (--bmode; default 0)"
     )
     parser.add_argument(
-        "--radius-mm", type=float, default=46.0, help="probe radius of curvature"
+        "--depth-mm", type=float, default=160.0, help="imaging depth (default 160)"
+    )
+    parser.add_argument(
+        "--sector-angle-deg",
+        type=float,
+        default=70.0,
+        help="sector opening angle (default 70)",
+    )
+    parser.add_argument(
+        "--radius-mm",
+        type=float,
+        default=46.0,
+        help="probe radius of curvature (default 46)",
     )
     parser.add_argument(
         "--sensing",

@@ -16,7 +16,8 @@ nowhere):
   already decides.  Imbalance: over all slots only ~11 % are on, but over the slots
   the loss sees ~44 % are (synthetic cohort, 3 patients, 3.3 k waypoints), so a
   plain BCE is used with ``pos_weight`` = negatives / positives of the training
-  split (about 1.25) unless LossConfig.relation_pos_weight fixes it;
+  split, clipped to [1, 10] (about 1.25 there; 1.0 for the shipped model) unless
+  LossConfig.relation_pos_weight fixes it;
 - translation: SmoothL1 on Delta X_{t->t+k} translations in training-std units;
 - rotation: the geodesic angle arccos((tr(R_hat^T R) - 1) / 2) in radians,
   evaluated as atan2(sin, cos) with sin from the antisymmetric part, which is exact

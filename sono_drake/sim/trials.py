@@ -553,6 +553,11 @@ def _cell(value, fmt=".1f"):
     return "n/a" if value is None else format(value, fmt)
 
 
+def _small_force_cell(value: float) -> str:
+    """A force in N to 0.01 N, "<0.01" for a smaller one (not "0.00")."""
+    return f"{value:.2f}" if abs(value) >= 0.005 else "<0.01"
+
+
 def trials_markdown(result: dict) -> str:
     lines = [
         "# Phantom trials (Drake closed loop)",
@@ -648,7 +653,7 @@ def trials_markdown(result: dict) -> str:
             f"{_cell(None if band is None else 100 * band)} | "
             f"{_cell(None if handle is None else 100 * handle)}"
             + (
-                f" ({r['handle_normal_mean_n']:.2f})"
+                f" ({_small_force_cell(r['handle_normal_mean_n'])})"
                 if r.get("handle_normal_mean_n") is not None
                 else ""
             )

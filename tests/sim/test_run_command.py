@@ -311,5 +311,9 @@ def test_the_printed_force_line_gives_the_handles_time_and_share():
         "in 4..8 N; the probe's handle touched the phantom too in 3.3 % of it, "
         "carrying 0.46 N of the pressing force meanwhile"
     )
+    brushed = force_line(
+        handle_contact_fraction=0.033, handle_touching_normal_mean_n=0.0012
+    )
+    assert brushed.endswith("carrying under 0.01 N of the pressing force meanwhile")
     # A summary from before the handle had its own sensor: the time alone.
     assert force_line(handle_contact_fraction=0.5).endswith("in 50.0 % of it")

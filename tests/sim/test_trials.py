@@ -311,7 +311,7 @@ def test_the_trials_table_shows_the_handles_contact_time():
     extra = dict(outcome="goal_reached", safety_events=[], branch_ends={})
     # The handle's share of the pressing force while it touched: none where it
     # never did (trial 1) or where the folder predates it (trial 3).
-    shares = (1.5, None, 0.25)
+    shares = (1.5, None, 0.004)
     rows = [
         dict(
             _row(True, 1.0, 1.0),
@@ -326,7 +326,7 @@ def test_the_trials_table_shows_the_handles_contact_time():
     summary = summarize_trials(rows)
     assert summary["handle_contact_percent_mean"] == pytest.approx(20.0)
     assert summary["handle_contact_trials"] == 2
-    assert summary["handle_normal_mean_n"] == pytest.approx(0.875)
+    assert summary["handle_normal_mean_n"] == pytest.approx(0.752)
     assert summarize_trials(rows[3:])["handle_contact_percent_mean"] is None
     assert summarize_trials(rows[3:])["handle_normal_mean_n"] is None
     table = trials_markdown({"summary": {"overall": summary}, "trials": rows})
@@ -334,10 +334,10 @@ def test_the_trials_table_shows_the_handles_contact_time():
     cells = {i: next(x for x in lines if x.startswith(f"| {i} |")) for i in range(4)}
     assert "| 100.0 | 10.0 (1.50) | n/a | none |" in cells[0]
     assert "| 100.0 | 0.0 | n/a | none |" in cells[1]
-    assert "| 100.0 | 50.0 (0.25) | n/a | none |" in cells[2]
+    assert "| 100.0 | 50.0 (<0.01) | n/a | none |" in cells[2]
     assert "| 100.0 | n/a | n/a | none |" in cells[3]
     overall = next(x for x in lines if x.startswith("| overall |"))
-    assert "| 20.0 (2), 0.88 |" in overall
+    assert "| 20.0 (2), 0.75 |" in overall
 
 
 def test_tick_samples_are_the_last_trace_sample_at_or_before_each_tick():
