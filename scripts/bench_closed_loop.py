@@ -27,12 +27,22 @@ import time
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--scenario-file", default=None)
-    parser.add_argument("--scenario-name", default="default")
-    parser.add_argument("--scenario-text", default=None)
-    parser.add_argument("--duration", type=float, default=20.0)
-    parser.add_argument("--repeats", type=int, default=3)
-    parser.add_argument("--cpu", action="store_true", help="pin to one core")
+    parser.add_argument(
+        "--scenario-file", default=None, help="default: diagrams/navigation.yaml"
+    )
+    parser.add_argument("--scenario-name", default="default", help="default: default")
+    parser.add_argument(
+        "--scenario-text", default=None, help="YAML merged over the scenario"
+    )
+    parser.add_argument(
+        "--duration", type=float, default=20.0, help="simulated s (default 20)"
+    )
+    parser.add_argument(
+        "--repeats", type=int, default=3, help="runs; the median is printed (default 3)"
+    )
+    parser.add_argument(
+        "--cpu", action="store_true", help="pin to this process's first allowed core"
+    )
     args = parser.parse_args()
     if args.cpu and hasattr(os, "sched_setaffinity"):
         os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})

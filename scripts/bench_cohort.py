@@ -15,9 +15,13 @@ from sono_drake.anatomy.synthetic import write_cohort
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
-    parser.add_argument("--patients", type=int, default=24)
-    parser.add_argument("--spacing-mm", type=float, default=1.5)
-    parser.add_argument("--workers", type=int, default=None)
+    parser.add_argument("--patients", type=int, default=24, help="default 24")
+    parser.add_argument(
+        "--spacing-mm", type=float, default=1.5, help="voxel size (default 1.5)"
+    )
+    parser.add_argument(
+        "--workers", type=int, default=None, help="default: every allowed CPU"
+    )
     args = parser.parse_args()
     with tempfile.TemporaryDirectory() as out:
         start = time.perf_counter()

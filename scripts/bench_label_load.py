@@ -68,8 +68,10 @@ def measure(path: Path, step: str) -> dict:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--spacing-mm", type=float, default=0.75)
-    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument(
+        "--spacing-mm", type=float, default=0.75, help="voxel size (default 0.75)"
+    )
+    parser.add_argument("--repeats", type=int, default=3, help="default 3")
     args = parser.parse_args()
 
     from sono_drake.anatomy.nifti import save_label_map

@@ -123,8 +123,15 @@ def make_inputs() -> dict:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--minutes", type=float, default=1.0)
-    parser.add_argument("--runs", type=int, default=3)
+    parser.add_argument(
+        "--minutes",
+        type=float,
+        default=1.0,
+        help="simulated minutes logged (default 1)",
+    )
+    parser.add_argument(
+        "--runs", type=int, default=3, help="runs; the median is printed (default 3)"
+    )
     args = parser.parse_args()
     inputs = make_inputs()
     seconds = []

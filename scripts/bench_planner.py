@@ -180,7 +180,13 @@ def planners(models: dict, problem) -> dict:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument(
+        "--repeats",
+        type=int,
+        default=5,
+        help="interleaved repeats; medians are printed (default 5; one torch "
+        "thread, so run with OMP_NUM_THREADS=1)",
+    )
     args = parser.parse_args()
     torch.set_num_threads(1)
     problem = make_problem(np.random.default_rng(0))

@@ -90,8 +90,15 @@ def _sub_cohort(cohort: Path, patients: int, folder: Path) -> Path:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--cohort", required=True, help="a sono-drake cohort folder")
-    parser.add_argument("--patients", type=int, default=4)
-    parser.add_argument("--tiny-tasks", type=int, default=400)
+    parser.add_argument(
+        "--patients", type=int, default=4, help="patients built per run (default 4)"
+    )
+    parser.add_argument(
+        "--tiny-tasks",
+        type=int,
+        default=400,
+        help="near-empty tasks timed for the per-task overhead (default 400)",
+    )
     parser.add_argument(
         "--runs",
         nargs="+",

@@ -156,10 +156,18 @@ def inference(preset: str, repeats: int) -> tuple[dict[str, float], dict, dict]:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
-    parser.add_argument("--threads", type=int, default=1)
-    parser.add_argument("--presets", nargs="+", default=["small", "paper"])
-    parser.add_argument("--train-batch", type=int, default=32)
-    parser.add_argument("--repeats", type=int, default=30)
+    parser.add_argument(
+        "--threads", type=int, default=1, help="torch threads (default 1)"
+    )
+    parser.add_argument(
+        "--presets", nargs="+", default=["small", "paper"], help="default: small paper"
+    )
+    parser.add_argument(
+        "--train-batch", type=int, default=32, help="training-step batch (default 32)"
+    )
+    parser.add_argument(
+        "--repeats", type=int, default=30, help="timed calls; medians (default 30)"
+    )
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     print(

@@ -23,7 +23,11 @@ REPO = Path(__file__).resolve().parents[1]
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument(
-        "--moduli", type=float, nargs="+", default=[4.0e5, 2.0e5, 1.0e5, 5.0e4]
+        "--moduli",
+        type=float,
+        nargs="+",
+        default=[4.0e5, 2.0e5, 1.0e5, 5.0e4],
+        help="hydroelastic moduli tried, Pa (default 4e5 2e5 1e5 5e4)",
     )
     parser.add_argument(
         "--scenario-file",

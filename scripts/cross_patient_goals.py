@@ -99,9 +99,13 @@ def main(argv=None) -> int:
         formatter_class=argparse.RawDescriptionHelpFormatter,
         epilog="\n".join(__doc__.splitlines()[2:]),
     )
-    parser.add_argument("dataset", type=Path)
+    parser.add_argument("dataset", type=Path, help="sono-drake dataset folder")
     parser.add_argument("--trials", type=Path, help="a run's navigation_trials.json")
-    parser.add_argument("--planner", default="world_model")
+    parser.add_argument(
+        "--planner",
+        default="world_model",
+        help="whose records --trials reads (default world_model)",
+    )
     args = parser.parse_args(argv)
 
     from sono_drake.data.store import DatasetSplit, dataset_sensing, read_manifest

@@ -71,7 +71,11 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("dataset", type=Path, help="sono-drake dataset folder")
     parser.add_argument(
-        "--scales", type=float, nargs="+", default=[1.0, 1.25, 1.5, 2.0, 2.5, 3.0]
+        "--scales",
+        type=float,
+        nargs="+",
+        default=[1.0, 1.25, 1.5, 2.0, 2.5, 3.0],
+        help="evidence thresholds tried, in units of tau (default 1 1.25 1.5 2 2.5 3)",
     )
     args = parser.parse_args(argv)
     train = args.dataset / "train"
