@@ -84,6 +84,7 @@ def make_inputs() -> dict:
             "force_n": [0.1, 0.2, 6.0],
             "torque_nm": [0.0, 0.0, 0.0],
             "normal_force_n": 6.0,
+            "normal_force_sensed_n": 6.1,
             "force_desired_n": 6.0,
             "force_band_n": [5.0, 7.0],
             "tracking_error_mm": 1.2,

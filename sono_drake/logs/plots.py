@@ -2,7 +2,8 @@
 
 Four stacked panels against simulation time: the pressing force with its desired
 value and accepted band, grey where the probe's handle touched the phantom too,
-and the handle's part of that force (/probe/wrench); the tangential tracking
+the handle's part of that force and, where it differs, what the controller's F/T
+sensor read (/probe/wrench); the tangential tracking
 error (/probe/wrench); the planner's compute time per tick (/planner/timing, at
 the tick's plan time); and the navigation mode (/planner/status, a step plot).  A
 panel whose topic has no messages says "no data".
@@ -20,6 +21,11 @@ from sono_drake.logs.mcap_read import read_json_topics
 from sono_drake.logs.schemas import PLANNER_MODES
 
 TRACE_TOPICS = ("/probe/wrench", "/planner/timing", "/planner/status")
+# The F/T sensor's reading is drawn beside the true force when the two differ by
+# more than this in the median over the log (a noisy or biased sensor; an ideal
+# one differs only by its sampling: about 0.001 N in the median, 0.2 N at the
+# impact of the approach).
+SENSED_DRAWN_ABOVE_N = 0.02
 
 
 @dataclass(frozen=True)
@@ -29,6 +35,9 @@ class Traces:
     # /probe/wrench: message times and fields (NaN where the log has null).
     wrench_t_s: np.ndarray
     normal_force_n: np.ndarray
+    # What the controller's F/T sensor reported (NaN in a log from before the
+    # field).
+    normal_force_sensed_n: np.ndarray
     force_desired_n: np.ndarray
     force_band_low_n: np.ndarray
     force_band_high_n: np.ndarray
@@ -64,6 +73,7 @@ def read_traces(path: str | Path) -> Traces:
     return Traces(
         wrench_t_s=np.array([t for t, _ in messages["/probe/wrench"]], float),
         normal_force_n=_column(wrench, "normal_force_n"),
+        normal_force_sensed_n=_column(wrench, "normal_force_sensed_n"),
         force_desired_n=_column(wrench, "force_desired_n"),
         force_band_low_n=band[:, 0],
         force_band_high_n=band[:, 1],
@@ -121,7 +131,13 @@ def plot_traces(path_or_traces: str | Path | Traces, out_png: str | Path) -> Pat
         force_ax.step(
             t, traces.force_desired_n, where="post", color="tab:green", label="desired"
         )
-        force_ax.plot(t, traces.normal_force_n, color="tab:blue", label="measured")
+        force_ax.plot(t, traces.normal_force_n, color="tab:blue", label="true")
+        sensed = traces.normal_force_sensed_n
+        gap = np.abs(sensed - traces.normal_force_n)
+        if np.isfinite(gap).any() and np.nanmedian(gap) > SENSED_DRAWN_ABOVE_N:
+            force_ax.plot(
+                t, sensed, color="tab:purple", lw=0.6, alpha=0.7, label="F/T sensor"
+            )
         touching = traces.handle_contact == 1.0
         if touching.any():
             # A sample holds until the next (step "post"): fill from a touching

@@ -125,6 +125,10 @@ PROBE_WRENCH_SCHEMA = _object(
         "normal_force_n": _number(
             "pressing force along z_P, positive into the body, N"
         ),
+        "normal_force_sensed_n": _number(
+            "the pressing force the controller's F/T sensor reported at its last "
+            "update (noise, bias and low-pass of force_torque_sensor), N"
+        ),
         "force_desired_n": _number("desired pressing force along z_P, N"),
         "force_band_n": {
             "type": "array",

@@ -29,6 +29,7 @@ WRENCH = {
     "force_n": [0.1, -0.2, 5.5],
     "torque_nm": [0.0, 0.01, 0.0],
     "normal_force_n": 5.5,
+    "normal_force_sensed_n": 5.6,
     "force_desired_n": 6.0,
     "force_band_n": [5.0, 7.0],
     "tracking_error_mm": 1.25,

@@ -98,6 +98,7 @@ def test_every_panel_without_data_still_draws(tmp_path):
 def test_traces_come_from_the_log_alone(every_method_log):
     traces = read_traces(every_method_log)
     assert list(traces.normal_force_n) == [5.5, 5.5, 5.5]
+    assert list(traces.normal_force_sensed_n) == [5.6, 5.6, 5.6]
     assert list(traces.force_band_low_n) == [5.0] * 3
     assert list(traces.compute_ms) == [181.5]
     assert traces.mode == ("planning",)
@@ -109,7 +110,12 @@ def test_the_handles_contact_is_read_and_drawn(tmp_path):
     from .conftest import WRENCH
 
     path = tmp_path / "handle.mcap"
-    new = ("handle_contact", "handle_force_n", "handle_normal_force_n")
+    new = (
+        "handle_contact",
+        "handle_force_n",
+        "handle_normal_force_n",
+        "normal_force_sensed_n",
+    )
     old = {k: v for k, v in WRENCH.items() if k not in new}
     with McapLog(path) as log:
         for t, touching, share in (
@@ -131,9 +137,31 @@ def test_the_handles_contact_is_read_and_drawn(tmp_path):
     assert traces.handle_normal_force_n[:4].tolist() == [0.0, 0.5, 1.25, 0.0]
     assert np.isnan(traces.handle_contact[4])
     assert np.isnan(traces.handle_normal_force_n[4])
+    assert np.isnan(traces.normal_force_sensed_n[4])
     out = plot_traces(traces, tmp_path / "handle.png")
     assert out.read_bytes().startswith(PNG_MAGIC)
     # The same log with the handle never touching draws a different picture.
     clear = replace(traces, handle_contact=np.zeros(5))
     unshaded = plot_traces(clear, tmp_path / "clear.png")
     assert unshaded.read_bytes() != out.read_bytes()
+
+
+def test_the_sensors_reading_is_drawn_where_it_differs_from_the_true_force(tmp_path):
+    from .conftest import WRENCH
+
+    path = tmp_path / "sensed.mcap"
+    with McapLog(path) as log:
+        for k in range(6):
+            log.json("/probe/wrench", 0.05 * k, dict(WRENCH, normal_force_sensed_n=5.5))
+    ideal = read_traces(path)
+    assert ideal.normal_force_sensed_n.tolist() == ideal.normal_force_n.tolist()
+    # A reading within SENSED_DRAWN_ABOVE_N of the true force is not drawn; a
+    # biased one is.
+    close = replace(ideal, normal_force_sensed_n=ideal.normal_force_n + 0.01)
+    biased = replace(ideal, normal_force_sensed_n=ideal.normal_force_n + 0.5)
+    pictures = {
+        name: plot_traces(traces, tmp_path / f"{name}.png").read_bytes()
+        for name, traces in (("ideal", ideal), ("close", close), ("biased", biased))
+    }
+    assert pictures["close"] == pictures["ideal"]
+    assert pictures["biased"] != pictures["ideal"]

@@ -215,6 +215,7 @@ def test_the_foxglove_layout_names_logged_topics_and_fields():
     ]
     assert paths == [
         "/probe/wrench.normal_force_n",
+        "/probe/wrench.normal_force_sensed_n",
         "/probe/wrench.force_desired_n",
         "/probe/wrench.handle_normal_force_n",
         "/planner/status.mode",

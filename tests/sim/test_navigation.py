@@ -386,7 +386,7 @@ def test_the_recorder_writes_the_handles_share_of_the_wrench_in_P():
     from pydrake.common.value import AbstractValue
     from pydrake.math import RigidTransform, RollPitchYaw
 
-    from sono_drake.control.hybrid_force_position import STATUS_FIELDS
+    from sono_drake.control.hybrid_force_position import STATUS_FIELDS, STATUS_INDEX
     from sono_drake.graph.schema import DEFAULT_SCHEMA
     from sono_drake.sim.systems.mcap_recorder import McapRecorder
 
@@ -413,13 +413,15 @@ def test_the_recorder_writes_the_handles_share_of_the_wrench_in_P():
     X_WP = RigidTransform(RollPitchYaw(np.pi / 2, 0.0, 0.0), [0.1, 0.2, 0.3])
     total = np.array([0.0, 0.0, 0.0, 1.0, 2.0, 3.0])
     handle = np.array([0.0, 0.0, 0.0, 0.5, 0.0, -1.0])
+    status = np.zeros(len(STATUS_FIELDS))
+    status[STATUS_INDEX["normal_force_measured"]] = 2.25  # the F/T sensor's
     for name, value in (
         ("iiwa_state", np.zeros(14)),
         ("iiwa_torque", np.zeros(7)),
         ("probe_wrench", total),
         ("handle_wrench", handle),
         ("handle_contact", [1.0]),
-        ("controller_status", np.zeros(len(STATUS_FIELDS))),
+        ("controller_status", status),
     ):
         recorder.GetInputPort(name).FixValue(context, value)
     recorder.GetInputPort("body_poses").FixValue(context, [X_WP])
@@ -435,6 +437,8 @@ def test_the_recorder_writes_the_handles_share_of_the_wrench_in_P():
     (message,) = log.wrench
     assert message["force_n"] == pytest.approx([1.0, 3.0, -2.0])
     assert message["normal_force_n"] == pytest.approx(2.0)
+    # What the controller's F/T sensor reported, from its status.
+    assert message["normal_force_sensed_n"] == 2.25
     # The handle's (0.5, 0, -1) N in W is (0.5, -1, 0) in P: no pressing part.
     assert message["handle_force_n"] == pytest.approx([0.5, -1.0, 0.0])
     assert message["handle_normal_force_n"] == pytest.approx(0.0)
@@ -472,6 +476,18 @@ def test_the_log_has_torques_goal_distances_and_the_image_frame(default_run):
     from scipy.spatial.transform import Rotation
 
     from sono_drake.logs.mcap_read import read_json_topics, read_protobuf_topic
+
+    # The default's F/T sensor is ideal: what the controller read is the true
+    # pressing force as of its last update, so the two differ only while the
+    # force changes within a control period (the approach's impact).
+    wrench = [
+        m
+        for _, m in read_json_topics(default_run / "log.mcap", ["/probe/wrench"])[
+            "/probe/wrench"
+        ]
+    ]
+    gap = [abs(m["normal_force_sensed_n"] - m["normal_force_n"]) for m in wrench]
+    assert np.median(gap) < 0.01 and max(gap) < 0.5
 
     joints = read_protobuf_topic(default_run / "log.mcap", "/arm/joint_states")
     efforts = np.array([[j.effort for j in m.joints] for _, m in joints[10:]])
