@@ -13,16 +13,18 @@ patients; else the scenario's label map).  The base scenario gives everything
 else (checkpoint, rates, latency, noise, phantom).
 
 DIR gets one folder per trial (summary.json, log.mcap, traces.png,
-scenario.yaml; --replay adds replay.html), then trials.md (the tables) and
-trials.json (every trial and the summaries: successes, actions to goal, final
-position error, contact force mean/max, % of scanning time in the force band,
-planner latency, safety stops, real-time factor; the successes' d0 and executed
-path, and SPL), written last.  Re-running with
-the same arguments reuses finished trials (resumable); a trial whose base
-scenario or checkpoint changed is run again.  --seed seeds the start poses and is
-every trial's random_seed (the scenario's own random_seed is not used).  A trial
-that fails is reported with its reason and the rest go on.  Each trial takes
-about a minute or two of one core; --workers runs trials in parallel processes,
+scenario.yaml; --replay adds replay.html), then trials.md (the tables),
+trials.png (each trial's executed path and final error against its start
+distance, and the successes' actions) and trials.json (every trial and the
+summaries: successes, actions to goal, final position error, contact force
+mean/max, % of scanning time in the force band, planner latency, safety stops,
+real-time factor; the successes' d0 and executed path, and SPL), written last.
+Re-running with the same arguments reuses finished trials (resumable); a trial
+whose base scenario or checkpoint changed is run again.  --seed seeds the start
+poses and is every trial's random_seed (the scenario's own random_seed is not
+used).  A trial that fails is reported with its reason and the rest go on.
+Each trial takes about a minute or two of one core; --workers runs trials in
+parallel processes,
 --backend ray [--ray-address ADDR] on a Ray cluster (docs/scaling.md).
 """
 
@@ -130,5 +132,5 @@ def main(args: argparse.Namespace) -> int:
             f"in band {'n/a' if band is None else f'{band:.1f}'} % of scanning time",
             file=sys.stdout,
         )
-    print(f"wrote {Path(out)}/trials.md, trials.json", file=sys.stdout)
+    print(f"wrote {Path(out)}/trials.md, trials.png, trials.json", file=sys.stdout)
     return 0

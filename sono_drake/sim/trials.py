@@ -23,8 +23,9 @@ closed loops.  ``run_trials(base, out_dir, trials, ...)``:
   is reported as NOT RUN with its reason and left out of the success rate (the
   summaries count it under ``not_run``); a trial that raises anything else is a
   failed trial, with its reason, and counts in the rate.  The others go on.
-- trials.json (every trial, per-target and overall summaries) and trials.md (the
-  tables), written last.
+- trials.md (the tables), trials.png (paths, final errors and actions at a
+  glance: sim/trials_plot.py) and trials.json (every trial, per-target and overall
+  summaries), written last (trials.json last of all).
 """
 
 from __future__ import annotations
@@ -493,6 +494,7 @@ def run_trials(
     from sono_drake.learning.checkpoint import read_checkpoint_info
     from sono_drake.parallel import RemoteRun, map_with_progress
     from sono_drake.sim.navigation import checkpoint_directory
+    from sono_drake.sim.trials_plot import plot_trials
 
     if not base.navigation.enabled:
         raise TrialsError("the base scenario has no navigation.target")
@@ -545,6 +547,7 @@ def run_trials(
         "trials": rows,
     }
     atomic_write_text(out_dir / "trials.md", trials_markdown(result))
+    plot_trials(result, out_dir / "trials.png", base.navigation.budget)
     atomic_write_json(out_dir / "trials.json", result, indent=2)
     return result
 

@@ -72,6 +72,7 @@ def test_a_tiny_trial_run_writes_tables_and_resumes(tmp_path, phantom_cache):
     assert all(r["actions"] <= 2 for r in rows)
     table = (tmp_path / "trials.md").read_text()
     assert "| overall |" in table and "14/19" in table
+    assert (tmp_path / "trials.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     # Each trial's branch ends (8 per plan) and their sum over the trials.
     for r in rows:
         assert r["plans"] >= 1
