@@ -168,18 +168,56 @@ def _add_planner_arguments(parser: argparse.ArgumentParser) -> None:
         "planner", "PlannerConfig overrides (sono_drake/planning/planner.py)"
     )
     defaults = PlannerConfig()
+    comments = field_comments(PlannerConfig)
     for item in fields(PlannerConfig):
         if item.name == "random_seed":  # --seed seeds the planner
             continue
         default = getattr(defaults, item.name)
+        boolean = isinstance(default, bool)
+        what = comments.get(item.name, "")
         group.add_argument(
             "--" + item.name.replace("_", "-"),
             dest=f"planner_{item.name}",
-            type=_boolean if isinstance(default, bool) else type(default),
+            type=_boolean if boolean else type(default),
             default=None,
-            metavar="VALUE",
-            help=f"PlannerConfig.{item.name} (default {default})",
+            metavar="true|false" if boolean else "VALUE",
+            help=(f"{what} " if what else "")
+            + f"(PlannerConfig.{item.name}, default {default})",
         )
+
+
+def field_comments(cls) -> dict[str, str]:
+    """The first sentence of the comment above each field of a dataclass, from its
+    source ({} when the source cannot be read, e.g. in a zipped install); a field
+    on the line right after another shares that one's comment."""
+    import inspect
+    import re
+
+    try:
+        lines = inspect.getsource(cls).splitlines()
+    except (OSError, TypeError):
+        return {}
+    comments: dict[str, str] = {}
+    block: list[str] = []
+    last = ""
+    for line in lines:
+        text = line.strip()
+        if text.startswith("#"):
+            block.append(text.lstrip("#").strip())
+            continue
+        field = re.match(r"([a-z_][a-z0-9_]*)\s*:", text)
+        if field and block:
+            words = " ".join(block)
+            # Up to the first full stop that ends a sentence: before a capital, a
+            # digit or the end (not "e.g.", "i.e." or "0.5").
+            end = re.search(r"(?<!e\.g)(?<!i\.e)\.(?=\s+[A-Z0-9(`]|$)", words)
+            comments[field.group(1)] = last = words[: end.start() + 1] if end else words
+        elif field and last:
+            comments[field.group(1)] = last
+        else:
+            last = ""
+        block = []
+    return comments
 
 
 def _boolean(text: str) -> bool:

@@ -498,3 +498,42 @@ def test_the_default_checkpoint_is_the_one_eval_prediction_uses(tmp_path, monkey
     monkeypatch.setenv("SONO_DRAKE_MODELS", str(other))
     assert shipped_checkpoint_dir() == target
     assert default_checkpoint() == target
+
+
+def test_planner_flags_are_explained_by_their_fields_comments():
+    from dataclasses import dataclass
+
+    from sono_drake.commands.eval_navigation import field_comments
+
+    @dataclass
+    class Settings:
+        # The first sentence (mm, e.g. 0.5 of it). The rest is left out.
+        width_mm: float = 1.0
+        height_mm: float = 2.0  # the line right after shares the comment
+        """A docstring between fields breaks the sharing."""
+        depth_mm: float = 3.0
+        # Two lines of comment
+        # make one sentence.
+        flag: bool = False
+
+    assert field_comments(Settings) == {
+        "width_mm": "The first sentence (mm, e.g. 0.5 of it).",
+        "height_mm": "The first sentence (mm, e.g. 0.5 of it).",
+        "flag": "Two lines of comment make one sentence.",
+    }
+
+
+def test_every_planner_flag_has_help_text(capsys):
+    from dataclasses import fields
+
+    from sono_drake.cli import main
+    from sono_drake.planning.planner import PlannerConfig
+
+    with pytest.raises(SystemExit):
+        main(["eval-navigation", "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    for item in fields(PlannerConfig):
+        if item.name != "random_seed":
+            assert f"(PlannerConfig.{item.name}, default" in text, item.name
+    assert "--project-imagined true|false" in text
+    assert "Candidate first actions = branches per trial" in text
