@@ -14,7 +14,8 @@ configuration with the MCAP recorder off, and prints per run and as medians:
   python scripts/bench_closed_loop.py [--scenario-name default] [--duration 20]
       [--repeats 3] [--cpu]
 
-Goal (closed-loop issue): >= 1x real time excluding the planner's compute.
+Goal (the project's, for the closed loop): >= 1x real time excluding the
+planner's compute.
 """
 
 from __future__ import annotations

@@ -14,7 +14,7 @@ behaviour is that of scattered poses, not of a smooth trajectory.
 
 ``--baseline`` also times a plain numpy path (``LabelVolume.lookup`` gather, then
 per node scipy.ndimage labelling and numpy bbox / centroid, per pair a brute-force
-boundary distance), the reference point quoted in the issue (~120 graphs/s).
+boundary distance), the project's reference point (~120 graphs/s).
 
 Usage: python scripts/bench_graph.py [--poses 2000] [--runs 7] [--baseline]
 """

@@ -97,7 +97,7 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(
         description=__doc__.split("\n\n")[0],
         formatter_class=argparse.RawDescriptionHelpFormatter,
-        epilog="\n".join(__doc__.splitlines()[2:]),
+        epilog=__doc__.split("\n\n", 1)[1],
     )
     parser.add_argument("dataset", type=Path, help="sono-drake dataset folder")
     parser.add_argument("--trials", type=Path, help="a run's navigation_trials.json")

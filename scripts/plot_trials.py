@@ -7,7 +7,7 @@ Several folders (e.g. the draws of seeds 0, 1 and 2) are drawn as one set; a
 folder from before the picture existed gets one this way too.
 
   python scripts/plot_trials.py out/trials_s0 [out/trials_s1 ...] --out trials.png
-      [--budget 150]
+      [--budget N]
 """
 
 from __future__ import annotations
@@ -27,18 +27,25 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("folders", nargs="+", type=Path, help="trials folders")
     parser.add_argument("--out", required=True, type=Path, help="the PNG to write")
     parser.add_argument(
-        "--budget", type=int, default=150, help="actions per trial drawn (default 150)"
+        "--budget",
+        type=int,
+        default=None,
+        help="actions per trial drawn (default: the first folder's, from its "
+        "trials.json settings; 150 for one from before they recorded it)",
     )
     args = parser.parse_args(argv)
-    rows = []
+    rows, budgets = [], []
     for folder in args.folders:
         path = folder / "trials.json"
         try:
-            rows += json.loads(path.read_text())["trials"]
-        except (OSError, ValueError, KeyError) as exc:
+            result = json.loads(path.read_text())
+            rows += result["trials"]
+        except (OSError, ValueError, KeyError, TypeError) as exc:
             print(f"error: {path}: not a trials.json ({exc})", file=sys.stderr)
             return 2
-    out = plot_trials({"trials": rows}, args.out, args.budget)
+        budgets.append(result.get("settings", {}).get("budget"))
+    budget = args.budget or next((b for b in budgets if b), 150)
+    out = plot_trials({"trials": rows}, args.out, budget)
     print(f"wrote {out} ({len(rows)} trials from {len(args.folders)} folders)")
     return 0
 

@@ -40,7 +40,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help=f"default: the preset's ({by_preset('epochs')})",
     )
     parser.add_argument(
-        "--batch-size", type=int, default=None, help="global batch (default: preset)"
+        "--batch-size",
+        type=int,
+        default=None,
+        help=f"global batch (default: the preset's, {by_preset('batch_size')})",
     )
     parser.add_argument(
         "--lr",

@@ -120,10 +120,13 @@ PROBE_WRENCH_SCHEMA = _object(
     "sono_drake.ProbeWrench",
     "Contact wrench on the probe (face and handle) and force tracking, in P.",
     {
-        "force_n": _vector3("force on the probe (face and handle), in P, N"),
+        "force_n": _vector3(
+            "true force on the probe (face and handle; the ideal wrench, not the "
+            "F/T sensor's reading), in P, N"
+        ),
         "torque_nm": _vector3("torque on the probe about P's origin, in P, N m"),
         "normal_force_n": _number(
-            "pressing force along z_P, positive into the body, N"
+            "true pressing force along z_P, positive into the body, N"
         ),
         "normal_force_sensed_n": _number(
             "the pressing force the controller's F/T sensor reported at its last "

@@ -33,6 +33,7 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+import warnings
 from collections import Counter
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -541,13 +542,17 @@ def run_trials(
             "workers": workers,
             "backend": backend,
             "targets": list(by_target),
+            "budget": base.navigation.budget,
             "checkpoint": str(checkpoint_directory(base)),
         },
         "summary": {**by_target, "overall": summarize_trials(rows)},
         "trials": rows,
     }
     atomic_write_text(out_dir / "trials.md", trials_markdown(result))
-    plot_trials(result, out_dir / "trials.png", base.navigation.budget)
+    try:
+        plot_trials(result, out_dir / "trials.png", base.navigation.budget)
+    except Exception as exc:  # the picture must not cost the trials' record
+        warnings.warn(f"trials.png not drawn: {exc!r}", stacklevel=2)
     atomic_write_json(out_dir / "trials.json", result, indent=2)
     return result
 
@@ -559,6 +564,10 @@ def _cell(value, fmt=".1f"):
 def _small_force_cell(value: float) -> str:
     """A force in N to 0.01 N, "<0.01" for a smaller one (not "0.00")."""
     return f"{value:.2f}" if abs(value) >= 0.005 else "<0.01"
+
+
+def _force_or_na(value: float | None) -> str:
+    return "n/a" if value is None else _small_force_cell(value)
 
 
 def trials_markdown(result: dict) -> str:
@@ -589,7 +598,7 @@ def trials_markdown(result: dict) -> str:
             f"({_cell(s.get('soft_zone_trials'), 'd')}) | "
             f"{_cell(s.get('handle_contact_percent_mean'))} "
             f"({_cell(s.get('handle_contact_trials'), 'd')}), "
-            f"{_cell(s.get('handle_normal_mean_n'), '.2f')} | "
+            f"{_force_or_na(s.get('handle_normal_mean_n'))} | "
             f"{_cell(s['planner_latency_ms_median'], '.0f')} / "
             f"{_cell(s['planner_latency_ms_max'], '.0f')} | {s['safety_stops']} | "
             f"{_cell(s['real_time_factor_median'], '.2f')} "

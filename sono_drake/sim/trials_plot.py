@@ -8,8 +8,10 @@ Three panels, one colour per target:
 - the final position error (to the nearest target-view position) against d0;
 - the actions of the successes, per target, with the budget drawn.
 
-Trials that did not run (NOT RUN, FAILED) or whose summary predates a field are
-left out of the panels that need it and counted in the title.
+Trials that did not run (NOT RUN, FAILED) are counted in the title; a trial
+without one of a panel's numbers (a summary from before d0 or the path was
+recorded, or no final pose) is left out of that panel, which says how many it
+left out.
 """
 
 from __future__ import annotations
@@ -64,24 +66,29 @@ def plot_trials(result: dict, path: str | Path, budget: int | None = None) -> Pa
     fig = Figure(figsize=(13.5, 4.4), layout="constrained")
     FigureCanvasAgg(fig)
     path_ax, error_ax, actions_ax = fig.subplots(1, 3)
-    drawn = False
-    for target in targets:
-        mine = [r for r in done if r["target"] == target]
-        d0, walked, success = _points(mine, "path_mm")
-        _scatter(path_ax, d0, walked, success, colours[target], target)
-        d0, error, success = _points(mine, "final_position_error_mm")
-        _scatter(error_ax, d0, error, success, colours[target], target)
-        drawn |= len(d0) > 0
-    if drawn:
-        top = max(path_ax.get_xlim()[1], path_ax.get_ylim()[1])
-        path_ax.plot(
-            [0, top], [0, top], color="0.5", lw=0.8, ls="--", label="path = d0"
-        )
-        path_ax.legend(fontsize="small")
-        error_ax.legend(fontsize="small")
-    else:
-        for ax in (path_ax, error_ax):
+    for ax, key in ((path_ax, "path_mm"), (error_ax, "final_position_error_mm")):
+        drawn = 0
+        for target in targets:
+            mine = [r for r in done if r["target"] == target]
+            d0, value, success = _points(mine, key)
+            _scatter(ax, d0, value, success, colours[target], target)
+            drawn += len(d0)
+        if drawn and ax is path_ax:
+            top = max(ax.get_xlim()[1], ax.get_ylim()[1])
+            ax.plot([0, top], [0, top], color="0.5", lw=0.8, ls="--", label="path = d0")
+        if drawn:
+            ax.legend(fontsize="small")
+        else:
             ax.text(0.5, 0.5, "no data", transform=ax.transAxes, ha="center")
+        if len(done) > drawn:
+            ax.text(
+                0.01,
+                0.01,
+                f"{len(done) - drawn} trials without these numbers left out",
+                transform=ax.transAxes,
+                fontsize="small",
+                color="0.4",
+            )
     path_ax.set_xlabel("start's surface distance to the nearest view d0 (mm)")
     path_ax.set_ylabel("executed path (mm)")
     path_ax.set_title("path against start distance")

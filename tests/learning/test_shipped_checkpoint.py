@@ -16,7 +16,7 @@ from sono_drake.learning.checkpoint import (
 def test_the_shipped_checkpoint_loads_and_fits_the_default_sensing():
     folder = shipped_checkpoint_dir()
     weights = folder / "model.safetensors"
-    assert weights.stat().st_size <= 25 * 2**20  # the 25 MB budget
+    assert weights.stat().st_size <= 25 * 2**20  # the project's 25 MB budget
     model, info = load_checkpoint(folder)
     assert info["model_config"]["d_model"] == 128  # the `small` preset
     check_compatible(info, SensingConfig().to_dict(), "sono_drake.sg_pose_dataset/2")

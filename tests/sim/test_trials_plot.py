@@ -46,10 +46,23 @@ def test_the_picture_is_drawn_and_shows_each_trial(tmp_path):
     out = plot_trials({"trials": ROWS}, tmp_path / "trials.png", budget=150)
     assert out.read_bytes().startswith(PNG_MAGIC)
     assert not list(tmp_path.glob(".*"))  # written atomically
-    # Without the failed-to-the-budget trial the picture changes.
-    fewer = [r for r in ROWS if r["index"] != 1]
-    other = plot_trials({"trials": fewer}, tmp_path / "fewer.png", budget=150)
+    # The trial that ended without a goal is drawn (hollow): moving it alone,
+    # with every count the same, changes the picture.
+    moved = [dict(r, d0_mm=200.0) if r["index"] == 1 else r for r in ROWS]
+    other = plot_trials({"trials": moved}, tmp_path / "moved.png", budget=150)
     assert other.read_bytes() != out.read_bytes()
+
+
+def test_rows_from_older_summaries_leave_their_panels_out(tmp_path):
+    # Rows without d0 or path keys at all (a trials.json from before them), and
+    # one without a final error: drawn, each panel without what it lacks.
+    old = [{k: v for k, v in r.items() if k not in ("d0_mm", "path_mm")} for r in ROWS]
+    out = plot_trials({"trials": old}, tmp_path / "old.png", budget=150)
+    assert out.read_bytes().startswith(PNG_MAGIC)
+    no_error = [dict(r, final_position_error_mm=None) for r in ROWS]
+    again = plot_trials({"trials": no_error}, tmp_path / "no_error.png", 150)
+    assert again.read_bytes().startswith(PNG_MAGIC)
+    assert again.read_bytes() != out.read_bytes()
 
 
 def test_trials_that_never_ran_still_draw(tmp_path):
@@ -68,7 +81,8 @@ def test_the_script_draws_several_folders_as_one_set(tmp_path, capsys):
     for name, rows in (("s0", ROWS[:2]), ("s1", ROWS[2:])):
         folder = tmp_path / name
         folder.mkdir()
-        (folder / "trials.json").write_text(json.dumps({"trials": rows}))
+        result = {"settings": {"budget": 150}, "trials": rows}
+        (folder / "trials.json").write_text(json.dumps(result))
         folders.append(str(folder))
     out = tmp_path / "both.png"
     assert script.main([*folders, "--out", str(out)]) == 0
@@ -77,6 +91,12 @@ def test_the_script_draws_several_folders_as_one_set(tmp_path, capsys):
     # The same rows drawn from one set give the same picture.
     whole = plot_trials({"trials": ROWS}, tmp_path / "whole.png", 150)
     assert whole.read_bytes() == out.read_bytes()
+    # The budget comes from the folders' settings: another one draws another line.
+    (tmp_path / "s0" / "trials.json").write_text(
+        json.dumps({"settings": {"budget": 60}, "trials": ROWS[:2]})
+    )
+    assert script.main([*folders, "--out", str(out)]) == 0
+    assert out.read_bytes() != whole.read_bytes()
     # A folder without trials.json: one line and exit code 2.
     assert script.main([str(tmp_path), "--out", str(out)]) == 2
     assert "not a trials.json" in capsys.readouterr().err

@@ -172,10 +172,11 @@ class McapRecorder(LeafSystem):
             {
                 "force_n": force_P.tolist(),
                 "torque_nm": (R_WP.T @ wrench[:3]).tolist(),
-                "normal_force_n": float(-force_P[2]),
+                "normal_force_n": float(-force_P[2]) + 0.0,  # + 0.0: no -0.0
                 "normal_force_sensed_n": float(
                     status[STATUS_INDEX["normal_force_measured"]]
-                ),
+                )
+                + 0.0,
                 "force_desired_n": self._force,
                 "force_band_n": [self._force - self._band, self._force + self._band],
                 "tracking_error_mm": 1e3
