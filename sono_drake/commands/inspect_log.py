@@ -1,7 +1,12 @@
 """Summarise an MCAP log: its topics, metadata records and whether it was finished.
 
 Prints one row per topic (schema, encoding, message count, first and last
-simulation time in seconds), then each metadata record's name with its keys.  A log
+simulation time in seconds), then each metadata record's name with its keys, then
+for a navigation run the trial's figures from the log alone (``logs.plots.
+log_figures``): its last planner status, the true pressing force while the probe
+scanned (mean, max, share in its band), how far the F/T sensor's reading lay from
+it, how long the probe's handle touched and how much of the force it carried, and
+the planner's compute time.  A log
 whose writer was killed has no footer: it is read up to the cut and reported as
 truncated; one whose run raised is finished but says so ("run aborted by
 RuntimeError", from its log_end record).  --plot also draws the run's traces
@@ -70,6 +75,53 @@ def print_summary(summary: dict) -> None:
         print(f"  {record['name']}: {', '.join(record['data']) or '(no keys)'}")
 
 
+def _n(value: float | None, fmt: str = ".2f") -> str:
+    return "n/a" if value is None else format(value, fmt)
+
+
+def trial_lines(figures: dict) -> list[str]:
+    """The inspect printout of ``log_figures`` (nothing for a log without a
+    trial's topics)."""
+    if figures["mode"] is None and not figures["scanning_samples"]:
+        return []
+    lines = ["trial (from the log):"]
+    if figures["mode"] is not None:
+        actions = figures["actions"]
+        lines.append(
+            f"  last planner status: {figures['mode']}"
+            + (f" after {actions} actions" if actions is not None else "")
+            + f" at {figures['time_s']:.1f} s"
+        )
+    band = figures["in_band_fraction"]
+    lines.append(
+        f"  while scanning ({figures['scanning_samples']} samples): true pressing "
+        f"force mean {_n(figures['force_mean_n'])} N, max "
+        f"{_n(figures['force_max_n'])} N, "
+        f"{_n(None if band is None else 100 * band, '.1f')} % in its band"
+    )
+    offset = figures["sensor_offset_median_n"]
+    if offset is not None:
+        side = "above" if offset > 0 else "below"
+        lines.append(
+            f"  F/T sensor: its reading {abs(offset):.2f} N {side} the true force "
+            "(median)"
+        )
+    handle = figures["handle_contact_fraction"]
+    if handle is not None:
+        share = figures["handle_normal_mean_n"]
+        lines.append(
+            f"  probe's handle touching: {100 * handle:.1f} % of it"
+            + (f", carrying {share:.2f} N meanwhile" if share is not None else "")
+        )
+    if figures["ticks_planned"]:
+        lines.append(
+            f"  planner: {figures['ticks_planned']} ticks planned, compute median "
+            f"{figures['compute_ms_median']:.0f} ms, max "
+            f"{figures['compute_ms_max']:.0f} ms"
+        )
+    return lines
+
+
 def main(args: argparse.Namespace) -> int:
     from sono_drake.commands.outputs import check_output_file
     from sono_drake.logs.mcap_read import summarize_log
@@ -77,14 +129,22 @@ def main(args: argparse.Namespace) -> int:
     if args.plot is not None:
         check_output_file(args.plot, "--plot", suffix=".png")
     summary = summarize_log(args.log)
+    import warnings
+
+    from sono_drake.logs.mcap_read import TruncatedLogWarning
+    from sono_drake.logs.plots import log_figures, read_traces
+
+    with warnings.catch_warnings():
+        # the summary already says whether the log is truncated
+        warnings.simplefilter("ignore", TruncatedLogWarning)
+        figures = log_figures(read_traces(args.log))
     if args.json:
-        print(json.dumps(summary, indent=1))
+        print(json.dumps({**summary, "trial": figures}, indent=1))
     else:
         print_summary(summary)
+        for line in trial_lines(figures):
+            print(line)
     if args.plot is not None:
-        import warnings
-
-        from sono_drake.logs.mcap_read import TruncatedLogWarning
         from sono_drake.logs.plots import plot_traces
 
         with warnings.catch_warnings():

@@ -53,6 +53,8 @@ class Traces:
     # /planner/status: message times and the mode names.
     status_t_s: np.ndarray
     mode: tuple[str, ...]
+    # /planner/status: actions executed so far (NaN where a message lacks it).
+    actions: np.ndarray
 
 
 def _column(payloads: list[dict], key: str) -> np.ndarray:
@@ -84,7 +86,72 @@ def read_traces(path: str | Path) -> Traces:
         compute_ms=_column(timing, "compute_ms"),
         status_t_s=np.array([t for t, _ in status], float),
         mode=tuple(str(payload.get("mode")) for _, payload in status),
+        actions=_column([payload for _, payload in status], "actions"),
     )
+
+
+# The planner modes in which the probe scans (planning or executing a plan).
+SCANNING_MODES = ("planning", "executing")
+
+
+def _finite_mean(values: np.ndarray) -> float | None:
+    values = values[np.isfinite(values)]
+    return float(values.mean()) if len(values) else None
+
+
+def log_figures(traces: Traces) -> dict:
+    """A trial's figures from its log alone (``sono-drake inspect``): the last
+    planner status (``mode``, ``actions``, ``time_s``); over the /probe/wrench
+    samples while the probe scans (``SCANNING_MODES``, the mode of the last status
+    at or before each sample): ``scanning_samples``, the true pressing force's
+    ``force_mean_n`` / ``force_max_n`` and ``in_band_fraction``, the F/T sensor's
+    ``sensor_offset_median_n`` (its reading minus the true force; None in a log
+    from before the field), ``handle_contact_fraction`` and
+    ``handle_normal_mean_n`` (the handle's part of the force while it touched;
+    None: never, or a log from before the fields); and the planner's
+    ``ticks_planned`` with their ``compute_ms_median`` / ``compute_ms_max``.
+    Figures without samples are None."""
+    t = traces.wrench_t_s
+    index = np.searchsorted(traces.status_t_s, t, side="right") - 1
+    modes = np.array(traces.mode, dtype=object)
+    scanning = np.array(
+        [i >= 0 and modes[i] in SCANNING_MODES for i in index], dtype=bool
+    )
+    force = traces.normal_force_n[scanning]
+    low = traces.force_band_low_n[scanning]
+    high = traces.force_band_high_n[scanning]
+    offset = (traces.normal_force_sensed_n - traces.normal_force_n)[scanning]
+    offset = offset[np.isfinite(offset)]
+    handle = traces.handle_contact[scanning]
+    known = np.isfinite(handle)
+    touching = known & (handle == 1.0)
+    compute = traces.compute_ms[np.isfinite(traces.compute_ms)]
+    last = len(traces.mode) - 1
+    return {
+        "mode": traces.mode[last] if last >= 0 else None,
+        "actions": (
+            int(traces.actions[last])
+            if last >= 0 and np.isfinite(traces.actions[last])
+            else None
+        ),
+        "time_s": float(traces.status_t_s[last]) if last >= 0 else None,
+        "scanning_samples": int(scanning.sum()),
+        "force_mean_n": float(force.mean()) if len(force) else None,
+        "force_max_n": float(force.max()) if len(force) else None,
+        "in_band_fraction": (
+            float(np.mean((force >= low) & (force <= high))) if len(force) else None
+        ),
+        "sensor_offset_median_n": float(np.median(offset)) if len(offset) else None,
+        "handle_contact_fraction": (
+            float(np.mean(handle[known] == 1.0)) if known.any() else None
+        ),
+        "handle_normal_mean_n": _finite_mean(
+            traces.handle_normal_force_n[scanning][touching]
+        ),
+        "ticks_planned": int(len(compute)),
+        "compute_ms_median": float(np.median(compute)) if len(compute) else None,
+        "compute_ms_max": float(compute.max()) if len(compute) else None,
+    }
 
 
 def _no_data(ax) -> None:

@@ -7,6 +7,7 @@ import json
 from dataclasses import replace
 
 import numpy as np
+import pytest
 
 from sono_drake.cli import main
 from sono_drake.logs.mcap_io import McapLog
@@ -165,3 +166,74 @@ def test_the_sensors_reading_is_drawn_where_it_differs_from_the_true_force(tmp_p
     }
     assert pictures["close"] == pictures["ideal"]
     assert pictures["biased"] != pictures["ideal"]
+
+
+def _scripted_trial(path):
+    """A log of 10 /probe/wrench samples 0.05 s apart and three planner
+    statuses: approaching until 0.1 s, planning from 0.1 s, goal_reached at
+    0.4 s. While scanning (0.1-0.35 s: six samples) the force is 5, 6, 7, 9, 6, 6
+    N (band 4..8: five of six in), the sensor reads 0.25 N low and the handle
+    touches in the last two, carrying 1 and 2 N."""
+    from .conftest import WRENCH
+
+    force = [0.0, 0.0, 5.0, 6.0, 7.0, 9.0, 6.0, 6.0, 6.0, 6.0]
+    with McapLog(path) as log:
+        log.json("/planner/status", 0.0, {"mode": "approaching", "actions": 0})
+        log.json("/planner/status", 0.1, {"mode": "planning", "actions": 0})
+        log.json("/planner/timing", 0.1, {"tick": 1, "compute_ms": 20.0})
+        log.json("/planner/timing", 0.2, {"tick": 2, "compute_ms": 40.0})
+        log.json("/planner/status", 0.4, {"mode": "goal_reached", "actions": 7})
+        for k, f in enumerate(force):
+            touching = k in (6, 7)
+            message = dict(
+                WRENCH,
+                normal_force_n=f,
+                normal_force_sensed_n=f - 0.25,
+                force_band_n=[4.0, 8.0],
+                handle_contact=touching,
+                handle_normal_force_n={6: 1.0, 7: 2.0}.get(k, 0.0),
+            )
+            log.json("/probe/wrench", 0.05 * k, message)
+
+
+def test_a_trials_figures_come_from_its_log(tmp_path, capsys):
+    from sono_drake.commands.inspect_log import trial_lines
+    from sono_drake.logs.plots import log_figures
+
+    path = tmp_path / "trial.mcap"
+    _scripted_trial(path)
+    figures = log_figures(read_traces(path))
+    assert figures["mode"] == "goal_reached" and figures["actions"] == 7
+    assert figures["scanning_samples"] == 6
+    assert figures["force_mean_n"] == pytest.approx(39.0 / 6)
+    assert figures["force_max_n"] == 9.0
+    assert figures["in_band_fraction"] == pytest.approx(5 / 6)
+    assert figures["sensor_offset_median_n"] == pytest.approx(-0.25)
+    assert figures["handle_contact_fraction"] == pytest.approx(2 / 6)
+    assert figures["handle_normal_mean_n"] == pytest.approx(1.5)
+    assert figures["ticks_planned"] == 2
+    assert figures["compute_ms_median"] == pytest.approx(30.0)
+    lines = trial_lines(figures)
+    assert lines[1] == "  last planner status: goal_reached after 7 actions at 0.4 s"
+    assert "mean 6.50 N, max 9.00 N, 83.3 % in its band" in lines[2]
+    assert lines[3] == "  F/T sensor: its reading 0.25 N below the true force (median)"
+    assert (
+        lines[4] == "  probe's handle touching: 33.3 % of it, carrying 1.50 N meanwhile"
+    )
+    # The command prints them after the metadata, and --json carries them.
+    assert main(["inspect", str(path)]) == 0
+    assert capsys.readouterr().out.splitlines()[-len(lines) :] == lines
+    assert main(["inspect", str(path), "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["trial"]["actions"] == 7
+
+
+def test_a_log_without_a_trial_prints_no_trial_figures(tmp_path, capsys):
+    from sono_drake.commands.inspect_log import trial_lines
+    from sono_drake.logs.plots import log_figures
+
+    path = tmp_path / "empty.mcap"
+    with McapLog(path) as log:
+        log.log(0.0, "info", "x", "nothing else")
+    figures = log_figures(read_traces(path))
+    assert figures["mode"] is None and figures["force_mean_n"] is None
+    assert trial_lines(figures) == []
