@@ -40,11 +40,13 @@ def main(argv: list[str] | None = None) -> int:
         try:
             result = json.loads(path.read_text())
             rows += result["trials"]
-        except (OSError, ValueError, KeyError, TypeError) as exc:
+            budgets.append((result.get("settings") or {}).get("budget"))
+        except (OSError, ValueError, KeyError, TypeError, AttributeError) as exc:
             print(f"error: {path}: not a trials.json ({exc})", file=sys.stderr)
             return 2
-        budgets.append(result.get("settings", {}).get("budget"))
-    budget = args.budget or next((b for b in budgets if b), 150)
+    if len({b for b in budgets if b is not None}) > 1:
+        print(f"warning: the folders' budgets differ: {budgets}", file=sys.stderr)
+    budget = args.budget if args.budget is not None else budgets[0] or 150
     out = plot_trials({"trials": rows}, args.out, budget)
     print(f"wrote {out} ({len(rows)} trials from {len(args.folders)} folders)")
     return 0

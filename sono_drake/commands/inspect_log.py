@@ -79,9 +79,16 @@ def _n(value: float | None, fmt: str = ".2f") -> str:
     return "n/a" if value is None else format(value, fmt)
 
 
+def _small_n(value: float) -> str:
+    """A force to 0.01 N; "under 0.01 N" for a smaller one (not "0.00 N")."""
+    return f"{value:.2f} N" if abs(value) >= 0.005 else "under 0.01 N"
+
+
 def trial_lines(figures: dict) -> list[str]:
     """The inspect printout of ``log_figures`` (nothing for a log without a
     trial's topics)."""
+    from sono_drake.logs.plots import SENSED_DRAWN_ABOVE_N
+
     if figures["mode"] is None and not figures["scanning_samples"]:
         return []
     lines = ["trial (from the log):"]
@@ -90,8 +97,11 @@ def trial_lines(figures: dict) -> list[str]:
         lines.append(
             f"  last planner status: {figures['mode']}"
             + (f" after {actions} actions" if actions is not None else "")
-            + f" at {figures['time_s']:.1f} s"
+            + f", from {figures['time_s']:.1f} s"
         )
+    if not figures["scanning_samples"]:
+        lines.append("  while scanning: no samples (the probe never scanned)")
+        return lines
     band = figures["in_band_fraction"]
     lines.append(
         f"  while scanning ({figures['scanning_samples']} samples): true pressing "
@@ -101,17 +111,22 @@ def trial_lines(figures: dict) -> list[str]:
     )
     offset = figures["sensor_offset_median_n"]
     if offset is not None:
-        side = "above" if offset > 0 else "below"
-        lines.append(
-            f"  F/T sensor: its reading {abs(offset):.2f} N {side} the true force "
-            "(median)"
-        )
+        if abs(offset) <= SENSED_DRAWN_ABOVE_N:
+            reading = "matches the true force (median offset under 0.02 N)"
+        else:
+            side = "above" if offset > 0 else "below"
+            reading = f"reads {abs(offset):.2f} N {side} the true force (median)"
+        lines.append(f"  F/T sensor: {reading}")
     handle = figures["handle_contact_fraction"]
-    if handle is not None:
+    if handle:
         share = figures["handle_normal_mean_n"]
         lines.append(
-            f"  probe's handle touching: {100 * handle:.1f} % of it"
-            + (f", carrying {share:.2f} N meanwhile" if share is not None else "")
+            f"  probe's handle touching: {100 * handle:.1f} % of the scanning time"
+            + (
+                f", carrying {_small_n(share)} of the force meanwhile"
+                if share is not None
+                else ""
+            )
         )
     if figures["ticks_planned"]:
         lines.append(

@@ -85,7 +85,7 @@ def read_traces(path: str | Path) -> Traces:
         plan_time_s=_column(timing, "plan_time_s"),
         compute_ms=_column(timing, "compute_ms"),
         status_t_s=np.array([t for t, _ in status], float),
-        mode=tuple(str(payload.get("mode")) for _, payload in status),
+        mode=tuple(str(payload.get("mode", "unknown")) for _, payload in status),
         actions=_column([payload for _, payload in status], "actions"),
     )
 
@@ -101,7 +101,8 @@ def _finite_mean(values: np.ndarray) -> float | None:
 
 def log_figures(traces: Traces) -> dict:
     """A trial's figures from its log alone (``sono-drake inspect``): the last
-    planner status (``mode``, ``actions``, ``time_s``); over the /probe/wrench
+    planner status (``mode``, ``actions``; ``time_s``, when that mode began: the
+    planner repeats its last status until the run stops); over the /probe/wrench
     samples while the probe scans (``SCANNING_MODES``, the mode of the last status
     at or before each sample): ``scanning_samples``, the true pressing force's
     ``force_mean_n`` / ``force_max_n`` and ``in_band_fraction``, the F/T sensor's
@@ -110,7 +111,7 @@ def log_figures(traces: Traces) -> dict:
     ``handle_normal_mean_n`` (the handle's part of the force while it touched;
     None: never, or a log from before the fields); and the planner's
     ``ticks_planned`` with their ``compute_ms_median`` / ``compute_ms_max``.
-    Figures without samples are None."""
+    Figures without samples (or without finite values) are None."""
     t = traces.wrench_t_s
     index = np.searchsorted(traces.status_t_s, t, side="right") - 1
     modes = np.array(traces.mode, dtype=object)
@@ -120,6 +121,8 @@ def log_figures(traces: Traces) -> dict:
     force = traces.normal_force_n[scanning]
     low = traces.force_band_low_n[scanning]
     high = traces.force_band_high_n[scanning]
+    finite = force[np.isfinite(force)]
+    banded = np.isfinite(force) & np.isfinite(low) & np.isfinite(high)
     offset = (traces.normal_force_sensed_n - traces.normal_force_n)[scanning]
     offset = offset[np.isfinite(offset)]
     handle = traces.handle_contact[scanning]
@@ -127,6 +130,9 @@ def log_figures(traces: Traces) -> dict:
     touching = known & (handle == 1.0)
     compute = traces.compute_ms[np.isfinite(traces.compute_ms)]
     last = len(traces.mode) - 1
+    began = last
+    while began > 0 and traces.mode[began - 1] == traces.mode[last]:
+        began -= 1
     return {
         "mode": traces.mode[last] if last >= 0 else None,
         "actions": (
@@ -134,12 +140,14 @@ def log_figures(traces: Traces) -> dict:
             if last >= 0 and np.isfinite(traces.actions[last])
             else None
         ),
-        "time_s": float(traces.status_t_s[last]) if last >= 0 else None,
+        "time_s": float(traces.status_t_s[began]) if last >= 0 else None,
         "scanning_samples": int(scanning.sum()),
-        "force_mean_n": float(force.mean()) if len(force) else None,
-        "force_max_n": float(force.max()) if len(force) else None,
+        "force_mean_n": float(finite.mean()) if len(finite) else None,
+        "force_max_n": float(finite.max()) if len(finite) else None,
         "in_band_fraction": (
-            float(np.mean((force >= low) & (force <= high))) if len(force) else None
+            float(((force >= low) & (force <= high))[banded].mean())
+            if banded.any()
+            else None
         ),
         "sensor_offset_median_n": float(np.median(offset)) if len(offset) else None,
         "handle_contact_fraction": (

@@ -552,6 +552,7 @@ def run_trials(
     try:
         plot_trials(result, out_dir / "trials.png", base.navigation.budget)
     except Exception as exc:  # the picture must not cost the trials' record
+        (out_dir / "trials.png").unlink(missing_ok=True)  # not an older run's
         warnings.warn(f"trials.png not drawn: {exc!r}", stacklevel=2)
     atomic_write_json(out_dir / "trials.json", result, indent=2)
     return result

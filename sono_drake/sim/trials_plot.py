@@ -80,12 +80,13 @@ def plot_trials(result: dict, path: str | Path, budget: int | None = None) -> Pa
             ax.legend(fontsize="small")
         else:
             ax.text(0.5, 0.5, "no data", transform=ax.transAxes, ha="center")
-        if len(done) > drawn:
+        if (left := len(done) - drawn) > 0:
             ax.text(
                 0.01,
-                0.01,
-                f"{len(done) - drawn} trials without these numbers left out",
+                0.99,
+                f"{left} trial{'s' if left > 1 else ''} without these numbers left out",
                 transform=ax.transAxes,
+                va="top",
                 fontsize="small",
                 color="0.4",
             )

@@ -214,12 +214,14 @@ def test_a_trials_figures_come_from_its_log(tmp_path, capsys):
     assert figures["ticks_planned"] == 2
     assert figures["compute_ms_median"] == pytest.approx(30.0)
     lines = trial_lines(figures)
-    assert lines[1] == "  last planner status: goal_reached after 7 actions at 0.4 s"
+    assert lines[1] == "  last planner status: goal_reached after 7 actions, from 0.4 s"
     assert "mean 6.50 N, max 9.00 N, 83.3 % in its band" in lines[2]
-    assert lines[3] == "  F/T sensor: its reading 0.25 N below the true force (median)"
-    assert (
-        lines[4] == "  probe's handle touching: 33.3 % of it, carrying 1.50 N meanwhile"
+    assert lines[3] == "  F/T sensor: reads 0.25 N below the true force (median)"
+    assert lines[4] == (
+        "  probe's handle touching: 33.3 % of the scanning time, carrying 1.50 N "
+        "of the force meanwhile"
     )
+    assert lines[5] == "  planner: 2 ticks planned, compute median 30 ms, max 40 ms"
     # The command prints them after the metadata, and --json carries them.
     assert main(["inspect", str(path)]) == 0
     assert capsys.readouterr().out.splitlines()[-len(lines) :] == lines
@@ -237,3 +239,59 @@ def test_a_log_without_a_trial_prints_no_trial_figures(tmp_path, capsys):
     figures = log_figures(read_traces(path))
     assert figures["mode"] is None and figures["force_mean_n"] is None
     assert trial_lines(figures) == []
+
+
+def test_the_printout_of_edge_cases():
+    from sono_drake.commands.inspect_log import trial_lines
+
+    base = dict(
+        mode="goal_reached",
+        actions=3,
+        time_s=1.0,
+        scanning_samples=4,
+        force_mean_n=6.0,
+        force_max_n=6.5,
+        in_band_fraction=1.0,
+        sensor_offset_median_n=1e-5,
+        handle_contact_fraction=0.0,
+        handle_normal_mean_n=None,
+        ticks_planned=0,
+        compute_ms_median=None,
+        compute_ms_max=None,
+    )
+    lines = trial_lines(base)
+    # An ideal sensor matches; a handle that never touched and a planner that
+    # never planned print nothing.
+    assert lines[-1].startswith("  F/T sensor: matches the true force")
+    assert len(lines) == 4
+    biased = trial_lines(dict(base, sensor_offset_median_n=0.2))
+    assert biased[-1] == "  F/T sensor: reads 0.20 N above the true force (median)"
+    brushed = trial_lines(
+        dict(base, handle_contact_fraction=0.1, handle_normal_mean_n=-0.001)
+    )
+    assert brushed[-1].endswith("carrying under 0.01 N of the force meanwhile")
+    # A trial that never scanned.
+    never = trial_lines(dict(base, mode="safety_stop", scanning_samples=0))
+    assert never[-1] == "  while scanning: no samples (the probe never scanned)"
+
+
+def test_non_finite_forces_and_bands_are_left_out_of_the_figures(tmp_path):
+    from sono_drake.logs.plots import log_figures
+
+    from .conftest import WRENCH
+
+    path = tmp_path / "nan.mcap"
+    with McapLog(path) as log:
+        log.json("/planner/status", 0.0, {"mode": "planning", "actions": 0})
+        for k, (force, band) in enumerate(
+            ((6.0, [4.0, 8.0]), (None, [4.0, 8.0]), (9.0, [4.0, 8.0]), (5.0, None))
+        ):
+            message = dict(WRENCH, normal_force_n=force, force_band_n=band)
+            log.json("/probe/wrench", 0.05 * k, message)
+    figures = log_figures(read_traces(path))
+    assert figures["scanning_samples"] == 4
+    assert figures["force_mean_n"] == pytest.approx(20.0 / 3)
+    assert figures["force_max_n"] == 9.0
+    # Of the two samples with a force and a band, one is in it.
+    assert figures["in_band_fraction"] == pytest.approx(0.5)
+    json.dumps(figures, allow_nan=False)  # valid JSON: no NaN

@@ -170,8 +170,8 @@ class McapRecorder(LeafSystem):
             "/probe/wrench",
             t,
             {
-                "force_n": force_P.tolist(),
-                "torque_nm": (R_WP.T @ wrench[:3]).tolist(),
+                "force_n": (force_P + 0.0).tolist(),  # + 0.0: no -0.0
+                "torque_nm": (R_WP.T @ wrench[:3] + 0.0).tolist(),
                 "normal_force_n": float(-force_P[2]) + 0.0,  # + 0.0: no -0.0
                 "normal_force_sensed_n": float(
                     status[STATUS_INDEX["normal_force_measured"]]
@@ -183,7 +183,7 @@ class McapRecorder(LeafSystem):
                 * float(status[STATUS_INDEX["tangential_error"]]),
                 "coupled": bool(observation.coupled),
                 "handle_contact": bool(self._handle.Eval(context)[0] > 0),
-                "handle_force_n": handle_P.tolist(),
+                "handle_force_n": (handle_P + 0.0).tolist(),
                 "handle_normal_force_n": float(-handle_P[2]) + 0.0,  # no -0.0
                 "patch_offset_mm": (
                     1e3 * observation.patch_offset_m
