@@ -215,6 +215,15 @@ def handle_note(force: dict, of: str) -> str:
     return note
 
 
+def _sensed_note(force: dict) -> str:
+    """The printout's note when the F/T sensor's mean reading differs from the
+    true force's by more than 0.02 N (a biased or noisy sensor), else ""."""
+    sensed, true = force.get("sensed_scanning_mean_n"), force.get("scanning_mean_n")
+    if sensed is None or true is None or abs(sensed - true) <= 0.02:
+        return ""
+    return f" (true force; the F/T sensor read a mean {sensed:.2f} N)"
+
+
 def navigation_lines(summary: dict, out: Path) -> list[str]:
     """The printed outcome of a navigation trial."""
     force, planner, timing = summary["force"], summary["planner"], summary["timing"]
@@ -250,6 +259,7 @@ def navigation_lines(summary: dict, out: Path) -> list[str]:
         f"{number(force['scanning_max_n'], '.2f')} N; "
         f"{number(None if in_band is None else 100 * in_band, '.1f')} % of "
         f"scanning time in {force['band_n'][0]:g}..{force['band_n'][1]:g} N"
+        + _sensed_note(force)
         + (f"; {note}" if (note := handle_note(force, "it")) else ""),
         f"planner wall latency median {number(planner['compute_ms_median'], '.0f')} "
         f"ms, max {number(planner['compute_ms_max'], '.0f')} ms "

@@ -583,6 +583,17 @@ def summarize_navigation(traces: NavigationTraces, handles, setup, scenario) -> 
                 else None
             ),
             "max_n": float(force.max()) if len(force) else None,
+            # What the controller's F/T sensor read meanwhile (noise, bias and
+            # low-pass of force_torque_sensor; the true force with the ideal one).
+            "sensed_scanning_mean_n": (
+                float(
+                    traces.status[
+                        scanning, STATUS_INDEX["normal_force_measured"]
+                    ].mean()
+                )
+                if scanning.any()
+                else None
+            ),
             # Of the scanning time: the probe's handle touched the phantom too.
             "handle_contact_fraction": handle_fraction(traces.handle_contact, scanning),
             # Of the scanning time: the handle's mean share of the pressing

@@ -110,6 +110,10 @@ def test_run_writes_its_outputs_and_summary(default_run):
     assert summary["force"]["band_n"] == [4.0, 8.0]
     # The probe pressed the phantom at the target force while scanning.
     assert summary["force"]["scanning_mean_n"] == pytest.approx(6.0, abs=1.0)
+    # The default's F/T sensor is ideal: it read the true force.
+    assert summary["force"]["sensed_scanning_mean_n"] == pytest.approx(
+        summary["force"]["scanning_mean_n"], abs=0.01
+    )
     assert summary["planner"]["compute_ms_median"] > 0
     assert not summary["safety"]["safety_stop"]
     # Every plan's 8 branches ended one of the named ways.
@@ -839,3 +843,20 @@ def test_periods_must_be_multiples_of_the_plant_step():
         load_scenario(
             NAVIGATION_FILE, "default", "{navigation: {planner_period: 0.503}}"
         )
+
+
+def test_a_biased_sensor_reads_its_bias_below_the_true_force(setup, phantom_cache):
+    """The controller holds the biased reading at its target, so the true force
+    sits one bias above it; the summary gives both."""
+    from sono_drake.sim.navigation import summarize_navigation
+
+    scenario = fast_scenario(
+        text="{force_torque_sensor: {force_bias: [0.0, 0.0, 0.3]}}"
+    )
+    handles, traces = simulate(setup, scenario, 4.0, phantom_cache)
+    force = summarize_navigation(traces, handles, setup, scenario)["force"]
+    assert force["scanning_s"] > 1.0
+    assert force["scanning_mean_n"] - force["sensed_scanning_mean_n"] == (
+        pytest.approx(0.3, abs=0.03)
+    )
+    assert force["sensed_scanning_mean_n"] == pytest.approx(6.0, abs=0.1)

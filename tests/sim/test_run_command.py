@@ -315,5 +315,9 @@ def test_the_printed_force_line_gives_the_handles_time_and_share():
         handle_contact_fraction=0.033, handle_touching_normal_mean_n=0.0012
     )
     assert brushed.endswith("carrying under 0.01 N of the pressing force meanwhile")
+    # A biased sensor's mean reading is given beside the true force.
+    biased = force_line(sensed_scanning_mean_n=5.75)
+    assert "in 4..8 N (true force; the F/T sensor read a mean 5.75 N)" in biased
+    assert "F/T" not in force_line(sensed_scanning_mean_n=6.01)
     # A summary from before the handle had its own sensor: the time alone.
     assert force_line(handle_contact_fraction=0.5).endswith("in 50.0 % of it")
