@@ -174,7 +174,7 @@ def _add_planner_arguments(parser: argparse.ArgumentParser) -> None:
             continue
         default = getattr(defaults, item.name)
         boolean = isinstance(default, bool)
-        what = comments.get(item.name, "")
+        what = comments.get(item.name, "").replace("%", "%%")  # argparse formats
         group.add_argument(
             "--" + item.name.replace("_", "-"),
             dest=f"planner_{item.name}",

@@ -152,7 +152,8 @@ def main(args: argparse.Namespace) -> int:
     with warnings.catch_warnings():
         # the summary already says whether the log is truncated
         warnings.simplefilter("ignore", TruncatedLogWarning)
-        figures = log_figures(read_traces(args.log))
+        traces = read_traces(args.log)  # one pass: the figures and the plot
+    figures = log_figures(traces)
     if args.json:
         print(json.dumps({**summary, "trial": figures}, indent=1))
     else:
@@ -162,10 +163,7 @@ def main(args: argparse.Namespace) -> int:
     if args.plot is not None:
         from sono_drake.logs.plots import plot_traces
 
-        with warnings.catch_warnings():
-            # the summary above already says the log is truncated
-            warnings.simplefilter("ignore", TruncatedLogWarning)
-            plot_traces(args.log, args.plot)
+        plot_traces(traces, args.plot)
         if not args.json:
             print(f"wrote {args.plot}")
     return 0
