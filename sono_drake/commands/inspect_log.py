@@ -79,15 +79,10 @@ def _n(value: float | None, fmt: str = ".2f") -> str:
     return "n/a" if value is None else format(value, fmt)
 
 
-def _small_n(value: float) -> str:
-    """A force to 0.01 N; "under 0.01 N" for a smaller one (not "0.00 N")."""
-    return f"{value:.2f} N" if abs(value) >= 0.005 else "under 0.01 N"
-
-
 def trial_lines(figures: dict) -> list[str]:
     """The inspect printout of ``log_figures`` (nothing for a log without a
     trial's topics)."""
-    from sono_drake.logs.plots import SENSED_DRAWN_ABOVE_N
+    from sono_drake.logs.plots import SENSED_DRAWN_ABOVE_N, force_text
 
     if figures["mode"] is None and not figures["scanning_samples"]:
         return []
@@ -112,7 +107,10 @@ def trial_lines(figures: dict) -> list[str]:
     offset = figures["sensor_offset_median_n"]
     if offset is not None:
         if abs(offset) <= SENSED_DRAWN_ABOVE_N:
-            reading = "matches the true force (median offset under 0.02 N)"
+            reading = (
+                "matches the true force (median offset under "
+                f"{SENSED_DRAWN_ABOVE_N:g} N)"
+            )
         else:
             side = "above" if offset > 0 else "below"
             reading = f"reads {abs(offset):.2f} N {side} the true force (median)"
@@ -123,7 +121,7 @@ def trial_lines(figures: dict) -> list[str]:
         lines.append(
             f"  probe's handle touching: {100 * handle:.1f} % of the scanning time"
             + (
-                f", carrying {_small_n(share)} of the force meanwhile"
+                f", carrying {force_text(share)} of the force meanwhile"
                 if share is not None
                 else ""
             )

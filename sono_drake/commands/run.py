@@ -210,16 +210,20 @@ def handle_note(force: dict, of: str) -> str:
     )
     share = force.get("handle_touching_normal_mean_n")
     if share is not None:
-        amount = f"{share:.2f} N" if abs(share) >= 0.005 else "under 0.01 N"
-        note += f", carrying {amount} of the pressing force meanwhile"
+        from sono_drake.logs.plots import force_text
+
+        note += f", carrying {force_text(share)} of the pressing force meanwhile"
     return note
 
 
 def _sensed_note(force: dict) -> str:
     """The printout's note when the F/T sensor's mean reading differs from the
-    true force's by more than 0.02 N (a biased or noisy sensor), else ""."""
+    true force's by more than ``SENSED_DRAWN_ABOVE_N`` (a biased or noisy
+    sensor), else ""."""
+    from sono_drake.logs.plots import SENSED_DRAWN_ABOVE_N
+
     sensed, true = force.get("sensed_scanning_mean_n"), force.get("scanning_mean_n")
-    if sensed is None or true is None or abs(sensed - true) <= 0.02:
+    if sensed is None or true is None or abs(sensed - true) <= SENSED_DRAWN_ABOVE_N:
         return ""
     return f" (true force; the F/T sensor read a mean {sensed:.2f} N)"
 

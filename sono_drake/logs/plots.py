@@ -28,6 +28,12 @@ TRACE_TOPICS = ("/probe/wrench", "/planner/timing", "/planner/status")
 SENSED_DRAWN_ABOVE_N = 0.02
 
 
+def force_text(value: float, unit: str = " N", small: str = "under 0.01 N") -> str:
+    """A force to 0.01 N for a printout; ``small`` for one that would print as
+    0.00 (or -0.00)."""
+    return f"{value:.2f}{unit}" if abs(value) >= 0.005 else small
+
+
 @dataclass(frozen=True)
 class Traces:
     """The series the trace plot draws; every time is simulation time, s."""
@@ -162,11 +168,12 @@ def log_figures(traces: Traces) -> dict:
     }
 
 
-def _no_data(ax) -> None:
+def no_data(ax, text: str = "no data") -> None:
+    """``text`` in grey at the centre of an empty panel."""
     ax.text(
         0.5,
         0.5,
-        "no data",
+        text,
         transform=ax.transAxes,
         ha="center",
         va="center",
@@ -240,13 +247,13 @@ def plot_traces(path_or_traces: str | Path | Traces, out_png: str | Path) -> Pat
                 )
         force_ax.legend(loc="upper right", fontsize="small")
     else:
-        _no_data(force_ax)
+        no_data(force_ax)
 
     error_ax.set_ylabel("tracking error (mm)")
     if len(t):
         error_ax.plot(t, traces.tracking_error_mm, color="tab:orange")
     else:
-        _no_data(error_ax)
+        no_data(error_ax)
 
     compute_ax.set_ylabel("planner compute (ms)")
     if len(traces.plan_time_s):
@@ -254,7 +261,7 @@ def plot_traces(path_or_traces: str | Path | Traces, out_png: str | Path) -> Pat
             traces.plan_time_s, traces.compute_ms, "o", markersize=3, color="tab:red"
         )
     else:
-        _no_data(compute_ax)
+        no_data(compute_ax)
 
     mode_ax.set_ylabel("planner mode")
     if traces.mode:
@@ -266,7 +273,7 @@ def plot_traces(path_or_traces: str | Path | Traces, out_png: str | Path) -> Pat
         mode_ax.set_yticks(range(len(names)), names)
         mode_ax.set_ylim(-0.5, len(names) - 0.5)
     else:
-        _no_data(mode_ax)
+        no_data(mode_ax)
     mode_ax.set_xlabel("simulation time (s)")
 
     if isinstance(path_or_traces, str | Path):

@@ -564,7 +564,9 @@ def _cell(value, fmt=".1f"):
 
 def _small_force_cell(value: float) -> str:
     """A force in N to 0.01 N, "<0.01" for a smaller one (not "0.00")."""
-    return f"{value:.2f}" if abs(value) >= 0.005 else "<0.01"
+    from sono_drake.logs.plots import force_text
+
+    return force_text(value, unit="", small="<0.01")
 
 
 def _force_or_na(value: float | None) -> str:

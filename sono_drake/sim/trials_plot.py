@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from sono_drake.atomic import atomic_write
+from sono_drake.logs.plots import no_data
 
 TARGET_COLOURS = ("tab:green", "tab:blue", "tab:orange", "tab:purple", "tab:red")
 
@@ -79,7 +80,7 @@ def plot_trials(result: dict, path: str | Path, budget: int | None = None) -> Pa
         if drawn:
             ax.legend(fontsize="small")
         else:
-            ax.text(0.5, 0.5, "no data", transform=ax.transAxes, ha="center")
+            no_data(ax)
         if (left := len(done) - drawn) > 0:
             ax.text(
                 0.01,
@@ -112,9 +113,7 @@ def plot_trials(result: dict, path: str | Path, budget: int | None = None) -> Pa
         )
         actions_ax.legend(fontsize="small")
     else:
-        actions_ax.text(
-            0.5, 0.5, "no successes", transform=actions_ax.transAxes, ha="center"
-        )
+        no_data(actions_ax, "no successes")
     if budget:
         actions_ax.axvline(budget, color="tab:red", lw=0.8, ls=":")
         actions_ax.text(
