@@ -12,8 +12,9 @@ Definitions the paper leaves open, pinned here:
   window, random array direction, tilt up to start_max_tilt_deg, at least
   min_start_to_target_mm from every target view) from ``numpy.random.
   default_rng((seed, 7919, patient index))``, with the starts' spacing lowered to
-  ``start_spacing_mm`` so that enough fit; starts whose OBSERVED graph already
-  matches the target's goal set are excluded.  The same starts serve every planner
+  ``start_spacing_mm`` so that enough fit; starts whose true (noise-free) graph
+  already matches the target's goal set are excluded (the same starts at every
+  observation-noise level).  The same starts serve every planner
   and execution horizon.
 - d0: the surface-path distance from the start to the nearest hidden target-view
   pose of the target: the length of the straight segment in the skin's (theta,
@@ -67,11 +68,14 @@ Definitions the paper leaves open, pinned here:
   from the view.
 
 Outputs (navigation.json last, so a failed run leaves nothing that looks
-complete): navigation.json (planner -> target -> "execute_<h>" -> "near" | "far" |
+complete; a trial that raises is ended there as a failure, its record keeps
+the ``error``, navigation.md lists it and the command warns, and the other
+trials go on; only when every trial raises does the command fail):
+navigation.json (planner -> target -> "execute_<h>" -> "near" | "far" |
 "overall" -> {successes, trials, success_rate, actions_mean, actions_sd,
 final_error_mm_mean, final_error_mm_sd, final_region_error_mm_mean,
-final_region_error_mm_sd, d0_mm_mean, path_mm_mean, path_mm_sd, spl}; success_rate
-and spl in %), navigation_trials.json
+final_region_error_mm_sd, d0_mm_mean, path_mm_mean, path_mm_sd, spl, errors};
+success_rate and spl in %; errors: the trials that raised), navigation_trials.json
 (every trial, with its executed path ``path_mm``, its lowest observed d_goal and
 how far from a target view it was seen: ``best_goal_distance``,
 ``best_view_error_mm``; how near a target view its path came,
@@ -360,6 +364,8 @@ def summarize(records: list[dict], d_split_mm: float) -> dict:
             "path_mm_mean": _stat(paths, np.mean),
             "path_mm_sd": _stat(paths, sample_sd),
             "spl": spl_percent(chosen) if chosen and has_paths else None,
+            # Trials that raised and were ended there (counted as failures).
+            "errors": sum("error" in r for r in chosen),
         }
     return out
 
@@ -673,6 +679,9 @@ def _record(spec: TrialSpec, env, d_split_mm: float, follower=None) -> dict:
         if search is not None and search.searches:
             record["local_searches"] = search.searches
             record["local_actions"] = search.spent
+    if getattr(env, "error", None) is not None:
+        # The trial raised and was ended there: a failure, with its reason.
+        record["error"] = env.error
     return record
 
 
@@ -694,7 +703,7 @@ def run_planner_trials(
     (its counts of plans, goal plans, plans set aside and branch ends).
     """
     from sono_drake.planning.local_search import LocalSearch
-    from sono_drake.planning.planner import PlanFollower, plan
+    from sono_drake.planning.planner import PlanFollower
 
     kept: dict[int, list] = {}
     followers = [
@@ -716,35 +725,62 @@ def run_planner_trials(
         planned = []
         for i in active:
             env, follower = envs[i], followers[i]
-            action = None
-            if follower.search is not None:
-                action = follower.local_action(
-                    env.X_BP, env.goal_distances[-1], env.actions, env.best_view()
-                )
+            try:
+                action = None
+                if follower.search is not None:
+                    action = follower.local_action(
+                        env.X_BP, env.goal_distances[-1], env.actions, env.best_view()
+                    )
+                if action is None:
+                    problem = env.problem()
+                else:
+                    env.step(action)
+            except Exception as error:  # this trial only (module docstring)
+                env.abort(error)
+                continue
             if action is None:
-                planned.append(i)
-            else:
-                env.step(action)
-        plans = (
-            plan(
-                [envs[i].problem() for i in planned],
-                imaginer,
-                tau,
-                config,
-                seed=seed * 100_003 + iteration,
-            )
-            if planned
-            else []
-        )
-        for i, result in zip(planned, plans, strict=True):
+                planned.append((i, problem))
+        call_seed = seed * 100_003 + iteration
+        for (i, _), result in zip(
+            planned,
+            _plans(planned, envs, imaginer, tau, config, call_seed),
+            strict=True,
+        ):
+            if result is None:  # its planning raised: envs[i] is aborted
+                continue
             if specs[i].index in keep_branches and specs[i].index not in kept:
                 kept[specs[i].index] = [b.poses for b in result.branches]
-            actions = followers[i].choose(result)
-            followers[i].executed(envs[i].execute_plan(actions, horizon))
+            try:
+                actions = followers[i].choose(result)
+                followers[i].executed(envs[i].execute_plan(actions, horizon))
+            except Exception as error:
+                envs[i].abort(error)
         iteration += 1
         if progress is not None:
             progress(sum(env.done for env in envs))
     return kept, followers
+
+
+def _plans(planned, envs, imaginer, tau, config, seed) -> list:
+    """The plans of the (trial, problem) pairs ``planned``, in one batched call.  If
+    that call raises, each problem is planned alone (the same seed), and a trial
+    whose own planning raises is aborted with its error (None in its place)."""
+    from sono_drake.planning.planner import plan
+
+    if not planned:
+        return []
+    try:
+        return plan([problem for _, problem in planned], imaginer, tau, config, seed)
+    except Exception:
+        pass  # find the trial(s) it was
+    results = []
+    for i, problem in planned:
+        try:
+            results.append(plan([problem], imaginer, tau, config, seed)[0])
+        except Exception as error:
+            envs[i].abort(error)
+            results.append(None)
+    return results
 
 
 def run_policy_trials(
@@ -752,11 +788,14 @@ def run_policy_trials(
 ) -> None:
     """Greedy or random walk: ``step(env, rng, config)`` until each trial is done,
     each trial with its own stream (its index: the same draws however a group is
-    split over workers)."""
+    split over workers).  A trial whose step raises is aborted with its error."""
     for spec, env in zip(specs, envs, strict=True):
         rng = np.random.default_rng((seed, 104_729, spec.index))
         while not env.done:
-            step(env, rng, config)
+            try:
+                step(env, rng, config)
+            except Exception as error:
+                env.abort(error)
 
 
 # ---- the protocol ---------------------------------------------------------------
@@ -912,7 +951,7 @@ def draw_trials(
 
     With ``config.goals`` "other" or "others" the goal graphs come from the
     training split ``train`` (``goal_sets``: test patient i gets training patient
-    i mod n_train, or the training patients in turn); a start whose observed
+    i mod n_train, or the training patients in turn); a start whose true
     graph already matches the goals its trial would use is skipped (the next
     start takes that trial's goals)."""
     from sono_drake.graph.distance import batch_goal_distance
@@ -950,8 +989,11 @@ def draw_trials(
         _, X_starts, _ = sample_start_poses(
             scene.surface, views_all, scene.extractor.probe, settings, rng
         )
+        if len(X_starts) == 0:
+            warnings.warn(f"{pid}: no start pose fits its start region", stacklevel=2)
+            continue
         X_starts = scene.project(X_starts[rng.permutation(len(X_starts))])
-        observed = scene.sense(X_starts)
+        exact = scene.sense(X_starts)  # noise-free, whatever the noise level
         for target in targets:
             if target not in wants:
                 continue
@@ -960,7 +1002,7 @@ def draw_trials(
             sources = goal_sets(manifest, config, p, organ, split, train)
             d_goal = {
                 source: batch_goal_distance(
-                    observed,
+                    exact,
                     _goal_batch(
                         train if source[0] == "train" else split,
                         source[1],
@@ -1485,6 +1527,22 @@ def evaluate_navigation(
     if failed:
         task, failure = failed[0]
         raise NavigationEvalError(f"{task.planner} h={task.horizon}: {failure.reason}")
+    errored = [
+        (t, r)
+        for t, o in zip(tasks, outputs, strict=True)
+        for r in o["records"]
+        if "error" in r
+    ]
+    if errored:
+        task, record = errored[0]
+        where = f"{task.planner} h={task.horizon}: trial {record['index']}"
+        if len(errored) == sum(len(o["records"]) for o in outputs):
+            raise NavigationEvalError(f"every trial raised; {where}: {record['error']}")
+        warnings.warn(
+            f"{len(errored)} navigation trial(s) raised and count as failures "
+            f"(their records' 'error'); the first, {where}: {record['error']}",
+            stacklevel=2,
+        )
 
     sweep: dict = {}
     noise_trials: dict = {}  # noise level -> planner -> execute_<h> -> records
@@ -1500,9 +1558,12 @@ def evaluate_navigation(
             summary = summarize(mine, d_split_mm)
             for h in (task.horizon,) if planned else config.execute:
                 table[target][f"execute_{h}"] = summary
-        noise_trials.setdefault(f"{task.noise:g}", {}).setdefault(task.planner, {})[
-            f"execute_{task.horizon}"
-        ] = output["records"]
+        # Greedy and random walk ran once for every h: filed under each, as in
+        # navigation.json.
+        for h in (task.horizon,) if planned else config.execute:
+            noise_trials.setdefault(f"{task.noise:g}", {}).setdefault(task.planner, {})[
+                f"execute_{h}"
+            ] = output["records"]
         if task.pictured:
             paths_out[task.planner] = output["paths"]
             branches_out[task.planner] = output["branches"]
@@ -1590,6 +1651,33 @@ def failure_ends(records: list[dict], tau: float, near_mm: float = 10.0) -> dict
     if all("best_exact_goal_distance" in r for r in failed):
         out["passed_match"] = sum(r["best_exact_goal_distance"] <= tau for r in failed)
     return out
+
+
+def _error_lines(noise_trials: dict, shown: int = 20) -> list[str]:
+    """navigation.md's list of the trials that raised (none: no lines)."""
+    errors = [
+        f"- {planner} {key.replace('_', ' ')}, P = {level}: trial {r['index']} "
+        f"({r['target']}, {r['patient']}): {r['error']}"
+        for level, planners in noise_trials.items()
+        for planner, horizons in planners.items()
+        for key, records in horizons.items()
+        for r in records
+        if "error" in r
+    ]
+    if not errors:
+        return []
+    more = len(errors) - shown
+    return [
+        "## Trials that raised",
+        "",
+        f"{len(errors)} trial(s) raised and were ended there; they count as "
+        "failures in the tables above, and their records in the trials JSON keep "
+        "the error.",
+        "",
+        *errors[:shown],
+        *([f"- and {more} more"] if more > 0 else []),
+        "",
+    ]
 
 
 def _write_markdown(
@@ -1703,6 +1791,7 @@ def _write_markdown(
                         "- |"
                     )
         lines.append("")
+    lines += _error_lines(noise_trials or {})
     if sweep and len(sweep) > 1:
         lines += [
             "## Perception noise sweep (overall success rate, %)",

@@ -16,7 +16,9 @@
   success or after ``budget`` executed actions (paper protocol: 150).  Beside
   the observed d_goal of every executed pose it keeps the exact graph's
   (``exact_goal_distances``): under observation noise, whether the probe passed
-  a matching view that its observation missed.
+  a matching view that its observation missed.  ``abort(reason)`` ends a trial
+  that raised (``error`` keeps the reason; it is no success), so a batch of
+  trials goes on without it.
   ``problem()`` gives the planner the latest H observed (graph, pose) pairs with
   the training samples' padding (the first observation repeated, masked) and the
   last executed action.
@@ -161,6 +163,7 @@ class KinematicEnv:
         self.actions = 0
         self.last_action = np.zeros(6)
         self.success = False
+        self.error: str | None = None
         return self.goal_distances[-1]
 
     @property
@@ -169,7 +172,14 @@ class KinematicEnv:
 
     @property
     def done(self) -> bool:
-        return self.success or self.actions >= self.budget
+        return self.success or self.actions >= self.budget or self.error is not None
+
+    def abort(self, error: BaseException | str) -> None:
+        """End the trial here as a failure that raised ``error`` (kept, one line, in
+        ``self.error``); the poses and observations so far stay."""
+        if isinstance(error, BaseException):
+            error = f"{type(error).__name__}: {error}"
+        self.error = " ".join(str(error).split()) or "error"
 
     def _observe(self, X_BP: np.ndarray) -> GraphBatch:
         """The observed graph at X_BP; records the exact graph's d_goal too."""
@@ -201,7 +211,7 @@ class KinematicEnv:
         if A.shape != (4, 4) or not np.isfinite(A).all():
             raise ValueError("an action must be a finite 4x4 transform")
         if self.done:
-            raise ValueError("the trial is over (success or budget)")
+            raise ValueError("the trial is over (success, budget or error)")
         X = self.scene.project(self.X_BP @ A)[0]
         executed = np.linalg.inv(self.X_BP) @ X
         self.last_action = encode_actions(executed)

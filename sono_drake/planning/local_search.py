@@ -23,18 +23,21 @@ stops following imagined plans and polls that view's neighbours by looking.
   the halved sweep fails too, the base is a local minimum: the probe returns to
   it and the search ends.
 - The planner then plans from there; a new search starts only at a view better
-  than every earlier search's minimum.  Polls stop once the trial's searches
-  have executed ``budget`` actions together; the way back to the base adds at
-  most 3.
+  than every earlier search's minimum.  No poll starts once the trial's
+  searches have executed ``budget`` actions together; the poll under way and
+  the way back to the base add at most 3 actions each.
 - Late in a trial (``late_after`` executed actions or more, e.g. half the action
   budget; 0: never) a search may start at the trial's best observed view so far
   (the caller passes it), once that view has d_goal <= ``late_tau_scale`` x tau;
   the probe travels there first (at most ``MAX_TRAVEL`` actions), and the
-  searches may execute ``budget`` more actions.  A trial that has not succeeded
-  by then has followed imagined plans past views that came near the goal
-  without matching it (near a steeply tilted target view a few degrees of tilt
-  decide the match); the remaining actions go to looking around the best of
-  them.  Early in a trial the looser threshold costs actions on trials the
+  searches may execute ``budget`` more actions.  Such a search starts only
+  when the way there (as many actions as the step bounds need) leaves some of
+  that budget for polls: travel that would end with none buys nothing.  A
+  trial that has not succeeded by then has followed imagined plans past views
+  that came near the goal without matching it (near a steeply tilted target
+  view a few degrees of tilt decide the match); the remaining actions go to
+  looking around the best of them.  Early in a trial the looser threshold
+  costs actions on trials the
   plans would have finished (docs/results/navigation_late_search.md).
 
 Pure numpy; the caller executes the returned actions (the kinematic environment
@@ -173,6 +176,9 @@ class LocalSearch:
                 start_X, start_d = np.asarray(best[0], float), float(best[1])
             if not self._may_start(start_d, executed):
                 return None
+            travel = 0 if _same_pose(X, start_X) else self._travel_actions(X, start_X)
+            if self.spent + travel >= self._budget(executed):
+                return None  # no poll would be left after the way there
             self.base, self.base_d, self.sweep = start_X.copy(), start_d, 0
             self.searches += 1
             self._refill(first=None)
@@ -221,6 +227,15 @@ class LocalSearch:
             and d_goal <= scale * self.tau
             and d_goal < self.resume_below
         )
+
+    def _travel_actions(self, X: np.ndarray, X_target: np.ndarray) -> int:
+        """Actions from X to a late search's base within the step bounds (at most
+        ``MAX_TRAVEL``; the skin's projection may need a few more or fewer)."""
+        distance_mm = 1e3 * float(np.linalg.norm(X_target[:3, 3] - X[:3, 3]))
+        rotation = rotation_vector_from_matrix(X[:3, :3].T @ X_target[:3, :3])
+        angle_deg = float(np.rad2deg(np.linalg.norm(rotation)))
+        steps = max(distance_mm / self.max_step_mm, angle_deg / self.max_step_deg)
+        return min(MAX_TRAVEL, int(np.ceil(steps - 1e-9)))
 
     def _refill(self, first: int | None) -> None:
         order = [int(k) for k in self.rng.permutation(POLL_MOVES)]

@@ -537,7 +537,8 @@ class Branch:
     end: BranchEnd
     # Translational path length from the current pose to the last kept state (m).
     path_length_m: float
-    # For an INVALID end: the check its next state failed (INVALID_CHECKS).
+    # For an INVALID end: the check its next state failed (INVALID_CHECKS, or
+    # "skin" from a skin model that does not name its checks).
     invalid_check: str | None = None
 
     @property
@@ -558,7 +559,9 @@ class Plan:
     chosen: int
     branches: list[Branch]
     # The poses to follow (n, 4, 4) in C: the chosen branch up to its goal match, or
-    # (fallback) up to its lowest-d_goal state.
+    # (fallback) up to the state the fallback rules cut it after (module
+    # docstring: its lowest-d_goal state, the first near-goal state, or the one
+    # nearest the prior).
     poses: np.ndarray
     # Relative actions (n, 4, 4) between consecutive poses, from the current pose.
     actions: np.ndarray = field(default_factory=lambda: np.zeros((0, 4, 4)))

@@ -139,6 +139,28 @@ def test_non_finite_actions_raise(scene):
         env.step(bad)
 
 
+def test_an_aborted_trial_is_over_and_its_record_keeps_the_error(scene):
+    from sono_drake.evaluation.navigation import TrialSpec, _record
+
+    start = _pose(scene, 0.0, 0.5)
+    env = KinematicEnv(scene, scene.sense(start[None]), tau=-1.0, history=4)
+    env.reset(start)
+    small = decode_actions(np.array([3.0, 0, 0, 0, 0, 0]))
+    env.step(small)
+    assert not env.done and env.error is None
+    env.abort(ValueError("off the skin\n  at step 2"))
+    assert env.done and not env.success and env.actions == 1
+    assert env.error == "ValueError: off the skin at step 2"
+    with pytest.raises(ValueError, match="over"):
+        env.step(small)
+    spec = TrialSpec(0, "p", 0, "gallbladder", 0, start, start[None], 10.0)
+    record = _record(spec, env, d_split_mm=20.0)
+    assert record["error"] == env.error and record["success"] is False
+    assert record["actions"] == 1
+    env.reset(start)  # a new trial on the same env starts clean
+    assert env.error is None and not env.done
+
+
 def test_problem_history_is_padded_like_the_training_samples(scene):
     start = _pose(scene, 0.0, 0.5)
     X_CB = np.eye(4)

@@ -280,6 +280,24 @@ def test_late_search_travels_to_the_best_view_and_polls_around_it():
     assert search.searches == 1 and not search.active
 
 
+def test_late_search_does_not_travel_where_no_budget_would_be_left_to_poll():
+    """A late search whose way to the best view (40 mm: 8 actions of 5 mm) would
+    spend the rest of its budget does not start; with room for a poll it does."""
+    best = np.eye(4)
+    best[0, 3] = 0.040
+    for spent, starts in ((12, False), (11, True)):  # late budget 2 x 10 = 20
+        search = _search(tau_scale=1.0, late_tau_scale=3.0, late_after=10, budget=10)
+        search.spent = spent
+        action = search.next_action(np.eye(4), 0.29, executed=30, best=(best, 0.2))
+        assert (action is not None) == starts
+        assert search.searches == int(starts) and search.active == starts
+        assert search.resume_below == float("inf")  # nothing was searched
+    # Where the search stands it needs no travel: it starts with 1 action left.
+    search = _search(tau_scale=1.0, late_tau_scale=3.0, late_after=10, budget=10)
+    search.spent = 19
+    assert search.next_action(np.eye(4), 0.2, executed=30, best=(best, 0.2)) is not None
+
+
 def test_late_search_does_not_travel_to_a_view_no_better_than_the_current():
     search = _search(tau_scale=1.0, late_tau_scale=3.0, late_after=10)
     far = np.eye(4)

@@ -250,10 +250,14 @@ class _CountingEnv:
 
         self.needed, self.actions, self.chunks = needed, 0, []
         self._problem = start_problem()
+        self.error = None
 
     @property
     def done(self):
-        return self.actions >= self.needed
+        return self.actions >= self.needed or self.error is not None
+
+    def abort(self, error):
+        self.error = f"{type(error).__name__}: {error}"
 
     def problem(self):
         return self._problem
@@ -291,6 +295,99 @@ def test_closed_loop_plans_active_trials_together_and_executes_h_steps():
     assert [f.plans for f in followers] == [1, 2]
     assert [f.goal_plans for f in followers] == [1, 2]  # every plan reaches it
     assert [f.kept for f in followers] == [0, 1]
+
+
+class _RaisingEnv(_CountingEnv):
+    """A _CountingEnv whose second executed chunk raises."""
+
+    def execute_plan(self, actions, horizon):
+        if self.chunks:
+            raise ValueError("an action must be a finite 4x4 transform")
+        return super().execute_plan(actions, horizon)
+
+
+def test_a_trial_that_raises_ends_there_and_the_others_go_on():
+    """Errors while executing, while building the problem and inside the batched
+    planning call each end their own trial only; the others' plans are the same
+    as without them (the failing batch is planned again trial by trial)."""
+    from sono_drake.evaluation.navigation import run_planner_trials
+    from sono_drake.planning.planner import PlannerConfig
+    from tests.planning.scripted import ScriptedImaginer
+
+    poison = _CountingEnv(5)  # the imaginer refuses its problem
+
+    class Broken(_CountingEnv):
+        def problem(self):
+            raise RuntimeError("no history")
+
+    class Refusing(ScriptedImaginer):
+        def start(self, problems, branch_trial):
+            if any(p is poison._problem for p in problems):
+                raise FloatingPointError("non-finite state tokens")
+            return super().start(problems, branch_trial)
+
+    def run(envs):
+        specs = [
+            TrialSpec(i, "p", 0, "gallbladder", 0, np.eye(4), None, 0.0)
+            for i in range(len(envs))
+        ]
+        config = PlannerConfig(
+            sigma_translation_mm=0.0,
+            sigma_rotation_deg=0.0,
+            max_states=12,
+            local_tau_scale=0.0,
+        )
+        imaginer = Refusing(goal=lambda p: p[0] >= 0.03)
+        return run_planner_trials(specs, envs, imaginer, 0.05, 5, config, seed=0)
+
+    alone = [_CountingEnv(2), _CountingEnv(7)]
+    run(alone)
+    raising = _RaisingEnv(9)
+    envs = [_CountingEnv(2), poison, _CountingEnv(7), Broken(4), raising]
+    _, followers = run(envs)
+    assert [e.chunks for e in (envs[0], envs[2])] == [e.chunks for e in alone]
+    assert envs[0].error is None and envs[2].error is None
+    assert poison.error == "FloatingPointError: non-finite state tokens"
+    assert poison.actions == 0 and envs[3].error == "RuntimeError: no history"
+    assert raising.chunks == [5] and raising.error.startswith("ValueError: an action")
+    assert [f.plans for f in followers] == [1, 0, 2, 0, 2]
+
+
+def test_an_error_is_a_failure_in_the_record_and_counted_per_group():
+    from sono_drake.evaluation.navigation import run_policy_trials
+    from sono_drake.planning.planner import PlannerConfig
+
+    class Walk:
+        def __init__(self):
+            self.error, self.steps = None, 0
+
+        @property
+        def done(self):
+            return self.error is not None or self.steps >= 3
+
+        def abort(self, error):
+            self.error = str(error)
+
+    def step(env, rng, config):
+        if env is walks[1] and env.steps == 1:
+            raise ValueError("off the skin")
+        env.steps += 1
+
+    walks = [Walk(), Walk()]
+    specs = [
+        TrialSpec(i, "p", 0, "gallbladder", 0, np.eye(4), None, 0.0) for i in (0, 1)
+    ]
+    run_policy_trials(specs, walks, step, PlannerConfig(), seed=0)
+    assert [w.steps for w in walks] == [3, 1] and walks[1].error == "off the skin"
+    records = [
+        dict(_trial(10.0, True, 4, 1.0)),
+        dict(_trial(10.0, False, 7, 30.0), error="ValueError: off the skin"),
+        dict(_trial(40.0, False, 150, 50.0)),
+    ]
+    result = summarize(records, d_split_mm=20.0)
+    assert (result["near"]["errors"], result["far"]["errors"]) == (1, 0)
+    assert result["overall"]["errors"] == 1
+    assert result["near"]["success_rate"] == 50.0  # the error is a failure
 
 
 def test_target_priors_average_the_training_views_of_each_target():

@@ -199,6 +199,27 @@ def test_same_seed_same_plan_and_noise_follows_the_last_action():
     assert np.abs(first.mean(0)[:3] - last[:3]).max() < 3 * config.sigma_translation_mm
 
 
+def test_candidate_noise_has_the_configured_sigma_per_component():
+    """Many candidates at once: each translation component's sd is
+    sigma_translation_mm, each rotation component's sigma_rotation_deg in rad (the
+    action's units: mm and rad), around the last action."""
+    from sono_drake.planning.planner import candidate_actions
+
+    config = PlannerConfig.paper(
+        candidates=20_000, sigma_translation_mm=0.7, sigma_rotation_deg=2.0
+    )
+    last = np.array([4.0, -1.0, 0.5, 0.02, 0.0, -0.01])
+    actions = candidate_actions(
+        start_problem(last_action=last), config, np.random.default_rng(0)
+    )
+    assert actions.shape == (20_000, 6)
+    noise = actions - last
+    np.testing.assert_allclose(noise.mean(0), 0.0, atol=0.03)
+    sd = noise.std(0, ddof=1)
+    np.testing.assert_allclose(sd[:3], 0.7, rtol=0.03)
+    np.testing.assert_allclose(sd[3:], np.deg2rad(2.0), rtol=0.03)
+
+
 def test_a_noise_key_gives_a_trial_candidates_of_its_own():
     config = PlannerConfig.paper(max_states=6)
     last = np.array([4.0, 0.0, 0.0, 0.0, 0.0, 0.0])
@@ -337,8 +358,21 @@ def test_the_paper_settings_switch_both_extensions_off():
     paper = PlannerConfig.paper(max_states=40)
     assert (paper.spread_candidates, paper.imagined_tau_scale) == (0, 1.0)
     assert paper.project_imagined is False
-    assert PlannerConfig.paper(prior_radius_mm=0.0).prior_radius_mm == 0.0
-    assert PlannerConfig.paper().prior_radius_mm == 0.0
+    # Every extension the default switches on is off, and overrides still apply.
+    assert PlannerConfig.paper(prior_radius_mm=30.0).prior_radius_mm == 30.0
+    default = PlannerConfig()
+    for name in (
+        "prior_radius_mm",
+        "prior_goal_radius_mm",
+        "evidence_tau_scale",
+        "persist_actions",
+        "persist_fallback_actions",
+        "local_tau_scale",
+        "local_late_actions",
+    ):
+        assert getattr(PlannerConfig.paper(), name) == 0, name
+        # The default's extension is on (the evidence rule is off in both).
+        assert (getattr(default, name) != 0) == (name != "evidence_tau_scale"), name
     assert paper.max_states == 40 and paper.candidates == PlannerConfig().candidates
 
 
