@@ -243,6 +243,13 @@ def navigation_lines(summary: dict, out: Path) -> list[str]:
         if summary["success"]
         else f"last observed d_goal {number(d_goal, '.3f')}, tau {number(tau, '.3f')}"
     )
+    exact = summary.get("final_exact_d_goal")
+    if exact is not None:  # under observation noise
+        match += f"; the exact graph's d_goal there {exact:.3f}" + (
+            " (a match of the noise's making)"
+            if summary["success"] and tau is not None and exact > tau
+            else ""
+        )
     return [
         f"outcome {summary['outcome']} ({summary['target']}): "
         f"{'success' if summary['success'] else 'no success'} after "

@@ -15,15 +15,16 @@ run`` for a navigation scenario:
 4. write scenario.yaml, log.mcap (finalized also when the run aborts), traces.png
    (redrawn from log.mcap), replay.html and, last, summary.json.
 
-summary.json: outcome (goal_reached | no_goal | safety_stop | unfinished),
-success, executed actions, final position error (mm, from the probe's pose on the
-skin at the tick that ended the trial to the nearest target-view position;
-``final_pose_B``; ``final_region_error_mm``: to the triangle the view positions
-span), contact force mean/max and the fraction of scanning time in
-the force band (target +- FORCE_BAND_N while the planner runs), planner wall
-latency median / max, the real-time factor with and without the planner's
-compute, safety events, and how near the arm came to its joint limits
-(``joints``: the share of the run with a joint in the controller's soft zone,
+summary.json: outcome (goal_reached | no_goal | safety_stop | unfinished), success,
+executed actions, the last observed d_goal (``final_d_goal``; under observation noise
+beside it the exact graph's, ``final_exact_d_goal``, which tells a match of the anatomy
+from one of the noise), final position error (mm, from the probe's pose on the skin at
+the tick that ended the trial to the nearest target-view position; ``final_pose_B``;
+``final_region_error_mm``: to the triangle the view positions span), contact force
+mean/max and the fraction of scanning time in the force band (target +- FORCE_BAND_N
+while the planner runs), planner wall latency median / max, the real-time factor with
+and without the planner's compute, safety events, and how near the arm came to its joint
+limits (``joints``: the share of the run with a joint in the controller's soft zone,
 which joints, each joint's least room; ``joint_room``).
 """
 
@@ -46,6 +47,14 @@ FORCE_BAND_N = 2.0
 
 class NavigationError(SonoDrakeError):
     """A navigation scenario that cannot run (one line for the user)."""
+
+
+class NotPosedError(NavigationError):
+    """A trial its patient cannot pose: the target missing from the label map, no
+    view of it that qualifies, no free start pose (in the arm's reach).  A matter
+    of the anatomy, not of the settings: phantom trials report it as NOT RUN,
+    where any other NavigationError (planner settings, checkpoint, prior bank) is
+    the user's to fix."""
 
 
 @dataclass
@@ -143,7 +152,7 @@ def prepare_navigation(
             volume, sensing, settings, nav.target, cache_dir=cache_dir
         )
     except PatientSetupError as error:
-        raise NavigationError(str(error)) from None
+        raise NotPosedError(str(error)) from None
     prior_C, prior_source = trial_prior(nav.prior, folder, sensing, patient)
     patient = replace(patient, prior_C=prior_C)
     candidates = (
@@ -179,26 +188,66 @@ def trial_prior(mode: str, folder: Path, sensing, patient):
     Raises:
         NavigationError: "retrieval" and no readable bank, or an unreadable one.
     """
-    from sono_drake.planning.prior_bank import (
-        BANK_FILE,
-        PriorBank,
-        PriorBankError,
-        choose_prior,
-    )
+    from sono_drake.planning.prior_bank import choose_prior
 
     if mode == "atlas":
         return choose_prior(mode, patient.prior_C, None, patient.goals)
+    bank = prior_bank(mode, folder, sensing.schema)
+    if bank is None:
+        return patient.prior_C, "atlas (no prior bank)"
+    return choose_prior(mode, patient.prior_C, bank, patient.goals)
+
+
+def prior_bank(mode: str, folder: Path, schema):
+    """The checkpoint's prior bank for ``navigation.prior`` "retrieval" or "auto"
+    (None: "auto" and the checkpoint has none).
+
+    Raises:
+        NavigationError: "retrieval" and no bank, or an unreadable one.
+    """
+    from sono_drake.planning.prior_bank import BANK_FILE, PriorBank, PriorBankError
+
     path = folder / BANK_FILE
     if mode == "auto" and not path.exists():
-        return patient.prior_C, "atlas (no prior bank)"
+        return None
     try:
-        bank = PriorBank.load(path, sensing.schema)
+        return PriorBank.load(path, schema)
     except PriorBankError as error:
         raise NavigationError(
             f"navigation.prior {mode}: {error}; write one with `python "
             "scripts/prior_bank.py DATASET CHECKPOINT` or use prior: atlas"
         ) from None
-    return choose_prior(mode, patient.prior_C, bank, patient.goals)
+
+
+def check_navigation_inputs(scenario) -> None:
+    """Fail now, once, on what would fail every trial of the scenario alike: its
+    planner settings, a checkpoint without navigation settings, a prior bank that
+    ``navigation.prior`` asks for and cannot be read.  (What a patient cannot pose
+    only its own trial finds out: ``NotPosedError``.)
+
+    Raises:
+        NavigationError: the first such problem, in one line.
+    """
+    from sono_drake.graph.sensing import SensingConfig
+    from sono_drake.learning.checkpoint import CheckpointError, read_checkpoint_info
+    from sono_drake.planning.patient_setup import (
+        PatientSetupError,
+        navigation_settings,
+    )
+
+    try:
+        planner_config_for(scenario)
+    except ValueError as error:
+        raise NavigationError(f"navigation planner settings: {error}") from None
+    folder = checkpoint_directory(scenario)
+    try:
+        info = read_checkpoint_info(folder)
+        navigation_settings(info)
+    except (CheckpointError, PatientSetupError) as error:
+        raise NavigationError(f"checkpoint {folder}: {error}") from None
+    if scenario.navigation.prior != "atlas":
+        schema = SensingConfig.from_dict(info["sensing"]).schema
+        prior_bank(scenario.navigation.prior, folder, schema)
 
 
 # What run_navigation writes into its folder (summary.json last).
@@ -248,7 +297,7 @@ def start_candidates(scenario, patient, settings) -> np.ndarray:
     rng = np.random.default_rng((nav.start_seed, 7919))
     starts = draw_start_poses(patient, settings, 3 * (nav.start_index + 1) + 8, rng)
     if len(starts) <= nav.start_index:
-        raise NavigationError(
+        raise NotPosedError(
             f"only {len(starts)} free start poses found on this patient; "
             f"navigation.start_index {nav.start_index} is out of range"
         )
@@ -333,6 +382,8 @@ def simulate_navigation(
         return EventStatus.Succeeded()
 
     simulator.set_monitor(monitor)
+    planner.records.clear()  # diagnostics of this run only (WorldModelPlanner)
+    planner.exact_d_goals.clear()
     simulator.Initialize()
     tty = progress and sys.stderr.isatty()
     start = time.perf_counter()
@@ -470,6 +521,11 @@ def final_pose_B(traces: NavigationTraces, handles, scene, poses_B, ended: bool)
     return scene.project(_probe_pose_B(handles, traces.state[-1, :7])[None])[0]
 
 
+def _last_exact_d_goal(planner) -> float | None:
+    exact = planner.exact_d_goals
+    return round(exact[max(exact)], 6) if exact else None
+
+
 def summarize_navigation(traces: NavigationTraces, handles, setup, scenario) -> dict:
     """summary.json's content (module docstring)."""
     from sono_drake.control.hybrid_force_position import STATUS_INDEX, SafetyEvent
@@ -532,6 +588,10 @@ def summarize_navigation(traces: NavigationTraces, handles, setup, scenario) -> 
             if final_state is None or not np.isfinite(final_state[2])
             else float(final_state[2])
         ),
+        # Under observation noise, the exact graph's d_goal at the last tick that
+        # observed (None without noise: final_d_goal is the exact one): a success
+        # whose exact graph is above tau was a match of the noise's making.
+        "final_exact_d_goal": _last_exact_d_goal(planner),
         "tau": float(setup.patient.tau),
         "final_position_error_mm": (
             None

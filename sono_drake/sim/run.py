@@ -44,6 +44,7 @@ from sono_drake.atomic import (
     atomic_write_json,
     atomic_write_text,
     prepare_output_dir,
+    remove_earlier_outputs,
 )
 from sono_drake.control.hybrid_force_position import (
     STATUS_INDEX,
@@ -93,6 +94,16 @@ class Traces:
     @property
     def real_time_factor(self) -> float:
         return self.simulated_s / max(self.wall_s, 1e-9)
+
+
+# What run_scenario writes into its folder (summary.json last).
+SCAN_OUTPUTS = (
+    "summary.json",
+    "replay.html",
+    "traces.csv",
+    "traces.png",
+    "scenario.yaml",
+)
 
 
 def simulate(
@@ -237,9 +248,11 @@ def safety_events(traces: Traces) -> list[dict]:
         ("force_limit_count", SafetyEvent.FORCE_LIMIT),
         ("contact_loss_count", SafetyEvent.CONTACT_LOST),
     ):
-        count = traces.column(name)
-        repeats = np.flatnonzero(np.diff(count) > 0)[1:] + 1  # the first is above
-        events += [{"time_s": float(t[i]), "event": event.name} for i in repeats]
+        # Each rise of the counter is that many events at that sample (two in
+        # one log period are two); the very first is the latched one above.
+        rises = np.diff(traces.column(name).astype(np.int64), prepend=0)
+        at = np.repeat(np.arange(len(t)), np.maximum(rises, 0))[1:]
+        events += [{"time_s": float(t[i]), "event": event.name} for i in at]
     return sorted(events, key=lambda e: e["time_s"])
 
 
@@ -567,10 +580,9 @@ def run_scenario(
     out_dir = prepare_output_dir(out_dir)
     if replay is None:
         replay = scenario.write_replay
-    # A stale summary from an earlier run must not pass for this one's, nor a
-    # stale replay for this run's.
-    (out_dir / "summary.json").unlink(missing_ok=True)
-    (out_dir / "replay.html").unlink(missing_ok=True)
+    # An earlier run's files must neither pass for this run's (a failed run leaves
+    # none of them) nor sit beside them.
+    remove_earlier_outputs(out_dir, SCAN_OUTPUTS)
 
     def say(message: str) -> None:
         if progress:

@@ -480,14 +480,23 @@ class NavigationConfig:
         _check_range(self, "start_twist_room_deg", 0.0, 100.0)
         _check_range(self, "imaging_rate_hz", 1.0, 100.0)
         _check_range(self, "planner_period", 0.05, 10.0)
-        # A planner tick reads one new frame at least: its period a whole number
-        # of imaging periods (20 Hz and 0.5 s: 10 frames a tick).
+        # A planner tick's period is a whole number of imaging periods (20 Hz and
+        # 0.5 s: 10 frames a tick), and at least 2: a tick reads the frame sliced
+        # one imaging period before it (docs/closed_loop.md), which with one frame
+        # a tick would be from before the last action moved the probe.
         frames = self.planner_period * self.imaging_rate_hz
-        if round(frames) < 1 or abs(frames - round(frames)) > 1e-6:
+        if abs(frames - round(frames)) > 1e-6:
             raise ValueError(
                 f"planner_period ({self.planner_period} s) must be a whole number of "
                 f"imaging periods (1 / imaging_rate_hz = "
                 f"{1 / self.imaging_rate_hz:.6g} s)"
+            )
+        if round(frames) < 2:
+            raise ValueError(
+                f"planner_period ({self.planner_period} s) must be at least 2 imaging "
+                f"periods (2 / imaging_rate_hz = {2 / self.imaging_rate_hz:.6g} s): a "
+                "tick reads the frame sliced one period before it, which must come "
+                "after the last action"
             )
         # The loop itself allows a plan to come at most 10 ticks late, and
         # releases plans at ticks: a whole number of planner periods.

@@ -19,10 +19,13 @@ closed loops.  ``run_trials(base, out_dir, trials, ...)``:
   noise, the planner's candidates) in place of the base scenario's.  Trials run in a
   local process pool or on Ray (``sono_drake.parallel``).  A trial that cannot
   be posed on its patient (no view of the target in the label map, no free start
-  in the arm's reach: ``PatientSetupError``, ``SetupError``, ``NavigationError``)
+  in the arm's reach: ``PatientSetupError``, ``SetupError``, ``NotPosedError``)
   is reported as NOT RUN with its reason and left out of the success rate (the
   summaries count it under ``not_run``); a trial that raises anything else is a
   failed trial, with its reason, and counts in the rate.  The others go on.
+  Settings that would fail every trial alike (planner settings, a checkpoint
+  without navigation settings, a prior bank ``navigation.prior`` needs and
+  cannot read: ``check_navigation_inputs``) stop the command before any trial.
 - trials.md (the tables), trials.png (paths, final errors and actions at a
   glance: sim/trials_plot.py) and trials.json (every trial, per-target and overall
   summaries), written last (trials.json last of all).
@@ -195,7 +198,8 @@ class TrialTask:
 
 def reusable_trial(task: TrialTask) -> dict | None:
     """The summary an earlier run left for this trial, or None (none, damaged,
-    another spec, or another base scenario or checkpoint)."""
+    another spec, or another base scenario or checkpoint).  A trial that could not
+    be posed left one too: {"not_run": true, "reason": ...}."""
     summary_path = Path(task.out_dir) / task.spec.folder / "summary.json"
     if not summary_path.is_file():
         return None
@@ -259,9 +263,10 @@ def run_trial(task: TrialTask) -> dict:
     earlier = reusable_trial(task)
     if earlier is not None:
         return earlier
+    from sono_drake.atomic import atomic_write_json, remove_earlier_outputs
     from sono_drake.errors import SetupError
     from sono_drake.planning.patient_setup import PatientSetupError
-    from sono_drake.sim.navigation import NavigationError
+    from sono_drake.sim.navigation import RUN_OUTPUTS, NotPosedError
     from sono_drake.sim.scenario import scenario_from_yaml
 
     scenario = trial_scenario(scenario_from_yaml(task.base_yaml, "base"), task.spec)
@@ -274,13 +279,21 @@ def run_trial(task: TrialTask) -> dict:
             replay=task.replay,
             volume=_shipped_volume(scenario.patient),
         )
-    except (PatientSetupError, SetupError, NavigationError) as error:
-        # The trial cannot be posed here (module docstring): not run.
-        return {"not_run": True, "reason": " ".join(str(error).split())}
+    except (PatientSetupError, SetupError, NotPosedError) as error:
+        # The trial cannot be posed here (module docstring): not run.  What the
+        # setup left (scenario.yaml, an aborted log) goes; the reason stays, as
+        # the folder's summary.json, so that a resumed run reuses it.
+        remove_earlier_outputs(folder, RUN_OUTPUTS)
+        result = {"not_run": True, "reason": " ".join(str(error).split())}
+        if folder.is_dir():
+            atomic_write_json(
+                summary_path,
+                {**result, "trial": spec, "trial_key": trial_key(task)},
+                indent=2,
+            )
+        return result
     summary["trial"] = spec
     summary["trial_key"] = trial_key(task)
-    from sono_drake.atomic import atomic_write_json
-
     atomic_write_json(summary_path, summary, indent=2)
     return summary
 
@@ -494,11 +507,15 @@ def run_trials(
     )
     from sono_drake.learning.checkpoint import read_checkpoint_info
     from sono_drake.parallel import RemoteRun, map_with_progress
-    from sono_drake.sim.navigation import checkpoint_directory
+    from sono_drake.sim.navigation import (
+        check_navigation_inputs,
+        checkpoint_directory,
+    )
     from sono_drake.sim.trials_plot import plot_trials
 
     if not base.navigation.enabled:
         raise TrialsError("the base scenario has no navigation.target")
+    check_navigation_inputs(base)
     out_dir = prepare_output_dir(out_dir)
     (out_dir / "trials.json").unlink(missing_ok=True)
     info = read_checkpoint_info(checkpoint_directory(base))

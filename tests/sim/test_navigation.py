@@ -96,6 +96,13 @@ def test_every_navigation_scenario_smoke_runs(setup, phantom_cache):
         assert np.isfinite(traces.state).all(), name
         modes = {tuple(PlannerMode)[int(m)] for m in traces.planner[:, 0]}
         assert PlannerMode.SAFETY_STOP not in modes, name
+        # The exact graph's d_goal is kept per tick under observation noise only.
+        exact = handles.planner.exact_d_goals
+        if scenario.navigation.observation_noise > 0:
+            assert exact and set(exact) <= set(handles.planner.records), name
+            assert all(np.isfinite(d) and d >= 0 for d in exact.values()), name
+        else:
+            assert exact == {}, name
 
 
 def test_run_writes_its_outputs_and_summary(default_run):
@@ -231,7 +238,8 @@ def test_mcap_has_the_topics_schemas_and_monotone_times(default_run):
         reader = make_reader(stream, decoder_factories=[DecoderFactory()])
         metadata = {record.name: record.metadata for record in reader.iter_metadata()}
         protobuf = DecoderFactory()
-        for schema, channel, message in reader.iter_messages():
+        # In the file's order: log-time order would sort the times checked below.
+        for schema, channel, message in reader.iter_messages(log_time_order=False):
             times.setdefault(channel.topic, []).append(message.log_time)
             schemas[channel.topic] = schema.name
             if channel.message_encoding == "protobuf":
@@ -588,9 +596,8 @@ def test_resimulating_from_a_saved_context_repeats_the_run(setup, phantom_cache)
     again.Initialize(InitializeParams(suppress_initialization_events=True))
     again.AdvanceTo(3.2)
     replay_context = again.get_context()
-    np.testing.assert_array_equal(
-        replay_context.get_continuous_state_vector().CopyToVector(), first
-    )
+    # Every state is discrete (the plant and the loop's systems); continuous: none.
+    assert first.size == 0 and len(first_discrete) > 0
     for a, b in zip(discrete_vectors(replay_context), first_discrete, strict=True):
         np.testing.assert_array_equal(a, b)
     replayed = handles.planner.loop_state(

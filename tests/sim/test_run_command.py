@@ -260,6 +260,16 @@ def test_the_printed_outcome_says_success_is_the_graph_match():
     # A summary from before the path was measured.
     old = {k: v for k, v in _summary(True).items() if k != "nearest_view_mm"}
     assert "nearest on the way n/a mm" in navigation_lines(old, Path("o"))[1]
+    # Under observation noise the exact graph's d_goal is given beside it, and a
+    # match the exact graph does not make is called the noise's.
+    assert "exact graph" not in won  # no noise: final_d_goal is the exact one
+    for exact, noise_made in ((0.21, False), (0.35, True)):
+        noisy = dict(_summary(True), final_exact_d_goal=exact)
+        line = navigation_lines(noisy, Path("o"))[0]
+        assert f"the exact graph's d_goal there {exact:.3f}" in line
+        assert ("of the noise's making" in line) == noise_made
+    lost = navigation_lines(dict(_summary(False), final_exact_d_goal=0.1), Path("o"))
+    assert "0.100" in lost[0] and "noise's making" not in lost[0]
 
 
 def test_the_printed_outcome_gives_the_start_postures_twist_room():
@@ -321,3 +331,33 @@ def test_the_printed_force_line_gives_the_handles_time_and_share():
     assert "F/T" not in force_line(sensed_scanning_mean_n=6.01)
     # A summary from before the handle had its own sensor: the time alone.
     assert force_line(handle_contact_fraction=0.5).endswith("in 50.0 % of it")
+
+
+def test_safety_events_count_every_rise_of_the_counters():
+    """Two force-limit trips inside one log period are two events: the events of
+    a kind number the counter's final value, the first at the latch."""
+    from types import SimpleNamespace
+
+    import numpy as np
+
+    from sono_drake.control.hybrid_force_position import SafetyEvent
+    from sono_drake.sim.run import safety_events
+
+    columns = {
+        "safety_events": np.array([0, 1, 1, 1]) * int(SafetyEvent.FORCE_LIMIT),
+        "force_limit_count": np.array([0, 1, 3, 3]),
+        "contact_loss_count": np.zeros(4),
+    }
+    traces = SimpleNamespace(
+        times=np.array([0.0, 0.005, 0.01, 0.015]), column=columns.__getitem__
+    )
+    events = safety_events(traces)
+    assert [(e["time_s"], e["event"]) for e in events] == [
+        (0.005, "FORCE_LIMIT"),
+        (0.01, "FORCE_LIMIT"),
+        (0.01, "FORCE_LIMIT"),
+    ]
+    # Tripped before the first sample: the latch is at t = 0 and still counts once.
+    columns["safety_events"] = np.ones(4, int) * int(SafetyEvent.FORCE_LIMIT)
+    columns["force_limit_count"] = np.array([1, 1, 2, 2])
+    assert [e["time_s"] for e in safety_events(traces)] == [0.0, 0.01]

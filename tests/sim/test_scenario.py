@@ -182,6 +182,7 @@ def test_start_posture_fields_are_read_and_checked(tmp_path):
         ("{plant_config: {contact_surface_representation: foo}}", "'triangle' or"),
         ("{navigation: {imaging_rate_hz: 3}}", "whole number of imaging periods"),
         ("{navigation: {imaging_rate_hz: 1}}", "whole number of imaging periods"),
+        ("{navigation: {imaging_rate_hz: 2}}", "at least 2 imaging periods"),
         ("{simulator_config: {integration_scheme: foo}}", "one of .*runge_kutta3"),
         ("{simulator_config: {max_step_size: 0}}", "max_step_size must be > 0"),
         ("{scan_path: {array_direction: [0, 0, 0]}}", "must not be zero"),

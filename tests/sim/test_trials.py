@@ -395,3 +395,89 @@ def test_a_trial_that_cannot_be_posed_is_not_run_and_not_in_the_rate(
     assert "FAILED: boom" in table and "Not run (" in table and "overall 1." in table
     # Nothing ran at all: no rate.
     assert summarize_trials([skipped])["success_rate"] is None
+
+
+def test_settings_that_fail_every_trial_stop_the_command_before_any_trial(
+    tmp_path, monkeypatch
+):
+    """A prior bank the scenario asks for and the checkpoint lacks, or a
+    checkpoint without navigation settings, are the user's to fix: the command
+    stops before a trial runs, instead of reporting every trial NOT RUN.  Inside
+    a trial such a NavigationError is a failure, not NOT RUN; only NotPosedError
+    (and the setup errors) are."""
+    from sono_drake.planning.prior_bank import BANK_FILE
+    from sono_drake.sim import navigation
+    from sono_drake.sim.navigation import NavigationError, NotPosedError
+    from sono_drake.sim.scenario import dump_scenario
+    from sono_drake.sim.trials import TrialSpec, TrialTask, run_trial, run_trials
+
+    calls = []
+    monkeypatch.setattr(
+        navigation, "run_navigation", lambda *a, **k: calls.append(a) or {}
+    )
+    shipped = navigation.checkpoint_directory(base())
+
+    def checkpoint_without(name: str):
+        """The shipped checkpoint's files but ``name`` (linked, in tmp_path)."""
+        folder = tmp_path / f"without_{name}"
+        folder.mkdir()
+        for item in shipped.iterdir():
+            if item.name != name:
+                (folder / item.name).symlink_to(item)
+        return folder
+
+    def scenario(navigation_text: str):
+        text = f"{{navigation: {{{navigation_text}}}}}"
+        return load_scenario(DIAGRAMS_DIR / "navigation.yaml", "default", text)
+
+    folder = checkpoint_without(BANK_FILE)
+    with pytest.raises(NavigationError, match="scripts/prior_bank.py"):
+        run_trials(
+            scenario(f"checkpoint: '{folder}', prior: retrieval"),
+            tmp_path / "trials",
+            trials=2,
+            progress=False,
+        )
+    # A checkpoint trained before checkpoints carried their navigation settings.
+    old = checkpoint_without("model.json")
+    info = json.loads((shipped / "model.json").read_text())
+    del info["provenance"]["navigation"]
+    (old / "model.json").write_text(json.dumps(info))
+    with pytest.raises(NavigationError, match="no navigation settings"):
+        run_trials(
+            scenario(f"checkpoint: '{old}'"), tmp_path / "trials", 2, progress=False
+        )
+    assert calls == [] and not (tmp_path / "trials" / "trials.json").exists()
+    # "auto" without a bank keeps the atlas prior: no error.
+    navigation.check_navigation_inputs(scenario(f"checkpoint: '{folder}', prior: auto"))
+
+    spec = TrialSpec(0, "gallbladder", "case_1", -1, 0, 0, 0)
+    task = TrialTask(dump_scenario(base(), "base"), spec, str(tmp_path), None, False)
+
+    def raising(error):
+        def run(*args, **kwargs):
+            raise error
+
+        return run
+
+    monkeypatch.setattr(
+        navigation, "run_navigation", raising(NavigationError("checkpoint x: bad"))
+    )
+    with pytest.raises(NavigationError, match="checkpoint x"):
+        run_trial(task)
+    monkeypatch.setattr(
+        navigation, "run_navigation", raising(NotPosedError("only 0 free starts"))
+    )
+    assert run_trial(task) == {"not_run": True, "reason": "only 0 free starts"}
+    # The setup's leftovers go, and the reason stays for a resumed run to reuse.
+    folder = tmp_path / spec.folder
+    folder.mkdir()
+    (folder / "scenario.yaml").write_text("left by the setup")
+    (folder / "log.mcap").write_bytes(b"aborted")
+    assert run_trial(task)["not_run"]
+    assert sorted(p.name for p in folder.iterdir()) == ["summary.json"]
+    monkeypatch.setattr(
+        navigation, "run_navigation", raising(AssertionError("ran again"))
+    )
+    reused = run_trial(task)
+    assert reused["not_run"] and reused["reason"] == "only 0 free starts"

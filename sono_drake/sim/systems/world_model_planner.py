@@ -8,6 +8,7 @@ from pydrake.math import RigidTransform
 from pydrake.systems.framework import BasicVector, LeafSystem
 
 from sono_drake.control.hybrid_force_position import STATUS_FIELDS, STATUS_INDEX, Mode
+from sono_drake.graph.distance import batch_goal_distance
 from sono_drake.planning.closed_loop import (
     ClosedLoopPlanner,
     LoopState,
@@ -42,7 +43,9 @@ class WorldModelPlanner(LeafSystem):
     model weights, the patient and its goal set are constructor parameters, never
     state.  Plan latency is simulated (a plan is active ``latency`` after its inputs
     were read); the planning call runs synchronously inside the update and its wall
-    time goes to ``records`` (tick -> TickRecord), diagnostics outside the state.
+    time goes to ``records`` (tick -> TickRecord), diagnostics outside the state
+    (``sim.navigation.simulate_navigation`` clears them before each run; a run of
+    one's own should too, or a repeated tick overwrites its earlier record).
     ``observe`` optionally corrupts each observed graph (seeded per tick, so it adds
     no hidden state).
     """
@@ -62,6 +65,9 @@ class WorldModelPlanner(LeafSystem):
         self._observe = observe
         self._noise_seed = int(noise_seed)
         self.records: dict[int, TickRecord] = {}
+        # With an observation model: tick -> d_goal of the EXACT graph the tick's
+        # noisy one came from (whether a match was the anatomy's or the noise's).
+        self.exact_d_goals: dict[int, float] = {}
         self._observation_port = self.DeclareAbstractInputPort(
             "observation", AbstractValue.Make(object())
         )
@@ -121,9 +127,12 @@ class WorldModelPlanner(LeafSystem):
         observation = self._observation_port.Eval(context)
         status = self._status_port.Eval(context)
         graph = observation.graph
+        exact = None
         if self._observe is not None and observation.coupled:
             rng = np.random.default_rng((self._noise_seed, current.tick + 1))
             graph = self._observe(graph, rng)
+            goals = self._loop.patient.goals
+            exact = float(batch_goal_distance(observation.graph, goals)[0])
         inputs = TickInputs(
             coupled=bool(observation.coupled),
             graph=graph,
@@ -135,4 +144,6 @@ class WorldModelPlanner(LeafSystem):
         )
         new_state, record = self._loop.tick(current, float(context.get_time()), inputs)
         self.records[record.tick] = record
+        if exact is not None:
+            self.exact_d_goals[record.tick] = exact
         state.get_mutable_abstract_state(self._state_index).set_value(new_state)
