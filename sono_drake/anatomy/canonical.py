@@ -20,7 +20,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from sono_drake.anatomy.label_volume import LabelVolume
+from sono_drake.anatomy.label_volume import LabelVolume, mask_centroid_ijk
+
+# Voxels per slab of band_mean_B (bounds its memory to a few tens of MB).
+SLAB_VOXELS = 1 << 20
 
 
 def canonical_frame(
@@ -53,17 +56,38 @@ def canonical_frame(
         if origin is None and all_ijk is not None and len(all_ijk):
             origin, source = all_ijk.mean(axis=0), "spine (all levels)"
     if origin is None:
-        all_ijk = None
-        origin = centroid_in_band(volume.body)
+        # The body is most of the volume: its voxels are visited slab by slab,
+        # never listed whole (72 bytes per voxel as points in B).
+        origin = band_mean_B(volume, volume.body, level, band_mm * 1e-3)
         source = "body at the targets' level"
         if origin is None:
-            body = np.argwhere(volume.body)
-            if len(body) == 0:
+            if not volume.body.any():
                 raise ValueError("no spine and no body voxels: no canonical frame")
-            origin = volume.voxel_to_B(body.astype(float)).mean(axis=0)
+            origin = volume.voxel_to_B(mask_centroid_ijk(volume.body)[None])[0]
             source = "body (all levels)"
     if not centres:
         source += ", no target labelled"
     X_CB = np.eye(4)
     X_CB[:3, 3] = -np.asarray(origin, float)
     return X_CB, source
+
+
+def band_mean_B(
+    volume: LabelVolume, mask: np.ndarray, level: float, band_m: float
+) -> np.ndarray | None:
+    """Mean point in B (3,) of the ``mask`` voxels whose B height (z) lies within
+    ``band_m`` of ``level``, or None when there are none; the mask is read in slabs
+    of whole first-axis layers (about ``SLAB_VOXELS`` voxels each)."""
+    layer = int(np.prod(mask.shape[1:])) or 1
+    step = max(1, SLAB_VOXELS // layer)
+    total, count = np.zeros(3), 0
+    for start in range(0, mask.shape[0], step):
+        ijk = np.argwhere(mask[start : start + step])
+        if len(ijk) == 0:
+            continue
+        ijk[:, 0] += start
+        p = volume.voxel_to_B(ijk)
+        near = np.abs(p[:, 2] - level) <= band_m
+        total += p[near].sum(axis=0)
+        count += int(np.count_nonzero(near))
+    return total / count if count else None

@@ -186,3 +186,22 @@ class LabelVolume:
             )
         )
         return points.min(axis=0), points.max(axis=0)
+
+
+def mask_centroid_ijk(mask: np.ndarray) -> np.ndarray:
+    """Mean voxel index (3,) of a 3-D mask's True voxels, from its per-axis counts
+    (exact integer sums: the same value as np.argwhere(mask).mean(0), without a
+    24-byte row per voxel).
+
+    Raises:
+        ValueError: the mask is empty.
+    """
+    total = int(np.count_nonzero(mask))
+    if total == 0:
+        raise ValueError("the mask is empty (the volume has no body voxels)")
+    sums = []
+    for axis in range(3):
+        others = tuple(a for a in range(3) if a != axis)
+        counts = np.count_nonzero(mask, axis=others).astype(np.int64)
+        sums.append(int(np.dot(np.arange(mask.shape[axis], dtype=np.int64), counts)))
+    return np.array(sums, dtype=np.float64) / total

@@ -57,6 +57,10 @@ from sono_drake.atomic import atomic_write
 from sono_drake.errors import SonoDrakeError
 
 NIFTI_SUFFIXES = (".nii", ".nii.gz")
+# Files of a per-class mask folder that are no class's mask (by stem, lower case).
+NOT_MASKS = frozenset({"ct", "image", "img", "volume"})
+# A CT's body: voxels above this (HU), rule 2 of the module docstring.
+CT_BODY_THRESHOLD_HU = -500.0
 
 
 class AnatomyInputError(SonoDrakeError, ValueError):
@@ -67,9 +71,15 @@ def _is_nifti(path: Path) -> bool:
     return path.name.lower().endswith(NIFTI_SUFFIXES)
 
 
-def _read_canonical(path: Path):
-    """(array, affine_mm, orientation_on_disk) of a NIfTI file, reoriented to RAS+."""
+def _read_canonical(path: Path, unscaled: bool = False):
+    """(array, affine_mm, orientation_on_disk) of a NIfTI file, reoriented to RAS+.
+
+    ``unscaled``: the array as stored, without the header's scl_slope / scl_inter
+    (a CT's int16 with intercept -1024 would come back as float64, 8 bytes a voxel),
+    and the (slope, intercept) that map it to its values as a fourth item.
+    """
     import nibabel as nib
+    from nibabel.orientations import apply_orientation, inv_ornt_aff, io_orientation
 
     if not path.exists():
         raise AnatomyInputError(f"file not found: {path}")
@@ -90,8 +100,22 @@ def _read_canonical(path: Path):
         )
     try:
         orientation = "".join(nib.aff2axcodes(image.affine))
-        canonical = nib.as_closest_canonical(image)
-        data = np.asanyarray(canonical.dataobj)
+        if unscaled:
+            # As nib.as_closest_canonical reorients, on the stored values.
+            proxy = image.dataobj
+            raw = (
+                proxy.get_unscaled()
+                if hasattr(proxy, "get_unscaled")
+                else np.asanyarray(proxy)
+            )
+            scaling = _scaling(proxy)
+            ornt = io_orientation(image.affine)
+            data = apply_orientation(raw, ornt)
+            affine = image.affine @ inv_ornt_aff(ornt, image.shape)
+        else:
+            canonical = nib.as_closest_canonical(image)
+            data = np.asanyarray(canonical.dataobj)
+            affine = canonical.affine
     except Exception as error:  # nibabel raises many types on corrupt files
         raise AnatomyInputError(f"cannot read NIfTI file {path}: {error}") from None
     if data.dtype.fields is not None or np.issubdtype(data.dtype, np.complexfloating):
@@ -105,7 +129,18 @@ def _read_canonical(path: Path):
         raise AnatomyInputError(
             f"{path}: expected a 3-D volume, got shape {data.shape}"
         )
-    return data, np.asarray(canonical.affine, dtype=np.float64), orientation
+    affine = np.asarray(affine, dtype=np.float64)
+    return (data, affine, orientation) + ((scaling,) if unscaled else ())
+
+
+def _scaling(proxy) -> tuple[float, float]:
+    """(slope, intercept) of a NIfTI array proxy (1, 0 when unset or unusable, as
+    nibabel reads such a file)."""
+    slope = float(getattr(proxy, "slope", 1.0) or 1.0)
+    inter = float(getattr(proxy, "inter", 0.0) or 0.0)
+    if not np.isfinite(slope) or slope == 0.0:
+        slope = 1.0
+    return slope, inter if np.isfinite(inter) else 0.0
 
 
 # Voxels per slab of the slab-wise passes over a label array (8 M: 64 MB of index
@@ -259,9 +294,16 @@ def _fill_slice(image: np.ndarray) -> np.ndarray:
     return ndimage.binary_fill_holes(padded)[1:-1, 1:-1]
 
 
-def body_from_ct(ct_hu: np.ndarray, threshold_hu: float = -500.0) -> np.ndarray:
+def body_from_ct(
+    ct_hu: np.ndarray, threshold_hu: float = CT_BODY_THRESHOLD_HU
+) -> np.ndarray:
     """Body mask from a CT in HU: threshold, largest component, holes filled."""
-    mask = ct_hu > threshold_hu
+    return body_from_ct_mask(ct_hu > threshold_hu)
+
+
+def body_from_ct_mask(mask: np.ndarray) -> np.ndarray:
+    """``body_from_ct`` of the CT's voxels above the threshold (bool): the largest
+    component, holes filled axially."""
     components, count = ndimage.label(mask)
     if count == 0:
         return mask
@@ -339,16 +381,21 @@ def _on_label_grid(
 def _load_ct_body(ct: str | Path, shape: tuple, affine_mm: np.ndarray) -> np.ndarray:
     """Body mask from a CT on the label map's grid, or on a larger grid that holds
     it (e.g. a CT with more slices than its segmentation)."""
-    ct_data, ct_affine, _ = _read_canonical(Path(ct))
-    ct_shape = tuple(ct_data.shape)
-    ct_data = _on_label_grid(ct_data, ct_affine, shape, affine_mm)
-    if ct_data is None:
+    stored, ct_affine, _, (slope, inter) = _read_canonical(Path(ct), unscaled=True)
+    ct_shape = tuple(stored.shape)
+    stored = _on_label_grid(stored, ct_affine, shape, affine_mm)
+    if stored is None:
         raise AnatomyInputError(
             f"CT {ct} does not share the label map's grid ({ct_shape} vs "
             f"{tuple(shape)}) nor hold it at an integer voxel offset with the same "
             "spacing"
         )
-    return body_from_ct(ct_data.astype(np.float32))
+    if stored.dtype.kind not in "iuf":
+        raise AnatomyInputError(f"CT {ct}: unsupported voxel type {stored.dtype}")
+    # slope x stored + intercept > threshold, on the stored values (no scaled
+    # float copy of the volume; numpy compares in buffered blocks).
+    level = (CT_BODY_THRESHOLD_HU - inter) / slope
+    return body_from_ct_mask(stored > level if slope > 0 else stored < level)
 
 
 def _load_body_mask(
@@ -439,8 +486,11 @@ def _id_summary(present: np.ndarray) -> str:
 
 def _load_folder(folder: Path, label_map: str, ct, body_file=None) -> LabelVolume:
     mapping = load_label_map("totalsegmentator" if label_map == "auto" else label_map)
+    # Class names in any case (LIVER.NII.GZ is liver's mask).
     files = {
-        f.name.split(".nii")[0]: f for f in sorted(folder.iterdir()) if _is_nifti(f)
+        f.name.lower().split(".nii")[0]: f
+        for f in sorted(folder.iterdir())
+        if _is_nifti(f)
     }
     if not files:
         raise AnatomyInputError(f"{folder}: folder holds no .nii/.nii.gz masks")
@@ -451,6 +501,7 @@ def _load_folder(folder: Path, label_map: str, ct, body_file=None) -> LabelVolum
     matched = []
     for n, name in enumerate(mapping.node_names):
         for cls in mapping.node_classes[name]:
+            cls = cls.lower()
             if cls not in files:
                 continue
             data, affine_mm, orientation = _read_canonical(files[cls])
@@ -477,7 +528,7 @@ def _load_folder(folder: Path, label_map: str, ct, body_file=None) -> LabelVolum
     if body_file is not None:
         body = _load_body_mask(body_file, labels.shape, reference_affine)
         body_source = "body mask file"
-    for cls in mapping.body_classes if body is None else ():
+    for cls in (c.lower() for c in mapping.body_classes) if body is None else ():
         if cls in files:
             body = _load_body_mask(files[cls], labels.shape, reference_affine)
             body_source = f"{cls} mask"
@@ -486,12 +537,15 @@ def _load_folder(folder: Path, label_map: str, ct, body_file=None) -> LabelVolum
         body = _load_ct_body(ct, labels.shape, reference_affine)
         body_source = "ct threshold"
     if body is None:
-        # Non-node classes in the folder (muscles, ribs, ...) widen the hull.
+        # Non-node classes in the folder (muscles, ribs, ...) widen the hull; not
+        # a CT image kept beside the masks, nor a file on another grid.
         for stem, file in files.items():
-            if stem in matched:
+            if stem in matched or stem in NOT_MASKS:
                 continue
             data, affine_mm, _ = _read_canonical(file)
-            if data.shape == labels.shape:
+            if data.shape == labels.shape and np.allclose(
+                affine_mm, reference_affine, atol=1e-3
+            ):
                 any_tissue |= _as_integer_labels(data, file) > 0
         body = body_from_labels(any_tissue)
     meta = {

@@ -50,7 +50,7 @@ import numpy as np
 from scipy import ndimage
 from scipy.spatial import cKDTree
 
-from sono_drake.anatomy.label_volume import LabelVolume
+from sono_drake.anatomy.label_volume import LabelVolume, mask_centroid_ijk
 
 ABDOMEN_THETA = (np.deg2rad(-100.0), np.deg2rad(100.0))
 
@@ -190,7 +190,7 @@ class BodySurface:
                 data["cut_planes"],
             )
         vertices, faces = _skin_mesh(volume, settings)
-        centroid = volume.voxel_to_B(_mask_centroid_ijk(volume.body)[None])[0]
+        centroid = volume.voxel_to_B(mask_centroid_ijk(volume.body)[None])[0]
         z_values = vertices[:, 2]
         surface = cls(
             vertices,
@@ -447,25 +447,6 @@ class BodySurface:
 
 class SurfaceError(ValueError):
     """A volume whose skin cannot serve as a scanning surface."""
-
-
-def _mask_centroid_ijk(mask: np.ndarray) -> np.ndarray:
-    """Mean voxel index (3,) of a 3-D mask's True voxels, from its per-axis counts
-    (exact integer sums: the same value as np.argwhere(mask).mean(0), without a
-    24-byte row per voxel).
-
-    Raises:
-        ValueError: the mask is empty.
-    """
-    total = int(np.count_nonzero(mask))
-    if total == 0:
-        raise ValueError("the volume's body mask is empty: no skin to mesh")
-    sums = []
-    for axis in range(3):
-        others = tuple(a for a in range(3) if a != axis)
-        counts = np.count_nonzero(mask, axis=others).astype(np.int64)
-        sums.append(int(np.dot(np.arange(mask.shape[axis], dtype=np.int64), counts)))
-    return np.array(sums, dtype=np.float64) / total
 
 
 def cut_planes_of(volume: LabelVolume) -> np.ndarray:

@@ -7,7 +7,7 @@ import argparse
 
 
 def add_label_map_arguments(parser: argparse.ArgumentParser) -> None:
-    """PATH, --label-map and --ct: how a subcommand is given a label map."""
+    """PATH, --label-map, --ct and --body: how a subcommand is given a label map."""
     parser.add_argument("path", help="label map (.nii/.nii.gz) or per-class folder")
     parser.add_argument(
         "--label-map",
@@ -15,6 +15,12 @@ def add_label_map_arguments(parser: argparse.ArgumentParser) -> None:
         help="totalsegmentator | cads | <path.yaml> | auto (default)",
     )
     parser.add_argument("--ct", default=None, help="CT image (HU) for the body mask")
+    parser.add_argument(
+        "--body",
+        default=None,
+        help="body (skin) mask file on the label map's grid: the dataset's "
+        "body.nii.gz beside a patient's labels (before --ct; default: none)",
+    )
 
 
 def add_backend_arguments(parser: argparse.ArgumentParser) -> None:

@@ -60,7 +60,7 @@ def anatomy_report(volume) -> dict:
 def main(args: argparse.Namespace) -> int:
     from sono_drake.anatomy.nifti import load_label_volume
 
-    volume = load_label_volume(args.path, args.label_map, args.ct)
+    volume = load_label_volume(args.path, args.label_map, args.ct, args.body)
     report = anatomy_report(volume)
     if args.json:
         print(json.dumps(report, indent=1))

@@ -38,7 +38,7 @@ def main(args: argparse.Namespace) -> int:
             f"unknown target node(s) {', '.join(unknown)}; "
             f"nodes are {', '.join(DEFAULT_NODE_NAMES)}"
         )
-    volume = load_label_volume(args.path, args.label_map, args.ct)
+    volume = load_label_volume(args.path, args.label_map, args.ct, args.body)
     write_preview(volume, args.out, tuple(args.targets))
     print(f"wrote {args.out}")
     return 0

@@ -144,20 +144,29 @@ def main(args: argparse.Namespace) -> int:
     summary = summarize_log(args.log)
     import warnings
 
-    from sono_drake.logs.mcap_read import TruncatedLogWarning
+    from sono_drake.logs.mcap_read import LogReadError, TruncatedLogWarning
     from sono_drake.logs.plots import log_figures, read_traces
 
+    unreadable = None
     with warnings.catch_warnings():
         # the summary already says whether the log is truncated
         warnings.simplefilter("ignore", TruncatedLogWarning)
-        traces = read_traces(args.log)  # one pass: the figures and the plot
-    figures = log_figures(traces)
+        try:
+            traces = read_traces(args.log)  # one pass: the figures and the plot
+        except LogReadError as error:  # e.g. another tool's log, same topic names
+            traces, unreadable = None, error
+    figures = None if traces is None else log_figures(traces)
     if args.json:
-        print(json.dumps({**summary, "trial": figures}, indent=1))
+        extra = {} if unreadable is None else {"trial_unavailable": str(unreadable)}
+        print(json.dumps({**summary, "trial": figures, **extra}, indent=1))
     else:
         print_summary(summary)
-        for line in trial_lines(figures):
+        if unreadable is not None:
+            print(f"trial figures unavailable: {unreadable}")
+        for line in trial_lines(figures) if figures is not None else ():
             print(line)
+    if unreadable is not None and args.plot is not None:
+        raise unreadable  # nothing to draw: one line, exit 2, after the listing
     if args.plot is not None:
         from sono_drake.logs.plots import plot_traces
 

@@ -12,9 +12,10 @@ Two stages:
    every waypoint, and compute the d_goal values that calibrate tau and drive the
    terminal check.  It writes one part file ``DIR/parts/<patient>.npz`` atomically.
    The part records the hash of everything it depends on (``part_key``: the
-   settings, the sensing config and the CONTENT of the label map / CT / body mask
-   files), so a rerun reuses a part only when nothing it depends on changed, and
-   rebuilds it otherwise (another cohort in the same folder, an edited file).  A
+   settings, the sensing config, the patient's random stream (its place in the
+   cohort) and the CONTENT of the label map / CT / body mask files), so a rerun
+   reuses a part only when nothing it depends on changed, and rebuilds it
+   otherwise (another cohort in the same folder, an edited file).  A
    part whose pictures are missing is rebuilt as well (same bytes), so an interrupt
    never loses them.
 2. ``build_dataset(...)`` — report the patients that yielded nothing (one reason
@@ -29,9 +30,12 @@ Two stages:
 Poses are stored in the canonical patient frame C (``anatomy.canonical``), never in
 the label map's frame B, whose origin is arbitrary; X_CB is kept per patient.
 
-Determinism: every random choice of patient i draws from
-``numpy.random.default_rng((seed, i))``, so the result does not depend on the number
-of workers or their order.
+Determinism: every random choice of patient i (its place in the sorted cohort)
+draws from ``numpy.random.default_rng((seed, i))``, so the result does not depend on
+the number of workers or their order; a patient added or removed before it changes
+its stream, and its part is rebuilt.  The test patients are the first of the
+seed's order of the whole cohort that yield data (``split_patients``), so each
+patient that fails changes the test set by at most one patient.
 
 Memory: one patient's build holds its label volume, skin mesh and waypoint graphs
 (a few hundred MB at 1.5 mm); every loop is bounded (``PathConfig.max_waypoints``,
@@ -333,6 +337,9 @@ def part_key(task: PatientTask) -> str:
     text = "|".join(
         [
             task.config.settings_hash(),
+            # The patient's random stream: its place in the cohort (module
+            # docstring, Determinism).
+            f"stream {task.index}",
             mapping,
             file_digest(task.labels_path),
             file_digest(task.ct_path),
@@ -691,9 +698,16 @@ def save_npz_deterministic(path: Path, arrays: dict) -> None:
 
 
 # ---- stage 2: the whole dataset ----------------------------------------------------
-def split_patients(patient_ids: list[str], test_patients: int, seed: int, test_ids=()):
+def split_patients(
+    patient_ids: list[str], test_patients: int, seed: int, test_ids=(), cohort=None
+):
     """Patient-disjoint split: (train ids, test ids), test chosen by the seed, or
-    ``test_ids`` when given (each must be among ``patient_ids``)."""
+    ``test_ids`` when given (each must be among ``patient_ids``).
+
+    The seed orders the whole ``cohort`` (default: ``patient_ids``), and the test
+    patients are the first in that order that yield data (``patient_ids``): a
+    patient that failed moves the choice on by one, instead of reshuffling it.
+    """
     if test_ids:
         _check_named_patients(test_ids, patient_ids, "the patients that yield data")
         test_patients = len(test_ids)
@@ -702,8 +716,11 @@ def split_patients(patient_ids: list[str], test_patients: int, seed: int, test_i
             f"--test-patients {test_patients} leaves no training patient "
             f"({len(patient_ids)} patients yield data)"
         )
-    order = np.random.default_rng(seed).permutation(len(patient_ids))
-    test = sorted(test_ids or (patient_ids[i] for i in order[:test_patients]))
+    cohort = list(patient_ids if cohort is None else cohort)
+    yielded = set(patient_ids)
+    order = np.random.default_rng(seed).permutation(len(cohort))
+    chosen = [cohort[i] for i in order if cohort[i] in yielded][:test_patients]
+    test = sorted(test_ids or chosen)
     train = [p for p in patient_ids if p not in test]
     return train, test
 
@@ -829,7 +846,11 @@ def build_dataset(
             f"(first failure: {failed[0]['patient']}: {failed[0]['reason']})"
         )
     train_ids, test_ids = split_patients(
-        ids, config.test_patients, config.seed, config.test_patient_ids
+        ids,
+        config.test_patients,
+        config.seed,
+        config.test_patient_ids,
+        cohort=[e.patient_id for e in entries],
     )
     parts = {pid: dict(np.load(out_dir / "parts" / f"{pid}.npz")) for pid in ids}
 

@@ -175,7 +175,8 @@ def read_json_topics(
     the file was not finished.
 
     Raises:
-        LogReadError: a missing / non-MCAP file, or a topic that is not JSON.
+        LogReadError: a missing / non-MCAP file, or a topic that is not JSON (its
+            encoding, or a message that is not a JSON object).
     """
     topics = list(topics)
     scan = _Scan(path, topics)
@@ -186,7 +187,18 @@ def read_json_topics(
                 f"{scan.path}: {channel.topic} is {channel.message_encoding}-encoded, "
                 "not JSON"
             )
-        out[channel.topic].append((message.log_time / 1e9, json.loads(message.data)))
+        try:
+            payload = json.loads(message.data)
+        except (UnicodeDecodeError, json.JSONDecodeError) as error:
+            raise LogReadError(
+                f"{scan.path}: a {channel.topic} message is not valid JSON ({error})"
+            ) from None
+        if not isinstance(payload, dict):
+            raise LogReadError(
+                f"{scan.path}: a {channel.topic} message is a JSON "
+                f"{type(payload).__name__}, not an object"
+            )
+        out[channel.topic].append((message.log_time / 1e9, payload))
     scan.warn_if_truncated()
     return out
 

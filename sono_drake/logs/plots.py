@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from sono_drake.atomic import atomic_write
-from sono_drake.logs.mcap_read import read_json_topics
+from sono_drake.logs.mcap_read import LogReadError, read_json_topics
 from sono_drake.logs.schemas import PLANNER_MODES
 
 TRACE_TOPICS = ("/probe/wrench", "/planner/timing", "/planner/status")
@@ -70,8 +70,23 @@ def _column(payloads: list[dict], key: str) -> np.ndarray:
 
 
 def read_traces(path: str | Path) -> Traces:
-    """The plotted series of a log (one pass over the file)."""
+    """The plotted series of a log (one pass over the file).
+
+    Raises:
+        LogReadError: no MCAP file, or trace topics that do not hold this
+            project's layout (a log from another tool using the same names).
+    """
     messages = read_json_topics(path, TRACE_TOPICS)
+    try:
+        return _traces(messages)
+    except (TypeError, ValueError) as error:
+        raise LogReadError(
+            f"{path}: its {', '.join(TRACE_TOPICS)} messages are not sono_drake's "
+            f"trace layout ({error})"
+        ) from None
+
+
+def _traces(messages: dict) -> Traces:
     wrench = [payload for _, payload in messages["/probe/wrench"]]
     timing = [payload for _, payload in messages["/planner/timing"]]
     status = messages["/planner/status"]
@@ -256,9 +271,14 @@ def plot_traces(path_or_traces: str | Path | Traces, out_png: str | Path) -> Pat
         no_data(error_ax)
 
     compute_ax.set_ylabel("planner compute (ms)")
-    if len(traces.plan_time_s):
+    timed = np.isfinite(traces.plan_time_s) & np.isfinite(traces.compute_ms)
+    if timed.any():  # ticks that planned (the others have no compute time)
         compute_ax.plot(
-            traces.plan_time_s, traces.compute_ms, "o", markersize=3, color="tab:red"
+            traces.plan_time_s[timed],
+            traces.compute_ms[timed],
+            "o",
+            markersize=3,
+            color="tab:red",
         )
     else:
         no_data(compute_ax)

@@ -56,3 +56,19 @@ def test_table_output_lists_every_node(tmp_path, capsys):
         "stomach",
     ):
         assert name in out
+
+
+def test_a_body_mask_file_gives_the_body_the_dataset_would_use(tmp_path, capsys):
+    ids = np.zeros((20, 20, 20), dtype=np.uint8)
+    ids[5:10, 5:10, 5:10] = 5
+    body = np.zeros(ids.shape, np.uint8)
+    body[2:18, 2:18, :] = 1  # wider than the organs' hull
+    save_label_map(tmp_path / "labels.nii.gz", ids, np.eye(4))
+    save_label_map(tmp_path / "body.nii.gz", body, np.eye(4))
+    args = ["anatomy-info", str(tmp_path / "labels.nii.gz"), "--label-map", "cads"]
+    assert main(args + ["--json"]) == 0
+    hull = json.loads(capsys.readouterr().out)
+    assert main(args + ["--body", str(tmp_path / "body.nii.gz"), "--json"]) == 0
+    given = json.loads(capsys.readouterr().out)
+    assert given["body_source"] == "body mask file" != hull["body_source"]
+    assert given["body_voxels"] == 16 * 16 * 20

@@ -86,6 +86,25 @@ def test_per_class_folder_matches_multilabel_file(tmp_path):
     assert from_folder.node_voxel_counts() == from_file.node_voxel_counts()
 
 
+def test_a_folder_of_masks_in_upper_case_beside_a_ct_loads_as_the_file(tmp_path):
+    """Class files in any case; a float CT kept beside the masks (ct.nii.gz) is
+    no mask: it neither widens the body's hull nor fails the load."""
+    ids = _hand_map()
+    folder = tmp_path / "segmentations"
+    folder.mkdir()
+    for cls, value in (("LIVER", 5), ("Stomach", 6), ("aorta", 7)):
+        save_label_map(
+            folder / f"{cls}.NII.GZ", (ids == value).astype(np.uint8), _ras_affine()
+        )
+    ct = np.random.default_rng(0).normal(40.0, 30.0, ids.shape).astype(np.float32)
+    nib.save(nib.Nifti1Image(ct, _ras_affine()), folder / "ct.nii.gz")
+    save_label_map(tmp_path / "multi.nii.gz", ids, _ras_affine())
+    from_folder = load_label_volume(folder, "totalsegmentator")
+    from_file = load_label_volume(tmp_path / "multi.nii.gz", "cads")
+    assert from_folder.node_voxel_counts() == from_file.node_voxel_counts()
+    assert np.array_equal(from_folder.body, from_file.body)
+
+
 def test_a_folder_of_masks_in_two_orientations_names_both(tmp_path):
     """It named the orientation of the last mask read only."""
     ids = _hand_map()
@@ -391,3 +410,46 @@ def test_the_preview_of_an_oblique_scan_is_drawn_along_its_voxel_axes(tmp_path):
     aligned, lower, upper, names = panel_frame(load_label_volume(path, "cads"))
     assert not aligned and names[2].startswith("k (mm, voxel axis ~z")
     np.testing.assert_allclose(upper - lower, np.array([40, 30, 20]) * SPACING_MM)
+
+
+@pytest.mark.parametrize(
+    "slope, inter, codes",
+    [(1.0, -1024.0, "PIL"), (0.5, -1000.0, "LAS"), (-1.0, 24.0, "RAS")],
+)
+def test_a_scaled_ct_gives_its_body_from_the_stored_values(
+    tmp_path, slope, inter, codes
+):
+    """A CT stored as int16 with scl_slope / scl_inter (as most CTs are), in any
+    axis order: the body is that of its HU values on the label grid, found on the
+    stored integers (no float64 copy of the volume)."""
+    from nibabel.orientations import axcodes2ornt, ornt_transform
+
+    rng = np.random.default_rng(3)
+    labels = tmp_path / "labels.nii.gz"
+    save_label_map(labels, _hand_map(), _ras_affine())
+    hu = np.full(_hand_map().shape, -1000.0)
+    hu[2:38, 3:27, :] = 40.0  # the body, cut at both axial ends
+    hu[14:20, 12:16, 6:12] = -900.0  # gas inside: a hole, filled
+    hu[0:2, 0:2, 0:2] = 300.0  # a table fragment: a smaller component
+    hu[2:38, 3, :] = rng.choice([-500.0, -499.0], size=(36, 20))  # at the threshold
+    stored = np.rint((hu - inter) / slope).astype(np.int16)
+    assert np.array_equal(stored * slope + inter, hu)  # exact in int16
+    ras = nib.Nifti1Image(stored, _ras_affine())
+    on_disk = ras.as_reoriented(
+        ornt_transform(axcodes2ornt("RAS"), axcodes2ornt(codes))
+    )
+    image = nib.Nifti1Image(np.asarray(on_disk.dataobj), on_disk.affine)
+    image.header.set_slope_inter(slope, inter)
+    path = tmp_path / "ct.nii.gz"
+    nib.save(image, path)
+    assert "".join(nib.aff2axcodes(nib.load(path).affine)) == codes
+
+    raw, affine_mm, _, scaling = nifti._read_canonical(path, unscaled=True)
+    assert raw.dtype == np.int16 and scaling == (slope, inter)
+    np.testing.assert_allclose(affine_mm, _ras_affine())
+    np.testing.assert_array_equal(raw * slope + inter, hu)
+    volume = load_label_volume(labels, "cads", ct=path)
+    expected = nifti.body_from_ct(hu)
+    assert np.array_equal(volume.body, expected)
+    assert volume.body[16, 14, 8] and not volume.body[0, 0, 0]
+    assert np.array_equal(volume.body[:, 3, 5], hu[:, 3, 5] > -500.0)

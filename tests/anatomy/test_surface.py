@@ -139,18 +139,18 @@ def test_closest_points_are_the_nearest_and_do_not_depend_on_the_batch(
 
 
 def test_the_mask_centroid_is_the_mean_voxel_index_without_listing_the_voxels():
-    from sono_drake.anatomy.surface import _mask_centroid_ijk
+    from sono_drake.anatomy.label_volume import mask_centroid_ijk
 
     rng = np.random.default_rng(3)
     for _ in range(20):
         mask = rng.random(tuple(rng.integers(1, 30, 3))) < rng.uniform(0.01, 0.9)
         if mask.any():
-            assert np.array_equal(_mask_centroid_ijk(mask), np.argwhere(mask).mean(0))
+            assert np.array_equal(mask_centroid_ijk(mask), np.argwhere(mask).mean(0))
     mask = np.zeros((4, 5, 6), bool)
     mask[1, 2, 3] = mask[3, 4, 5] = True
-    assert _mask_centroid_ijk(mask).tolist() == [2.0, 3.0, 4.0]
+    assert mask_centroid_ijk(mask).tolist() == [2.0, 3.0, 4.0]
     with pytest.raises(ValueError, match="empty"):
-        _mask_centroid_ijk(np.zeros((3, 3, 3), bool))
+        mask_centroid_ijk(np.zeros((3, 3, 3), bool))
 
 
 def test_the_in_place_blur_is_scipys_gaussian_filter(monkeypatch):

@@ -198,6 +198,16 @@ def test_test_patients_can_be_named(small_cohort, small_dataset, tmp_path):
 
     ids = ["p0", "p1", "p2", "p3"]
     assert split_patients(ids, 1, 0, ("p3", "p1")) == (["p0", "p2"], ["p1", "p3"])
+    # A patient that yields nothing moves the seeded choice on by one: the test
+    # set keeps every other patient it had.
+    cohort = [f"p{i}" for i in range(10)]
+    _, full = split_patients(cohort, 3, 5)
+    assert split_patients(cohort, 3, 5, cohort=cohort)[1] == full
+    for failed in cohort:
+        left = [p for p in cohort if p != failed]
+        train, test = split_patients(left, 3, 5, cohort=cohort)
+        assert len(test) == 3 and failed not in test + train
+        assert len(set(full) - set(test)) == (failed in full)
     with pytest.raises(DatasetError, match="p9"):
         split_patients(ids, 1, 0, ("p9",))
     with pytest.raises(ValueError, match="repeat"):
@@ -287,6 +297,12 @@ def test_a_label_map_files_location_does_not_change_the_part_key(tmp_path):
         )
         keys.append(part_key(task))
     assert keys[0] == keys[1]
+    # The patient's place in the cohort seeds its random stream: another place,
+    # another part (a patient added before it must not leave its part reused).
+    task = PatientTask(
+        "p", 1, str(labels), str(label_map), str(tmp_path / "out"), SMALL_CONFIG
+    )
+    assert part_key(task) != keys[0]
 
 
 def test_missing_cohort_gives_a_clear_error(tmp_path, capsys):

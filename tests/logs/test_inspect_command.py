@@ -295,3 +295,43 @@ def test_non_finite_forces_and_bands_are_left_out_of_the_figures(tmp_path):
     # Of the two samples with a force and a band, one is in it.
     assert figures["in_band_fraction"] == pytest.approx(0.5)
     json.dumps(figures, allow_nan=False)  # valid JSON: no NaN
+
+
+@pytest.mark.parametrize(
+    "payload, reason",
+    [
+        (b'{"force_band_n": [1], "normal_force_n": 2.0}', "trace layout"),
+        (b"[1, 2, 3]", "not an object"),
+        (b"not json at all", "not valid JSON"),
+    ],
+)
+def test_another_tools_log_with_a_trace_topic_name_still_lists(
+    tmp_path, capsys, payload, reason
+):
+    """A log written by another tool that uses /probe/wrench in its own way: the
+    topic table and metadata are printed, the trial figures are said to be
+    unavailable (one line, with why), and --plot fails in one line, exit 2."""
+    from mcap.writer import Writer
+
+    path = tmp_path / "other.mcap"
+    with open(path, "wb") as stream:
+        writer = Writer(stream)
+        writer.start(profile="", library="another tool")
+        schema = writer.register_schema("Wrench", "jsonschema", b"{}")
+        channel = writer.register_channel("/probe/wrench", "json", schema)
+        for k in range(3):
+            writer.add_message(channel, k * 10**8, payload, k * 10**8)
+        writer.finish()
+    assert main(["inspect", str(path)]) == 0
+    out = capsys.readouterr().out
+    assert "/probe/wrench" in out
+    unavailable = [line for line in out.splitlines() if "unavailable" in line]
+    assert len(unavailable) == 1 and reason in unavailable[0]
+    assert main(["inspect", str(path), "--json"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["trial"] is None and reason in report["trial_unavailable"]
+    plot = tmp_path / "plot.png"
+    assert reason in _one_error_line(
+        capsys, ["inspect", str(path), "--plot", str(plot)]
+    )
+    assert not plot.exists()
