@@ -43,6 +43,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -180,15 +181,18 @@ class BodySurface:
         cache_path = Path(cache_dir or default_cache_dir()) / "surfaces"
         cache_file = cache_path / f"{key.hexdigest()[:24]}.npz"
         if use_cache and cache_file.exists():
-            data = np.load(cache_file)
-            return cls(
-                data["vertices"],
-                data["faces"],
-                data["axis_xy"],
-                tuple(data["height_range"]),
-                settings,
-                data["cut_planes"],
-            )
+            try:
+                with np.load(cache_file) as data:
+                    return cls(
+                        data["vertices"],
+                        data["faces"],
+                        data["axis_xy"],
+                        tuple(data["height_range"]),
+                        settings,
+                        data["cut_planes"],
+                    )
+            except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile):
+                pass  # damaged: built again and written over
         vertices, faces = _skin_mesh(volume, settings)
         centroid = volume.voxel_to_B(mask_centroid_ijk(volume.body)[None])[0]
         z_values = vertices[:, 2]

@@ -152,7 +152,7 @@ def main(args: argparse.Namespace) -> int:
         # the summary already says whether the log is truncated
         warnings.simplefilter("ignore", TruncatedLogWarning)
         try:
-            traces = read_traces(args.log)  # one pass: the figures and the plot
+            traces = read_traces(args.log)  # read once: the figures and the plot
         except LogReadError as error:  # e.g. another tool's log, same topic names
             traces, unreadable = None, error
     figures = None if traces is None else log_figures(traces)

@@ -15,7 +15,9 @@ Definitions the paper leaves open, pinned here:
   ``start_spacing_mm`` so that enough fit; starts whose true (noise-free) graph
   already matches the target's goal set are excluded (the same starts at every
   observation-noise level).  The same starts serve every planner
-  and execution horizon.
+  and execution horizon.  The number drawn per patient grows with the trials it
+  takes (3 per trial of its largest target share, plus 8), so a run with another
+  ``--trials`` draws other starts, not a prefix of these.
 - d0: the surface-path distance from the start to the nearest hidden target-view
   pose of the target: the length of the straight segment in the skin's (theta,
   height) parameters mapped onto the skin (``surface_path_length``, 64 samples), the

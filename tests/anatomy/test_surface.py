@@ -183,3 +183,20 @@ def test_a_body_one_slice_thin_is_a_surface_error(tmp_path):
     )
     with pytest.raises(SurfaceError, match="too thin to mesh"):
         BodySurface.from_volume(volume, cache_dir=tmp_path, use_cache=False)
+
+
+def test_a_damaged_cached_surface_is_built_again(tmp_path):
+    """A cache file cut short (a full disk, an older format) is rebuilt and
+    written over, not an error on every later run."""
+    body = np.zeros((30, 24, 20), bool)
+    body[5:25, 4:20, 3:17] = True
+    affine = np.diag([3e-3, 3e-3, 3e-3, 1.0])
+    volume = LabelVolume(body.astype(np.uint8), affine, ("liver",), body=body)
+    built = BodySurface.from_volume(volume, cache_dir=tmp_path)
+    (cached,) = (tmp_path / "surfaces").glob("*.npz")
+    cached.write_bytes(cached.read_bytes()[:100])
+    again = BodySurface.from_volume(volume, cache_dir=tmp_path)
+    np.testing.assert_array_equal(again.mesh.vertices, built.mesh.vertices)
+    np.testing.assert_array_equal(again.cut_planes, built.cut_planes)
+    with np.load(cached) as data:  # written over: whole again
+        np.testing.assert_array_equal(data["faces"], built.mesh.faces)
