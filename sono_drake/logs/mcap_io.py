@@ -113,13 +113,19 @@ class McapLog:
                 f"cannot write log {self.path}: {error.strerror}"
             ) from None
         self._closed = False
-        self._writer = Writer(self._file, compression=CompressionType.ZSTD)
-        self._writer.start(profile="", library=f"sono_drake {__version__}")
-        self._channels: dict[str, _Channel] = {}
-        self._schema_ids: dict[str, int] = {}
-        self._message_count = 0
-        for name, data in metadata.items():
-            self._writer.add_metadata(name, dict(data))
+        try:
+            self._writer = Writer(self._file, compression=CompressionType.ZSTD)
+            self._writer.start(profile="", library=f"sono_drake {__version__}")
+            self._channels: dict[str, _Channel] = {}
+            self._schema_ids: dict[str, int] = {}
+            self._message_count = 0
+            for name, data in metadata.items():
+                self._writer.add_metadata(name, dict(data))
+        except BaseException:  # no open handle, no header-only file left behind
+            self._file.close()
+            self.path.unlink(missing_ok=True)
+            self._closed = True
+            raise
 
     # ---- life cycle ---------------------------------------------------------------
     def __enter__(self) -> McapLog:
@@ -206,6 +212,10 @@ class McapLog:
 
     def _json_channel(self, topic: str) -> _Channel:
         channel = self._channels.get(topic)
+        if channel is not None and channel.schema_name != JSON_TOPICS.get(
+            topic, {}
+        ).get("title"):
+            raise ValueError(f"{topic} carries {channel.schema_name}, not JSON")
         if channel is None:
             schema = JSON_TOPICS.get(topic)
             if schema is None:

@@ -300,6 +300,22 @@ def test_a_topic_keeps_its_schema(tmp_path):
         log.pose("/tool/pose", 0.0, "world", np.eye(4))  # a new topic is fine
         with pytest.raises(ValueError, match="foxglove.PoseInFrame"):
             log.raw_image("/tool/pose", 0.1, "image", SECTOR)
+        # A protobuf topic is no JSON one either (the documented ValueError).
+        with pytest.raises(ValueError, match="carries foxglove.PoseInFrame"):
+            log.json("/tool/pose", 0.2, {"x": 1.0})
+
+
+def test_a_log_that_cannot_start_leaves_no_file(tmp_path, monkeypatch):
+    from mcap.writer import Writer
+
+    def refuse(self, name, data):
+        raise OSError("disk full")
+
+    monkeypatch.setattr(Writer, "add_metadata", refuse)
+    path = tmp_path / "x.mcap"
+    with pytest.raises(OSError, match="disk full"):
+        McapLog(path, metadata={"scenario": {"name": "default"}})
+    assert not path.exists()
 
 
 def test_bad_shapes_raise(tmp_path):
