@@ -3,7 +3,9 @@
 A crash or an interrupt never leaves a half-written file under the final name, and
 a reader never sees one: ``os.replace`` is atomic on one file system.  The temporary
 name starts with a dot and carries the process id, so two processes writing the same
-target never share a temporary file.
+target never share a temporary file.  The data reach the disk before the rename
+(fsync of the file, then of its folder), so a power loss either keeps the old file
+or leaves the whole new one, never an empty file under the final name.
 """
 
 from __future__ import annotations
@@ -31,11 +33,28 @@ def atomic_write(path: str | Path, write: Callable[[Path], None]) -> Path:
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp{suffix}")
     try:
         write(tmp)
+        _fsync(tmp)
         os.replace(tmp, path)
+        _fsync(path.parent)
     finally:
         if tmp.exists():
             tmp.unlink()
     return path
+
+
+def _fsync(path: Path) -> None:
+    """Flush a file's (or a folder's) data to the disk, where the system allows it
+    (a folder cannot be opened so on Windows)."""
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
 
 
 def atomic_write_text(path: str | Path, text: str) -> Path:

@@ -69,12 +69,16 @@ def main(args: argparse.Namespace) -> int:
         last = max(phases["recursive"], key=int)
         model = phases["recursive"][last]["predicted_pose"]
         baseline = result["copy_last"][target]["recursive"][last]["predicted_pose"]
+
+        def cell(entry: dict, key: str) -> str:  # None: undefined on these samples
+            return "-" if entry.get(key) is None else f"{entry[key]:.1f}"
+
         print(
             f"{target} n={last} (reference at predicted pose): node F1 "
-            f"{model['node_f1']:.1f} (copy-last {baseline['node_f1']:.1f}), relation "
-            f"F1 co-visible {model['relation_f1_covisible']:.1f} "
-            f"({baseline['relation_f1_covisible']:.1f}), bbox mIoU "
-            f"{model['bbox_miou']:.1f} ({baseline['bbox_miou']:.1f}); "
+            f"{cell(model, 'node_f1')} (copy-last {cell(baseline, 'node_f1')}), "
+            f"relation F1 co-visible {cell(model, 'relation_f1_covisible')} "
+            f"({cell(baseline, 'relation_f1_covisible')}), bbox mIoU "
+            f"{cell(model, 'bbox_miou')} ({cell(baseline, 'bbox_miou')}); "
             f"{model['n']} samples"
         )
     print(f"-> {args.out}/prediction.md")

@@ -286,6 +286,18 @@ class HybridForcePositionConfig:
                 "contact_force_threshold must lie below safety.force_limit, got "
                 f"{self.contact_force_threshold} >= {self.safety.force_limit}"
             )
+        # Contact made below the force it is held at, and lost below that: else
+        # a contact is lost as soon as it is made (endless re-approaches).
+        if not (
+            self.safety.contact_loss_force
+            < self.contact_force_threshold
+            <= self.force_target
+        ):
+            raise ValueError(
+                "need safety.contact_loss_force < contact_force_threshold <= "
+                f"force_target, got {self.safety.contact_loss_force}, "
+                f"{self.contact_force_threshold}, {self.force_target}"
+            )
 
 
 @dataclass(frozen=True)
@@ -372,9 +384,10 @@ def rotation_exp(wx: float, wy: float, wz: float) -> np.ndarray:
 class HybridForcePositionLaw:
     """The control law (module docstring).
 
-    Cost matters (it runs at 1 kHz inside the simulator): no pseudo-inverse (one 6x6
-    solve for the null-space projector), 3-vectors as Python floats, the wrench in a
-    preallocated array; about 50 us per step here.
+    Cost matters (it runs every control period, 2 ms by default, inside the
+    simulator): no pseudo-inverse (one 6x6 solve for the null-space projector),
+    3-vectors as Python floats, the wrench in a preallocated array; about 50 us per
+    step here.
 
     Args:
         config: gains, targets and safety limits.
@@ -514,7 +527,7 @@ class HybridForcePositionLaw:
             command (N m) and ``StateLayout.status`` the status vector.
         """
         # 3-vectors are handled as Python floats: on arrays this small numpy's
-        # per-call overhead dominates (the law runs at 1 kHz inside a simulator).
+        # per-call overhead dominates (the law runs every 2 ms inside a simulator).
         L = StateLayout
         cfg = self.config
         safety = cfg.safety

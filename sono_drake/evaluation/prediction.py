@@ -10,8 +10,9 @@ Protocol (the definitions the paper leaves open are pinned here):
   the latest H pairs INCLUDING the predictions (with H = K: the K predictions), whose
   current pose is the predicted X_{t+K}, and whose action comes from the last two
   predicted poses, A = X_{t+K-1}^-1 X_{t+K}; it predicts n = K+1..2K.
-- A predicted graph: presence logit > 0, attributes and pair features as predicted
-  (zero where a node is absent), a relation where its logit > 0 and both of its
+- A predicted graph: presence logit >= 0 (sigmoid >= 0.5), attributes and pair
+  features as predicted (zero where a node is absent), a relation where its
+  logit >= 0 and both of its
   nodes are predicted present; relations over the model's pruned slots (the
   checkpoint's pruning applied to the dataset's full layout).
 - References: (a) ``predicted_pose``: the graph sensed from the patient's label map

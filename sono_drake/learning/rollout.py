@@ -69,9 +69,10 @@ def rollout(
     """``chunks`` chunks of K predictions from one batch of samples.
 
     Returns one dict per chunk: the decoded graphs (presence, attributes,
-    pair_features, relations; (B, K, ...)), ``poses`` (B, K, 4, 4) in the body
-    frame, ``delta`` (B, K, 4, 4) relative to the chunk's start pose, ``action``
-    (B, 6) the action the chunk was conditioned on, and the raw model ``output``.
+    pair_features, relations; (B, K, ...)), ``poses`` (B, K, 4, 4) X_CP in the
+    canonical frame C (as the batch's), ``delta`` (B, K, 4, 4) relative to the
+    chunk's start pose, ``action`` (B, 6) the action the chunk was conditioned on,
+    and the raw model ``output``.
     Goal tokens are encoded once for all chunks.
     """
     if chunks < 1:
@@ -130,7 +131,7 @@ def copy_last(batch: dict[str, torch.Tensor], steps: int) -> dict[str, torch.Ten
     """Copy-last baseline for n = 1..steps: the last observed graph, X_t A^n.
 
     Returns graphs (B, steps, ...) (the current graph repeated) and ``poses``
-    (B, steps, 4, 4) in the body frame.
+    (B, steps, 4, 4) X_CP in the canonical frame C.
     """
     current_graph = {k: batch[f"history_{k}"][:, -1].float() for k in GRAPH_KEYS}
     out = {

@@ -22,7 +22,10 @@ Distributed: under ``torchrun --nproc_per_node N`` (WORLD_SIZE > 1) each process
 takes 1/N of every global batch (DistributedSampler), gradients are averaged by
 DistributedDataParallel (gloo on CPU, nccl on GPU) and each loss term is divided
 by the global batch's entry count (losses.py), so N processes follow the same
-trajectory as one process with the same global batch, to float rounding.
+trajectory as one process with the same global batch, to float rounding, when
+dropout is 0 (the ``tiny`` preset; each rank draws its own dropout masks, so with
+dropout the N-process run is another draw of the same training, not the same
+weights).
 
 Precision: bf16 autocast on GPUs and on CPUs with AMX (detected at run time), fp32
 elsewhere; one line says which.
@@ -494,8 +497,10 @@ def train(
             if step_in_epoch % 10 == 0:
                 bar.set_postfix(loss=f"{float(total.detach()):.4f}")
         if world > 1:
-            dist.all_reduce(sums)
-            sums /= world
+            # NCCL reduces device tensors only (gloo, on CPUs, either).
+            reduced = sums.to(torch_device)
+            dist.all_reduce(reduced)
+            sums = reduced.cpu() / world
         means = (sums / steps_per_epoch).tolist()
         if not all(math.isfinite(m) for m in means):
             # Every rank sees the same reduced means: all stop, nothing is saved.

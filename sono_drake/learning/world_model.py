@@ -444,7 +444,11 @@ class WorldModel(nn.Module):
 
     def _heads(self, decoded: torch.Tensor) -> dict[str, torch.Tensor]:
         decoded = decoded.to(self.pose_head.weight.dtype)  # heads stay fp32
-        return self.outputs_from_heads(*(head(decoded) for head in self.output_heads()))
+        # Under bf16 autocast too (training): their products would round to bf16.
+        with torch.autocast(decoded.device.type, enabled=False):
+            return self.outputs_from_heads(
+                *(head(decoded) for head in self.output_heads())
+            )
 
     def outputs_from_heads(
         self,
@@ -485,7 +489,8 @@ class WorldModel(nn.Module):
             presence_logits (B, K, N), attributes (B, K, N, A), pair_features
             (B, K, P, F), relation_logits (B, K, R), translation_mm (B, K, 3),
             rotation (B, K, 3, 3), delta (B, K, 4, 4) = Delta X_{t->t+k} (metres).
-        Future poses in B are ``batch["current_pose"][:, None] @ delta``.
+        Future poses in C (X_CP, as the batch's) are
+        ``batch["current_pose"][:, None] @ delta``.
         """
         graphs = self.encode_graphs(
             batch["history_presence"],
@@ -493,9 +498,12 @@ class WorldModel(nn.Module):
             batch["history_pair_features"],
             batch["history_relations"],
         )  # (B, H, d)
-        relative = relative_poses(
-            batch["current_pose"].float(), batch["history_poses"].float()
-        )  # (B, H, 4, 4)
+        current = batch["current_pose"].float()
+        # The pose algebra in float32, under bf16 autocast too (as at inference).
+        with torch.autocast(current.device.type, enabled=False):
+            relative = relative_poses(
+                current, batch["history_poses"].float()
+            )  # (B, H, 4, 4)
         states = self.encode_states(graphs, relative)
         goals = self.encode_goals(
             batch["goal_presence"],

@@ -610,6 +610,23 @@ class Scenario:
         check_plant_config(
             self.plant_config, self.controller.control_period, self.allow_legacy_tamsi
         )
+        # What the controller can follow: a force profile above the force at which
+        # contact counts as lost, a path no faster than its reference speed cap.
+        loss = self.controller.safety.contact_loss_force
+        for i, (_, force) in enumerate(self.scan_path.force_profile):
+            if force <= loss:
+                raise ValueError(
+                    f"scan_path.force_profile[{i}]: {force} N is at or below "
+                    f"controller.safety.contact_loss_force ({loss} N): the contact "
+                    "would count as lost"
+                )
+        if self.scan_path.speed > self.controller.max_reference_speed:
+            raise ValueError(
+                f"scan_path.speed ({self.scan_path.speed} m/s) exceeds "
+                "controller.max_reference_speed "
+                f"({self.controller.max_reference_speed} m/s): the reference would "
+                "fall ever further behind the path"
+            )
         if self.navigation.enabled:
             step = self.plant_config.time_step
             nav = self.navigation

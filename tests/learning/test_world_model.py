@@ -138,6 +138,36 @@ def test_outputs_do_not_depend_on_the_body_frame_origin():
         close(model(batch), model(moved), atol=2e-4)
 
 
+def test_under_bf16_autocast_the_pose_algebra_and_heads_stay_float32(monkeypatch):
+    """Training's bf16 autocast rounds every product to bf16; the relative history
+    poses (about 0.5 mm off at 0.3 m from C's origin) and the output heads are
+    computed in float32 as at inference."""
+    from sono_drake.learning import world_model
+
+    model = make_model()
+    batch = batch_for(batch=4, seed=2)
+    offset = torch.eye(4)
+    offset[:3, 3] = torch.tensor([0.3, -0.25, 0.28])  # far from C's origin
+    batch["history_poses"] = offset @ batch["history_poses"]
+    batch["current_pose"] = offset @ batch["current_pose"]
+    seen = []
+    original = world_model.relative_poses
+
+    def recorded(current, poses):
+        seen.append(original(current, poses))
+        return seen[-1]
+
+    monkeypatch.setattr(world_model, "relative_poses", recorded)
+    with torch.no_grad(), torch.autocast("cpu", torch.bfloat16):
+        output = model(batch)
+    exact = original(batch["current_pose"].float(), batch["history_poses"].float())
+    (relative,) = seen
+    assert relative.dtype == torch.float32
+    torch.testing.assert_close(relative, exact, rtol=0, atol=0)
+    for key in OUTPUT_KEYS:
+        assert output[key].dtype == torch.float32, key
+
+
 def test_relative_poses_of_the_current_pose_is_the_identity():
     batch = random_batch(batch=3)
     relative = relative_poses(batch["current_pose"], batch["history_poses"])

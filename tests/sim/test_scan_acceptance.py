@@ -83,6 +83,12 @@ def test_sliding_keeps_the_force_in_band_and_never_loses_contact(scan_run):
         force[slide].min(),
         force[slide].max(),
     )
+    # The goal's band is 6 +- 2 N; the station holds 5.93-6.05 N (docs/station.md):
+    # a regression of a few tenths of a newton shows here, not only past 2 N.
+    assert np.all(np.abs(force[slide] - 6.0) <= 0.3), (
+        force[slide].min(),
+        force[slide].max(),
+    )
     assert np.all(traces.column("mode")[slide] == Mode.CONTACT)
     assert traces.column("contact_loss_count")[-1] == 0
     assert traces.column("safety_events")[-1] == 0

@@ -186,6 +186,19 @@ def test_start_posture_fields_are_read_and_checked(tmp_path):
         ("{simulator_config: {integration_scheme: foo}}", "one of .*runge_kutta3"),
         ("{simulator_config: {max_step_size: 0}}", "max_step_size must be > 0"),
         ("{scan_path: {array_direction: [0, 0, 0]}}", "must not be zero"),
+        (
+            "{scan_path: {force_profile: [[0.0, 6.0], [2.0, 0.4]]}}",
+            r"force_profile\[1\]: 0.4 N is at or below",
+        ),
+        ("{scan_path: {speed: 0.08}}", "exceeds controller.max_reference_speed"),
+        (
+            "{controller: {safety: {contact_loss_force: 3.0}, force_target: 2.0}}",
+            "contact_loss_force < contact_force_threshold <= force_target",
+        ),
+        (
+            "{controller: {contact_force_threshold: 7.0}}",
+            "contact_loss_force < contact_force_threshold <= force_target",
+        ),
     ],
 )
 def test_values_drake_or_the_loop_would_refuse_later_are_refused_at_load(text, message):
