@@ -31,19 +31,25 @@ def solve_probe_ik(
     """
     context = plant.CreateDefaultContext()
     world = plant.world_frame()
-    q_seed = np.asarray(q_seed, dtype=np.float64)
-    q = q_seed.copy()
     lower = limits.position_lower + 0.15
     upper = limits.position_upper - 0.15
+    # From within the limits: a seed past them that already placed the probe
+    # would otherwise be returned as it is.
+    q_seed = np.clip(np.asarray(q_seed, dtype=np.float64), lower, upper)
+    q = q_seed.copy()
     p_target = X_WP_target.translation()
     R_target = X_WP_target.rotation().matrix()
     damping = 1e-3
     error = np.full(6, np.inf)
-    for _ in range(max_iterations):
+
+    def pose_error(q: np.ndarray) -> None:
         plant.SetPositions(context, q)
         X = plant.CalcRelativeTransform(context, world, probe_frame)
         error[:3] = rotation_log(R_target @ X.rotation().matrix().T)
         error[3:] = p_target - X.translation()
+
+    for _ in range(max_iterations):
+        pose_error(q)
         if np.linalg.norm(error) < tolerance:
             break
         J = plant.CalcJacobianSpatialVelocity(
@@ -55,6 +61,7 @@ def solve_probe_ik(
         N = np.eye(len(q)) - J.T @ np.linalg.solve(JJt, J)
         dq += 0.1 * N @ (q_seed - q)
         q = np.clip(q + dq, lower, upper)
+    pose_error(q)  # the error of what is returned (after the last step too)
     if np.linalg.norm(error[3:]) > 1e-3 or np.linalg.norm(error[:3]) > 1e-2:
         raise SetupError(
             "the start probe pose is out of the arm's reach: position error "

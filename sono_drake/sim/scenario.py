@@ -620,6 +620,18 @@ class Scenario:
                     f"controller.safety.contact_loss_force ({loss} N): the contact "
                     "would count as lost"
                 )
+        # A controller model heavier than the payload lifts the probe by error x g;
+        # the approach pushes with normal_damping x approach_speed only, so a
+        # larger lift stalls the approach in free space (docs/station.md).
+        push = self.controller.normal_damping * self.controller.approach_speed
+        lift = self.robot.payload_mass_error * 9.81
+        if lift >= push:
+            raise ValueError(
+                f"robot.payload_mass_error ({self.robot.payload_mass_error} kg) lifts "
+                f"the probe by {lift:.2f} N, at or above the approach's push "
+                f"(controller.normal_damping x approach_speed = {push:.2f} N): the "
+                "approach would stall in free space"
+            )
         if self.scan_path.speed > self.controller.max_reference_speed:
             raise ValueError(
                 f"scan_path.speed ({self.scan_path.speed} m/s) exceeds "

@@ -191,6 +191,7 @@ def test_start_posture_fields_are_read_and_checked(tmp_path):
             r"force_profile\[1\]: 0.4 N is at or below",
         ),
         ("{scan_path: {speed: 0.08}}", "exceeds controller.max_reference_speed"),
+        ("{robot: {payload_mass_error: 0.2}}", "approach would stall"),
         (
             "{controller: {safety: {contact_loss_force: 3.0}, force_target: 2.0}}",
             "contact_loss_force < contact_force_threshold <= force_target",
