@@ -78,6 +78,10 @@ class Mode(IntEnum):
     HOLD = 3
 
 
+# The widest soft zone inside a joint limit (rad) a configuration may ask for.
+MAX_LIMIT_ZONE_RAD = 1.0
+
+
 class SafetyEvent(IntFlag):
     """Bits of the ``safety_flags`` (now) and ``safety_events`` (latched) fields."""
 
@@ -268,6 +272,16 @@ class HybridForcePositionConfig:
         _vector(self, "posture_stiffness", NUM_JOINTS, minimum=0.0)
         _vector(self, "posture_damping", NUM_JOINTS, minimum=0.0)
         _non_negative(self, "limit_avoidance_distance")
+        # Zones inside each limit: narrower than half the narrowest joint range
+        # (the iiwa's +-120 deg joints: 2.09 rad), or they would cross.
+        for name, value in (
+            ("limit_avoidance_distance", self.limit_avoidance_distance),
+            ("safety.joint_limit_margin", self.safety.joint_limit_margin),
+        ):
+            if value > MAX_LIMIT_ZONE_RAD:
+                raise ValueError(
+                    f"{name} must be <= {MAX_LIMIT_ZONE_RAD} rad, got {value}"
+                )
         _positive(self, "limit_avoidance_speed_fraction")
         _positive(self, "limit_avoidance_time_constant")
         _vector(self, "limit_avoidance_stiffness", NUM_JOINTS, minimum=0.0)

@@ -106,7 +106,9 @@ def face_mesh(
         ValueError: a hint so fine that the mesh exceeds MAX_TRIANGLES.
     """
     ring, segments, cap_rings = ring_counts(probe, resolution_hint)
-    triangles = 2 * ring * (segments + cap_rings - 1) + 2 * ring
+    # Rings: cap_rings - 1 per cap and segments + 1 along the sweep; two
+    # triangles per ring edge between neighbours, and a fan at each pole.
+    triangles = 2 * ring * (segments + 2 * cap_rings - 2) + 2 * ring
     if triangles > MAX_TRIANGLES:
         raise ValueError(
             f"resolution_hint {resolution_hint} m gives {triangles} face triangles, "

@@ -16,7 +16,7 @@ the controller's gains are the control law's own ``HybridForcePositionConfig``.
 
 ``load_scenario(file, name)`` parses with pydrake's ``yaml_load_typed``, then checks
 every field: unknown keys and bad values raise ValueError naming the scenario and the
-field path (``scan.controller.force_target must lie in [2, 15] N, got 30``).
+field path (``scan.controller: force_target must lie in [2, 15] N, got 30``).
 """
 
 import dataclasses
@@ -242,7 +242,8 @@ class ProbeConfig:
     resolution_hint: float = 0.005
 
     def __post_init__(self) -> None:
-        _check_range(self, "resolution_hint", 0.0005, 0.02)
+        # From 1 mm: finer faces exceed probe_face.MAX_TRIANGLES (0.8 mm: 4,512).
+        _check_range(self, "resolution_hint", 0.001, 0.02)
 
 
 @dataclass

@@ -480,6 +480,13 @@ def test_config_errors_name_the_field():
         HybridForcePositionConfig(limit_avoidance_stiffness=[1.0] * 6 + [-1.0])
     with pytest.raises(ValueError, match="limit_avoidance_distance"):
         HybridForcePositionConfig(limit_avoidance_distance=-0.1)
+    # Zones wider than half a joint's range would cross: refused.
+    with pytest.raises(ValueError, match="limit_avoidance_distance must be <= 1.0"):
+        HybridForcePositionConfig(limit_avoidance_distance=2.5)
+    with pytest.raises(ValueError, match="joint_limit_margin must be <= 1.0"):
+        HybridForcePositionConfig(safety=SafetyConfig(joint_limit_margin=2.2))
+    with pytest.raises(ValueError, match="contact_loss_force < contact_force"):
+        HybridForcePositionConfig(safety=SafetyConfig(contact_loss_force=1.5))
     with pytest.raises(ValueError, match="limit_avoidance_time_constant"):
         HybridForcePositionConfig(limit_avoidance_time_constant=0.0)
     with pytest.raises(ValueError, match="limit_avoidance_max_torque"):

@@ -90,6 +90,20 @@ def test_vertices_lie_on_the_true_surface_and_facets_within_the_bias():
     assert np.all(inside >= -1e-12) and inside.max() <= bias + 1e-12
 
 
+@pytest.mark.parametrize("hint", [0.005, 0.004, 0.002, 0.001])
+def test_the_budget_check_counts_the_triangles_the_mesh_has(hint):
+    """The check made before building counts what is built (it once left out a
+    cap ring per side: 3,456 counted for 4,512 built at 0.8 mm)."""
+    from sono_drake.sim.probe_face import ring_counts
+
+    ring, segments, cap_rings = ring_counts(PROBE, hint)
+    _, triangles = face_mesh(PROBE, hint)
+    assert len(triangles) == 2 * ring * (segments + 2 * cap_rings - 2) + 2 * ring
+    assert len(triangles) <= MAX_TRIANGLES
+    with pytest.raises(ValueError, match="4512 face triangles"):
+        face_mesh(PROBE, 0.0008)
+
+
 def test_a_finer_hint_than_the_polygon_budget_raises():
     with pytest.raises(ValueError, match="over the budget"):
         face_mesh(PROBE, 0.0002)

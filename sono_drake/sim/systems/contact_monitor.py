@@ -23,8 +23,11 @@ class ContactMonitor(LeafSystem):
                             an ARM_CONTACT event for the controller),
                             ``face_contact`` and ``handle_contact``
 
-    The output is a direct function of the contact results of the current plant
-    state; the controller reads it at every control period (docs/station.md).
+    The output is a direct function of the plant's contact results port: with
+    the default live ports, the contacts of the current plant state; with
+    sampled output ports (``plant_config.use_sampled_output_ports``, as the
+    ``scan_legacy_tamsi`` scenario sets), those of the last plant step.  The
+    controller reads it at every control period (docs/station.md).
     """
 
     def __init__(self, geometries: Iterable[GeometryId], output_name: str):
