@@ -39,7 +39,8 @@ Modes and safety (always on; events latch in a bitmask and are counted):
 - APPROACH -> CONTACT when f_meas >= ``contact_force_threshold``; f_ref restarts at
   the measured force and ramps up, so contact never sees a force step.  If the probe
   passes ``approach_overshoot`` beyond the desired skin point without touching
-  anything: APPROACH_FAILED, HOLD.
+  anything, or drifts ``approach_retreat`` above it (it backs away instead of
+  approaching): APPROACH_FAILED, HOLD.
 - CONTACT -> APPROACH on contact loss: f_meas < ``contact_loss_force`` for
   ``contact_loss_time``: CONTACT_LOST (re-approach).
 - APPROACH or CONTACT -> RETRACT when |f_probe| > ``force_limit``: FORCE_LIMIT;
@@ -151,12 +152,16 @@ class SafetyConfig:
     workspace_escape: float = 0.02
     # Depth (m) past the desired skin point an approach may go without contact.
     approach_overshoot: float = 0.04
+    # Height (m) above the desired skin point an approach may drift to (above the
+    # start's hover): a probe that backs away instead (a controller model heavier
+    # than the payload, gains too weak to push) fails rather than drifting off.
+    approach_retreat: float = 0.12
 
     def __post_init__(self) -> None:
         _positive(self, "force_limit", "retract_speed", "retract_distance")
         _positive(self, "contact_loss_force", "contact_loss_time")
         _positive(self, "joint_limit_margin", "velocity_limit_fraction")
-        _positive(self, "workspace_escape", "approach_overshoot")
+        _positive(self, "workspace_escape", "approach_overshoot", "approach_retreat")
         _vector(self, "joint_limit_stiffness", NUM_JOINTS, minimum=0.0)
         _vector(self, "joint_limit_damping", NUM_JOINTS, minimum=0.0)
         if self.velocity_limit_fraction > 1.0:
@@ -617,7 +622,7 @@ class HybridForcePositionLaw:
                 x_next[L.f_ref] = f_meas
                 x_next[L.f_int] = 0.0
                 x_next[L.loss_timer] = 0.0
-            elif depth > safety.approach_overshoot:
+            elif depth > safety.approach_overshoot or depth < -safety.approach_retreat:
                 flags |= SafetyEvent.APPROACH_FAILED
                 mode = Mode.HOLD
                 ax, ay, az = px, py, pz

@@ -633,6 +633,13 @@ class Scenario:
                 f"(controller.normal_damping x approach_speed = {push:.2f} N): the "
                 "approach would stall in free space"
             )
+        retreat = self.controller.safety.approach_retreat
+        if self.scan_path.hover_height >= retreat:
+            raise ValueError(
+                f"scan_path.hover_height ({self.scan_path.hover_height} m) must lie "
+                f"below controller.safety.approach_retreat ({retreat} m): the "
+                "approach would fail where it starts"
+            )
         if self.scan_path.speed > self.controller.max_reference_speed:
             raise ValueError(
                 f"scan_path.speed ({self.scan_path.speed} m/s) exceeds "

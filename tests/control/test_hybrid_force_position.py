@@ -444,6 +444,19 @@ def test_approach_without_contact_past_the_overshoot_fails_safe():
     assert int(x[L.events]) & SafetyEvent.APPROACH_FAILED
 
 
+def test_an_approach_that_backs_away_fails_safe():
+    """Above the skin point by less than approach_retreat: still approaching; by
+    more (the probe drifted away instead of approaching): APPROACH_FAILED, HOLD."""
+    s = Setup()
+    retreat = s.config.safety.approach_retreat
+    x = s.step(p=s.p - (retreat - 0.001) * s.n)
+    assert Mode(int(x[L.mode])) == Mode.APPROACH
+    assert not int(x[L.events]) & SafetyEvent.APPROACH_FAILED
+    x = s.step(p=s.p - (retreat + 0.001) * s.n)
+    assert Mode(int(x[L.mode])) == Mode.HOLD
+    assert int(x[L.events]) & SafetyEvent.APPROACH_FAILED
+
+
 def test_uninitialized_state_starts_from_the_measured_pose():
     s = Setup()
     x = s.step(x=np.zeros(L.size))
