@@ -3,9 +3,10 @@
 A crash or an interrupt never leaves a half-written file under the final name, and
 a reader never sees one: ``os.replace`` is atomic on one file system.  The temporary
 name starts with a dot and carries the process id, so two processes writing the same
-target never share a temporary file.  The data reach the disk before the rename
-(fsync of the file, then of its folder), so a power loss either keeps the old file
-or leaves the whole new one, never an empty file under the final name.
+target never share a temporary file.  The data are flushed before the rename
+(fsync of the file, then of its folder, where the system allows it), so on Linux
+a power loss either keeps the old file or leaves the whole new one, never an empty
+file under the final name.
 """
 
 from __future__ import annotations
@@ -43,10 +44,12 @@ def atomic_write(path: str | Path, write: Callable[[Path], None]) -> Path:
 
 
 def _fsync(path: Path) -> None:
-    """Flush a file's (or a folder's) data to the disk, where the system allows it
-    (a folder cannot be opened so on Windows)."""
+    """Flush a file's (or a folder's) data to the disk, where the system allows it:
+    a file is opened for writing (Windows flushes no read-only handle), a folder
+    read-only (not possible on Windows: skipped).  On macOS fsync reaches the
+    drive's cache, not always its platter."""
     try:
-        fd = os.open(path, os.O_RDONLY)
+        fd = os.open(path, os.O_RDONLY if path.is_dir() else os.O_RDWR)
     except OSError:
         return
     try:

@@ -44,6 +44,7 @@ from __future__ import annotations
 import hashlib
 import os
 import zipfile
+import zlib
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -191,7 +192,14 @@ class BodySurface:
                         settings,
                         data["cut_planes"],
                     )
-            except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile):
+            except (
+                OSError,
+                ValueError,
+                KeyError,
+                EOFError,
+                zipfile.BadZipFile,
+                zlib.error,
+            ):
                 pass  # damaged: built again and written over
         vertices, faces = _skin_mesh(volume, settings)
         centroid = volume.voxel_to_B(mask_centroid_ijk(volume.body)[None])[0]

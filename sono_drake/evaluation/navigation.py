@@ -88,7 +88,9 @@ count their planning iterations, those that reached an imagined goal and the
 plans set aside for a followed one: ``plans``,
 ``goal_plans``, ``plans_set_aside``; and how their imagined branches ended:
 ``branch_ends``, "goal", "limit" or the failed check of ``planning.planner.
-INVALID_CHECKS`` -> count; the first observation-noise level's trials),
+INVALID_CHECKS`` -> count; the first observation-noise level's trials; greedy
+and random walk, which do not plan, ran once for every h and are filed under
+``execute_1`` alone),
 with a noise sweep navigation_noise.json (noise level -> the navigation.json
 layout) and navigation_noise_trials.json (noise level -> the
 navigation_trials.json layout: every level's trials),
@@ -1560,12 +1562,11 @@ def evaluate_navigation(
             summary = summarize(mine, d_split_mm)
             for h in (task.horizon,) if planned else config.execute:
                 table[target][f"execute_{h}"] = summary
-        # Greedy and random walk ran once for every h: filed under each, as in
-        # navigation.json.
-        for h in (task.horizon,) if planned else config.execute:
-            noise_trials.setdefault(f"{task.noise:g}", {}).setdefault(task.planner, {})[
-                f"execute_{h}"
-            ] = output["records"]
+        # Greedy and random walk ran once for every h: their trials are filed
+        # once, under execute_1 (navigation.json repeats their summary per h).
+        noise_trials.setdefault(f"{task.noise:g}", {}).setdefault(task.planner, {})[
+            f"execute_{task.horizon}"
+        ] = output["records"]
         if task.pictured:
             paths_out[task.planner] = output["paths"]
             branches_out[task.planner] = output["branches"]

@@ -272,6 +272,8 @@ class LoopState:
     since_plan: int = 0
     segment: Segment | None = None
     d_goal: float | None = None
+    # The tick that observed d_goal (-1: none yet).
+    d_goal_tick: int = -1
     # The lowest observed d_goal so far and the measured probe pose (B) where it
     # was observed: the planner's evidence (PlanningProblem.evidence_C, its
     # position in C, and evidence_d) and where a late local search starts.
@@ -470,7 +472,7 @@ class ClosedLoopPlanner:
             last_action = encode_actions(np.linalg.inv(previous) @ entry.X_CP)
             state = replace(state, history=history, last_action=last_action)
         d_goal = float(batch_goal_distance(inputs.graph, self.patient.goals)[0])
-        state = replace(state, d_goal=d_goal)
+        state = replace(state, d_goal=d_goal, d_goal_tick=tick)
         if d_goal <= state.best_d_goal:  # the latest of equals, as the evaluation
             state = replace(
                 state, best_d_goal=d_goal, best_view_X_BP=np.array(inputs.X_BP, float)

@@ -156,10 +156,11 @@ class KinematicEnv:
         """Start at X_BP (projected onto the skin); returns the observed d_goal
         (not a success however low: module docstring)."""
         X = self.scene.project(X_BP)[0]
+        graph, exact = self._observe(X)
         self.poses_B: list[np.ndarray] = [X]
-        self._exact_goal_distances: list[float] = []
-        self.graphs: list[GraphBatch] = [self._observe(X)]
-        self.goal_distances = [self._d_goal(self.graphs[-1])]
+        self._exact_goal_distances: list[float] = [] if exact is None else [exact]
+        self.graphs: list[GraphBatch] = [graph]
+        self.goal_distances = [self._d_goal(graph)]
         self.actions = 0
         self.last_action = np.zeros(6)
         self.success = False
@@ -181,13 +182,15 @@ class KinematicEnv:
             error = f"{type(error).__name__}: {error}"
         self.error = " ".join(str(error).split()) or "error"
 
-    def _observe(self, X_BP: np.ndarray) -> GraphBatch:
-        """The observed graph at X_BP; records the exact graph's d_goal too."""
+    def _observe(self, X_BP: np.ndarray) -> tuple[GraphBatch, float | None]:
+        """(the observed graph at X_BP, the exact graph's d_goal; None without an
+        observation model); records nothing, so that a step that raises leaves
+        the trial as it was."""
         graph = self.scene.sense(X_BP[None])
         if self.observe is None:
-            return graph
-        self._exact_goal_distances.append(self._d_goal(graph))
-        return self.observe(graph, self.rng)
+            return graph, None
+        exact = self._d_goal(graph)  # before the observation model sees the graph
+        return self.observe(graph, self.rng), exact
 
     @property
     def exact_goal_distances(self) -> list[float]:
@@ -214,10 +217,16 @@ class KinematicEnv:
             raise ValueError("the trial is over (success, budget or error)")
         X = self.scene.project(self.X_BP @ A)[0]
         executed = np.linalg.inv(self.X_BP) @ X
-        self.last_action = encode_actions(executed)
+        last_action = encode_actions(executed)
+        graph, exact = self._observe(X)
+        d_goal = self._d_goal(graph)
+        # Only now, all together: a step that raised has changed nothing.
+        self.last_action = last_action
         self.poses_B.append(X)
-        self.graphs.append(self._observe(X))
-        self.goal_distances.append(self._d_goal(self.graphs[-1]))
+        self.graphs.append(graph)
+        self.goal_distances.append(d_goal)
+        if exact is not None:
+            self._exact_goal_distances.append(exact)
         self.actions += 1
         self.success = bool(self.goal_distances[-1] <= self.tau)
         return self.success

@@ -159,8 +159,10 @@ def checkpoint_identity(folder) -> str:
 # controller, the loop): part of ``trial_key``, so that a folder from before a
 # change that alters outcomes is run again rather than reused.  Bump it with
 # such a change.  2026-12-25: the probe's handle collides, and the wait for a
-# pending plan with steps is no longer idleness.
-TRIAL_RESULTS_VERSION = "2026-12-25"
+# pending plan with steps is no longer idleness.  2026-12-25b: the late local
+# search's travel budget, the start IK's clipped seed, the approach's retreat
+# limit (the default trials came out the same) and saved NOT RUN reasons.
+TRIAL_RESULTS_VERSION = "2026-12-25b"
 
 
 def trial_key(task) -> str:

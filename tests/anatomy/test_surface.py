@@ -94,13 +94,12 @@ def test_ray_cast_hits_the_front_of_the_body(ellipsoid_surface):
     assert np.allclose(points[0], [0, SEMI[1], 0], atol=2e-3)
 
 
-def test_synthetic_patient_surface_is_cached_and_outward(
-    synthetic_patient, surface_cache
-):
-    a = BodySurface.from_volume(synthetic_patient.volume, cache_dir=surface_cache)
-    files = list((surface_cache / "surfaces").glob("*.npz"))
+def test_synthetic_patient_surface_is_cached_and_outward(synthetic_patient, tmp_path):
+    # A cache of its own: the session's holds other tests' surfaces.
+    a = BodySurface.from_volume(synthetic_patient.volume, cache_dir=tmp_path)
+    files = list((tmp_path / "surfaces").glob("*.npz"))
     assert len(files) == 1
-    b = BodySurface.from_volume(synthetic_patient.volume, cache_dir=surface_cache)
+    b = BodySurface.from_volume(synthetic_patient.volume, cache_dir=tmp_path)
     assert np.array_equal(a.mesh.vertices, b.mesh.vertices)
     assert a.mesh.is_watertight
     region = a.abdomen_region()

@@ -159,9 +159,10 @@ def test_end_to_end_on_a_tiny_dataset_and_model(tmp_path, capsys):
         assert sum(record["branch_ends"].values()) == 8 * record["plans"]
         assert set(record["branch_ends"]) <= {"goal", "limit", *INVALID_CHECKS}
     assert all("plans" not in r for r in trials["greedy"]["execute_1"])
-    # The baselines ran once for both h, filed under each as in navigation.json.
+    # The baselines ran once for both h: their trials are filed once (execute_1),
+    # their summary under each h.
     for baseline in ("greedy", "random"):
-        assert trials[baseline]["execute_5"] == trials[baseline]["execute_1"]
+        assert set(trials[baseline]) == {"execute_1"}
         assert result[baseline]["pancreas"]["execute_5"]["overall"]["errors"] == 0
     for record in trials["random"]["execute_1"]:  # every move is a nominal step
         assert record["path_mm"] > 0 and record["actions"] > 0

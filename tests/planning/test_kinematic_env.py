@@ -194,3 +194,30 @@ def test_problem_history_is_padded_like_the_training_samples(scene):
     assert d_best == 0.0
     # The trial's own stream of candidate noise reaches the planner.
     assert problem.noise_key == 17
+
+
+def test_a_step_whose_observation_raises_leaves_the_trial_as_it_was(scene):
+    """The pose, the observation and the count go in together: a step that raises
+    while observing (then ended by abort) adds no unobserved pose."""
+    start = _pose(scene, 0.0, 0.5)
+    env = KinematicEnv(
+        scene,
+        scene.sense(start[None]),
+        tau=-1.0,
+        history=4,
+        observe=lambda graph, rng: graph,
+    )
+    env.reset(start)
+    small = decode_actions(np.array([3.0, 0, 0, 0, 0, 0]))
+    env.step(small)
+    before = (len(env.poses_B), len(env.graphs), len(env.exact_goal_distances))
+
+    def broken(graph, rng):
+        raise FloatingPointError("perception failed")
+
+    env.observe = broken
+    with pytest.raises(FloatingPointError):
+        env.step(small)
+    after = (len(env.poses_B), len(env.graphs), len(env.exact_goal_distances))
+    assert after == before == (2, 2, 2) and env.actions == 1
+    assert len(env.goal_distances) == 2

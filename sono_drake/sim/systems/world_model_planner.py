@@ -66,7 +66,8 @@ class WorldModelPlanner(LeafSystem):
         self._noise_seed = int(noise_seed)
         self.records: dict[int, TickRecord] = {}
         # With an observation model: tick -> d_goal of the EXACT graph the tick's
-        # noisy one came from (whether a match was the anatomy's or the noise's).
+        # noisy one came from (whether a match was the anatomy's or the noise's),
+        # for the ticks that observed (LoopState.d_goal_tick).
         self.exact_d_goals: dict[int, float] = {}
         self._observation_port = self.DeclareAbstractInputPort(
             "observation", AbstractValue.Make(object())
@@ -144,6 +145,8 @@ class WorldModelPlanner(LeafSystem):
         )
         new_state, record = self._loop.tick(current, float(context.get_time()), inputs)
         self.records[record.tick] = record
-        if exact is not None:
+        if exact is not None and new_state.d_goal_tick == record.tick:
+            # Only a tick whose observation the loop took (its d_goal): not the
+            # approach's, a stopped or an ended trial's.
             self.exact_d_goals[record.tick] = exact
         state.get_mutable_abstract_state(self._state_index).set_value(new_state)
