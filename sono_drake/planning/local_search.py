@@ -231,9 +231,7 @@ class LocalSearch:
     def _travel_actions(self, X: np.ndarray, X_target: np.ndarray) -> int:
         """Actions from X to a late search's base within the step bounds (at most
         ``MAX_TRAVEL``; the skin's projection may need a few more or fewer)."""
-        distance_mm = 1e3 * float(np.linalg.norm(X_target[:3, 3] - X[:3, 3]))
-        rotation = rotation_vector_from_matrix(X[:3, :3].T @ X_target[:3, :3])
-        angle_deg = float(np.rad2deg(np.linalg.norm(rotation)))
+        distance_mm, _, angle_deg = _move_size(X, X_target)
         steps = max(distance_mm / self.max_step_mm, angle_deg / self.max_step_deg)
         return min(MAX_TRAVEL, int(np.ceil(steps - 1e-9)))
 
@@ -265,6 +263,14 @@ def _same_pose(X: np.ndarray, Y: np.ndarray) -> bool:
     return bool(np.allclose(X, Y, atol=1e-9))
 
 
+def _move_size(X: np.ndarray, X_target: np.ndarray) -> tuple[float, np.ndarray, float]:
+    """(translation mm, rotation vector in X's frame, its angle deg) from X to
+    X_target."""
+    distance_mm = 1e3 * float(np.linalg.norm(X_target[:3, 3] - X[:3, 3]))
+    rotation = rotation_vector_from_matrix(X[:3, :3].T @ X_target[:3, :3])
+    return distance_mm, rotation, float(np.rad2deg(np.linalg.norm(rotation)))
+
+
 def limited_move(
     X: np.ndarray, X_target: np.ndarray, max_mm: float, max_deg: float
 ) -> tuple[np.ndarray, bool]:
@@ -272,9 +278,7 @@ def limited_move(
     whole move, or the same fraction of its translation (position in the common
     frame) and rotation (about a fixed axis in X's frame) that keeps both within
     max_mm / max_deg."""
-    distance_mm = 1e3 * float(np.linalg.norm(X_target[:3, 3] - X[:3, 3]))
-    rotation = rotation_vector_from_matrix(X[:3, :3].T @ X_target[:3, :3])
-    angle_deg = float(np.rad2deg(np.linalg.norm(rotation)))
+    distance_mm, rotation, angle_deg = _move_size(X, X_target)
     fraction = min(
         1.0, max_mm / max(distance_mm, 1e-12), max_deg / max(angle_deg, 1e-12)
     )

@@ -133,10 +133,7 @@ def prepare_navigation(
     nav = scenario.navigation
     if not nav.enabled:
         raise NavigationError("the scenario has no navigation.target")
-    try:  # before the minutes of setup
-        config = planner_config_for(scenario)
-    except ValueError as error:
-        raise NavigationError(f"navigation planner settings: {error}") from None
+    config = checked_planner_config(scenario)  # before the minutes of setup
     if nav.torch_threads:
         torch.set_num_threads(nav.torch_threads)
     folder = checkpoint_directory(scenario)
@@ -235,10 +232,7 @@ def check_navigation_inputs(scenario) -> None:
         navigation_settings,
     )
 
-    try:
-        planner_config_for(scenario)
-    except ValueError as error:
-        raise NavigationError(f"navigation planner settings: {error}") from None
+    checked_planner_config(scenario)
     folder = checkpoint_directory(scenario)
     try:
         info = read_checkpoint_info(folder)
@@ -280,6 +274,14 @@ def planner_config_for(scenario):
         if getattr(nav, name) >= 0:
             overrides[name] = getattr(nav, name)
     return replace(PlannerConfig(random_seed=scenario.random_seed), **overrides)
+
+
+def checked_planner_config(scenario):
+    """``planner_config_for``, its ValueError as a one-line NavigationError."""
+    try:
+        return planner_config_for(scenario)
+    except ValueError as error:
+        raise NavigationError(f"navigation planner settings: {error}") from None
 
 
 def start_candidates(scenario, patient, settings) -> np.ndarray:

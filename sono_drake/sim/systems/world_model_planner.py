@@ -128,12 +128,10 @@ class WorldModelPlanner(LeafSystem):
         observation = self._observation_port.Eval(context)
         status = self._status_port.Eval(context)
         graph = observation.graph
-        exact = None
-        if self._observe is not None and observation.coupled:
+        noisy = self._observe is not None and observation.coupled
+        if noisy:
             rng = np.random.default_rng((self._noise_seed, current.tick + 1))
             graph = self._observe(graph, rng)
-            goals = self._loop.patient.goals
-            exact = float(batch_goal_distance(observation.graph, goals)[0])
         inputs = TickInputs(
             coupled=bool(observation.coupled),
             graph=graph,
@@ -145,8 +143,10 @@ class WorldModelPlanner(LeafSystem):
         )
         new_state, record = self._loop.tick(current, float(context.get_time()), inputs)
         self.records[record.tick] = record
-        if exact is not None and new_state.d_goal_tick == record.tick:
+        if noisy and new_state.d_goal_tick == record.tick:
             # Only a tick whose observation the loop took (its d_goal): not the
             # approach's, a stopped or an ended trial's.
-            self.exact_d_goals[record.tick] = exact
+            goals = self._loop.patient.goals
+            exact = batch_goal_distance(observation.graph, goals)[0]
+            self.exact_d_goals[record.tick] = float(exact)
         state.get_mutable_abstract_state(self._state_index).set_value(new_state)
