@@ -395,10 +395,18 @@ def test_the_posture_target_follows_the_arm_only_within_the_distance():
 
 
 def test_joint_speed_above_its_limit_holds():
+    """The trip lies at velocity_limit_fraction of the joint's limit: just below
+    it the approach goes on, just above it the arm holds."""
     s = Setup()
+    trip = s.config.safety.velocity_limit_fraction * LIMITS.velocity[5]
+    assert trip < LIMITS.velocity[5]  # the fraction is below 1 by default
     v = np.zeros(7)
-    v[5] = LIMITS.velocity[5]
+    v[5] = trip * (1 - 1e-3)
     x = s.step(v=v)
+    assert Mode(int(x[L.mode])) == Mode.APPROACH
+    assert not int(x[L.events]) & SafetyEvent.VELOCITY_LIMIT
+    v[5] = -trip * (1 + 1e-6)  # either direction
+    x = Setup().step(v=v)
     assert Mode(int(x[L.mode])) == Mode.HOLD
     assert int(x[L.events]) & SafetyEvent.VELOCITY_LIMIT
 
@@ -437,6 +445,13 @@ def test_arm_contact_retracts_like_the_force_limit():
 
 
 def test_approach_without_contact_past_the_overshoot_fails_safe():
+    """Past the skin point by less than approach_overshoot: still approaching; by
+    more without touching anything: APPROACH_FAILED, HOLD."""
+    s = Setup()
+    shallow = s.p + (s.config.safety.approach_overshoot - 0.001) * s.n
+    x = s.step(p=shallow)
+    assert Mode(int(x[L.mode])) == Mode.APPROACH
+    assert not int(x[L.events]) & SafetyEvent.APPROACH_FAILED
     s = Setup()
     deep = s.p + (s.config.safety.approach_overshoot + 0.001) * s.n
     x = s.step(p=deep)

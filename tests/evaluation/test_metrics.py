@@ -160,6 +160,17 @@ def test_standard_error_reduces_to_the_mean_standard_error_for_equal_denominator
     assert metric.standard_error == pytest.approx(x.std(ddof=1) / np.sqrt(len(x)))
 
 
+def test_standard_error_of_a_ratio_with_unequal_denominators_by_hand():
+    """The delta method for sum(a)/sum(b): value R = 3/4; residuals a - R b =
+    0.25, -1.5, 1.25 (squares sum to 3.875); SE = sqrt(3.875 / (3 * 2)) / mean(b)
+    = 0.803638 / (4/3) = 0.602728.  The naive SE of the per-sample ratios (1, 0, 2)
+    would be 0.57735."""
+    metric = ratio_metric([1.0, 0.0, 2.0], [1.0, 2.0, 1.0])
+    assert metric.value == pytest.approx(0.75)
+    assert metric.standard_error == pytest.approx(0.602728, abs=1e-6)
+    assert metric.count == 3
+
+
 def test_f1_rejects_mismatched_shapes():
     with pytest.raises(ValueError, match="shapes"):
         micro_f1(np.zeros((2, 3), bool), np.zeros((2, 4), bool))

@@ -63,6 +63,57 @@ def test_rotation_loss_gradient_is_finite_near_zero_and_pi(angle):
     assert abs(float(loss.detach()) - angle) < 1e-3
 
 
+def test_every_term_by_hand_on_a_constructed_prediction():
+    """A prediction built off the target by known amounts, with every logit 0:
+    presence BCE = ln 2 per node; relation BCE with pos_weight w = w ln 2 on an
+    on slot, ln 2 on an off one (averaged over the slots with both nodes
+    present: (w p + n) ln 2 / (p + n)); attributes, pair features and
+    translation 2 std off (SmoothL1 with beta 1: 2 - 1/2 = 1.5), or 0.5 std off
+    (0.5 * 0.5^2 = 0.125); the rotation a 0.3 rad turn about x.  The weighted
+    total is the weights' sum over those terms."""
+    model = make_model("tiny")
+    batch = batch_for(batch=3, seed=20)
+    batch["future_mask"][:] = torch.arange(10) < 6  # padding counts nowhere
+    scales = {
+        "attributes": model.attributes_std,
+        "pair_features": model.pair_features_std,
+        "translation_mm": model.future_translation_mm_std,
+    }
+    delta = batch["future_delta"].float()
+    turn = rotations([[0.3, 0.0, 0.0]])[0]
+    output = {
+        "presence_logits": torch.zeros_like(batch["future_presence"].float()),
+        "attributes": batch["future_attributes"] + 2.0 * scales["attributes"],
+        "pair_features": batch["future_pair_features"] - 0.5 * scales["pair_features"],
+        "relation_logits": torch.zeros_like(batch["future_relations"].float()),
+        "translation_mm": delta[..., :3, 3] * 1e3 + 2.0 * scales["translation_mm"],
+        "rotation": delta[..., :3, :3] @ turn,
+    }
+    slots = model.relation_nodes
+    valid = batch["future_mask"].bool()
+    present = batch["future_presence"].bool() & valid[..., None]
+    visible = present[..., slots[:, 0]] & present[..., slots[:, 1]]
+    on = batch["future_relations"].bool()
+    positives, negatives = int((visible & on).sum()), int((visible & ~on).sum())
+    assert positives > 0 and negatives > 0  # the fixture has both kinds
+    w = 2.5
+    weights = LossConfig(presence=1.0, attributes=2.0, rotation=3.0)
+    total, terms = world_model_loss(output, batch, model, weights, w)
+    ln2 = math.log(2.0)
+    expected = {
+        "presence": ln2,
+        "attributes": 1.5,
+        "pair_features": 0.125,
+        "relations": (w * positives + negatives) * ln2 / (positives + negatives),
+        "translation": 1.5,
+        "rotation": 0.3,
+    }
+    for name in LOSS_TERMS:
+        assert float(terms[name]) == pytest.approx(expected[name], rel=1e-5), name
+    by_hand = sum(getattr(weights, name) * expected[name] for name in LOSS_TERMS)
+    assert float(total) == pytest.approx(by_hand, rel=1e-5)
+
+
 def test_padded_futures_do_not_count():
     model = make_model("tiny")
     batch = batch_for(batch=4, seed=10)
@@ -76,8 +127,15 @@ def test_padded_futures_do_not_count():
         output = model(batch)
         _, terms = world_model_loss(output, batch, model, LossConfig())
         _, again = world_model_loss(output, changed, model, LossConfig())
+        # The same change made to a REAL future moves every term.
+        real = {k: v.clone() for k, v in batch.items()}
+        for key in batch:
+            if key.startswith("future_") and key != "future_mask":
+                real[key][:, :1] = other[key][:, :1]
+        _, moved = world_model_loss(output, real, model, LossConfig())
     for name in LOSS_TERMS:
         assert torch.equal(terms[name], again[name]), name
+        assert not torch.equal(terms[name], moved[name]), name
 
 
 def test_attribute_and_relation_terms_ignore_absent_nodes():
@@ -97,8 +155,18 @@ def test_attribute_and_relation_terms_ignore_absent_nodes():
         output = model(batch)
         _, terms = world_model_loss(output, batch, model, LossConfig())
         _, again = world_model_loss(output, changed, model, LossConfig())
+        # Targets of PRESENT nodes (and their pairs and slots) do count.
+        counted = {k: v.clone() for k, v in batch.items()}
+        counted["future_attributes"][~absent] = 5.0
+        both = ~pair_absent
+        counted["future_pair_features"][both] = -3.0
+        counted["future_relations"][~slot_absent] = (
+            1.0 - counted["future_relations"][~slot_absent]
+        )
+        _, moved = world_model_loss(output, counted, model, LossConfig())
     for name in ("attributes", "pair_features", "relations"):
         assert torch.equal(terms[name], again[name]), name
+        assert not torch.equal(terms[name], moved[name]), name
 
 
 def test_global_counts_make_two_halves_sum_to_the_full_batch_gradient():

@@ -42,6 +42,11 @@ def close(a: dict, b: dict, atol: float) -> None:
         assert torch.allclose(a[key], b[key], atol=atol, rtol=0), key
 
 
+def differs(a: dict, b: dict, atol: float = 1e-4) -> bool:
+    """Some output differs by more than ``atol`` (a change the model sees)."""
+    return any(not torch.allclose(a[k], b[k], atol=atol, rtol=0) for k in OUTPUT_KEYS)
+
+
 @pytest.mark.parametrize("preset", sorted(PRESETS))
 def test_outputs_have_the_documented_shapes(preset):
     B = 1 if preset == "paper" else 3
@@ -106,8 +111,14 @@ def test_masked_history_entries_do_not_change_the_output():
         if key.startswith("history_") and key != "history_mask":
             changed[key][masked] = other[key][masked]
     assert not torch.equal(changed["history_poses"], batch["history_poses"])
+    # The same change made to a REAL entry's graph does change the output.
+    real = {k: v.clone() for k, v in batch.items()}
+    for key in batch:
+        if key.startswith("history_") and key not in ("history_mask", "history_poses"):
+            real[key][:, 6] = other[key][:, 6]
     with torch.no_grad():
         close(model(batch), model(changed), atol=1e-6)
+        assert differs(model(batch), model(real))
 
 
 def test_masked_goal_entries_do_not_change_the_output():
@@ -119,8 +130,13 @@ def test_masked_goal_entries_do_not_change_the_output():
     for key in batch:
         if key.startswith("goal_") and key != "goal_mask":
             changed[key][:, 1:] = other[key][:, 1:]
+    real = {k: v.clone() for k, v in batch.items()}
+    for key in batch:
+        if key.startswith("goal_") and key != "goal_mask":
+            real[key][:, :1] = other[key][:, :1]
     with torch.no_grad():
         close(model(batch), model(changed), atol=1e-6)
+        assert differs(model(batch), model(real))  # the real goal counts
 
 
 def test_outputs_do_not_depend_on_the_body_frame_origin():

@@ -7,11 +7,7 @@ import pytest
 
 from sono_drake.graph.anatomy_graph import GraphBatch
 from sono_drake.graph.schema import DEFAULT_SCHEMA
-from sono_drake.planning.observation_noise import (
-    FLIP_PER_P,
-    JITTER_PER_P,
-    corrupt,
-)
+from sono_drake.planning.observation_noise import JITTERED, corrupt
 
 
 def _graphs(n: int) -> GraphBatch:
@@ -34,12 +30,17 @@ def test_drop_flip_and_jitter_rates_match_P(P):
         noisy.presence[:, triplets[:, 2]] > 0
     )
     flipped = (noisy.relations != graphs.relations)[both].mean()
-    assert flipped == pytest.approx(FLIP_PER_P * P, abs=0.005)
-    # Jitter of a box coordinate of surviving nodes (0.5 +- a few sd, unclipped).
-    column = DEFAULT_SCHEMA.attribute_names.index("bbox_u")
+    assert flipped == pytest.approx(P / 4, abs=0.005)  # the documented P / 4
+    # Jitter of the box and centroid of surviving nodes (0.5 +- a few sd,
+    # unclipped): the documented sd 0.2 P on each; the other attributes untouched.
     kept = noisy.presence > 0
-    sd = (noisy.attributes[..., column][kept] - 0.5).std()
-    assert sd == pytest.approx(JITTER_PER_P * P, rel=0.05)
+    for index, name in enumerate(DEFAULT_SCHEMA.attribute_names):
+        values = noisy.attributes[..., index][kept]
+        if name in JITTERED:
+            assert values.mean() == pytest.approx(0.5, abs=0.005), name
+            assert (values - 0.5).std() == pytest.approx(0.2 * P, rel=0.05), name
+        else:
+            np.testing.assert_array_equal(values, 0.5, err_msg=name)
 
 
 def test_dropped_nodes_lose_attributes_pairs_and_relations():
@@ -51,6 +52,17 @@ def test_dropped_nodes_lose_attributes_pairs_and_relations():
     triplets = np.asarray(DEFAULT_SCHEMA.triplet_indices).reshape(-1, 3)
     involved = absent[:, triplets[:, 0]] | absent[:, triplets[:, 2]]
     assert (noisy.relations[involved] == 0).all()
+
+
+def test_jittered_coordinates_stay_in_the_image():
+    """Jitter near an edge is clipped to [0, 1] (image-normalised units)."""
+    graphs = _graphs(2000)
+    graphs.attributes[:] = 0.99
+    noisy = corrupt(graphs, 0.5, np.random.default_rng(2))
+    columns = [DEFAULT_SCHEMA.attribute_names.index(name) for name in JITTERED]
+    values = noisy.attributes[..., columns][noisy.presence > 0]
+    assert values.max() == 1.0 and values.min() >= 0.0
+    assert (values < 0.99).any()  # it did move them
 
 
 def test_zero_noise_is_the_identity():

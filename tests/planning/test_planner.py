@@ -195,8 +195,11 @@ def test_same_seed_same_plan_and_noise_follows_the_last_action():
     np.testing.assert_array_equal(first, [br.first_action for br in b.branches])
     np.testing.assert_array_equal(a.poses, b.poses)
     assert not np.allclose(first, [br.first_action for br in c.branches])
-    # Candidates scatter around the last action with the configured sigma.
-    assert np.abs(first.mean(0)[:3] - last[:3]).max() < 3 * config.sigma_translation_mm
+    # Candidates scatter around the last action with the configured sigma: their
+    # mean lies within 3 standard errors (sigma / sqrt(8)) of it, 1.6 mm, where
+    # candidates centred on zero would be 4 mm off.
+    standard_error = config.sigma_translation_mm / np.sqrt(len(first))
+    assert np.abs(first.mean(0)[:3] - last[:3]).max() < 3 * standard_error
 
 
 def test_candidate_noise_has_the_configured_sigma_per_component():

@@ -4,6 +4,8 @@ retract clear."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -52,10 +54,15 @@ def test_the_handles_share_of_the_force_is_summarised(wrist_run):
 
     _, scan, traces = wrist_run
     everything = np.ones(len(traces.times), bool)
-    figures = handle_force_figures(traces, scan, everything)
-    # The face never touched, so the handle's share is the probe's whole force:
-    # its mean pressing force (-f . z_P, z_P from the reference arm's forward
-    # kinematics) over the touching samples, and the largest force of the run.
+    # The figures read the handle's own sensor, not the probe's total: a face
+    # share added on top of the total (three times the handle's wrench in all)
+    # leaves them as they are.
+    loaded = dataclasses.replace(traces, wrench=3.0 * traces.wrench)
+    figures = handle_force_figures(loaded, scan, everything)
+    assert figures == handle_force_figures(traces, scan, everything)
+    # The handle's share: its mean pressing force (-f . z_P, z_P from the
+    # reference arm's forward kinematics) over the touching samples, and the
+    # largest force of the run.
     touching = np.flatnonzero(traces.handle_contact > 0)
     plant = reference_arm_plant()
     context = plant.CreateDefaultContext()
@@ -64,11 +71,11 @@ def test_the_handles_share_of_the_force_is_summarised(wrist_run):
     def pressing(index):
         plant.SetPositions(context, traces.state[index, :7])
         X_WP = plant.CalcRelativeTransform(context, plant.world_frame(), frame_P)
-        return -traces.wrench[index, 3:] @ X_WP.rotation().matrix()[:, 2]
+        return -traces.handle_wrench[index, 3:] @ X_WP.rotation().matrix()[:, 2]
 
     total = np.array([pressing(i) for i in touching])
     assert figures["handle_touching_normal_mean_n"] == pytest.approx(total.mean())
-    largest = np.linalg.norm(traces.wrench[:, 3:], axis=1).max()
+    largest = np.linalg.norm(traces.handle_wrench[:, 3:], axis=1).max()
     assert figures["handle_force_magnitude_max_n"] == pytest.approx(largest)
     assert largest > 0.0
     # Over samples without the handle's contact: no mean, a zero largest force.
