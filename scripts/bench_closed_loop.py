@@ -26,7 +26,7 @@ import statistics
 import time
 
 
-def main() -> int:
+def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument(
         "--scenario-file", default=None, help="default: diagrams/navigation.yaml"
@@ -44,23 +44,34 @@ def main() -> int:
     parser.add_argument(
         "--cpu", action="store_true", help="pin to this process's first allowed core"
     )
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
+    if not args.duration > 0 or args.repeats < 1:
+        parser.error("--duration must be > 0 and --repeats >= 1")
     if args.cpu and hasattr(os, "sched_setaffinity"):
         os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})
 
     import numpy as np
 
     from sono_drake.commands.run import default_scenario_file
+    from sono_drake.errors import SonoDrakeError
     from sono_drake.sim.diagram import build_navigation_diagram
     from sono_drake.sim.navigation import prepare_navigation, simulate_navigation
     from sono_drake.sim.scenario import load_scenario
 
-    scenario = load_scenario(
-        args.scenario_file or default_scenario_file(),
-        args.scenario_name,
-        args.scenario_text,
-    )
-    setup = prepare_navigation(scenario)
+    try:
+        scenario = load_scenario(
+            args.scenario_file or default_scenario_file(),
+            args.scenario_name,
+            args.scenario_text,
+        )
+    except (FileNotFoundError, ValueError, SonoDrakeError) as error:
+        parser.error(str(error))
+    if not scenario.navigation.enabled:
+        parser.error(f"scenario {args.scenario_name!r} is not a navigation scenario")
+    try:
+        setup = prepare_navigation(scenario)
+    except SonoDrakeError as error:
+        parser.error(str(error))
     observer_ms = []
     rows = []
     for run in range(args.repeats):
@@ -93,9 +104,14 @@ def main() -> int:
         f"{statistics.median(r[1] for r in rows):.2f}x excluding the planner "
         f"(goal >= 1x); {statistics.median(r[2] for r in rows):.2f} sim s per CPU s"
     )
+    planner = (
+        f"median {np.median(compute):.0f} ms, max {np.max(compute):.0f} ms over "
+        f"{len(compute)} ticks"
+        if compute
+        else "no ticks within --duration"
+    )
     print(
-        f"planner per tick: median {np.median(compute):.0f} ms, max "
-        f"{np.max(compute):.0f} ms over {len(compute)} ticks; observer per frame: "
+        f"planner per tick: {planner}; observer per frame: "
         f"median {np.median(observer_ms):.2f} ms, max {np.max(observer_ms):.2f} ms"
     )
     return 0

@@ -13,7 +13,7 @@ import time
 from sono_drake.anatomy.synthetic import write_cohort
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--patients", type=int, default=24, help="default 24")
     parser.add_argument(
@@ -22,7 +22,11 @@ def main() -> None:
     parser.add_argument(
         "--workers", type=int, default=None, help="default: every allowed CPU"
     )
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
+    if args.patients < 1 or (args.workers is not None and args.workers < 1):
+        parser.error("--patients and --workers must be >= 1")
+    if not args.spacing_mm > 0:
+        parser.error("--spacing-mm must be > 0")
     with tempfile.TemporaryDirectory() as out:
         start = time.perf_counter()
         write_cohort(

@@ -1,10 +1,10 @@
 """Benchmark: scene-graph extraction (slice + graph) throughput on one core.
 
-Prints ``N graphs/s``: the median over ``--runs`` timed calls of
-``GraphExtractor.extract_at_poses`` on ``--poses`` probe poses (default 256 x 256
-grid, default extraction config), single-threaded (NUMBA_NUM_THREADS=1 and one
-BLAS / OpenMP thread, set before numba / numpy load).  The first call, which loads
-or compiles the numba kernels, is not timed.
+Prints ``N graphs/s`` beside the goal (>= 2,000 on one core): the median over
+``--runs`` timed calls of ``GraphExtractor.extract_at_poses`` on ``--poses`` probe
+poses (default 256 x 256 grid, default extraction config), single-threaded
+(NUMBA_NUM_THREADS=1 and one BLAS / OpenMP thread, set before numba / numpy
+load).  The first call, which loads or compiles the numba kernels, is not timed.
 
 Volume: synthetic patient 0 of seed 0 at 1.5 mm (``sono_drake.anatomy.synthetic``).
 Poses: face on the anterior skin at random x, z over the abdomen (found by marching
@@ -32,6 +32,9 @@ import platform  # noqa: E402
 import time  # noqa: E402
 
 import numpy as np  # noqa: E402
+
+# docs/benchmarks.md's goal for this figure.
+GOAL = "goal >= 2,000 graphs/s on one core"
 
 
 def anterior_poses(volume, count: int, seed: int) -> np.ndarray:
@@ -95,7 +98,7 @@ def baseline_extract(volume, X_BP, probe, schema, config):
     return presence, attributes, distances
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--poses", type=int, default=2000, help="poses per timed call")
     parser.add_argument("--runs", type=int, default=7, help="timed calls (median)")
@@ -103,7 +106,9 @@ def main() -> None:
     parser.add_argument(
         "--baseline", action="store_true", help="also time the plain numpy path"
     )
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
+    if args.poses < 1 or args.runs < 1:
+        parser.error("--poses and --runs must be >= 1")
 
     from sono_drake.anatomy.synthetic import generate_patient
     from sono_drake.graph.extract import GraphExtractor
@@ -137,7 +142,7 @@ def main() -> None:
             )
         baseline = count / (time.perf_counter() - start)
         print(f"baseline (numpy gather + per-node loop): {baseline:.0f} graphs/s")
-    print(f"{np.median(rates):.0f} graphs/s")
+    print(f"{np.median(rates):.0f} graphs/s ({GOAL})")
 
 
 if __name__ == "__main__":

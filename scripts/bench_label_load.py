@@ -59,20 +59,27 @@ print(json.dumps({
 def measure(path: Path, step: str) -> dict:
     done = subprocess.run(
         [sys.executable, "-c", CHILD, str(path), step],
-        check=True,
+        check=False,
         capture_output=True,
         text=True,
     )
+    if done.returncode != 0:
+        sys.exit(
+            f"bench_label_load: the {step} step failed (exit {done.returncode}):\n"
+            + done.stderr[-2000:]
+        )
     return json.loads(done.stdout.strip().splitlines()[-1])
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument(
         "--spacing-mm", type=float, default=0.75, help="voxel size (default 0.75)"
     )
     parser.add_argument("--repeats", type=int, default=3, help="default 3")
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
+    if not args.spacing_mm > 0 or args.repeats < 1:
+        parser.error("--spacing-mm must be > 0 and --repeats >= 1")
 
     from sono_drake.anatomy.nifti import save_label_map
     from sono_drake.anatomy.synthetic import generate_patient

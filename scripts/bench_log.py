@@ -122,7 +122,7 @@ def make_inputs() -> dict:
     }
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument(
         "--minutes",
@@ -133,7 +133,9 @@ def main() -> None:
     parser.add_argument(
         "--runs", type=int, default=3, help="runs; the median is printed (default 3)"
     )
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
+    if not args.minutes > 0 or args.runs < 1:
+        parser.error("--minutes must be > 0 and --runs >= 1")
     inputs = make_inputs()
     seconds = []
     with tempfile.TemporaryDirectory() as folder:

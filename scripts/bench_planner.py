@@ -178,7 +178,7 @@ def planners(models: dict, problem) -> dict:
     return out
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument(
         "--repeats",
@@ -187,7 +187,9 @@ def main() -> None:
         help="interleaved repeats; medians are printed (default 5; one torch "
         "thread, so run with OMP_NUM_THREADS=1)",
     )
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
+    if args.repeats < 1:
+        parser.error("--repeats must be >= 1")
     torch.set_num_threads(1)
     problem = make_problem(np.random.default_rng(0))
     # bf16 pays only where the CPU multiplies bf16 natively (AMX, AVX512-BF16);

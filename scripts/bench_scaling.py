@@ -11,19 +11,22 @@
    patients: start-up, shipping, the merge, idle workers) and the 1-minute load
    average before and after each build (the machine may be shared).
 2. The scheduling overhead alone: ``--tiny-tasks`` tasks that do nothing, on each
-   backend with 2 workers (Ray's start-up timed separately), in ms per task.
+   backend of ``--runs`` with 2 workers (Ray's start-up timed separately), in ms
+   per task.
 3. The cost of a 1,000-patient build, extrapolated from the measured per-patient
    build time of the first run (local, 1 worker by default) with ideal scaling over
    the cluster's cores: the measured scheduling overhead (ms per task) is
    negligible next to it.
 
 Every build must give the same part files (checked).  Figures are for this machine
-only; docs/scaling.md quotes them.
+only; docs/scaling.md quotes them.  Ray runs need ``pip install -e ".[ray]"``;
+without it, ``--runs local:1 local:2``.
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import json
 import os
 import subprocess
@@ -87,7 +90,43 @@ def _sub_cohort(cohort: Path, patients: int, folder: Path) -> Path:
     return folder
 
 
-def main() -> None:
+def parse_runs(parser: argparse.ArgumentParser, texts: list[str]) -> list[tuple]:
+    """--runs as (backend, workers) pairs, or one parser error."""
+    runs = []
+    for text in texts:
+        backend, _, workers = text.partition(":")
+        if backend not in ("local", "ray") or not workers.isdigit() or int(workers) < 1:
+            parser.error(
+                f"--runs {text!r}: each run is BACKEND:WORKERS, BACKEND local or "
+                "ray, WORKERS >= 1 (e.g. local:2)"
+            )
+        if (backend, int(workers)) in runs:
+            parser.error(f"--runs gives {text} twice")
+        runs.append((backend, int(workers)))
+    if any(b == "ray" for b, _ in runs) and importlib.util.find_spec("ray") is None:
+        parser.error(
+            'Ray is not installed: pip install -e ".[ray]", or give --runs '
+            "local:1 local:2"
+        )
+    return runs
+
+
+def same_parts(reference: Path, other: Path) -> str | None:
+    """None when the two builds' parts/*.npz have the same names and bytes, else
+    what differs."""
+    ours = sorted(p.name for p in (reference / "parts").glob("*.npz"))
+    theirs = sorted(p.name for p in (other / "parts").glob("*.npz"))
+    if ours != theirs:
+        return f"{other.name} has part files {theirs}, {reference.name} {ours}"
+    for name in ours:
+        if (reference / "parts" / name).read_bytes() != (
+            other / "parts" / name
+        ).read_bytes():
+            return f"parts/{name} differs between {reference.name} and {other.name}"
+    return None
+
+
+def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--cohort", required=True, help="a sono-drake cohort folder")
     parser.add_argument(
@@ -105,7 +144,10 @@ def main() -> None:
         default=["local:1", "local:2", "ray:1", "ray:2"],
         help="BACKEND:WORKERS builds, in order (the first is the reference)",
     )
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
+    args.runs = parse_runs(parser, args.runs)
+    if args.patients < 1 or args.tiny_tasks < 1:
+        parser.error("--patients and --tiny-tasks must be >= 1")
     # The builds (a dataset and a mesh cache each) are removed afterwards.
     with tempfile.TemporaryDirectory(prefix="bench_scaling_") as folder:
         _bench(args, Path(folder))
@@ -113,7 +155,7 @@ def main() -> None:
 
 def _bench(args: argparse.Namespace, scratch: Path) -> None:
     cohort = _sub_cohort(Path(args.cohort), args.patients, scratch / "cohort")
-    runs = [(r.split(":")[0], int(r.split(":")[1])) for r in args.runs]
+    runs = args.runs
     rows = {}
     for backend, workers in runs:
         out, cache = (
@@ -126,11 +168,10 @@ def _bench(args: argparse.Namespace, scratch: Path) -> None:
         )
         rows[backend, workers]["load"] = (load, os.getloadavg()[0])
     first = scratch / f"{runs[0][0]}{runs[0][1]}"
-    reference = sorted((first / "parts").glob("*.npz"))
     for backend, workers in runs[1:]:
-        for part in reference:
-            other = scratch / f"{backend}{workers}" / "parts" / part.name
-            assert part.read_bytes() == other.read_bytes(), other
+        difference = same_parts(first, scratch / f"{backend}{workers}")
+        if difference is not None:
+            sys.exit(f"bench_scaling: the builds differ: {difference}")
     print(
         f"dataset build, {args.patients} patients of {args.cohort} (part files "
         f"byte-identical across all {len(runs)} runs):"
@@ -158,7 +199,8 @@ def _bench(args: argparse.Namespace, scratch: Path) -> None:
             f"ray - local with {workers} worker(s): {extra:+.1f} s in all, "
             f"{extra / args.patients:+.2f} s per patient (includes Ray's start-up)"
         )
-    tiny = {b: _run(TINY, b, str(args.tiny_tasks)) for b in ("local", "ray")}
+    backends = sorted({b for b, _ in runs})  # local before ray
+    tiny = {b: _run(TINY, b, str(args.tiny_tasks)) for b in backends}
     print(f"\nscheduling overhead, {args.tiny_tasks} empty tasks, 2 workers:")
     for backend, row in tiny.items():
         print(

@@ -37,6 +37,8 @@ import time
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
+# docs/benchmarks.md's goal for the scan scenario on one core.
+GOAL = "goal >= 1.5x real time, stretch 2x"
 
 
 def step_split(scan, scenario, at_time: float, calls: int = 300) -> dict:
@@ -181,13 +183,22 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.repeats < 1:
         parser.error("--repeats must be >= 1")
+    if args.duration is not None and not args.duration > 0:
+        parser.error("--duration must be > 0")
     if args.cpu is not None:
-        os.sched_setaffinity(0, {args.cpu})
+        try:
+            os.sched_setaffinity(0, {args.cpu})
+        except (OSError, ValueError) as error:
+            parser.error(f"--cpu {args.cpu}: {error}")
 
+    from sono_drake.errors import SonoDrakeError
     from sono_drake.sim.diagram import build_scan_diagram
     from sono_drake.sim.scenario import legacy_tamsi_plant_config, load_scenario
 
-    scenario = load_scenario(args.scenario_file, args.scenario_name)
+    try:
+        scenario = load_scenario(args.scenario_file, args.scenario_name)
+    except (FileNotFoundError, ValueError, SonoDrakeError) as error:
+        parser.error(str(error))
     configs = [("lagged", scenario)]
     if args.legacy_tamsi:
         legacy = copy.deepcopy(scenario)
@@ -228,7 +239,7 @@ def main(argv: list[str] | None = None) -> int:
     print(
         f"{name}: {new['rtf']:.2f}x real time (median; best {new['best_rtf']:.2f}x), "
         f"{new['cpu_rtf']:.2f}x per CPU second "
-        f"({scenario.plant_config.discrete_contact_approximation} {dt:g} ms)"
+        f"({scenario.plant_config.discrete_contact_approximation} {dt:g} ms; {GOAL})"
     )
     if "tamsi" in results:
         old = results["tamsi"]

@@ -27,7 +27,7 @@ import time
 import torch
 
 from sono_drake.graph.schema import DEFAULT_SCHEMA
-from sono_drake.learning.config import LossConfig, model_config_for
+from sono_drake.learning.config import PRESETS, LossConfig, model_config_for
 from sono_drake.learning.dataset import model_batch
 from sono_drake.learning.fast_predict import FastPredictor
 from sono_drake.learning.losses import world_model_loss
@@ -154,13 +154,17 @@ def inference(preset: str, repeats: int) -> tuple[dict[str, float], dict, dict]:
     return ms, error, fast_error
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument(
         "--threads", type=int, default=1, help="torch threads (default 1)"
     )
     parser.add_argument(
-        "--presets", nargs="+", default=["small", "paper"], help="default: small paper"
+        "--presets",
+        nargs="+",
+        choices=sorted(PRESETS),
+        default=["small", "paper"],
+        help="default: small paper",
     )
     parser.add_argument(
         "--train-batch", type=int, default=32, help="training-step batch (default 32)"
@@ -168,7 +172,9 @@ def main() -> None:
     parser.add_argument(
         "--repeats", type=int, default=30, help="timed calls; medians (default 30)"
     )
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
+    if args.repeats < 1 or args.threads < 1 or args.train_batch < 1:
+        parser.error("--repeats, --threads and --train-batch must be >= 1")
     torch.set_num_threads(args.threads)
     print(
         f"torch {torch.__version__}, {args.threads} thread(s), CPU bf16: "

@@ -122,15 +122,15 @@ def main(argv=None) -> int:
         manifest = read_manifest(args.dataset)
         splits = {s: DatasetSplit(args.dataset, s) for s in ("train", "test")}
     except SonoDrakeError as error:
-        print(f"{args.dataset}: not a built dataset ({error})")
-        return 2
+        parser.error(f"{args.dataset}: not a built dataset ({error})")
     trials = None
     if args.trials is not None:
         try:
             trials = json.loads(args.trials.read_text())[args.planner]
-        except (OSError, ValueError, KeyError) as error:
-            print(f"{args.trials}: no {args.planner} trials ({error})")
-            return 2
+        except (OSError, ValueError, KeyError, TypeError) as error:
+            parser.error(f"{args.trials}: no {args.planner} trials ({error})")
+        if not isinstance(trials, dict):
+            parser.error(f"{args.trials}: {args.planner} is not a {{horizon: trials}}")
     schema = dataset_sensing(manifest).schema
     names = schema.node_names
     tau = float(manifest["tau"]["tau"])

@@ -16,13 +16,14 @@ seen, so at the chosen k such views must lie well inside the goal radius
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
 import numpy as np
 
 PERCENTILES = (50, 90, 95, 99, 100)
+# The training split's arrays this script reads (sono_drake/data/store.py).
+FILES = ("trajectories", "goal_distance", "poses", "goal_poses", "goal_mask")
 
 
 def view_distance_table(
@@ -38,11 +39,14 @@ def view_distance_table(
 
     trajectories (T, 7) as the dataset stores them (offset, length, ..., goal set
     in the last column); goal_distance (W,); positions (W, 3) face centres (m);
-    goal_positions (G, M, 3); goal_mask (G, M).
+    goal_positions (G, M, 3); goal_mask (G, M).  A trajectory whose goal set has
+    no view (its mask all false) is left out.
     """
     nearest = np.full(len(goal_distance), np.nan)
     for offset, length, *_, goal in np.asarray(trajectories, np.int64):
         views = goal_positions[goal][goal_mask[goal]]
+        if len(views) == 0:
+            continue
         span = slice(offset, offset + length)
         gaps = np.linalg.norm(positions[span, None] - views[None], axis=2)
         nearest[span] = 1e3 * gaps.min(1)
@@ -78,19 +82,27 @@ def main(argv=None) -> int:
         help="evidence thresholds tried, in units of tau (default 1 1.25 1.5 2 2.5 3)",
     )
     args = parser.parse_args(argv)
+    from sono_drake.data.store import read_manifest
+    from sono_drake.errors import SonoDrakeError
+
+    try:
+        tau = float(read_manifest(args.dataset)["tau"]["tau"])
+    except (KeyError, TypeError, ValueError, SonoDrakeError) as error:
+        parser.error(f"{args.dataset} is not a built dataset ({error})")
     train = args.dataset / "train"
-    manifest_path = args.dataset / "manifest.json"
-    if not (train / "trajectories.npy").is_file() or not manifest_path.is_file():
-        print(f"error: {args.dataset} is not a built dataset (no train split)")
-        return 2
-    tau = float(json.loads(manifest_path.read_text())["tau"]["tau"])
-    poses = np.load(train / "poses.npy", mmap_mode="r")
+    missing = [f"{name}.npy" for name in FILES if not (train / f"{name}.npy").is_file()]
+    if missing:
+        parser.error(f"{train}: missing {', '.join(missing)}; rebuild the dataset")
+    try:
+        arrays = {name: np.load(train / f"{name}.npy", mmap_mode="r") for name in FILES}
+    except (OSError, ValueError, EOFError) as error:
+        parser.error(f"{train}: not readable .npy arrays ({error})")
     rows = view_distance_table(
-        np.load(train / "trajectories.npy"),
-        np.load(train / "goal_distance.npy"),
-        np.asarray(poses[:, :3, 3]),
-        np.load(train / "goal_poses.npy")[:, :, :3, 3],
-        np.load(train / "goal_mask.npy"),
+        arrays["trajectories"],
+        arrays["goal_distance"],
+        np.asarray(arrays["poses"][:, :3, 3]),
+        np.asarray(arrays["goal_poses"][:, :, :3, 3]),
+        np.asarray(arrays["goal_mask"], bool),
         tau,
         args.scales,
     )

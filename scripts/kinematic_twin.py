@@ -10,7 +10,9 @@ reads how far the desired probe pose turned about its axis from the start pose
 of either end: a trial that spends its budget there is held by the wrist's twist
 range, not by the planner.  A gap between the two columns is what the robot adds
 (its wrist range, joint limits, tracking, contact); the kinematic rates of
-``sono-drake eval-navigation`` come from other starts.
+``sono-drake eval-navigation`` come from other starts.  A trial the trials run
+could not pose (its summary.json says not_run) is listed as not run; a folder that
+cannot be read or set up here is one FAILED line (exit code 1), the others go on.
 
   python scripts/kinematic_twin.py out/trials [--json twin.json]
 """
@@ -57,7 +59,12 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument("trials_dir", help="a `sono-drake trials --out` folder")
     parser.add_argument("--json", help="also write the rows to this JSON file")
-    parser.add_argument("--cache-dir", default="out/cache", help="skin/mesh cache")
+    parser.add_argument(
+        "--cache-dir",
+        type=Path,
+        default=None,
+        help="skin/mesh cache (default: $SONO_DRAKE_CACHE, else ~/.cache/sono_drake)",
+    )
     parser.add_argument("--threads", type=int, default=1, help="torch threads")
     args = parser.parse_args(argv)
 
@@ -65,6 +72,7 @@ def main(argv: list[str] | None = None) -> int:
     import torch
     from tqdm import tqdm
 
+    from sono_drake.errors import SonoDrakeError
     from sono_drake.evaluation.navigation import run_planner_trials
     from sono_drake.planning.kinematic_env import KinematicEnv
     from sono_drake.sim.navigation import prepare_navigation
@@ -82,31 +90,42 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     groups: dict[tuple, list] = {}
     rows = []
+    skipped = []  # (folder name, why): not run by the trials, or failing here
+    failed = 0
     for folder in tqdm(folders, desc="set-up", unit="trial"):
-        summary = json.loads((folder / "summary.json").read_text())
-        scenario = scenario_from_yaml(
-            (folder / "scenario.yaml").read_text(), folder.name
-        )
-        X_start = np.asarray(summary["X_BP_start"], float)
-        setup = prepare_navigation(
-            scenario, cache_dir=Path(args.cache_dir), X_BP_start=X_start
-        )
-        patient = setup.patient
-        env = KinematicEnv(
-            patient.scene,
-            patient.goals,
-            patient.tau,
-            patient.history,
-            budget=scenario.navigation.budget,
-            prior_C=patient.prior_C,
-        )
-        env.reset(X_start)
-        row = {
-            "trial": folder.name,
-            "drake": summary["outcome"],
-            "drake_actions": summary["actions"],
-            "twist_deg": twist_trace(folder / "log.mcap"),
-        }
+        try:
+            summary = json.loads((folder / "summary.json").read_text())
+            if summary.get("not_run"):  # sono_drake/sim/trials.py: not posed there
+                skipped.append((folder.name, f"not run: {summary.get('reason')}"))
+                continue
+            scenario = scenario_from_yaml(
+                (folder / "scenario.yaml").read_text(), folder.name
+            )
+            X_start = np.asarray(summary["X_BP_start"], float)
+            setup = prepare_navigation(
+                scenario, cache_dir=args.cache_dir, X_BP_start=X_start
+            )
+            patient = setup.patient
+            env = KinematicEnv(
+                patient.scene,
+                patient.goals,
+                patient.tau,
+                patient.history,
+                budget=scenario.navigation.budget,
+                prior_C=patient.prior_C,
+            )
+            env.reset(X_start)
+            row = {
+                "trial": folder.name,
+                "drake": summary["outcome"],
+                "drake_actions": summary["actions"],
+                "twist_deg": twist_trace(folder / "log.mcap"),
+            }
+        except (OSError, KeyError, ValueError, SonoDrakeError) as error:
+            reason = " ".join(str(error).split()) or "-"
+            skipped.append((folder.name, f"FAILED: {type(error).__name__}: {reason}"))
+            failed += 1
+            continue
         rows.append(row)
         key = (
             str(setup.checkpoint_dir),
@@ -147,6 +166,8 @@ def main(argv: list[str] | None = None) -> int:
             f"{r['trial']:26s} {r['drake']:12s}{r['drake_actions']:4d} "
             f"{r['kinematic']:12s}{r['kinematic_actions']:4d}  {twist}"
         )
+    for name, why in skipped:
+        print(f"{name:26s} {why}")
     wins = sum(r["drake"] == "goal_reached" for r in rows)
     twins = sum(r["kinematic"] == "goal_reached" for r in rows)
     print(f"successes: Drake {wins}/{len(rows)}, kinematic twin {twins}/{len(rows)}")
@@ -154,7 +175,7 @@ def main(argv: list[str] | None = None) -> int:
         from sono_drake.atomic import atomic_write_json
 
         atomic_write_json(args.json, rows)
-    return 0
+    return 1 if failed else 0
 
 
 if __name__ == "__main__":

@@ -8,7 +8,10 @@ trained on (its training patients and tau must match the checkpoint's record) an
 prints where each target's atlas and retrieval priors lie for the dataset's test
 patients (mm, frame C), with the distance of each to the nearest target view.
 
-  python scripts/prior_bank.py out/dataset models/checkpoints/small
+  python scripts/prior_bank.py out/dataset models/checkpoints/small --force
+
+An existing prior_bank.npz (the shipped checkpoint has one) is replaced only with
+--force.
 """
 
 from __future__ import annotations
@@ -25,6 +28,9 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("dataset", type=Path, help="the checkpoint's dataset folder")
     parser.add_argument("checkpoint", type=Path, help="checkpoint folder")
+    parser.add_argument(
+        "--force", action="store_true", help="replace an existing prior_bank.npz"
+    )
     args = parser.parse_args(argv)
 
     from sono_drake.data.store import DatasetSplit, dataset_sensing, read_manifest
@@ -35,30 +41,33 @@ def main(argv=None) -> int:
 
     info_path = args.checkpoint / "model.json"
     if not info_path.is_file():
-        print(f"error: {args.checkpoint} is not a checkpoint (no model.json)")
-        return 2
+        parser.error(f"{args.checkpoint} is not a checkpoint (no model.json)")
+    bank_path = args.checkpoint / BANK_FILE
+    if bank_path.exists() and not args.force:
+        parser.error(f"{bank_path} exists; give --force to replace it")
+    try:
+        record = (json.loads(info_path.read_text()).get("provenance") or {}).get(
+            "navigation", {}
+        )
+    except (OSError, ValueError, AttributeError) as error:
+        parser.error(f"{info_path}: not a readable model record ({error})")
     try:
         manifest = read_manifest(args.dataset)
         train = DatasetSplit(args.dataset, "train")
         test = DatasetSplit(args.dataset, "test")
-    except (OSError, SonoDrakeError) as error:
-        print(f"error: {args.dataset}: {error}")
-        return 2
-    record = (json.loads(info_path.read_text()).get("provenance") or {}).get(
-        "navigation", {}
-    )
+    except (OSError, KeyError, SonoDrakeError) as error:
+        parser.error(f"{args.dataset}: {error}")
     mine = list(manifest["splits"]["train"]["patients"])
     if record.get("train_patients") not in (None, mine) or (
         "tau" in record and abs(float(record["tau"]) - manifest["tau"]["tau"]) > 1e-9
     ):
-        print(
-            f"error: {args.checkpoint} was not trained on {args.dataset} (its "
+        parser.error(
+            f"{args.checkpoint} was not trained on {args.dataset} (its "
             "training patients or tau differ)"
         )
-        return 2
     schema = dataset_sensing(manifest).schema
     bank = build_prior_bank(train, float(manifest["tau"]["tau"]), schema)
-    path = bank.save(args.checkpoint / BANK_FILE)
+    path = bank.save(bank_path)
     print(f"{len(bank)} waypoints -> {path} ({path.stat().st_size / 1e6:.2f} MB)")
 
     targets = list(manifest["targets"])

@@ -165,8 +165,8 @@ def finished(run: SweepRun) -> bool:
 
 def execute(run: SweepRun, name: str, cache_dir, replay: bool, trials=None) -> None:
     """Run one value as `sono-drake run` does, or as `sono-drake trials` does with
-    ``trials`` = (N, seed, workers, targets); a SonoDrakeError fails this value
-    only."""
+    ``trials`` = (N, seed, workers, targets); an exception (not a
+    KeyboardInterrupt) fails this value only."""
     import json
 
     from sono_drake.atomic import output_dir
@@ -205,6 +205,8 @@ def execute(run: SweepRun, name: str, cache_dir, replay: bool, trials=None) -> N
         run.status = "done"
     except SonoDrakeError as error:
         run.status, run.error = "failed", str(error)
+    except Exception as error:  # any other failure: this value only, the rest run
+        run.status, run.error = "failed", f"{type(error).__name__}: {error}"
 
 
 # ---- figures --------------------------------------------------------------------

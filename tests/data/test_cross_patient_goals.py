@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from tests.scripts import load_script
+from tests.scripts import load_script, refused_line
 
 
 @pytest.fixture(scope="module")
@@ -81,8 +81,8 @@ def test_goal_patient_table_counts_per_target_and_goal_patient(script):
 
 
 def test_a_folder_without_a_dataset_is_refused(script, tmp_path, capsys):
-    assert script.main([str(tmp_path)]) == 2
-    assert "not a built dataset" in capsys.readouterr().out
+    line = refused_line(capsys, script.main, [str(tmp_path)])
+    assert "not a built dataset" in line and "no manifest.json" in line
 
 
 def test_a_patients_own_goal_graphs_are_matched_by_its_trajectories(

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 
@@ -53,3 +55,25 @@ def test_no_log_no_trace_and_no_trials_is_an_error(twin, tmp_path, capsys):
     assert twin.twist_trace(tmp_path / "missing.mcap") is None
     assert twin.main([str(tmp_path)]) == 2
     assert "no trial folders" in capsys.readouterr().err
+
+
+def test_not_run_and_broken_trial_folders_are_one_line_each(twin, tmp_path, capsys):
+    # A trial the trials command could not pose (sono_drake/sim/trials.py writes
+    # only {"not_run": true, "reason": ...}) and one whose scenario.yaml is gone:
+    # neither reaches the planner, each is one line, the run says it failed.
+    not_run = tmp_path / "trial_000_liver"
+    not_run.mkdir()
+    (not_run / "summary.json").write_text(
+        json.dumps({"not_run": True, "reason": "start out of reach", "trial": {}})
+    )
+    broken = tmp_path / "trial_001_liver"
+    broken.mkdir()
+    (broken / "summary.json").write_text(
+        json.dumps({"outcome": "goal_reached", "actions": 3, "X_BP_start": []})
+    )
+    assert twin.main([str(tmp_path)]) == 1
+    lines = capsys.readouterr().out.splitlines()
+    assert [line.split()[0] for line in lines[1:3]] == [not_run.name, broken.name]
+    assert lines[1].split(maxsplit=1)[1] == "not run: start out of reach"
+    assert "FAILED: FileNotFoundError:" in lines[2] and "scenario.yaml" in lines[2]
+    assert lines[-1] == "successes: Drake 0/0, kinematic twin 0/0"

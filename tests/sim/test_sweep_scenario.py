@@ -92,6 +92,32 @@ def test_a_failing_value_is_reported_on_its_row_and_the_rest_still_run(
     assert "1 of 2 runs failed" in capsys.readouterr().out
 
 
+def test_an_unexpected_error_fails_its_value_only_and_sweep_json_is_written(
+    tmp_path, monkeypatch, capsys
+):
+    import sono_drake.sim.run
+    from sono_drake.errors import SonoDrakeError
+
+    def failing_run(scenario, folder, name, **_):
+        if scenario.random_seed == 1:
+            raise RuntimeError("solver diverged")
+        raise SonoDrakeError("no contact")
+
+    monkeypatch.setattr(sono_drake.sim.run, "run_scenario", failing_run)
+    out = tmp_path / "sweep"
+    scan = ["--scenario-file", SCAN_FILE, "--scenario-name", "approach"]
+    code = run_sweep(out, "random_seed", ["1", "2"], *scan)
+    assert code == 1  # every value failed, and the sweep still reported them
+    runs = json.loads((out / "sweep.json").read_text())["runs"]
+    assert [(r["status"], r["error"]) for r in runs] == [
+        ("failed", "RuntimeError: solver diverged"),
+        ("failed", "no contact"),
+    ]
+    assert not any((out / r["folder"]).exists() for r in runs)
+    assert "FAILED: RuntimeError: solver diverged" in (out / "sweep.md").read_text()
+    assert "2 of 2 runs failed" in capsys.readouterr().out
+
+
 def test_a_rerun_keeps_finished_runs_and_reruns_a_changed_one(tmp_path, phantom_cache):
     out = tmp_path / "sweep"
     key, values = "random_seed", ["1", "2"]
