@@ -4,7 +4,7 @@
 # (Scenario, NavigationConfig and the dataclasses they nest).
 #
 #   sono-drake run                                     # the `default` trial
-#   sono-drake run --scenario_file diagrams/navigation.yaml --scenario_name pancreas
+#   sono-drake run --scenario-file diagrams/navigation.yaml --scenario-name pancreas
 
 # The embedded default: the gallbladder of synthetic patient 4 (cohort seed 0, a
 # test patient the shipped model never saw), from a random free start.

@@ -111,17 +111,18 @@ def remove_earlier_outputs(folder: str | Path, names) -> None:
 
 @contextmanager
 def output_dir(path: str | Path, what: str = "output folder"):
-    """``prepare_output_dir`` for a block of work: when the block fails and this
-    call created the folder, which is still empty, the folder is removed again (a
-    refused run leaves no empty folder behind)."""
+    """``prepare_output_dir`` for a block of work: when the block fails, the
+    folders this call created (the folder and any missing parents), which are still
+    empty, are removed again (a refused run leaves no empty folder behind)."""
     path = Path(path)
-    existed = path.exists()
-    out = prepare_output_dir(path, what)
+    created = [p for p in (path, *path.parents) if not p.exists()]  # deepest first
     try:
-        yield out
+        yield prepare_output_dir(path, what)  # refused after mkdir: removed too
     except BaseException:
-        if not existed and out.is_dir() and not any(out.iterdir()):
-            out.rmdir()
+        for folder in created:
+            if not folder.is_dir() or any(folder.iterdir()):
+                break
+            folder.rmdir()
         raise
 
 

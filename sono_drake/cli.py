@@ -1,4 +1,5 @@
-"""The `sono-drake` command.
+"""sono-drake: robotic ultrasound navigation with an anatomical scene-graph world
+model, simulated in Drake.
 
 Subcommands (each has --help):
   cohort            write the synthetic cohort (NIfTI label maps + cohort.json)

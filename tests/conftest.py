@@ -3,6 +3,8 @@ patient (generated once, 1.5 mm, the cohort's default)."""
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 import pytest
 
@@ -17,6 +19,21 @@ def synthetic_patient():
 @pytest.fixture(scope="session")
 def surface_cache(tmp_path_factory):
     return tmp_path_factory.mktemp("surface_cache")
+
+
+@pytest.fixture()
+def unwritable(monkeypatch):
+    """``unwritable(path)`` makes ``os.access`` answer for ``path`` as it would for
+    a folder this user cannot write into (root may write anywhere, so permission
+    checks are exercised this way)."""
+    denied: set[str] = set()
+    real_access = os.access
+    monkeypatch.setattr(
+        os,
+        "access",
+        lambda path, mode: False if str(path) in denied else real_access(path, mode),
+    )
+    return lambda path: denied.add(str(path))
 
 
 @pytest.fixture()

@@ -58,3 +58,75 @@ def test_a_ray_address_without_the_ray_backend_is_refused_first(
     assert main([*argv, "--ray-address", "head:6379"]) == 2
     assert "--ray-address needs --backend ray" in capsys.readouterr().err
     assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize(
+    ("argv", "expected"),
+    [
+        (["train", "--epochs", "0"], "--epochs must be an integer >= 1, got 0"),
+        (["train", "--lr", "-1"], "--lr must be finite and > 0, got -1.0"),
+        (["finetune", "--checkpoint", "c", "--steps", "0"], "--steps must be >= 1"),
+        (["finetune", "--checkpoint", "c", "--chunks", "1"], "--chunks must be >= 2"),
+        (["eval-navigation", "--candidates", "0"], "--candidates must be >= 1, got 0"),
+        (["eval-navigation", "--tau", "-1"], "--tau must be > 0: -1.0"),
+        (["dataset", "--cohort", "c", "--seed", "-1"], "--seed must be >= 0, got -1"),
+        (["dataset", "--cohort", "c", "--test-patients", "0"], "--test-patients"),
+    ],
+)
+def test_a_bad_setting_is_named_by_its_flag(argv, expected, tmp_path, capsys):
+    """Values checked by a config class are reported with the flag that set them,
+    before anything is created."""
+    from sono_drake.cli import main
+
+    out = tmp_path / "out"
+    extra = ["--out", str(out)]
+    if argv[0] != "dataset":
+        extra += ["--dataset", str(tmp_path)]
+    assert main(argv + extra) == 2
+    (line,) = capsys.readouterr().err.strip().splitlines()
+    assert expected in line and "Config" not in line, line
+    assert not out.exists()
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["dataset", "--cohort", "c"],
+        ["eval-prediction", "--dataset", "d"],
+        ["eval-navigation", "--dataset", "d"],
+        ["run"],
+        ["trials", "--trials", "1"],
+    ],
+)
+def test_a_mesh_cache_that_cannot_be_used_is_refused_first(
+    argv, tmp_path, capsys, monkeypatch
+):
+    """A cache path that is a file is refused in one line before any work (the
+    meshing would fail minutes later otherwise), from --cache-dir and from
+    $SONO_DRAKE_CACHE alike; the --out folder is not created."""
+    from sono_drake.cli import main
+
+    a_file = tmp_path / "cache"
+    a_file.write_text("not a folder")
+    out = tmp_path / "out"
+    assert main(argv + ["--out", str(out), "--cache-dir", str(a_file)]) == 2
+    (line,) = capsys.readouterr().err.strip().splitlines()
+    assert f"--cache-dir folder {a_file} is an existing file" in line
+    monkeypatch.setenv("SONO_DRAKE_CACHE", str(a_file))
+    assert main(argv + ["--out", str(out)]) == 2
+    (line,) = capsys.readouterr().err.strip().splitlines()
+    assert f"mesh cache ($SONO_DRAKE_CACHE) {a_file} is an existing file" in line
+    assert not out.exists()
+
+
+def test_a_read_only_cache_folder_is_accepted(tmp_path, unwritable):
+    """A shared cache this process cannot write into still serves the meshes it
+    holds: check_cache_dir accepts it (a missing mesh fails when written)."""
+    import os
+
+    from sono_drake.commands.outputs import check_cache_dir
+
+    unwritable(tmp_path)
+    assert not os.access(tmp_path, os.W_OK)  # as this test sees it
+    assert check_cache_dir(tmp_path) == tmp_path
+    assert list(tmp_path.iterdir()) == []

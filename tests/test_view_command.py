@@ -102,6 +102,15 @@ def test_missing_volume_is_a_one_line_error(tmp_path, capsys):
     assert "not found" in capsys.readouterr().err
 
 
+def test_a_pose_file_that_is_a_folder_is_named_so(label_file, tmp_path, capsys):
+    rc = main(
+        ["view", "--volume", str(label_file), "--pose-json", str(tmp_path)]
+        + ["--out", str(tmp_path / "v.png")]
+    )
+    assert rc == 2
+    assert "is a folder, not a JSON file" in capsys.readouterr().err
+
+
 def _view(label_file, tmp_path, pose, *extra):
     return (
         ["view", "--volume", str(label_file), "--pose"]
@@ -326,21 +335,11 @@ def test_ct_body_mask_defines_the_skin(label_file, tmp_path, capsys):
 
 
 def test_out_in_a_folder_that_is_not_writable_is_refused(
-    label_file, tmp_path, capsys, monkeypatch
+    label_file, tmp_path, capsys, unwritable
 ):
-    # Root may write anywhere, so os.access answers as for an unprivileged user.
-    import os
-
     folder = tmp_path / "pictures"
     folder.mkdir()
-    real_access = os.access
-    monkeypatch.setattr(
-        os,
-        "access",
-        lambda path, mode: (
-            False if str(path) == str(folder) else real_access(path, mode)
-        ),
-    )
+    unwritable(folder)
     argv = ["view", "--volume", str(label_file), "--pose", "0", "0", "0", "90", "0"]
     line = _one_error_line(capsys, argv + ["0", "--out", str(folder / "view.png")])
     assert f"folder {folder} is not writable" in line
@@ -400,3 +399,27 @@ def test_view_takes_its_sensing_config_from_a_dataset(label_file, tmp_path, caps
     )
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 2 and len(err) == 1 and "neither a dataset" in err[0]
+
+
+def test_a_body_mask_file_moves_the_skin_the_pose_is_checked_against(
+    label_file, tmp_path, capsys
+):
+    """--body gives the skin the dataset saw: a body mask ending 20 mm below the
+    label map's tissue (y < -20 mm) puts the face at y = 0 outside it, by 21 mm to
+    the nearest voxel centres at (+-1, -21, +-1) mm, where without it the face
+    touches the skin."""
+    image = nib.load(str(label_file))
+    ids = np.asarray(image.dataobj)
+    y = -139.0 + 2 * np.arange(ids.shape[1])
+    body = np.zeros(ids.shape, np.uint8)
+    body[:, y < -20] = 1
+    body_file = tmp_path / "body.nii.gz"
+    nib.save(nib.Nifti1Image(body, image.affine), str(body_file))
+    pose = (0, 0, 0, 90, 0, 0)
+    assert main(_view(label_file, tmp_path, pose)) == 0
+    assert capsys.readouterr().err == ""
+    assert main(_view(label_file, tmp_path, pose, "--body", str(body_file))) == 0
+    assert capsys.readouterr().err.splitlines() == [
+        "sono-drake view: warning: the probe does not touch the skin "
+        "(face centre 21 mm outside the body)"
+    ]

@@ -36,7 +36,9 @@ stride.  The (theta, height) map records which table cells are real skin, and
 ends of the mesh that are NOT cut (a scan that really ends at the body's end).
 
 Meshes are cached as .npz under ``cache_dir`` (default ``$SONO_DRAKE_CACHE`` or
-``~/.cache/sono_drake``), keyed by a hash of the mask, the affine and the settings.
+``~/.cache/sono_drake``), keyed by a hash of the mask, the affine, the settings and
+``SURFACE_CACHE_VERSION`` (raised whenever the mesh a given mask yields changes, so
+that stale meshes are not read back).
 """
 
 from __future__ import annotations
@@ -55,6 +57,8 @@ from scipy.spatial import cKDTree
 from sono_drake.anatomy.label_volume import LabelVolume, mask_centroid_ijk
 
 ABDOMEN_THETA = (np.deg2rad(-100.0), np.deg2rad(100.0))
+# Part of every mesh cache key: raise it when the mesh built from a mask changes.
+SURFACE_CACHE_VERSION = "2026-12-25"
 
 
 def default_cache_dir() -> Path:
@@ -175,6 +179,7 @@ class BodySurface:
     ) -> BodySurface:
         """Skin mesh of ``volume.body`` (cached; see module docstring)."""
         key = hashlib.sha256()
+        key.update(SURFACE_CACHE_VERSION.encode())
         key.update(np.packbits(volume.body).tobytes())
         key.update(np.asarray(volume.shape).tobytes())
         key.update(volume.affine.tobytes())
@@ -215,17 +220,26 @@ class BodySurface:
         if use_cache:
             from sono_drake.atomic import atomic_write
 
-            atomic_write(
-                cache_file,
-                lambda tmp: np.savez_compressed(
-                    tmp,
-                    vertices=vertices,
-                    faces=faces,
-                    axis_xy=surface.axis_xy,
-                    height_range=np.array(surface.height_range),
-                    cut_planes=surface.cut_planes,
-                ),
-            )
+            try:
+                atomic_write(
+                    cache_file,
+                    lambda tmp: np.savez_compressed(
+                        tmp,
+                        vertices=vertices,
+                        faces=faces,
+                        axis_xy=surface.axis_xy,
+                        height_range=np.array(surface.height_range),
+                        cut_planes=surface.cut_planes,
+                    ),
+                )
+            except OSError as error:  # a read-only or full cache
+                import warnings
+
+                warnings.warn(
+                    f"skin-mesh cache {cache_path} cannot keep the mesh "
+                    f"({error.strerror or error}): it is built on every run",
+                    stacklevel=2,
+                )
         return surface
 
     # ---- real skin --------------------------------------------------------------

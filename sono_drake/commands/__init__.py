@@ -6,6 +6,17 @@ from __future__ import annotations
 import argparse
 
 
+def flag_words(message: str, flags: dict[str, str]) -> str:
+    """A config error in the words of the command line: each config field named in
+    ``flags`` (``"TrainConfig.batch_size"``) replaced by the flag that sets it
+    (``"--batch-size"``)."""
+    import re
+
+    for name in sorted(flags, key=len, reverse=True):  # longest first
+        message = re.sub(rf"\b{re.escape(name)}\b", flags[name], message)
+    return message
+
+
 def add_label_map_arguments(parser: argparse.ArgumentParser) -> None:
     """PATH, --label-map, --ct and --body: how a subcommand is given a label map."""
     parser.add_argument("path", help="label map (.nii/.nii.gz) or per-class folder")

@@ -25,6 +25,7 @@ from __future__ import annotations
 import argparse
 
 from sono_drake.commands import add_backend_arguments, check_backend_arguments
+from sono_drake.commands.outputs import check_cache_dir
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -36,7 +37,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=None,
         help="worker processes (default: every CPU this process may use)",
     )
-    parser.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    parser.add_argument(
+        "--seed", type=int, default=0, help="random seed (>= 0; default 0)"
+    )
     parser.add_argument(
         "--test-patients",
         type=int,
@@ -81,7 +84,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--cache-dir",
         default=None,
-        help="cache for skin meshes (default $SONO_DRAKE_CACHE)",
+        help="cache for skin meshes (default: $SONO_DRAKE_CACHE, else "
+        "~/.cache/sono_drake)",
     )
     add_backend_arguments(parser)
 
@@ -93,8 +97,16 @@ def main(args: argparse.Namespace) -> int:
     from sono_drake.data.build import DatasetConfig, DatasetError, build_dataset
     from sono_drake.trajectories.paths import PathConfig
 
-    if args.workers is not None and args.workers < 1:
-        raise DatasetError(f"--workers must be >= 1, got {args.workers}")
+    for flag, value in (
+        ("--workers", args.workers),
+        # --test-patient-ids overrides the count.
+        ("--test-patients", None if args.test_patient_ids else args.test_patients),
+        ("--starts-per-patient", args.starts_per_patient),
+    ):
+        if value is not None and value < 1:
+            raise DatasetError(f"{flag} must be >= 1, got {value}")
+    if args.seed < 0:
+        raise DatasetError(f"--seed must be >= 0, got {args.seed}")
     try:
         config = DatasetConfig(
             targets=tuple(args.targets),
@@ -106,6 +118,8 @@ def main(args: argparse.Namespace) -> int:
         )
     except ValueError as error:  # the values came from the command line
         raise DatasetError(str(error)) from None
+    if args.backend == "local":  # Ray workers use their own machines' caches
+        check_cache_dir(args.cache_dir)
     summary = build_dataset(
         args.cohort,
         args.out,

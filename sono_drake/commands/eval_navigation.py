@@ -51,6 +51,7 @@ from sono_drake.commands import (
     add_backend_arguments,
     backend_workers,
     check_backend_arguments,
+    flag_words,
 )
 from sono_drake.planning.prior_bank import PRIORS
 
@@ -102,8 +103,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         nargs="+",
         default=[0.0],
         metavar="P",
-        help="perception-noise levels; the first fills navigation.json, several "
-        "give a sweep (e.g. 0 0.1 0.2; default 0)",
+        help="perception-noise levels in [0, 1]; the first fills navigation.json, "
+        "several give a sweep (e.g. 0 0.1 0.2; default 0)",
     )
     parser.add_argument(
         "--prior-shift-mm",
@@ -151,7 +152,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="torch threads per worker (default: torch's own with one worker; "
         "with several, this machine's CPUs shared among them)",
     )
-    parser.add_argument("--cache-dir", default=None, help="skin-mesh cache")
+    parser.add_argument(
+        "--cache-dir",
+        default=None,
+        help="skin-mesh cache (default: $SONO_DRAKE_CACHE, else ~/.cache/sono_drake)",
+    )
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_backend_arguments(parser)
     _add_planner_arguments(parser)
@@ -245,8 +250,42 @@ def planner_config(args: argparse.Namespace):
     return PlannerConfig(**overrides)
 
 
+# The NavigationConfig fields a flag sets (the flag: the field's name, dashed).
+_NAVIGATION_FLAGS = {
+    "trials": "--trials",
+    "execute": "--execute",
+    "planners": "--planner",
+    "budget": "--budget",
+    "seed": "--seed",
+    "goals": "--goals",
+    "patients": "--patients",
+    "observation_noise": "--observation-noise",
+    "tau": "--tau",
+    "prior_shift_mm": "--prior-shift-mm",
+    "prior": "--prior",
+}
+
+
+def config_flags() -> dict[str, str]:
+    """``PlannerConfig.x_y`` / ``NavigationConfig.x_y`` -> the flag that sets it."""
+    from dataclasses import fields
+
+    from sono_drake.planning.planner import PlannerConfig
+
+    flags = {
+        f"PlannerConfig.{item.name}": "--" + item.name.replace("_", "-")
+        for item in fields(PlannerConfig)
+        if item.name != "random_seed"  # --seed seeds the planner
+    }
+    flags.update(
+        {f"NavigationConfig.{name}": flag for name, flag in _NAVIGATION_FLAGS.items()}
+    )
+    return flags
+
+
 def main(args: argparse.Namespace) -> int:
     check_backend_arguments(args)
+    from sono_drake.commands.outputs import check_cache_dir
     from sono_drake.evaluation.navigation import (
         NavigationConfig,
         NavigationEvalError,
@@ -265,7 +304,7 @@ def main(args: argparse.Namespace) -> int:
     try:
         planner = planner_config(args)
     except ValueError as error:
-        raise NavigationEvalError(str(error)) from None
+        raise NavigationEvalError(flag_words(str(error), config_flags())) from None
     checkpoint = args.checkpoint
     if checkpoint is None:
         checkpoint = default_checkpoint()
@@ -285,7 +324,9 @@ def main(args: argparse.Namespace) -> int:
             planner=planner,
         )
     except ValueError as error:
-        raise NavigationEvalError(str(error)) from None
+        raise NavigationEvalError(flag_words(str(error), config_flags())) from None
+    if args.backend == "local":  # Ray workers use their own machines' caches
+        check_cache_dir(args.cache_dir)
     result = evaluate_navigation(
         checkpoint,
         args.dataset,

@@ -36,7 +36,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--batch-size", type=int, default=128, help="default 128")
     parser.add_argument("--seed", type=int, default=0, help="subset seed (default 0)")
-    parser.add_argument("--cache-dir", default=None, help="skin-mesh cache")
+    parser.add_argument(
+        "--cache-dir",
+        default=None,
+        help="skin-mesh cache (default: $SONO_DRAKE_CACHE, else ~/.cache/sono_drake)",
+    )
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -52,8 +56,10 @@ def main(args: argparse.Namespace) -> int:
             raise PredictionEvalError(f"--{name.replace('_', '-')} must be >= 1")
     if args.seed < 0:
         raise PredictionEvalError(f"--seed must be >= 0, got {args.seed}")
+    from sono_drake.commands.outputs import check_cache_dir
     from sono_drake.learning.checkpoint import shipped_checkpoint_dir
 
+    check_cache_dir(args.cache_dir)
     result = evaluate_prediction(
         args.checkpoint or shipped_checkpoint_dir(),
         args.dataset,

@@ -84,19 +84,39 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
+# The FinetuneConfig fields a flag sets.
+_FINETUNE_FLAGS = {
+    "FinetuneConfig.steps": "--steps",
+    "FinetuneConfig.chunks": "--chunks",
+    "FinetuneConfig.batch_size": "--batch-size",
+    "FinetuneConfig.learning_rate": "--lr",
+    "FinetuneConfig.schedule": "--schedule",
+    "FinetuneConfig.seed": "--seed",
+    "FinetuneConfig.history_noise": "--history-noise",
+}
+
+
 def main(args: argparse.Namespace) -> int:
     from sono_drake.atomic import output_dir
-    from sono_drake.learning.finetune import FinetuneConfig, finetune_rollout
-
-    config = FinetuneConfig(
-        steps=args.steps,
-        chunks=args.chunks,
-        batch_size=args.batch_size,
-        learning_rate=args.lr,
-        schedule=args.schedule,
-        seed=args.seed,
-        history_noise=args.history_noise,
+    from sono_drake.commands import flag_words
+    from sono_drake.learning.finetune import (
+        FinetuneConfig,
+        FinetuneError,
+        finetune_rollout,
     )
+
+    try:
+        config = FinetuneConfig(
+            steps=args.steps,
+            chunks=args.chunks,
+            batch_size=args.batch_size,
+            learning_rate=args.lr,
+            schedule=args.schedule,
+            seed=args.seed,
+            history_noise=args.history_noise,
+        )
+    except FinetuneError as error:
+        raise FinetuneError(flag_words(str(error), _FINETUNE_FLAGS)) from None
     with output_dir(args.out, "fine-tune output folder"):
         finetune_rollout(
             args.checkpoint,

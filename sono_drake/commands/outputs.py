@@ -2,7 +2,8 @@
 
 Folders go through ``sono_drake.atomic.prepare_output_dir``; a single output file
 (a PNG, a JSON) goes through :func:`check_output_file`, which creates nothing, so a
-command that fails later leaves no empty folder behind.
+command that fails later leaves no empty folder behind; the mesh cache goes through
+:func:`check_cache_dir`.
 """
 
 from __future__ import annotations
@@ -38,3 +39,31 @@ def check_output_file(path: str | Path, flag: str, suffix: str | None = None) ->
             raise OutputPathError(f"{flag} {path}: folder {parent} is not writable")
         break
     return path
+
+
+def check_cache_dir(path: str | Path | None, flag: str = "--cache-dir") -> Path:
+    """The mesh cache (``path``, else $SONO_DRAKE_CACHE, else ~/.cache/sono_drake)
+    as a folder, created if missing, before any work starts: a cache path that is
+    a file, lies under one or cannot be created would otherwise fail only after
+    minutes of meshing.  An existing folder this process cannot write into is
+    accepted (a shared, read-only cache still serves the meshes it holds; a mesh
+    it lacks is then refused with its own one-line error when it is written).
+
+    Raises:
+        OutputPathError: naming ``flag`` (or $SONO_DRAKE_CACHE, where the path came
+            from it) and the problem.
+    """
+    from sono_drake.anatomy.surface import default_cache_dir
+    from sono_drake.atomic import prepare_output_dir
+
+    if path is None:
+        what = "mesh cache"
+        if os.environ.get("SONO_DRAKE_CACHE"):
+            what += " ($SONO_DRAKE_CACHE)"
+        path = default_cache_dir()
+    else:
+        what = f"{flag} folder"
+    path = Path(path)
+    if path.is_dir():
+        return path
+    return prepare_output_dir(path, what)

@@ -1,8 +1,8 @@
 """Run one Drake scenario: a closed-loop navigation trial (the default) or a scan.
 
   sono-drake run
-  sono-drake run --scenario_file diagrams/navigation.yaml --scenario_name NAME --out DIR
-  sono-drake run --scenario_file diagrams/scan.yaml --scenario_name scan --out DIR
+  sono-drake run --scenario-file diagrams/navigation.yaml --scenario-name NAME --out DIR
+  sono-drake run --scenario-file diagrams/scan.yaml --scenario-name scan --out DIR
 
 With no arguments it runs the embedded default: the `default` scenario of
 diagrams/navigation.yaml (the gallbladder of synthetic patient 4, a patient the
@@ -26,7 +26,8 @@ the world-model planner, and writes into DIR:
   traces.png     normal force with its band, tracking error, planner latency and
                  mode vs time (redrawn from log.mcap)
   replay.html    a Meshcat replay (any browser, offline) with the plans drawn
-  scenario.yaml  the resolved scenario (loadable again with --scenario_name)
+  scenario.yaml  the resolved scenario (loadable again with --scenario-file
+                 DIR/scenario.yaml --scenario-name NAME)
 
 A scan scenario (diagrams/scan.yaml) runs the controller along its scan path and
 writes summary.json, traces.csv (force and the handle's part of it, tracking
@@ -34,10 +35,11 @@ error, indentation, mode, contact counts, joint angles and torques per log
 period), traces.png, replay.html and scenario.yaml.
 
 summary.json is written last; a run that fails leaves none (log.mcap is still
-finalized and readable).  --scenario_text merges YAML over the named scenario,
-like Drake's hardware_sim: --scenario_text '{navigation: {target: pancreas}}'.
-DIR must be a folder this process can write.  The dashed spellings
---scenario-file, --scenario-name, --scenario-text, --cache-dir work too.
+finalized and readable).  --scenario-text merges YAML over the named scenario,
+like Drake's hardware_sim: --scenario-text '{navigation: {target: pancreas}}'.
+DIR must be a folder this process can write.  Drake's underscore spellings
+--scenario_file, --scenario_name, --scenario_text, --cache_dir, --diagram_svg work
+too.  Relative paths are taken from the current folder.
 """
 
 from __future__ import annotations
@@ -134,6 +136,11 @@ def main(args: argparse.Namespace) -> int:
         scenario = load_scenario(scenario_file, args.scenario_name, args.scenario_text)
     except (FileNotFoundError, ValueError) as error:
         raise UserError(str(error)) from None
+    if args.diagram_svg and not scenario.navigation.enabled:
+        raise UserError("--diagram-svg applies to navigation scenarios only")
+    from sono_drake.commands.outputs import check_cache_dir
+
+    check_cache_dir(args.cache_dir)
     # A run that fails before writing anything (a bad label file, a patient
     # without the target) leaves no empty folder behind.
     with output_dir(
@@ -292,9 +299,6 @@ def navigation_lines(summary: dict, out: Path) -> list[str]:
 
 def _run_scan(args, scenario, out: Path) -> int:
     from sono_drake.sim.run import run_scenario
-
-    if args.diagram_svg:
-        raise UserError("--diagram-svg applies to navigation scenarios only")
 
     summary = run_scenario(
         scenario,

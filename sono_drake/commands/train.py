@@ -60,7 +60,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--precision",
         choices=("auto", "bf16", "fp32"),
         default="auto",
-        help="auto: bf16 autocast on GPUs and AMX CPUs, else fp32",
+        help="auto (default): bf16 autocast on GPUs and AMX CPUs, else fp32",
     )
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     parser.add_argument(
@@ -78,6 +78,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
 
 
+# The TrainConfig fields a flag sets.
+_TRAIN_FLAGS = {
+    "TrainConfig.epochs": "--epochs",
+    "TrainConfig.batch_size": "--batch-size",
+    "TrainConfig.learning_rate": "--lr",
+    "TrainConfig.seed": "--seed",
+    "TrainConfig.validation_patients": "--validation-patients",
+    "TrainConfig.max_train_samples": "--max-train-samples",
+}
+
+
 def main(args: argparse.Namespace) -> int:
     from sono_drake.atomic import output_dir
     from sono_drake.learning.train import train, train_config_from_args
@@ -93,9 +104,10 @@ def main(args: argparse.Namespace) -> int:
             max_train_samples=args.max_train_samples,
         )
     except ValueError as error:
+        from sono_drake.commands import flag_words
         from sono_drake.learning.train import TrainingError
 
-        raise TrainingError(str(error)) from None
+        raise TrainingError(flag_words(str(error), _TRAIN_FLAGS)) from None
     with output_dir(args.out, "training output folder"):
         row = train(
             args.dataset,

@@ -1,7 +1,7 @@
 """Phantom trials: repeated closed-loop Drake navigation trials, summarised.
 
-  sono-drake trials --trials 20 --out DIR [--scenario_file diagrams/navigation.yaml
-      --scenario_name default --seed S --workers N --targets gallbladder pancreas]
+  sono-drake trials --trials 20 --out DIR [--scenario-file diagrams/navigation.yaml
+      --scenario-name default --seed S --workers N --targets gallbladder pancreas]
 
 The paper's robot-phantom experiment as full Drake closed loops (observer,
 world-model planner, hybrid force/position controller, hydroelastic phantom).
@@ -58,7 +58,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         type=int,
         default=0,
         help="seeds the start poses; also each trial's random_seed (sensor noise, "
-        "planner candidates), in place of the scenario's",
+        "planner candidates), in place of the scenario's (>= 0; default 0)",
     )
     parser.add_argument(
         "--workers",
@@ -78,7 +78,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--cache_dir",
         dest="cache_dir",
         default=None,
-        help="phantom mesh cache",
+        help="phantom mesh cache (default: $SONO_DRAKE_CACHE, else "
+        "~/.cache/sono_drake)",
     )
     parser.add_argument(
         "--replay", action="store_true", help="also write replay.html per trial"
@@ -94,7 +95,8 @@ def main(args: argparse.Namespace) -> int:
         raise UserError(f"--seed must be >= 0, got {args.seed}")
     if args.workers is not None and args.workers < 1:
         raise UserError(f"--workers must be >= 1, got {args.workers}")
-    from sono_drake.atomic import prepare_output_dir
+    from sono_drake.atomic import output_dir
+    from sono_drake.commands.outputs import check_cache_dir
     from sono_drake.commands.run import default_scenario_file
     from sono_drake.sim.scenario import load_scenario
     from sono_drake.sim.trials import run_trials
@@ -107,20 +109,24 @@ def main(args: argparse.Namespace) -> int:
         )
     except (FileNotFoundError, ValueError) as error:
         raise UserError(str(error)) from None
-    # After the scenario: a typo in it leaves no empty folder.
-    out = prepare_output_dir(args.out, what="--out folder")
-    result = run_trials(
-        base,
-        out,
-        trials=args.trials,
-        seed=args.seed,
-        workers=backend_workers(args),
-        targets=args.targets,
-        cache_dir=args.cache_dir,
-        replay=args.replay,
-        backend=args.backend,
-        ray_address=args.ray_address,
-    )
+    if args.backend == "local":  # Ray workers use their own machines' caches
+        check_cache_dir(args.cache_dir)
+    # After the scenario: a typo in it leaves no empty folder, nor does a run
+    # refused before its first trial (an unknown target, a checkpoint without
+    # navigation settings).
+    with output_dir(args.out, what="--out folder") as out:
+        result = run_trials(
+            base,
+            out,
+            trials=args.trials,
+            seed=args.seed,
+            workers=backend_workers(args),
+            targets=args.targets,
+            cache_dir=args.cache_dir,
+            replay=args.replay,
+            backend=args.backend,
+            ray_address=args.ray_address,
+        )
     for name, s in result["summary"].items():
         rate = "n/a" if s["success_rate"] is None else f"{s['success_rate']:.1f} %"
         band = s["in_band_percent_mean"]

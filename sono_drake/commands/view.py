@@ -13,7 +13,8 @@ The pose X_BP places the probe frame P in the label map's RAS+ frame B:
 
 Pose check (before anything is written).  Let s be the distance from the face centre
 (the origin of P) to the nearest body voxel of the label map (negative inside the
-body; the body mask as `sono-drake anatomy-info` reports it, from --ct when given):
+body; the body mask as `sono-drake anatomy-info` reports it, from --body or --ct
+when given):
   s > --max-outside-mm (default 50 mm)   refused: one error line, exit 2 (catches
                                          poses in the wrong unit or frame);
   |s| > 5 mm                             warning on stderr: the probe does not
@@ -68,6 +69,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--ct",
         default=None,
         help="CT image (HU) on the label map's grid, for the body mask (skin)",
+    )
+    parser.add_argument(
+        "--body",
+        default=None,
+        help="body (skin) mask file on the label map's grid: the dataset's "
+        "body.nii.gz beside a patient's labels, so the view sees the skin the "
+        "dataset saw (before --ct; default: none)",
     )
     pose = parser.add_mutually_exclusive_group(required=True)
     pose.add_argument(
@@ -141,6 +149,8 @@ def _read_pose(args) -> np.ndarray:
         X_BP = pose_from_xyz_mm_rpy_deg(values[:3], values[3:])
     else:
         path = Path(args.pose_json)
+        if path.is_dir():
+            raise UserError(f"pose file {path} is a folder, not a JSON file")
         if not path.is_file():
             raise UserError(f"pose file not found: {path}")
         try:
@@ -247,7 +257,9 @@ def main(args: argparse.Namespace) -> int:
             )
         )
     probe = sensing.probe
-    volume = load_label_volume(args.volume, label_map=args.label_map, ct=args.ct)
+    volume = load_label_volume(
+        args.volume, label_map=args.label_map, ct=args.ct, body=args.body
+    )
     warning = check_pose(volume, X_BP, args.max_outside_mm)
     if warning:
         print(f"sono-drake view: warning: {warning}", file=sys.stderr)

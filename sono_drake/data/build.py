@@ -127,6 +127,8 @@ class DatasetConfig:
                 f"test_patients must be >= 1 (a held-out split), got "
                 f"{self.test_patients}"
             )
+        if self.seed < 0:
+            raise ValueError(f"seed must be >= 0, got {self.seed}")
         if not self.targets:
             raise ValueError("at least one target organ is needed")
         unknown = [t for t in self.targets if t not in self.sensing.schema.node_names]
@@ -212,6 +214,8 @@ def discover_cohort(
     the build, not here.
     """
     cohort_dir = Path(cohort_dir)
+    if cohort_dir.exists() and not cohort_dir.is_dir():
+        raise DatasetError(f"cohort {cohort_dir} is a file, not a folder")
     if not cohort_dir.is_dir():
         raise DatasetError(f"cohort directory not found: {cohort_dir}")
     manifest = cohort_dir / "cohort.json"

@@ -242,7 +242,9 @@ class NavigationConfig:
 
     def __post_init__(self) -> None:
         if self.trials < 1 or self.budget < 1:
-            raise ValueError("NavigationConfig.trials and budget must be >= 1")
+            raise ValueError(
+                "NavigationConfig.trials and NavigationConfig.budget must be >= 1"
+            )
         if self.seed < 0:
             raise ValueError(f"NavigationConfig.seed must be >= 0: {self.seed}")
         if self.pictures_per_target < 1:
@@ -262,8 +264,8 @@ class NavigationConfig:
             )
         if self.patients == "train" and self.goals != "own":
             raise ValueError(
-                f"NavigationConfig: goals {self.goals!r} (training patients' goals) "
-                "needs the test patients"
+                f"NavigationConfig.goals {self.goals} (training patients' goals) "
+                "needs NavigationConfig.patients test"
             )
         if not self.observation_noise or not all(
             0.0 <= p <= 1.0 for p in self.observation_noise
@@ -1424,8 +1426,6 @@ def evaluate_navigation(
     if config.goals != "own" and not manifest["splits"]["train"]["patients"]:
         raise NavigationEvalError(f"--goals {config.goals} needs training patients")
     out_dir = prepare_output_dir(out_dir, "output folder")
-    # E.g. a noise sweep's files after a run without one.
-    remove_earlier_outputs(out_dir, NAVIGATION_OUTPUTS)
     tau = goal_tau(manifest, config)
     tilt = np.deg2rad(manifest["config"]["paths"]["max_tilt_deg"])
     d_split_mm = 1e3 * training_d_split(dataset, manifest, sensing, tilt, cache_dir)
@@ -1475,6 +1475,10 @@ def evaluate_navigation(
         raise NavigationEvalError(
             f"no usable start pose on the {config.patients} patients"
         )
+    # Only now that the run will go ahead (a refusal above leaves the earlier
+    # run's files as they were): e.g. a noise sweep's files after a run without
+    # one.
+    remove_earlier_outputs(out_dir, NAVIGATION_OUTPUTS)
     pictured = set()
     for target in targets:
         mine = [s.index for s in specs if s.target == target]

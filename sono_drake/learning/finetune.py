@@ -89,25 +89,31 @@ class FinetuneConfig:
     def __post_init__(self) -> None:
         for name in ("steps", "batch_size", "log_every"):
             if getattr(self, name) < 1:
-                raise FinetuneError(f"{name} must be >= 1, got {getattr(self, name)}")
+                raise FinetuneError(
+                    f"FinetuneConfig.{name} must be >= 1, got {getattr(self, name)}"
+                )
         if self.chunks < 2:
             raise FinetuneError(
-                f"chunks must be >= 2 (one chunk is ordinary training), got "
+                "FinetuneConfig.chunks must be >= 2 (one chunk is ordinary "
+                f"training), got "
                 f"{self.chunks}"
             )
         if not (np.isfinite(self.learning_rate) and self.learning_rate > 0):
             raise FinetuneError(
-                f"learning rate must be finite and > 0, got {self.learning_rate}"
+                "FinetuneConfig.learning_rate must be finite and > 0, got "
+                f"{self.learning_rate}"
             )
         if self.seed < 0:
-            raise FinetuneError(f"seed must be >= 0, got {self.seed}")
+            raise FinetuneError(f"FinetuneConfig.seed must be >= 0, got {self.seed}")
         if not 0.0 <= self.history_noise <= 1.0:
             raise FinetuneError(
-                f"history noise must lie in [0, 1], got {self.history_noise}"
+                "FinetuneConfig.history_noise must lie in [0, 1], got "
+                f"{self.history_noise}"
             )
         if self.schedule not in SCHEDULES:
             raise FinetuneError(
-                f"schedule {self.schedule!r} is not one of {', '.join(SCHEDULES)}"
+                f"FinetuneConfig.schedule {self.schedule!r} is not one of "
+                f"{', '.join(SCHEDULES)}"
             )
 
     def learning_rate_at(self, step: int) -> float:

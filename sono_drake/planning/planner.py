@@ -168,12 +168,13 @@ class PlannerConfig:
     # 25/40 and 23/40 vs 24/40 and 25/40, navigation_rollout_finetune.md) and
     # costs ~5 ms per trial and chunk, so it is off by default.
     project_imagined: bool = False
-    # Extension (0 = off, the paper): an atlas prior for the fallback.  When no
-    # branch reaches the imagined goal test and the probe is farther than this
-    # from the trial's prior target position (``PlanningProblem.prior_C``: the
-    # mean target-view position of the TRAINING patients in the canonical frame),
-    # the fallback is the branch that comes nearest that position, cut after its
-    # nearest state, instead of the lowest-d_goal rule.  The model sees only
+    # Extension (0 = off, the paper): an atlas prior for the fallback, which
+    # heads for the trial's prior target position while the probe is farther
+    # than this (mm) from it.  When no branch reaches the imagined goal test and
+    # the probe is that far from the prior position (``PlanningProblem.prior_C``:
+    # the mean target-view position of the TRAINING patients in the canonical
+    # frame), the fallback is the branch that comes nearest that position, cut
+    # after its nearest state, instead of the lowest-d_goal rule.  The model sees only
     # relative poses, so this is knowledge it lacks; far from the goal its
     # imagined d_goal carries little direction.  A trial without a prior (a
     # checkpoint that records none) keeps the lowest-d_goal rule.  30 mm: about
@@ -199,24 +200,23 @@ class PlannerConfig:
     # (70 level, 45 / 60 / 120 lower) on the training patients
     # (docs/results/navigation_imagined_goals.md).  No effect without a prior.
     prior_goal_radius_mm: float = 90.0
-    # Extension (0 = off, the default and the paper): observed evidence re-centres
-    # the prior.  Once an OBSERVED view has nearly matched the goal graphs
-    # (observed d_goal <= this x tau; ``PlanningProblem.evidence_C``: where the
-    # best such view was seen), the prior rules above (the fallback's pull and the
-    # goal radius) centre on that view instead of the atlas prior: meant for an
-    # atypical anatomy whose target views lie beyond the goal radius from the
-    # atlas prior (patient_004's gallbladder, navigation_imagined_goals.md).  The
-    # training trajectories' views with d_goal <= 1.5 tau lie within 8 mm
-    # (median) / 47 mm (99th percentile) of a target view
-    # (scripts/evidence_threshold.py).  On the validation cohort 1.5 measured
-    # level (293 against 294 of 320 trials at h = 1, two seeds) and level with
-    # every atlas prior displaced 110 mm (``--prior-shift-mm 110``: 139 against
-    # 139 of 160); 3 measured worse (145 and 135 of 160).  So off; run once on
+    # Extension (0 = off, the default and the paper): observed evidence re-centres the
+    # prior once an observed view's d_goal <= this x tau.  Once an OBSERVED view has
+    # nearly matched the goal graphs (``PlanningProblem.evidence_C``: where the best
+    # such view was seen), the prior rules above (the fallback's pull and the goal
+    # radius) centre on that view instead of the atlas prior: meant for an atypical
+    # anatomy whose target views lie beyond the goal radius from the atlas prior
+    # (patient_004's gallbladder, navigation_imagined_goals.md).  The training
+    # trajectories' views with d_goal <= 1.5 tau lie within 8 mm (median) / 47 mm (99th
+    # percentile) of a target view (scripts/evidence_threshold.py).  On the validation
+    # cohort 1.5 measured level (293 against 294 of 320 trials at h = 1, two seeds) and
+    # level with every atlas prior displaced 110 mm (``--prior-shift-mm 110``: 139
+    # against 139 of 160); 3 measured worse (145 and 135 of 160).  So off; run once on
     # the test patients afterwards, 1.5 lost 8 trials of 240 at h = 1
     # (docs/results/navigation_evidence.md).
     evidence_tau_scale: float = 0.0
-    # Extension (0 = off, the paper): plan persistence.  A goal-reaching plan is
-    # followed for up to this many executed actions: the plans made after it
+    # Extension (0 = off, the paper): plan persistence, the executed actions (at
+    # most) for which a goal-reaching plan is followed.  The plans made after it
     # (every h executed actions, as without persistence) replace it only when
     # they reach an imagined goal by fewer actions than it has left, or once it
     # has run out or been followed this long.  At h = 1 each new plan's imagined
@@ -225,46 +225,53 @@ class PlannerConfig:
     # Held-out validation patients (a second synthetic cohort, neither training
     # nor test; docs/results/navigation_plan_persistence.md): 10 measured best.
     persist_actions: int = 10
-    # Extension (0 = off, the paper): fallback persistence.  A plan that reaches no
-    # imagined goal (the fallback) is followed for up to this many executed
-    # actions unless a newer plan reaches an imagined goal: at h = 1 each fallback
+    # Extension (0 = off, the paper): fallback persistence, the executed actions
+    # (at most) for which a plan that reaches no imagined goal (the fallback) is
+    # followed, unless a newer plan reaches an imagined goal.  At h = 1 each fallback
     # otherwise lasts one action, and successive fallbacks need not point the same
     # way.  Validation cohort, h = 1, two seeds (320 trials): 3 measured best
     # (294 successes; 2: 291, 6 on one seed only: 147 of 160; off: 276)
     # (docs/results/navigation_fallback_persistence.md).
     persist_fallback_actions: int = 3
-    # Extension (0 = off, the paper): local search (``planning.local_search``).
-    # Once an OBSERVED view has d_goal <= this x tau, the probe polls that view's
+    # Extension (0 = off, the paper): a local search (``planning.local_search``) starts
+    # once an observed view's d_goal <= this x tau.  Then the probe polls that view's
     # neighbours by looking (a compass search on the observed d_goal) instead of
-    # following imagined plans, and the planner resumes from the search's best
-    # view.  Failing trials often saw a view within a little of tau and walked
-    # away.  Validation cohort, h = 1, two seeds (320 trials): 1.5 reached 300,
-    # 2.0 302 with more actions (pancreas 47.4 / 43.3 against 41.8 / 39.7), off
-    # 288 (docs/results/navigation_local_search.md).
+    # following imagined plans, and the planner resumes from the search's best view.
+    # Failing trials often saw a view within a little of tau and walked away.
+    # Validation cohort, h = 1, two seeds (320 trials): 1.5 reached 300, 2.0 302 with
+    # more actions (pancreas 47.4 / 43.3 against 41.8 / 39.7), off 288
+    # (docs/results/navigation_local_search.md).
     local_tau_scale: float = 1.5
-    # The search's first translation (mm) and rotation (deg) per poll; halved once.
+    # The local search's first translation per poll (mm); halved once.
     local_step_mm: float = 4.5
+    # The local search's first rotation per poll (deg); halved once.
     local_turn_deg: float = 4.0
     # Executed actions of all of a trial's local searches together.
     local_actions: int = 40
-    # Extension (0 = off, the paper): the late search.  From this many executed
-    # actions of a trial on (half the protocol's budget), a local search may start
-    # at the trial's best observed view once its d_goal <= ``local_late_tau_scale``
-    # x tau, travelling there first, and the searches may execute
-    # ``local_actions`` more (``planning.local_search``).  Validation cohort,
+    # Extension (0 = off, the paper): the late search, which from this many
+    # executed actions of a trial on may start a local search at the trial's best
+    # observed view.  From then (half the protocol's budget), a local search may
+    # start at that view once its d_goal <= ``local_late_tau_scale`` x tau,
+    # travelling there first, and the searches may execute ``local_actions`` more
+    # (``planning.local_search``).  Validation cohort,
     # h = 1, two seeds (320 trials): 305 against 301, 5 trials won and 1 lost.
     # It costs perfect imagination (the oracle, whose plans would have finished)
     # 18 of 240 test trials (docs/results/navigation_late_search.md).
     local_late_actions: int = 75
+    # The late search starts only at a best view with d_goal <= this x tau.
     local_late_tau_scale: float = 3.0
     # Seeds the candidate noise (combined with the per-call seed).
     random_seed: int = 0
 
     def __post_init__(self) -> None:
         if self.candidates < 1:
-            raise ValueError(f"PlannerConfig.candidates >= 1: {self.candidates}")
+            raise ValueError(
+                f"PlannerConfig.candidates must be >= 1, got {self.candidates}"
+            )
         if self.max_states < 1:
-            raise ValueError(f"PlannerConfig.max_states >= 1: {self.max_states}")
+            raise ValueError(
+                f"PlannerConfig.max_states must be >= 1, got {self.max_states}"
+            )
         for name in (
             "persist_actions",
             "persist_fallback_actions",
@@ -272,7 +279,9 @@ class PlannerConfig:
             "local_late_actions",
         ):
             if getattr(self, name) < 0:
-                raise ValueError(f"PlannerConfig.{name} >= 0: {getattr(self, name)}")
+                raise ValueError(
+                    f"PlannerConfig.{name} must be >= 0, got {getattr(self, name)}"
+                )
         for name in (
             "sigma_translation_mm",
             "sigma_rotation_deg",
@@ -294,13 +303,14 @@ class PlannerConfig:
                 raise ValueError(f"PlannerConfig.{name} must be >= 0, got {value}")
         if not 0 <= self.spread_candidates <= self.candidates:
             raise ValueError(
-                "PlannerConfig.spread_candidates must lie in [0, candidates]: "
-                f"{self.spread_candidates}"
+                f"PlannerConfig.spread_candidates {self.spread_candidates} must lie "
+                f"in [0, PlannerConfig.candidates = {self.candidates}]"
             )
         if not 0 <= self.turn_candidates <= self.candidates - self.spread_candidates:
             raise ValueError(
-                "PlannerConfig.turn_candidates must lie in [0, candidates - "
-                f"spread_candidates]: {self.turn_candidates}"
+                f"PlannerConfig.turn_candidates {self.turn_candidates} must lie in "
+                f"[0, PlannerConfig.candidates - PlannerConfig.spread_candidates = "
+                f"{self.candidates} - {self.spread_candidates}]"
             )
         if not (np.isfinite(self.imagined_tau_scale) and self.imagined_tau_scale > 0):
             raise ValueError(

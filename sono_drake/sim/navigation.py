@@ -821,14 +821,16 @@ def run_navigation(
     from sono_drake.sim.diagram import add_mcap_recorder, build_navigation_diagram
     from sono_drake.sim.scenario import dump_scenario
 
-    out_dir = prepare_output_dir(out_dir)
-    remove_earlier_outputs(out_dir, RUN_OUTPUTS)  # a failed setup, --no-replay
-    if diagram_svg:  # checked before the setup, not after the trial's minutes
+    # Checked before the setup, not after the trial's minutes, and before the
+    # earlier run's outputs are removed.
+    if diagram_svg:
         target = Path(diagram_svg).resolve()
         if target.is_dir() or not target.parent.is_dir():
             raise NavigationError(
                 f"--diagram-svg {diagram_svg}: not a file path in an existing folder"
             )
+    out_dir = prepare_output_dir(out_dir)
+    remove_earlier_outputs(out_dir, RUN_OUTPUTS)  # a failed setup, --no-replay
 
     def say(message: str) -> None:
         if progress:

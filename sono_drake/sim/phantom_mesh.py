@@ -39,7 +39,7 @@ from scipy import ndimage
 
 from sono_drake.anatomy.label_volume import LabelVolume
 from sono_drake.atomic import atomic_write, atomic_write_json
-from sono_drake.errors import SetupError
+from sono_drake.errors import OutputPathError, SetupError
 
 # Bump when the meshing algorithm changes, so cached meshes are rebuilt.
 MESH_FORMAT_VERSION = 2
@@ -466,7 +466,20 @@ def phantom_mesh_files(
     # Each file is written atomically (sono_drake.atomic) and phantom.json, the
     # marker the cache looks for, last: an interrupted build leaves no marker and
     # is rebuilt; two processes building the same key write identical files.
-    atomic_write(vtk_path, lambda tmp: write_vtk(tmp, mesh))
-    atomic_write(obj_path, lambda tmp: write_obj(tmp, mesh))
-    atomic_write_json(meta_path, meta, indent=2)
+    # Drake reads the phantom from its file, so the cache must take it.
+    try:
+        atomic_write(vtk_path, lambda tmp: write_vtk(tmp, mesh))
+        atomic_write(obj_path, lambda tmp: write_obj(tmp, mesh))
+        atomic_write_json(meta_path, meta, indent=2)
+    except OSError as error:
+        raise cache_write_error("phantom mesh", folder, error) from None
     return PhantomMesh(mesh, vtk_path, obj_path, meta)
+
+
+def cache_write_error(what: str, folder: Path, error: OSError) -> OutputPathError:
+    """The one-line error for a mesh the cache cannot take (read-only, full)."""
+    return OutputPathError(
+        f"cannot write the {what} into the cache folder {folder}: "
+        f"{error.strerror or error} (a read-only cache serves only the meshes it "
+        "holds; give --cache-dir or $SONO_DRAKE_CACHE a writable folder)"
+    )

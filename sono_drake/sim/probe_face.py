@@ -199,5 +199,10 @@ def face_obj_file(
     key = hashlib.sha256(key_text.encode()).hexdigest()[:16]
     path = Path(cache_dir) / "probe_faces" / f"face_{key}.obj"
     if not path.is_file():
-        atomic_write_text(path, face_obj_text(*face_mesh(probe, resolution_hint)))
+        try:
+            atomic_write_text(path, face_obj_text(*face_mesh(probe, resolution_hint)))
+        except OSError as error:  # Drake reads the face from its file
+            from sono_drake.sim.phantom_mesh import cache_write_error
+
+            raise cache_write_error("probe face mesh", path.parent, error) from None
     return path

@@ -762,7 +762,15 @@ def merge_mappings(base: dict, overrides: dict) -> dict:
 
 def _load_raw(filename: Path) -> dict:
     if not filename.is_file():
-        raise FileNotFoundError(f"scenario file not found: {filename}")
+        shipped = sorted(p.name for p in DIAGRAMS_DIR.glob("*.yaml"))
+        raise FileNotFoundError(
+            f"scenario file not found: {filename}"
+            + (
+                f" (the shipped scenarios: {', '.join(shipped)} in {DIAGRAMS_DIR})"
+                if shipped
+                else ""
+            )
+        )
     try:
         data = yaml_load(filename=str(filename))
     except Exception as error:  # the YAML parser's own error types

@@ -519,9 +519,10 @@ def run_trials(
         raise TrialsError("the base scenario has no navigation.target")
     check_navigation_inputs(base)
     out_dir = prepare_output_dir(out_dir)
-    (out_dir / "trials.json").unlink(missing_ok=True)
     info = read_checkpoint_info(checkpoint_directory(base))
     specs = make_specs(base, info, trials, seed, targets)
+    # Only once the trials are drawn: a refusal leaves the earlier run whole.
+    (out_dir / "trials.json").unlink(missing_ok=True)
     from sono_drake.sim.scenario import dump_scenario
 
     base_yaml = dump_scenario(base, "base")

@@ -67,16 +67,9 @@ def test_cohort_out_not_writable(capsys, tmp_path):
     assert "cannot create" in line or "not writable" in line
 
 
-def test_cohort_out_not_writable_is_refused_before_work(capsys, tmp_path, monkeypatch):
-    # As root every folder is writable, so the permission check is exercised by
-    # making os.access answer as it would for an unprivileged user.
+def test_cohort_out_not_writable_is_refused_before_work(capsys, tmp_path, unwritable):
     out = tmp_path / "cohort"
-    real_access = os.access
-    monkeypatch.setattr(
-        os,
-        "access",
-        lambda path, mode: False if str(path) == str(out) else real_access(path, mode),
-    )
+    unwritable(out)
     line = _one_error_line(capsys, ["cohort", "--out", str(out), "--patients", "1"])
     assert f"{out} is not writable" in line
     assert not (out / "cohort.json").exists()
@@ -132,17 +125,10 @@ def test_preview_out_that_is_a_folder(capsys, label_file, tmp_path):
     assert f"--out {folder} is an existing folder, not a file" in line
 
 
-def test_preview_out_not_writable(capsys, label_file, tmp_path, monkeypatch):
+def test_preview_out_not_writable(capsys, label_file, tmp_path, unwritable):
     folder = tmp_path / "pictures"
     folder.mkdir()
-    real_access = os.access
-    monkeypatch.setattr(
-        os,
-        "access",
-        lambda path, mode: (
-            False if str(path) == str(folder) else real_access(path, mode)
-        ),
-    )
+    unwritable(folder)
     out = folder / "preview.png"
     line = _one_error_line(
         capsys, ["anatomy-preview", str(label_file), "--out", str(out)]

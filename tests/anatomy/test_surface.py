@@ -199,3 +199,52 @@ def test_a_damaged_cached_surface_is_built_again(tmp_path):
     np.testing.assert_array_equal(again.cut_planes, built.cut_planes)
     with np.load(cached) as data:  # written over: whole again
         np.testing.assert_array_equal(data["faces"], built.mesh.faces)
+
+
+def test_a_mesh_cached_by_another_mesher_version_is_not_read(tmp_path, monkeypatch):
+    """The cache key holds SURFACE_CACHE_VERSION: after a change to the mesher a
+    mesh cached before it is not returned for the same mask."""
+    from sono_drake.anatomy import surface as surface_module
+
+    body = np.zeros((30, 24, 20), bool)
+    body[5:25, 4:20, 3:17] = True
+    affine = np.diag([3e-3, 3e-3, 3e-3, 1.0])
+    volume = LabelVolume(body.astype(np.uint8), affine, ("liver",), body=body)
+    monkeypatch.setattr(surface_module, "SURFACE_CACHE_VERSION", "old")
+    built = BodySurface.from_volume(volume, cache_dir=tmp_path)
+    (old_file,) = (tmp_path / "surfaces").glob("*.npz")
+    # A stale entry: the same key holds a different (shifted) mesh.
+    with np.load(old_file) as data:
+        stale = {name: data[name] for name in data.files}
+    stale["vertices"] = stale["vertices"] + 0.05
+    np.savez_compressed(old_file, **stale)
+    assert BodySurface.from_volume(volume, cache_dir=tmp_path).mesh.vertices[
+        0, 0
+    ] == pytest.approx(built.mesh.vertices[0, 0] + 0.05)  # read back under "old"
+    monkeypatch.setattr(surface_module, "SURFACE_CACHE_VERSION", "new")
+    fresh = BodySurface.from_volume(volume, cache_dir=tmp_path)
+    np.testing.assert_array_equal(fresh.mesh.vertices, built.mesh.vertices)
+    assert len(list((tmp_path / "surfaces").glob("*.npz"))) == 2
+
+
+def test_a_cache_that_cannot_take_the_mesh_still_gives_the_surface(
+    tmp_path, monkeypatch
+):
+    """The skin-mesh cache is only a cache: when it refuses the file (read-only,
+    full) the surface is built all the same, and nothing is left there."""
+    import sono_drake.atomic
+
+    body = np.zeros((30, 24, 20), bool)
+    body[5:25, 4:20, 3:17] = True
+    affine = np.diag([3e-3, 3e-3, 3e-3, 1.0])
+    volume = LabelVolume(body.astype(np.uint8), affine, ("liver",), body=body)
+    expected = BodySurface.from_volume(volume, use_cache=False)
+
+    def refuse(path, *args, **kwargs):
+        raise PermissionError(13, "Permission denied", str(path))
+
+    monkeypatch.setattr(sono_drake.atomic, "atomic_write", refuse)
+    with pytest.warns(UserWarning, match="cannot keep the mesh"):
+        surface = BodySurface.from_volume(volume, cache_dir=tmp_path)
+    np.testing.assert_array_equal(surface.mesh.vertices, expected.mesh.vertices)
+    assert not (tmp_path / "surfaces").exists()

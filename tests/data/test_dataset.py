@@ -311,6 +311,10 @@ def test_missing_cohort_gives_a_clear_error(tmp_path, capsys):
     )
     err = capsys.readouterr().err
     assert code == 2 and "cohort directory not found" in err
+    a_file = tmp_path / "labels.nii.gz"
+    a_file.write_bytes(b"x")
+    code = main(["dataset", "--cohort", str(a_file), "--out", str(tmp_path / "out")])
+    assert code == 2 and "is a file, not a folder" in capsys.readouterr().err
     empty = tmp_path / "empty"
     empty.mkdir()
     with pytest.raises(DatasetError, match="no cohort.json and no label maps"):

@@ -94,10 +94,28 @@ def test_the_third_chunk_continues_from_the_second_chunks_own_poses():
 def test_rollout_losses_has_one_finite_term_per_chunk():
     model = _model()
     from sono_drake.learning.config import LossConfig
+    from sono_drake.learning.losses import world_model_loss
 
     batch = model_batch(random_batch(batch=2, future=3 * K, seed=3), SLOTS)
-    losses = rollout_losses(model, batch, 3, LossConfig())
+    with torch.no_grad():
+        losses = rollout_losses(model, batch, 3, LossConfig())
     assert len(losses) == 3 and all(torch.isfinite(v) for v in losses)
+    # Chunk c is scored against its own K futures, from the model's own chunk
+    # c - 1: the first against the batch's futures 0..K-1 (built here by hand),
+    # the second against futures K..2K-1 after the model's first chunk.
+    first = {key: value.clone() for key, value in batch.items()}
+    for key in batch:
+        if key.startswith("future_"):
+            first[key] = batch[key][:, :K]
+    _, truths = split_chunks(batch, K, 3)
+    with torch.no_grad():
+        out = model(first)
+        expected0 = world_model_loss(out, first, model, LossConfig())[0]
+        second = next_chunk(model, first, out, truths[0])
+        expected1 = world_model_loss(model(second), second, model, LossConfig())[0]
+    torch.testing.assert_close(losses[0], expected0)
+    torch.testing.assert_close(losses[1], expected1)
+    assert not torch.allclose(losses[0], losses[1])
 
 
 @pytest.mark.parametrize(
@@ -108,8 +126,8 @@ def test_rollout_losses_has_one_finite_term_per_chunk():
         ({"schedule": "step"}, "schedule"),
         ({"learning_rate": float("inf")}, "finite"),
         ({"seed": -1}, "seed must be >= 0"),
-        ({"history_noise": 1.5}, "history noise"),
-        ({"history_noise": -0.1}, "history noise"),
+        ({"history_noise": 1.5}, "history_noise"),
+        ({"history_noise": -0.1}, "history_noise"),
     ],
 )
 def test_bad_settings_are_refused_in_one_line(changes, words):

@@ -324,6 +324,11 @@ def test_a_negative_seed_is_one_line_and_leaves_no_folder(
     # A refusal inside the run (a missing dataset) leaves no empty folder either.
     code = main(["train", "--dataset", str(tmp_path / "absent"), "--out", str(out)])
     assert code == 2 and not out.exists()
+    # Nor the missing parents it created for a deeper --out; an existing folder
+    # above them stays.
+    deep = tmp_path / "a" / "b" / "model"
+    code = main(["train", "--dataset", str(tmp_path / "absent"), "--out", str(deep)])
+    assert code == 2 and not (tmp_path / "a").exists() and tmp_path.is_dir()
 
 
 def test_a_non_finite_loss_stops_training_before_saving(

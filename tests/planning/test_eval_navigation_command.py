@@ -303,7 +303,8 @@ def test_training_patients_with_other_goals_is_one_line_and_exit_2(tmp_path, cap
     argv = ["eval-navigation", "--dataset", str(tmp_path), "--out", str(tmp_path)]
     code = main(argv + ["--patients", "train", "--goals", "other"])
     err = capsys.readouterr().err.strip().splitlines()
-    assert code == 2 and len(err) == 1 and "test patients" in err[0]
+    assert code == 2 and len(err) == 1
+    assert "--goals other (training patients' goals) needs --patients test" in err[0]
 
 
 def test_planner_flags_override_the_planner_config():
@@ -345,7 +346,9 @@ def test_a_bad_planner_flag_is_one_line_and_exit_2(tmp_path, capsys):
     argv = ["eval-navigation", "--dataset", str(tmp_path), "--out", str(tmp_path)]
     assert main(argv + ["--spread-candidates", "99", "--planner", "random"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "spread_candidates" in err[0]
+    # Named by the flags that set the values.
+    assert len(err) == 1 and "--spread-candidates 99 must lie in" in err[0]
+    assert "--candidates = 8" in err[0]
 
 
 def _report(queue, group, counts):

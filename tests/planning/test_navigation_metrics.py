@@ -477,8 +477,14 @@ def test_an_array_prior_needs_views_that_agree_on_a_direction(spread_deg, kept):
     [
         ({"pictures_per_target": 0}, "pictures_per_target"),
         ({"execute": (0,)}, "execute"),
-        ({"patients": "train", "goals": "other"}, "goals 'other'"),
-        ({"patients": "train", "goals": "others"}, "goals 'others'"),
+        (
+            {"patients": "train", "goals": "other"},
+            "goals other .*needs NavigationConfig.patients test",
+        ),
+        (
+            {"patients": "train", "goals": "others"},
+            "goals others .*needs NavigationConfig.patients test",
+        ),
         ({"goals": "mine"}, "own, other or others"),
         ({"observation_noise": (1.5,)}, "observation_noise"),
         ({"prior_shift_mm": -1.0}, "prior_shift_mm"),

@@ -115,8 +115,10 @@ def test_run_writes_its_outputs_and_summary(default_run):
     assert summary["target"] == "gallbladder"
     assert summary["timing"]["simulated_s"] == pytest.approx(4.0)
     assert summary["force"]["band_n"] == [4.0, 8.0]
-    # The probe pressed the phantom at the target force while scanning.
-    assert summary["force"]["scanning_mean_n"] == pytest.approx(6.0, abs=1.0)
+    # The probe pressed the phantom at the target force while scanning (the
+    # station holds 6.00 N on average while sliding, docs/closed_loop.md; this
+    # 4 s run measured 5.998 N).
+    assert summary["force"]["scanning_mean_n"] == pytest.approx(6.0, abs=0.1)
     # The default's F/T sensor is ideal: it read the true force.
     assert summary["force"]["sensed_scanning_mean_n"] == pytest.approx(
         summary["force"]["scanning_mean_n"], abs=0.01
@@ -152,6 +154,25 @@ def test_the_final_position_error_is_measured_on_the_skin(default_run, setup):
     p = np.asarray(summary["X_BP_final"])[:3, 3]
     surface = setup.patient.scene.surface
     assert surface.closest_points(p[None])[2][0] < 1e-4
+    # The errors are taken from that pose: to the nearest target-view position,
+    # and to the triangle the three positions span (here sampled on a
+    # barycentric grid, 1/400 of an edge apart, which can only lie farther).
+    views = setup.patient.views_B[:, :3, 3]
+    assert len(views) == 3  # the triangle below is the region they span
+    nearest = 1e3 * np.linalg.norm(views - p, axis=1).min()
+    assert summary["final_position_error_mm"] == pytest.approx(nearest, abs=1e-3)
+    n = 400
+    i, j = np.mgrid[0 : n + 1, 0 : n + 1].reshape(2, -1)
+    keep = i + j <= n
+    a, b = i[keep] / n, j[keep] / n
+    samples = (
+        (1 - a - b)[:, None] * views[0] + a[:, None] * views[1] + b[:, None] * views[2]
+    )
+    sampled = 1e3 * np.linalg.norm(samples - p, axis=1).min()
+    edge = 1e3 * np.linalg.norm(views - np.roll(views, 1, axis=0), axis=1).max()
+    region = summary["final_region_error_mm"]
+    assert region <= summary["final_position_error_mm"] + 1e-3
+    assert region - 1e-3 <= sampled <= region + edge / n + 1e-3
 
 
 def test_the_nearest_approach_is_taken_over_the_ticks_poses(default_run, setup):

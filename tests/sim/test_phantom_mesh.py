@@ -89,6 +89,27 @@ def test_files_are_cached_by_mask_and_parameters(
     assert phantom_cache_key(changed, CONFIG) != first.meta["cache_key"]
 
 
+def test_a_cache_that_cannot_take_the_mesh_is_one_clear_error(
+    elliptic_volume, tmp_path, monkeypatch
+):
+    """Drake reads the phantom from its file: a cache that refuses it (read-only,
+    full) is an OutputPathError naming the folder, not a raw OSError; a cache
+    that already holds the mesh needs no writing."""
+    from sono_drake.errors import OutputPathError
+
+    built = phantom_mesh_files(elliptic_volume, CONFIG, cache_dir=tmp_path / "full")
+
+    def refuse(path, *args, **kwargs):
+        raise PermissionError(13, "Permission denied", str(path))
+
+    monkeypatch.setattr(phantom_mesh, "atomic_write", refuse)
+    monkeypatch.setattr(phantom_mesh, "atomic_write_json", refuse)
+    with pytest.raises(OutputPathError, match="cannot write the phantom mesh into"):
+        phantom_mesh_files(elliptic_volume, CONFIG, cache_dir=tmp_path / "empty")
+    again = phantom_mesh_files(elliptic_volume, CONFIG, cache_dir=tmp_path / "full")
+    assert again.vtk_path == built.vtk_path
+
+
 def test_obj_visual_has_the_surface_triangles(elliptic_volume, tmp_path):
     files = phantom_mesh_files(elliptic_volume, CONFIG, cache_dir=tmp_path)
     lines = files.obj_path.read_text().splitlines()

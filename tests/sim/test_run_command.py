@@ -201,6 +201,15 @@ def test_out_in_a_read_only_folder_is_one_line_and_exit_2(tmp_path, capsys):
     assert len(err) == 1 and "cannot create" in err[0]
 
 
+def test_out_not_writable_is_refused_before_work(tmp_path, capsys, unwritable):
+    out = tmp_path / "out"
+    unwritable(out)
+    code, err = _run_into(out, capsys)
+    assert code == 2
+    assert len(err) == 1 and f"{out} is not writable" in err[0]
+    assert not out.exists()  # created, refused, and removed again
+
+
 @pytest.mark.skipif(not Path("/proc/self").is_dir(), reason="needs Linux /proc")
 def test_out_that_cannot_be_created_is_one_line_and_exit_2(capsys):
     # /proc refuses new folders even for root.
@@ -361,3 +370,16 @@ def test_safety_events_count_every_rise_of_the_counters():
     columns["safety_events"] = np.ones(4, int) * int(SafetyEvent.FORCE_LIMIT)
     columns["force_limit_count"] = np.array([1, 1, 2, 2])
     assert [e["time_s"] for e in safety_events(traces)] == [0.0, 0.01]
+
+
+def test_a_bad_diagram_svg_path_leaves_the_earlier_run_as_it_was(tmp_path, capsys):
+    out = tmp_path / "run"
+    out.mkdir()
+    (out / "summary.json").write_text('{"an": "earlier run"}')
+    code = main(
+        ["run", "--out", str(out), "--diagram-svg", str(tmp_path / "no" / "d.svg")]
+    )
+    assert code == 2
+    (line,) = capsys.readouterr().err.strip().splitlines()
+    assert "--diagram-svg" in line and "not a file path in an existing folder" in line
+    assert (out / "summary.json").read_text() == '{"an": "earlier run"}'

@@ -184,6 +184,22 @@ def test_a_misspelt_target_is_refused_before_any_trial():
         make_specs(base(), info, 2, 0, targets=["pancreas", "pancreas"])
 
 
+def test_a_refused_trials_command_leaves_no_out_folder(tmp_path, capsys):
+    from sono_drake.cli import main
+
+    out = tmp_path / "new" / "trials"
+    argv = ["trials", "--trials", "1", "--targets", "gallblader", "--out", str(out)]
+    assert main(argv) == 2
+    assert "unknown target organ" in capsys.readouterr().err
+    assert not (tmp_path / "new").exists()
+    # Into an earlier run's folder: its trials.json stays.
+    earlier = tmp_path / "earlier"
+    earlier.mkdir()
+    (earlier / "trials.json").write_text('{"an": "earlier run"}')
+    assert main(argv[:-1] + [str(earlier)]) == 2
+    assert (earlier / "trials.json").read_text() == '{"an": "earlier run"}'
+
+
 def _row(success, d0, path, local=0):
     return dict(
         failed=False,
