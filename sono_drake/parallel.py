@@ -152,7 +152,10 @@ def map_with_progress(
             # no cluster (one that is gone by then is no error).
             todo = []
             for i, task in enumerate(tasks):
-                earlier = None if remote.reuse is None else remote.reuse(task)
+                try:
+                    earlier = None if remote.reuse is None else remote.reuse(task)
+                except OSError:  # e.g. an input gone: the task itself says so
+                    earlier = None
                 if earlier is None:
                     todo.append(i)
                 else:
@@ -374,7 +377,19 @@ def _map_on_ray(
 
         def submit(i: int) -> None:
             attempts[i] += 1
-            pending[call.remote(setup, _pack_task(tasks[i], remote), shared)] = i
+            try:
+                packed = _pack_task(tasks[i], remote)
+            except OSError as error:  # an input file unreadable or gone
+                cause = BackendError(
+                    f"{names[i] if names else f'task {i}'}: cannot read its input "
+                    f"({_one_line(error)})"
+                )
+                if not collect_failures:
+                    raise cause from None
+                results[i] = TaskFailure(i, _one_line(cause))
+                bar.update()
+                return
+            pending[call.remote(setup, packed, shared)] = i
 
         while queue or pending:
             while queue and len(pending) < in_flight:

@@ -104,6 +104,48 @@ def test_a_raising_task_is_retried_then_reported_and_the_others_complete(tmp_pat
     assert attempts == ["1_0"] + [f"3_{k}" for k in range(RAY_RETRIES + 1)] + ["4_0"]
 
 
+@dataclass(frozen=True)
+class _FileTask:
+    path: str
+
+
+def _file_size(task: _FileTask) -> int:
+    return len(Path(task.path).read_bytes())
+
+
+def test_an_input_file_the_driver_cannot_read_fails_that_task_alone(
+    tmp_path, monkeypatch
+):
+    """Reading a task's input to ship it (an unreadable file) fails that task
+    alone, by name, and it is never submitted."""
+    import sono_drake.parallel as parallel
+
+    readable, locked = tmp_path / "a.bin", tmp_path / "b.bin"
+    readable.write_bytes(b"abc")
+    locked.write_bytes(b"defg")
+    real = parallel._pack_path
+
+    def pack(value):
+        if str(value) == str(locked):
+            raise PermissionError(13, "Permission denied", str(value))
+        return real(value)
+
+    monkeypatch.setattr(parallel, "_pack_path", pack)
+    results = map_with_progress(
+        _file_size,
+        [_FileTask(str(readable)), _FileTask(str(locked))],
+        backend="ray",
+        progress=False,
+        collect_failures=True,
+        names=["patient_a", "patient_b"],
+        remote=RemoteRun(inputs=("path",)),
+    )
+    assert results[0] == 3
+    assert isinstance(results[1], TaskFailure) and results[1].index == 1
+    assert results[1].reason.startswith("patient_b: cannot read its input")
+    assert "Permission denied" in results[1].reason
+
+
 def _die_on_five(task: int) -> int:
     if task == 5:
         os._exit(9)  # the worker process dies, as when killed for memory
@@ -205,16 +247,24 @@ def test_a_failing_patient_on_ray_is_reported_and_the_others_kept(
     manifest["patients"].append(
         {"id": "patient_bad", "labels": "patient_bad/labels.nii.gz"}
     )
+    # A listed label map that is gone: nothing to ship, and the worker's task
+    # names the driver's path.
+    manifest["patients"].append(
+        {"id": "patient_gone", "labels": "patient_gone/labels.nii.gz"}
+    )
     (broken / "cohort.json").write_text(json.dumps(manifest))
     out = tmp_path / "out"
     summary = build_dataset(
         broken, out, CONFIG, cache_dir=cache, progress=False, backend="ray"
     )
-    [failure] = summary["failed_patients"]
+    failure, gone = summary["failed_patients"]
     assert failure["patient"] == "patient_bad"
     # The reason names the driver's file, not a worker's scratch copy.
     bad = broken / "patient_bad" / "labels.nii.gz"
     assert f"cannot read NIfTI file {bad}" in failure["reason"]
+    assert gone["patient"] == "patient_gone"
+    missing = broken / "patient_gone" / "labels.nii.gz"
+    assert gone["reason"] == f"file not found: {missing}"
     for part in sorted((local / "parts").glob("*.npz")):
         assert part.read_bytes() == (out / "parts" / part.name).read_bytes()
 

@@ -256,9 +256,15 @@ def discover_cohort(
         raise DatasetError(
             f"{cohort_dir}: no cohort.json and no label maps (*.nii.gz) inside"
         )
-    missing = [p for _, p, _ in raw if not Path(p).exists()]
-    if missing:
-        raise DatasetError(f"cohort is incomplete: {missing[0]} does not exist")
+    # A listed label map that is gone, like an unreadable one, is that patient's
+    # failure (failed_patients), not the cohort's.
+    for patient_id, path, _ in raw:
+        if not Path(path).exists():
+            print(
+                f"note: patient {patient_id}: {path} does not exist; it will be "
+                "listed as failed",
+                file=sys.stderr,
+            )
     entries = []
     for patient_id, path, mapping in raw:
         ct = body = None
@@ -271,9 +277,10 @@ def discover_cohort(
         if ct_pattern:
             candidate = cohort_dir / ct_pattern.replace("{patient}", patient_id)
             if not candidate.exists():
-                raise DatasetError(
-                    f"patient {patient_id}: --ct-pattern gives {candidate}, which "
-                    "does not exist"
+                print(
+                    f"note: patient {patient_id}: --ct-pattern gives {candidate}, "
+                    "which does not exist; it will be listed as failed",
+                    file=sys.stderr,
                 )
             ct = candidate
         entries.append(
@@ -390,8 +397,8 @@ def reusable_part(task: PatientTask, key: str | None = None) -> dict | None:
     part_path = Path(task.out_dir) / "parts" / f"{task.patient_id}.npz"
     if not part_path.exists():
         return None
-    key = part_key(task) if key is None else key
     try:
+        key = part_key(task) if key is None else key  # reads the inputs
         with np.load(part_path) as existing:
             if str(existing["key"]) != key:
                 return None
@@ -745,6 +752,11 @@ def _safe_build_patient(task: PatientTask):
         return build_patient(task)
     except PatientYieldsNothing as error:
         return {"patient": task.patient_id, "failed": " ".join(str(error).split())}
+    except FileNotFoundError as error:  # an input gone since the cohort was listed
+        return {
+            "patient": task.patient_id,
+            "failed": f"file not found: {error.filename}",
+        }
 
 
 def _ships_patient_input(field: str, value) -> bool:

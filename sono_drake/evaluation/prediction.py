@@ -176,6 +176,16 @@ def evaluate_prediction(
             f"the dataset manifest does not record where patient {missing[0]}'s "
             "label map is; rebuild it with this version"
         )
+    # Every test patient's files are read later, at the predicted poses: a moved
+    # cohort is refused now, not after the model's predictions.
+    for p in patients:
+        for kind in ("labels", "ct", "body"):
+            path = sources[p].get(kind)
+            if path and not Path(path).exists():
+                raise PredictionEvalError(
+                    f"test patient {p}'s {kind} file {path} (recorded in the "
+                    "dataset manifest) does not exist: was the cohort moved?"
+                )
     X_CB = np.asarray(test.patient_X_CB)
     tilt_limit = np.deg2rad(manifest["config"]["paths"]["max_tilt_deg"])
     targets = [t for t in TARGETS if t in manifest["targets"]]

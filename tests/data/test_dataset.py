@@ -321,11 +321,21 @@ def test_missing_cohort_gives_a_clear_error(tmp_path, capsys):
         build_dataset(empty, tmp_path / "out2")
 
 
-def test_a_corrupt_patient_is_skipped_and_reported(small_cohort, tmp_path, capsys):
+@pytest.mark.parametrize(
+    ("damage", "reason"), [("corrupt", "cannot read NIfTI"), ("gone", "not found")]
+)
+def test_a_corrupt_patient_is_skipped_and_reported(
+    small_cohort, tmp_path, capsys, damage, reason
+):
+    """A label map listed in cohort.json that cannot be read, or that is gone, is
+    that patient's failure: the build goes on without it."""
     broken = tmp_path / "broken"
     shutil.copytree(small_cohort, broken)
     victim = sorted(broken.glob("patient_*/labels.nii.gz"))[1]
-    victim.write_bytes(b"not a nifti at all")
+    if damage == "corrupt":
+        victim.write_bytes(b"not a nifti at all")
+    else:
+        victim.unlink()
     out = tmp_path / "out"
     args = ["--workers", "1", "--test-patients", "1", "--no-pictures"]
     code = main(["dataset", "--cohort", str(broken), "--out", str(out), *args])
@@ -333,7 +343,7 @@ def test_a_corrupt_patient_is_skipped_and_reported(small_cohort, tmp_path, capsy
     assert code == 0
     summary = json.loads((out / "summary.json").read_text())
     assert [f["patient"] for f in summary["failed_patients"]] == ["patient_001"]
-    assert "cannot read NIfTI" in summary["failed_patients"][0]["reason"]
+    assert reason in summary["failed_patients"][0]["reason"]
     assert "warning: patient_001 skipped" in printed
     assert summary["patients"] == 3 and summary["patients_with_data"] == 2
     assert "patient_001" not in summary["split"]["train"] + summary["split"]["test"]

@@ -139,6 +139,29 @@ def test_a_checkpoint_sensed_differently_is_refused_in_one_line(
     assert code == 2 and len(err) == 1 and "depth_m" in err[0]
 
 
+def test_a_test_patient_whose_label_map_moved_is_refused_first(
+    tiny_dataset, evaluated, tmp_path, capsys
+):
+    """The manifest records where each patient's label map lies; a test patient's
+    that is gone is one line before the model predicts anything."""
+    import shutil
+
+    model, _, _ = evaluated
+    moved = tmp_path / "dataset"
+    shutil.copytree(tiny_dataset, moved)
+    manifest = json.loads((moved / "manifest.json").read_text())
+    patient = manifest["splits"]["test"]["patients"][0]
+    gone = str(tmp_path / "elsewhere" / "labels.nii.gz")
+    manifest["patients"][patient]["labels"] = gone
+    (moved / "manifest.json").write_text(json.dumps(manifest))
+    argv = ["eval-prediction", "--checkpoint", str(model), "--dataset", str(moved)]
+    code = main(argv + ["--out", str(tmp_path / "out"), "--no-progress"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1
+    assert f"test patient {patient}'s labels file {gone}" in err[0]
+    assert not (tmp_path / "out" / "prediction.json").exists()
+
+
 def test_the_report_names_every_rollout_fine_tune_oldest_first():
     from sono_drake.evaluation.prediction import finetune_summary
 

@@ -11,7 +11,7 @@ import pytest
 from sono_drake.cli import build_parser, main
 from sono_drake.graph.schema import DEFAULT_SCHEMA
 from sono_drake.parallel import threads_per_worker
-from tests.scripts import load_script
+from tests.scripts import load_script, refused_line
 
 DASHED = re.compile(r"^--[a-z0-9]+(-[a-z0-9]+)*$")
 
@@ -377,8 +377,9 @@ def test_the_trial_bar_sums_the_latest_count_of_every_group():
 
 
 def test_the_prior_bank_script_refuses_a_folder_without_a_checkpoint(tmp_path, capsys):
-    assert load_script("prior_bank").main([str(tmp_path), str(tmp_path)]) == 2
-    assert "not a checkpoint" in capsys.readouterr().out
+    main = load_script("prior_bank").main
+    line = refused_line(capsys, main, [str(tmp_path), str(tmp_path)])
+    assert "not a checkpoint" in line
 
 
 def test_a_patient_without_a_view_of_a_target_leaves_its_trials_to_the_others(
