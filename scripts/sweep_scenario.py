@@ -204,9 +204,10 @@ def execute(run: SweepRun, name: str, cache_dir, replay: bool, trials=None) -> N
                 )
         run.status = "done"
     except SonoDrakeError as error:
-        run.status, run.error = "failed", str(error)
+        run.status, run.error = "failed", " ".join(str(error).split())
     except Exception as error:  # any other failure: this value only, the rest run
-        run.status, run.error = "failed", f"{type(error).__name__}: {error}"
+        message = " ".join(str(error).split())  # one line (Drake's span several)
+        run.status, run.error = "failed", f"{type(error).__name__}: {message}"
 
 
 # ---- figures --------------------------------------------------------------------

@@ -22,3 +22,14 @@ class SetupError(SonoDrakeError, ValueError):
     """A scenario that cannot be set up as given: a start out of the arm's reach, a
     scan waypoint off the body, a probe direction along the skin normal.  Also a
     ValueError, as these were before they had a type of their own."""
+
+
+def cache_write_error(what: str, folder, error: OSError) -> OutputPathError:
+    """The one-line error for a mesh the cache cannot take (read-only, full) where
+    the mesh must be a file (Drake reads the phantom and the probe face from
+    theirs)."""
+    return OutputPathError(
+        f"cannot write the {what} into the cache folder {folder}: "
+        f"{error.strerror or error} (a read-only cache serves only the meshes it "
+        "holds; give --cache-dir or $SONO_DRAKE_CACHE a writable folder)"
+    )

@@ -7,6 +7,7 @@ import re
 import pytest
 
 from sono_drake.cli import build_parser
+from sono_drake.errors import OutputPathError
 
 DASHED = re.compile(r"^--[a-z0-9]+(-[a-z0-9]+)*$")
 
@@ -122,11 +123,36 @@ def test_a_mesh_cache_that_cannot_be_used_is_refused_first(
 def test_a_read_only_cache_folder_is_accepted(tmp_path, unwritable):
     """A shared cache this process cannot write into still serves the meshes it
     holds: check_cache_dir accepts it (a missing mesh fails when written)."""
-    import os
 
     from sono_drake.commands.outputs import check_cache_dir
 
     unwritable(tmp_path)
-    assert not os.access(tmp_path, os.W_OK)  # as this test sees it
     assert check_cache_dir(tmp_path) == tmp_path
+    # A cache still to be made inside it is refused: it could not be created.
+    with pytest.raises(OutputPathError, match="folder .* is not writable"):
+        check_cache_dir(tmp_path / "new")
     assert list(tmp_path.iterdir()) == []
+
+
+def test_a_refused_command_creates_no_cache_folder(tmp_path, capsys):
+    """The cache is checked, not created: a run refused for another reason leaves
+    no cache folder behind."""
+    from sono_drake.cli import main
+
+    cache = tmp_path / "cache"
+    argv = ["dataset", "--cohort", str(tmp_path / "nope"), "--out", str(tmp_path / "o")]
+    assert main(argv + ["--cache-dir", str(cache)]) == 2
+    assert "cohort directory not found" in capsys.readouterr().err
+    assert not cache.exists() and not (tmp_path / "o").exists()
+
+
+def test_test_patient_ids_override_a_zero_test_patients(tmp_path, capsys):
+    """--test-patient-ids sets the count, so --test-patients 0 beside it is no
+    error: the run goes on to the cohort (missing here)."""
+    from sono_drake.cli import main
+
+    argv = ["dataset", "--cohort", str(tmp_path / "nope"), "--out", str(tmp_path / "o")]
+    argv += ["--test-patients", "0", "--test-patient-ids", "patient_000"]
+    assert main(argv + ["--cache-dir", str(tmp_path / "cache")]) == 2
+    (line,) = capsys.readouterr().err.strip().splitlines()
+    assert "cohort directory not found" in line

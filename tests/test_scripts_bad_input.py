@@ -152,3 +152,30 @@ def test_calibration_prints_the_scenarios_target_and_a_run_without_a_hold(
     lines = capsys.readouterr().out.splitlines()
     assert lines[0] == "force target 8 N (firm)"
     assert lines[-1].split() == ["2e+05", "no", "hold", "within", "--duration"]
+
+
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["--patients", "4"], "--patients must exceed the 4 test patients, got 4"),
+        (["--workers", "0"], "--workers must be >= 1, got 0"),
+    ],
+)
+def test_bench_dataset_refuses_a_run_it_cannot_make(argv, message, capsys):
+    line = refused_line(capsys, load_script("bench_dataset").main, argv)
+    assert message in line
+
+
+def test_bench_dataset_checks_its_keep_folder_before_the_cohort(capsys, tmp_path):
+    a_file = tmp_path / "kept"
+    a_file.write_text("not a folder")
+    main = load_script("bench_dataset").main
+    line = refused_line(capsys, main, ["--keep", str(a_file)])
+    assert f"--keep folder {a_file} is an existing file" in line
+
+
+def test_bench_dataset_refuses_a_keep_folder_holding_an_earlier_build(capsys, tmp_path):
+    (tmp_path / "dataset").mkdir()
+    main = load_script("bench_dataset").main
+    line = refused_line(capsys, main, ["--keep", str(tmp_path)])
+    assert "already holds a cohort or a dataset" in line

@@ -325,8 +325,7 @@ def main(args: argparse.Namespace) -> int:
         )
     except ValueError as error:
         raise NavigationEvalError(flag_words(str(error), config_flags())) from None
-    if args.backend == "local":  # Ray workers use their own machines' caches
-        check_cache_dir(args.cache_dir)
+    check_cache_dir(args.cache_dir)  # the driver meshes the training patients too
     result = evaluate_navigation(
         checkpoint,
         args.dataset,

@@ -42,19 +42,19 @@ def check_output_file(path: str | Path, flag: str, suffix: str | None = None) ->
 
 
 def check_cache_dir(path: str | Path | None, flag: str = "--cache-dir") -> Path:
-    """The mesh cache (``path``, else $SONO_DRAKE_CACHE, else ~/.cache/sono_drake)
-    as a folder, created if missing, before any work starts: a cache path that is
-    a file, lies under one or cannot be created would otherwise fail only after
-    minutes of meshing.  An existing folder this process cannot write into is
-    accepted (a shared, read-only cache still serves the meshes it holds; a mesh
-    it lacks is then refused with its own one-line error when it is written).
+    """The mesh cache (``path``, else $SONO_DRAKE_CACHE, else ~/.cache/sono_drake),
+    checked before any work starts and created by nothing here (the first mesh
+    written creates it): a cache path that is a file, lies under one or could not
+    be created would otherwise fail only after minutes of meshing.  An existing
+    folder this process cannot write into is accepted (a shared, read-only cache
+    still serves the meshes it holds; a mesh it lacks is then refused with its own
+    one-line error when it is written).
 
     Raises:
         OutputPathError: naming ``flag`` (or $SONO_DRAKE_CACHE, where the path came
             from it) and the problem.
     """
     from sono_drake.anatomy.surface import default_cache_dir
-    from sono_drake.atomic import prepare_output_dir
 
     if path is None:
         what = "mesh cache"
@@ -66,4 +66,16 @@ def check_cache_dir(path: str | Path | None, flag: str = "--cache-dir") -> Path:
     path = Path(path)
     if path.is_dir():
         return path
-    return prepare_output_dir(path, what)
+    if path.exists():
+        raise OutputPathError(f"{what} {path} is an existing file, not a folder")
+    for parent in path.parents:
+        if not parent.exists():
+            continue
+        if not parent.is_dir():
+            raise OutputPathError(f"{what} {path} lies under the file {parent}")
+        if not os.access(parent, os.W_OK | os.X_OK):
+            raise OutputPathError(
+                f"cannot create {what} {path}: folder {parent} is not writable"
+            )
+        break
+    return path

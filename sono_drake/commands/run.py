@@ -106,7 +106,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--cache_dir",
         dest="cache_dir",
         default=None,
-        help="phantom mesh cache (default: $SONO_DRAKE_CACHE or ~/.cache/sono_drake)",
+        help="phantom mesh cache (default: $SONO_DRAKE_CACHE, else "
+        "~/.cache/sono_drake)",
     )
     parser.add_argument(
         "--diagram-svg",

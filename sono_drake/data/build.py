@@ -755,7 +755,7 @@ def _safe_build_patient(task: PatientTask):
     except FileNotFoundError as error:  # an input gone since the cohort was listed
         return {
             "patient": task.patient_id,
-            "failed": f"file not found: {error.filename}",
+            "failed": f"file not found: {error.filename or error}",
         }
 
 
@@ -836,6 +836,7 @@ def build_dataset(
         unit="patient",
         progress=progress,
         collect_failures=True,
+        names=[task.patient_id for task in tasks],
         backend=backend,
         ray_address=ray_address,
         remote=PATIENT_REMOTE_RUN,

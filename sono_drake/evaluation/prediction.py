@@ -154,8 +154,6 @@ def evaluate_prediction(
     check_compatible(
         info, manifest["sensing"], manifest.get("format"), f"dataset {dataset}"
     )
-    out_dir = prepare_output_dir(out_dir, "output folder")
-    remove_earlier_outputs(out_dir, PREDICTION_OUTPUTS)
     sensing = dataset_sensing(manifest)
     schema = sensing.schema
     slots = list(model.relation_slots)
@@ -191,6 +189,9 @@ def evaluate_prediction(
     targets = [t for t in TARGETS if t in manifest["targets"]]
     if not targets:
         raise PredictionEvalError("the dataset has neither gallbladder nor pancreas")
+    # After every refusal: a refused run leaves the earlier run's files whole.
+    out_dir = prepare_output_dir(out_dir, "output folder")
+    remove_earlier_outputs(out_dir, PREDICTION_OUTPUTS)
     bbox = [
         schema.attribute_names.index(k)
         for k in ("bbox_u", "bbox_v", "bbox_w", "bbox_h")

@@ -95,8 +95,7 @@ class FinetuneConfig:
         if self.chunks < 2:
             raise FinetuneError(
                 "FinetuneConfig.chunks must be >= 2 (one chunk is ordinary "
-                f"training), got "
-                f"{self.chunks}"
+                f"training), got {self.chunks}"
             )
         if not (np.isfinite(self.learning_rate) and self.learning_rate > 0):
             raise FinetuneError(

@@ -39,7 +39,7 @@ from scipy import ndimage
 
 from sono_drake.anatomy.label_volume import LabelVolume
 from sono_drake.atomic import atomic_write, atomic_write_json
-from sono_drake.errors import OutputPathError, SetupError
+from sono_drake.errors import SetupError, cache_write_error
 
 # Bump when the meshing algorithm changes, so cached meshes are rebuilt.
 MESH_FORMAT_VERSION = 2
@@ -474,12 +474,3 @@ def phantom_mesh_files(
     except OSError as error:
         raise cache_write_error("phantom mesh", folder, error) from None
     return PhantomMesh(mesh, vtk_path, obj_path, meta)
-
-
-def cache_write_error(what: str, folder: Path, error: OSError) -> OutputPathError:
-    """The one-line error for a mesh the cache cannot take (read-only, full)."""
-    return OutputPathError(
-        f"cannot write the {what} into the cache folder {folder}: "
-        f"{error.strerror or error} (a read-only cache serves only the meshes it "
-        "holds; give --cache-dir or $SONO_DRAKE_CACHE a writable folder)"
-    )

@@ -202,7 +202,7 @@ def face_obj_file(
         try:
             atomic_write_text(path, face_obj_text(*face_mesh(probe, resolution_hint)))
         except OSError as error:  # Drake reads the face from its file
-            from sono_drake.sim.phantom_mesh import cache_write_error
+            from sono_drake.errors import cache_write_error
 
             raise cache_write_error("probe face mesh", path.parent, error) from None
     return path

@@ -154,12 +154,16 @@ def test_a_test_patient_whose_label_map_moved_is_refused_first(
     gone = str(tmp_path / "elsewhere" / "labels.nii.gz")
     manifest["patients"][patient]["labels"] = gone
     (moved / "manifest.json").write_text(json.dumps(manifest))
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "prediction.json").write_text('{"an": "earlier run"}')
     argv = ["eval-prediction", "--checkpoint", str(model), "--dataset", str(moved)]
-    code = main(argv + ["--out", str(tmp_path / "out"), "--no-progress"])
+    code = main(argv + ["--out", str(out), "--no-progress"])
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 2 and len(err) == 1
     assert f"test patient {patient}'s labels file {gone}" in err[0]
-    assert not (tmp_path / "out" / "prediction.json").exists()
+    # The earlier run's result stays.
+    assert (out / "prediction.json").read_text() == '{"an": "earlier run"}'
 
 
 def test_the_report_names_every_rollout_fine_tune_oldest_first():

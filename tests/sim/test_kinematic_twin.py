@@ -17,6 +17,17 @@ def twin():
     return load_script("kinematic_twin")
 
 
+@pytest.fixture(autouse=True)
+def _torch_threads_kept():
+    """main() sets torch's thread count for its trials: the tests after these
+    keep theirs."""
+    import torch
+
+    threads = torch.get_num_threads()
+    yield
+    torch.set_num_threads(threads)
+
+
 def _tilted_base() -> np.ndarray:
     X = np.eye(4)
     X[:3, :3] = rotation_matrix_from_vector(np.array([0.4, -0.2, 0.1]))
