@@ -6,6 +6,20 @@ from __future__ import annotations
 import argparse
 
 
+def field_flags(
+    config: str, names, renamed: dict[str, str] | None = None
+) -> dict[str, str]:
+    """``{"<config>.<name>": flag}`` for the fields ``names`` of the config class
+    named ``config`` that a flag sets: the field's name, dashed (``batch_size`` ->
+    ``--batch-size``), unless ``renamed`` gives another (``learning_rate`` ->
+    ``--lr``); for :func:`flag_words`."""
+    renamed = renamed or {}
+    return {
+        f"{config}.{name}": renamed.get(name, "--" + name.replace("_", "-"))
+        for name in names
+    }
+
+
 def flag_words(message: str, flags: dict[str, str]) -> str:
     """A config error in the words of the command line: each config field named in
     ``flags`` (``"TrainConfig.batch_size"``) replaced by the flag that sets it

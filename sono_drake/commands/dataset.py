@@ -118,8 +118,7 @@ def main(args: argparse.Namespace) -> int:
         )
     except ValueError as error:  # the values came from the command line
         raise DatasetError(str(error)) from None
-    if args.backend == "local":  # Ray workers use their own machines' caches
-        check_cache_dir(args.cache_dir)
+    check_cache_dir(args.cache_dir, backend=args.backend)
     summary = build_dataset(
         args.cohort,
         args.out,

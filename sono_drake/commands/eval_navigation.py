@@ -51,6 +51,7 @@ from sono_drake.commands import (
     add_backend_arguments,
     backend_workers,
     check_backend_arguments,
+    field_flags,
     flag_words,
 )
 from sono_drake.planning.prior_bank import PRIORS
@@ -250,20 +251,20 @@ def planner_config(args: argparse.Namespace):
     return PlannerConfig(**overrides)
 
 
-# The NavigationConfig fields a flag sets (the flag: the field's name, dashed).
-_NAVIGATION_FLAGS = {
-    "trials": "--trials",
-    "execute": "--execute",
-    "planners": "--planner",
-    "budget": "--budget",
-    "seed": "--seed",
-    "goals": "--goals",
-    "patients": "--patients",
-    "observation_noise": "--observation-noise",
-    "tau": "--tau",
-    "prior_shift_mm": "--prior-shift-mm",
-    "prior": "--prior",
-}
+# The NavigationConfig fields a flag sets.
+_NAVIGATION_FIELDS = (
+    "trials",
+    "execute",
+    "planners",
+    "budget",
+    "seed",
+    "goals",
+    "patients",
+    "observation_noise",
+    "tau",
+    "prior_shift_mm",
+    "prior",
+)
 
 
 def config_flags() -> dict[str, str]:
@@ -272,15 +273,13 @@ def config_flags() -> dict[str, str]:
 
     from sono_drake.planning.planner import PlannerConfig
 
-    flags = {
-        f"PlannerConfig.{item.name}": "--" + item.name.replace("_", "-")
-        for item in fields(PlannerConfig)
-        if item.name != "random_seed"  # --seed seeds the planner
+    planner = [f.name for f in fields(PlannerConfig) if f.name != "random_seed"]
+    return {  # --seed seeds the planner; --planner names the planners
+        **field_flags("PlannerConfig", planner),
+        **field_flags(
+            "NavigationConfig", _NAVIGATION_FIELDS, {"planners": "--planner"}
+        ),
     }
-    flags.update(
-        {f"NavigationConfig.{name}": flag for name, flag in _NAVIGATION_FLAGS.items()}
-    )
-    return flags
 
 
 def main(args: argparse.Namespace) -> int:

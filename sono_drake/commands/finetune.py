@@ -85,20 +85,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 # The FinetuneConfig fields a flag sets.
-_FINETUNE_FLAGS = {
-    "FinetuneConfig.steps": "--steps",
-    "FinetuneConfig.chunks": "--chunks",
-    "FinetuneConfig.batch_size": "--batch-size",
-    "FinetuneConfig.learning_rate": "--lr",
-    "FinetuneConfig.schedule": "--schedule",
-    "FinetuneConfig.seed": "--seed",
-    "FinetuneConfig.history_noise": "--history-noise",
-}
+_FINETUNE_FIELDS = (
+    "steps",
+    "chunks",
+    "batch_size",
+    "learning_rate",
+    "schedule",
+    "seed",
+    "history_noise",
+)
 
 
 def main(args: argparse.Namespace) -> int:
     from sono_drake.atomic import output_dir
-    from sono_drake.commands import flag_words
+    from sono_drake.commands import field_flags, flag_words
     from sono_drake.learning.finetune import (
         FinetuneConfig,
         FinetuneError,
@@ -116,7 +116,10 @@ def main(args: argparse.Namespace) -> int:
             history_noise=args.history_noise,
         )
     except FinetuneError as error:
-        raise FinetuneError(flag_words(str(error), _FINETUNE_FLAGS)) from None
+        flags = field_flags(
+            "FinetuneConfig", _FINETUNE_FIELDS, {"learning_rate": "--lr"}
+        )
+        raise FinetuneError(flag_words(str(error), flags)) from None
     with output_dir(args.out, "fine-tune output folder"):
         finetune_rollout(
             args.checkpoint,

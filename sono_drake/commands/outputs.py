@@ -30,18 +30,26 @@ def check_output_file(path: str | Path, flag: str, suffix: str | None = None) ->
         raise OutputPathError(f"{flag} must name a {suffix} file, got {path}")
     if path.is_dir():
         raise OutputPathError(f"{flag} {path} is an existing folder, not a file")
+    _check_nearest_folder(path, flag)
+    return path
+
+
+def _check_nearest_folder(path: Path, what: str) -> None:
+    """The nearest existing ancestor of ``path`` must be a folder this process can
+    write into (so that the missing rest can be created)."""
     for parent in path.parents:
         if not parent.exists():
             continue
         if not parent.is_dir():
-            raise OutputPathError(f"{flag} {path} lies under the file {parent}")
+            raise OutputPathError(f"{what} {path} lies under the file {parent}")
         if not os.access(parent, os.W_OK | os.X_OK):
-            raise OutputPathError(f"{flag} {path}: folder {parent} is not writable")
-        break
-    return path
+            raise OutputPathError(f"{what} {path}: folder {parent} is not writable")
+        return
 
 
-def check_cache_dir(path: str | Path | None, flag: str = "--cache-dir") -> Path:
+def check_cache_dir(
+    path: str | Path | None, flag: str = "--cache-dir", backend: str = "local"
+) -> Path:
     """The mesh cache (``path``, else $SONO_DRAKE_CACHE, else ~/.cache/sono_drake),
     checked before any work starts and created by nothing here (the first mesh
     written creates it): a cache path that is a file, lies under one or could not
@@ -49,6 +57,9 @@ def check_cache_dir(path: str | Path | None, flag: str = "--cache-dir") -> Path:
     folder this process cannot write into is accepted (a shared, read-only cache
     still serves the meshes it holds; a mesh it lacks is then refused with its own
     one-line error when it is written).
+
+    With ``backend`` "ray" nothing is checked: the workers mesh on their own
+    machines, with their own caches.
 
     Raises:
         OutputPathError: naming ``flag`` (or $SONO_DRAKE_CACHE, where the path came
@@ -64,18 +75,9 @@ def check_cache_dir(path: str | Path | None, flag: str = "--cache-dir") -> Path:
     else:
         what = f"{flag} folder"
     path = Path(path)
-    if path.is_dir():
+    if backend != "local" or path.is_dir():
         return path
     if path.exists():
         raise OutputPathError(f"{what} {path} is an existing file, not a folder")
-    for parent in path.parents:
-        if not parent.exists():
-            continue
-        if not parent.is_dir():
-            raise OutputPathError(f"{what} {path} lies under the file {parent}")
-        if not os.access(parent, os.W_OK | os.X_OK):
-            raise OutputPathError(
-                f"cannot create {what} {path}: folder {parent} is not writable"
-            )
-        break
+    _check_nearest_folder(path, what)
     return path

@@ -79,14 +79,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 # The TrainConfig fields a flag sets.
-_TRAIN_FLAGS = {
-    "TrainConfig.epochs": "--epochs",
-    "TrainConfig.batch_size": "--batch-size",
-    "TrainConfig.learning_rate": "--lr",
-    "TrainConfig.seed": "--seed",
-    "TrainConfig.validation_patients": "--validation-patients",
-    "TrainConfig.max_train_samples": "--max-train-samples",
-}
+_TRAIN_FIELDS = (
+    "epochs",
+    "batch_size",
+    "learning_rate",
+    "seed",
+    "validation_patients",
+    "max_train_samples",
+)
 
 
 def main(args: argparse.Namespace) -> int:
@@ -104,10 +104,11 @@ def main(args: argparse.Namespace) -> int:
             max_train_samples=args.max_train_samples,
         )
     except ValueError as error:
-        from sono_drake.commands import flag_words
+        from sono_drake.commands import field_flags, flag_words
         from sono_drake.learning.train import TrainingError
 
-        raise TrainingError(flag_words(str(error), _TRAIN_FLAGS)) from None
+        flags = field_flags("TrainConfig", _TRAIN_FIELDS, {"learning_rate": "--lr"})
+        raise TrainingError(flag_words(str(error), flags)) from None
     with output_dir(args.out, "training output folder"):
         row = train(
             args.dataset,

@@ -109,8 +109,7 @@ def main(args: argparse.Namespace) -> int:
         )
     except (FileNotFoundError, ValueError) as error:
         raise UserError(str(error)) from None
-    if args.backend == "local":  # Ray workers use their own machines' caches
-        check_cache_dir(args.cache_dir)
+    check_cache_dir(args.cache_dir, backend=args.backend)
     # After the scenario: a typo in it leaves no empty folder, nor does a run
     # refused before its first trial (an unknown target, a checkpoint without
     # navigation settings).
