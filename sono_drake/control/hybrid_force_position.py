@@ -39,8 +39,10 @@ Modes and safety (always on; events latch in a bitmask and are counted):
 - APPROACH -> CONTACT when f_meas >= ``contact_force_threshold``; f_ref restarts at
   the measured force and ramps up, so contact never sees a force step.  If the probe
   passes ``approach_overshoot`` beyond the desired skin point without touching
-  anything, or drifts ``approach_retreat`` above it (it backs away instead of
-  approaching): APPROACH_FAILED, HOLD.
+  anything, drifts ``approach_retreat`` above it (it backs away instead of
+  approaching), or has approached for ``approach_time_limit`` without contact (it
+  stalled in between): APPROACH_FAILED, HOLD.  Every approach has its own time (a
+  re-approach after CONTACT_LOST starts from zero).
 - CONTACT -> APPROACH on contact loss: f_meas < ``contact_loss_force`` for
   ``contact_loss_time``: CONTACT_LOST (re-approach).
 - APPROACH or CONTACT -> RETRACT when |f_probe| > ``force_limit``: FORCE_LIMIT;
@@ -156,12 +158,18 @@ class SafetyConfig:
     # start's hover): a probe that backs away instead (a controller model heavier
     # than the payload, gains too weak to push) fails rather than drifting off.
     approach_retreat: float = 0.12
+    # Seconds one approach may last without contact: a probe that stalls between
+    # the two bounds above (too weak a push against a gravity-model error) fails
+    # instead of hovering to the end of the run.  A 10 cm hover takes at least
+    # 3.3 s to cover at the default approach_speed.
+    approach_time_limit: float = 20.0
 
     def __post_init__(self) -> None:
         _positive(self, "force_limit", "retract_speed", "retract_distance")
         _positive(self, "contact_loss_force", "contact_loss_time")
         _positive(self, "joint_limit_margin", "velocity_limit_fraction")
         _positive(self, "workspace_escape", "approach_overshoot", "approach_retreat")
+        _positive(self, "approach_time_limit")
         _vector(self, "joint_limit_stiffness", NUM_JOINTS, minimum=0.0)
         _vector(self, "joint_limit_damping", NUM_JOINTS, minimum=0.0)
         if self.velocity_limit_fraction > 1.0:
@@ -349,7 +357,7 @@ class StateLayout:
     R_ref = slice(5, 14)  # row-major 3x3
     f_ref = 14
     f_int = 15
-    loss_timer = 16
+    loss_timer = 16  # contact-loss time in CONTACT, the approach's time in APPROACH
     anchor = slice(17, 20)  # retraction start / hold position (W)
     events = 20
     contact_loss_count = 21
@@ -626,6 +634,13 @@ class HybridForcePositionLaw:
                 flags |= SafetyEvent.APPROACH_FAILED
                 mode = Mode.HOLD
                 ax, ay, az = px, py, pz
+            else:
+                timer = s[L.loss_timer] + dt
+                if timer >= safety.approach_time_limit - 1e-12:
+                    flags |= SafetyEvent.APPROACH_FAILED
+                    mode = Mode.HOLD
+                    ax, ay, az = px, py, pz
+                x_next[L.loss_timer] = timer
         elif mode == Mode.CONTACT:
             if f_meas < safety.contact_loss_force:
                 timer = s[L.loss_timer] + dt

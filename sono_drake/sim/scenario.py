@@ -640,6 +640,15 @@ class Scenario:
                 f"below controller.safety.approach_retreat ({retreat} m): the "
                 "approach would fail where it starts"
             )
+        shortest = self.scan_path.hover_height / self.controller.approach_speed
+        limit = self.controller.safety.approach_time_limit
+        if shortest >= limit:
+            raise ValueError(
+                f"controller.safety.approach_time_limit ({limit} s) must exceed the "
+                f"{shortest:.2f} s the approach takes from scan_path.hover_height "
+                f"({self.scan_path.hover_height} m) at controller.approach_speed "
+                f"({self.controller.approach_speed} m/s)"
+            )
         if self.scan_path.speed > self.controller.max_reference_speed:
             raise ValueError(
                 f"scan_path.speed ({self.scan_path.speed} m/s) exceeds "

@@ -472,6 +472,54 @@ def test_an_approach_that_backs_away_fails_safe():
     assert int(x[L.events]) & SafetyEvent.APPROACH_FAILED
 
 
+def test_an_approach_that_stalls_fails_safe_at_its_time_limit():
+    """A probe that hovers between the overshoot and retreat bounds (it stalled:
+    too weak a push against a gravity-model error) used to approach until the run
+    ended.  At the skin point, touching nothing: APPROACH for limit / dt - 1
+    periods, then APPROACH_FAILED and HOLD where the probe is."""
+    from dataclasses import replace
+
+    base = HybridForcePositionConfig()
+    limit = 0.02  # 10 periods of 2 ms
+    config = replace(base, safety=replace(base.safety, approach_time_limit=limit))
+    s = Setup(config)
+    periods = round(limit / config.control_period)
+    x = s.x
+    for _ in range(periods - 1):
+        x = s.step(x=x)
+        assert Mode(int(x[L.mode])) == Mode.APPROACH
+    assert not int(x[L.events]) & SafetyEvent.APPROACH_FAILED
+    x = s.step(x=x)
+    assert Mode(int(x[L.mode])) == Mode.HOLD
+    assert int(x[L.events]) & SafetyEvent.APPROACH_FAILED
+    np.testing.assert_allclose(x[L.anchor], s.p)
+
+
+def test_a_re_approach_after_contact_loss_has_its_own_time():
+    from dataclasses import replace
+
+    base = HybridForcePositionConfig()
+    safety = replace(base.safety, approach_time_limit=0.02)
+    s = Setup(replace(base, safety=safety))
+    x = s.x
+    for _ in range(9):  # 18 ms of the 20 ms approaching
+        x = s.step(x=x)
+    x = s.step(x=x, f_meas=6.0)  # contact
+    assert Mode(int(x[L.mode])) == Mode.CONTACT
+    # Contact lost: the 0.05 s of low force in CONTACT, then a fresh approach.
+    for _ in range(round(safety.contact_loss_time / base.control_period)):
+        x = s.step(x=x)
+    assert Mode(int(x[L.mode])) == Mode.APPROACH
+    assert int(x[L.events]) & SafetyEvent.CONTACT_LOST
+    for _ in range(9):  # another 18 ms: within its own 20 ms
+        x = s.step(x=x)
+    assert Mode(int(x[L.mode])) == Mode.APPROACH
+    assert not int(x[L.events]) & SafetyEvent.APPROACH_FAILED
+    x = s.step(x=x)
+    assert Mode(int(x[L.mode])) == Mode.HOLD
+    assert int(x[L.events]) & SafetyEvent.APPROACH_FAILED
+
+
 def test_uninitialized_state_starts_from_the_measured_pose():
     s = Setup()
     x = s.step(x=np.zeros(L.size))

@@ -193,6 +193,13 @@ def test_start_posture_fields_are_read_and_checked(tmp_path):
         ("{scan_path: {speed: 0.08}}", "exceeds controller.max_reference_speed"),
         ("{robot: {payload_mass_error: 0.2}}", "approach would stall"),
         (
+            # 5 cm at 0.03 m/s takes 1.67 s.
+            "{scan_path: {hover_height: 0.05}, "
+            "controller: {safety: {approach_time_limit: 1.5}}}",
+            r"approach_time_limit \(1.5 s\) must exceed the 1.67 s",
+        ),
+        ("{controller: {safety: {approach_time_limit: 0}}}", "must be > 0"),
+        (
             "{controller: {safety: {contact_loss_force: 3.0}, force_target: 2.0}}",
             "contact_loss_force < contact_force_threshold <= force_target",
         ),
