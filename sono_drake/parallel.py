@@ -12,7 +12,20 @@ Failures are per task, never a traceback of the pool:
   pool for every task in flight.  The tasks that had not finished are then rerun one
   at a time, each in a fresh one-worker pool, so the task that kills its worker is
   identified: it becomes a ``TaskFailure`` ("worker process died") and the others
-  complete.  Each task is attempted at most twice, so the loop is bounded.
+  complete.  Each task is attempted at most twice, so the loop is bounded (a
+  task in flight beside one stopped at its time limit, below, runs once more
+  per such stop: at most once per task stopped).
+- ``time_limit`` (seconds per task, or one per task) bounds every wait: a task
+  still running at its limit is stopped and becomes a ``TaskFailure`` ("stopped
+  at its time limit"), never retried; the other tasks go on.  In a pool the
+  driver kills that task's worker process (SIGKILL: even a worker stuck in
+  native code stops) and the tasks that were in flight beside it run again in a
+  fresh pool.  A task run in this process (one worker) is stopped by SIGALRM,
+  raised in its Python code at the limit (the main thread on POSIX only; a
+  native call that never returns to Python is not interrupted there).  On Ray
+  the limit counts from a task's submission, and no more tasks than CPUs are in
+  flight, so a task starts when it is submitted unless the cluster is busy
+  with other work; a task at its limit is cancelled (its worker killed).
 - workers start from a fork server (``WORKER_START``), not as forks of this
   process: a fork of a process whose torch has already run a multithreaded
   operation inherits an OpenMP thread pool without its threads, and its first
@@ -45,9 +58,13 @@ the local pool: tasks are pure functions of their inputs and seeds.  On Ray:
 from __future__ import annotations
 
 import multiprocessing
+import numbers
 import os
 import shutil
+import signal
 import tempfile
+import threading
+import time
 from collections import deque
 from collections.abc import Callable, Sequence
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
@@ -63,6 +80,11 @@ WORKER_START = "forkserver"
 # Retries of a failed task on Ray: RAY_RETRIES + 1 attempts in all.
 RAY_RETRIES = 2
 RAY_INSTALL_HINT = 'pip install -e ".[ray]"'
+# How often (s) a driver with a time limit looks at its running tasks.
+TIME_LIMIT_POLL_S = 0.5
+# After a task in this process passed its limit, SIGALRM again every so many
+# seconds until it has stopped (code that catches everything gets another).
+ALARM_REPEAT_S = 5.0
 
 
 class BackendError(SonoDrakeError):
@@ -99,7 +121,8 @@ class RemoteRun:
 
 @dataclass(frozen=True)
 class TaskFailure:
-    """A task that raised or whose worker died: what the caller reports per item."""
+    """A task that raised, whose worker died or that was stopped at its time
+    limit: what the caller reports per item."""
 
     index: int
     reason: str
@@ -124,19 +147,24 @@ def map_with_progress(
     backend: str = "local",
     ray_address: str | None = None,
     remote: RemoteRun | None = None,
+    time_limit: float | Sequence[float | None] | None = None,
 ) -> list:
     """[function(task) for task in tasks] over up to ``workers`` processes.
 
     With ``collect_failures`` a failed task's slot holds a ``TaskFailure`` (module
     docstring); without it the first exception propagates (a dead worker then
-    raises ``WorkerDied``, a one-line user error naming the task: ``names[i]`` when
-    given, else its position).  ``backend`` is "local" (a process pool here) or
-    "ray" (module docstring; ``workers`` then caps the CPUs used, default all of
-    the cluster's); ``remote`` matters on Ray only.
+    raises ``WorkerDied``, a task stopped at its limit ``TaskTimedOut``: one-line
+    user errors naming the task, ``names[i]`` when given, else its position).
+    ``backend`` is "local" (a process pool here) or "ray" (module docstring;
+    ``workers`` then caps the CPUs used, default all of the cluster's); ``remote``
+    matters on Ray only.  ``time_limit``: seconds each task may run, one number
+    for all or one per task (None or 0: no limit).
 
     Raises:
         BackendError: an unknown backend, Ray not installed or not reachable, or
             ``ray_address`` without the ray backend.
+        ValueError: a negative or non-finite time limit, or one per task whose
+            count is not the tasks'.
     """
     from tqdm import tqdm
 
@@ -144,6 +172,7 @@ def map_with_progress(
         raise BackendError(
             f"unknown backend {backend!r} (one of {', '.join(BACKENDS)})"
         )
+    limits = _time_limits(time_limit, len(tasks))
     if backend == "ray":
         remote = remote or RemoteRun()
         results = [None] * len(tasks)
@@ -175,6 +204,7 @@ def map_with_progress(
                         collect_failures,
                         names,
                         remote,
+                        limits,
                     )
                 finally:
                     if started_here:
@@ -197,28 +227,130 @@ def map_with_progress(
             raise error
         record(i, TaskFailure(i, _one_line(error)))
 
+    def name(i: int) -> str:
+        return names[i] if names is not None else f"task {i}"
+
+    def timed_out(i: int) -> None:
+        fail(
+            i, TaskTimedOut(f"{name(i)}: stopped at its time limit of {limits[i]:g} s")
+        )
+
     with tqdm(total=len(tasks), desc=desc, unit=unit, disable=not progress) as bar:
         if workers == 1:
             for i, task in enumerate(tasks):
+                alarm = _alarm(limits[i])
                 try:
-                    value = function(task)
+                    with alarm:
+                        value = function(task)
                 except KeyboardInterrupt:
                     raise
-                except (Exception, SystemExit) as error:  # reported per task
+                except (Exception, SystemExit, _Alarm) as error:  # reported per task
                     # SystemExit too: a native library's failed check may raise it.
-                    fail(i, error)
+                    # Past the limit, whatever the alarm turned into on its way
+                    # out (a library may wrap it) is the limit.
+                    timed_out(i) if alarm.expired else fail(i, error)
                 else:
                     record(i, value)
             return results
-        broken = _run_pool(function, tasks, range(len(tasks)), workers, record, fail)
-        for i in broken:  # isolate: one fresh single-worker pool per task
-            if done[i]:
+        remaining = list(range(len(tasks)))
+        while remaining:  # each round stops at least one task, or isolates
+            broken, stopped = _run_pool(
+                function, tasks, remaining, workers, record, fail, limits
+            )
+            for i in stopped:
+                if not done[i]:
+                    timed_out(i)
+            remaining = [i for i in broken if not done[i]]
+            if stopped:  # the pool broke because a task was stopped: go on
                 continue
-            again = _run_pool(function, tasks, [i], 1, record, fail)
-            if again:
-                name = names[i] if names is not None else f"task {i}"
-                fail(i, WorkerDied(f"{name}: worker process died (killed for memory?)"))
+            for i in remaining:  # isolate: one fresh single-worker pool per task
+                again, killed = _run_pool(function, tasks, [i], 1, record, fail, limits)
+                if killed and not done[i]:
+                    timed_out(i)
+                elif again and not done[i]:
+                    fail(
+                        i,
+                        WorkerDied(
+                            f"{name(i)}: worker process died (killed for memory?)"
+                        ),
+                    )
+            break
     return results
+
+
+def _time_limits(time_limit, count: int) -> list[float | None]:
+    """One limit (seconds, None for none) per task, checked."""
+    import math
+
+    if time_limit is None or isinstance(time_limit, numbers.Real):
+        limits = [time_limit] * count
+    else:
+        limits = list(time_limit)
+        if len(limits) != count:
+            raise ValueError(f"time_limit: {len(limits)} limits for {count} tasks")
+    for limit in limits:
+        if limit is not None and not (math.isfinite(limit) and limit >= 0):
+            raise ValueError(f"a time limit must be >= 0 s and finite, got {limit}")
+    return [limit or None for limit in limits]
+
+
+class _Alarm(BaseException):
+    """Raised by SIGALRM in a task run in this process at its time limit.  Not an
+    Exception, so a task's own ``except Exception`` does not swallow it."""
+
+
+class _alarm:
+    """Context: SIGALRM raises ``_Alarm`` after ``seconds``, and again every
+    ``ALARM_REPEAT_S`` until the context ends (code that catches everything gets
+    another).  No limit for None, off the main thread, without setitimer, or while
+    another timer of this process is running (it is not ours to take).
+    ``expired`` says whether it fired."""
+
+    def __init__(self, seconds: float | None):
+        self.seconds = seconds
+        self.expired = False
+        self.armed = False
+        self.previous = None
+
+    def __enter__(self) -> _alarm:
+        usable = (
+            self.seconds is not None
+            and hasattr(signal, "setitimer")
+            and threading.current_thread() is threading.main_thread()
+            and signal.getitimer(signal.ITIMER_REAL) == (0.0, 0.0)
+        )
+        if usable:
+
+            def ring(signum, frame):
+                self.expired = True
+                raise _Alarm()
+
+            # Blocked while arming, so that a tiny limit cannot ring before the
+            # context is entered (it rings once unblocked, inside it).
+            blocked = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGALRM})
+            try:
+                self.previous = signal.signal(signal.SIGALRM, ring)
+                signal.setitimer(signal.ITIMER_REAL, self.seconds, ALARM_REPEAT_S)
+                self.armed = True
+            finally:
+                signal.pthread_sigmask(signal.SIG_SETMASK, blocked)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if not self.armed:
+            return
+        # Blocked while disarming: a ring now would skip the restoring below.
+        blocked = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGALRM})
+        try:
+            signal.setitimer(signal.ITIMER_REAL, 0)
+            # A handler set outside Python reads as None: the default then.
+            signal.signal(signal.SIGALRM, self.previous or signal.SIG_DFL)
+            self.armed = False
+            # A ring already pending is dropped with the handler it was for.
+            if signal.SIGALRM in signal.sigpending():
+                signal.sigwait({signal.SIGALRM})
+        finally:
+            signal.pthread_sigmask(signal.SIG_SETMASK, blocked)
 
 
 def available_cpus() -> int:
@@ -241,49 +373,129 @@ class WorkerDied(SonoDrakeError):
     """A worker process exited while running a task (e.g. killed for memory)."""
 
 
-def _run_pool(function, tasks, indices, workers, record, fail) -> list[int]:
-    """Run ``indices`` in one pool; returns the indices left unfinished if it broke."""
+class TaskTimedOut(SonoDrakeError):
+    """A task still running at its time limit, stopped."""
+
+
+# In a local pool's worker: the queue it reports each task's start on.
+_STARTS = None
+
+
+def _report_starts_on(queue) -> None:
+    global _STARTS
+    _STARTS = queue
+
+
+def _started(function, index: int, task):
+    """Runs in a worker: tell the driver which process started task ``index``
+    when, then run it."""
+    _STARTS.put((index, os.getpid(), time.monotonic()))
+    return function(task)
+
+
+def _run_pool(function, tasks, indices, workers, record, fail, limits):
+    """Run ``indices`` in one pool: (the indices left unfinished if it broke, the
+    indices whose worker was killed at their time limit)."""
     indices = list(indices)
     pending: dict = {}
     broken: list[int] = []
     context = multiprocessing.get_context(WORKER_START)
-    with ProcessPoolExecutor(max_workers=workers, mp_context=context) as pool:
-        queue = iter(indices)
-        # Keep at most 2 x workers tasks submitted so memory stays bounded.
-        for i in queue:
-            pending[pool.submit(function, tasks[i])] = i
-            if len(pending) >= 2 * workers:
-                break
-        finished: dict[int, object] = {}
-        next_to_report = 0
-        while pending:
-            complete, _ = wait(pending, return_when=FIRST_COMPLETED)
-            for future in complete:
-                i = pending.pop(future)
-                try:
-                    finished[i] = ("ok", future.result())
-                except BrokenProcessPool:
-                    broken.append(i)
-                except (Exception, SystemExit) as error:
-                    finished[i] = ("error", error)
-            if broken:
-                broken += list(pending.values()) + list(queue)
-                for future in pending:
-                    future.cancel()
-                pending.clear()
-                break
+    limited = any(limits[i] is not None for i in indices)
+    starts = context.SimpleQueue() if limited else None
+    running: dict[int, tuple[int, float]] = {}  # index -> (worker pid, start)
+    stopped: list[int] = []
+    with ProcessPoolExecutor(
+        max_workers=workers,
+        mp_context=context,
+        initializer=_report_starts_on if limited else None,
+        initargs=(starts,) if limited else (),
+    ) as pool:
+
+        def submit(i: int):
+            if limited:
+                return pool.submit(_started, function, i, tasks[i])
+            return pool.submit(function, tasks[i])
+
+        try:
+            queue = iter(indices)
+            # Keep at most 2 x workers tasks submitted so memory stays bounded.
             for i in queue:
-                pending[pool.submit(function, tasks[i])] = i
+                pending[submit(i)] = i
                 if len(pending) >= 2 * workers:
                     break
-            # Report in task order (results are placed by index anyway).
-            while next_to_report < len(indices) and indices[next_to_report] in finished:
-                i = indices[next_to_report]
-                _deliver(i, finished.pop(i), record, fail)
-                next_to_report += 1
-        for i, outcome in sorted(finished.items()):
-            _deliver(i, outcome, record, fail)
-    return sorted(set(broken))
+            finished: dict[int, object] = {}
+            next_to_report = 0
+            while pending:
+                complete, _ = wait(
+                    pending,
+                    timeout=TIME_LIMIT_POLL_S if limited else None,
+                    return_when=FIRST_COMPLETED,
+                )
+                for future in complete:
+                    i = pending.pop(future)
+                    try:
+                        finished[i] = ("ok", future.result())
+                    except BrokenProcessPool:
+                        broken.append(i)
+                    except (Exception, SystemExit) as error:
+                        # At once, not in task order: without collect_failures
+                        # this raises, and an earlier task may never end.
+                        _deliver(i, ("error", error), record, fail)
+                        finished[i] = None  # delivered
+                if limited and not broken:
+                    stopped += _stop_overdue(starts, running, pending, limits, stopped)
+                if broken:
+                    broken += list(pending.values()) + list(queue)
+                    for future in pending:
+                        future.cancel()
+                    pending.clear()
+                    break
+                for i in queue:
+                    pending[submit(i)] = i
+                    if len(pending) >= 2 * workers:
+                        break
+                # Report in task order (results are placed by index anyway).
+                while (
+                    next_to_report < len(indices)
+                    and indices[next_to_report] in finished
+                ):
+                    i = indices[next_to_report]
+                    outcome = finished.pop(i)
+                    if outcome is not None:
+                        _deliver(i, outcome, record, fail)
+                    next_to_report += 1
+            for i, outcome in sorted(finished.items()):
+                if outcome is not None:
+                    _deliver(i, outcome, record, fail)
+        except BaseException:
+            # A failure raised out of the pool (without collect_failures) or an
+            # interrupt: stop the tasks still running instead of waiting for them
+            # on the way out (one may never end).
+            for process in list((getattr(pool, "_processes", None) or {}).values()):
+                process.kill()
+            raise
+    return sorted(set(broken)), stopped
+
+
+def _stop_overdue(starts, running, pending, limits, stopped) -> list[int]:
+    """Kill the worker of every pending task past its limit; the indices killed."""
+    while not starts.empty():
+        i, pid, start = starts.get()
+        running[i] = (pid, start)
+    now = time.monotonic()
+    overdue = []
+    for future, i in pending.items():
+        if future.done():  # finished after all: collected at the next wait
+            continue
+        if i in running and i not in stopped and limits[i] is not None:
+            pid, start = running[i]
+            if now - start > limits[i]:
+                overdue.append(i)
+                try:
+                    os.kill(pid, signal.SIGKILL)
+                except ProcessLookupError:  # it ended on its own meanwhile
+                    pass
+    return overdue
 
 
 def _deliver(i: int, outcome: tuple, record, fail) -> None:
@@ -353,17 +565,32 @@ def _check_reachable(address: str) -> None:
 
 
 def _map_on_ray(
-    ray, function, tasks, todo, results, workers, bar, collect_failures, names, remote
+    ray,
+    function,
+    tasks,
+    todo,
+    results,
+    workers,
+    bar,
+    collect_failures,
+    names,
+    remote,
+    limits,
 ) -> None:
     """Run ``tasks[i]`` for i in ``todo`` on Ray, filling ``results[i]``."""
     pending: dict = {}  # ObjectRef -> task index
+    submitted: dict = {}  # ObjectRef -> when it was submitted (monotonic s)
+    limited = any(limits[i] is not None for i in todo)
     try:
         cpus = max(1, int(ray.cluster_resources().get("CPU", 1)))
         # 2 x CPUs keeps every CPU busy while results are collected; fewer
         # ``workers`` than the cluster's CPUs cap the tasks running at once.
         # ``workers`` below 1 (the API's; the commands refuse it) counts as 1, as
-        # on the local pool, instead of never submitting anything.
+        # on the local pool, instead of never submitting anything.  With a time
+        # limit, which counts from submission, no task waits for a CPU.
         in_flight = max(1, workers) if workers and workers < cpus else 2 * cpus
+        if limited:
+            in_flight = min(in_flight, cpus)
         call = ray.remote(num_cpus=1, max_retries=0, retry_exceptions=False)(
             _run_on_worker
         )
@@ -389,14 +616,41 @@ def _map_on_ray(
                 results[i] = TaskFailure(i, _one_line(cause))
                 bar.update()
                 return
-            pending[call.remote(setup, packed, shared)] = i
+            ref = call.remote(setup, packed, shared)
+            pending[ref] = i
+            submitted[ref] = time.monotonic()
+
+        def stop_overdue() -> None:
+            now = time.monotonic()
+            for ref, i in list(pending.items()):
+                if limits[i] is not None and now - submitted[ref] > limits[i]:
+                    if ray.wait([ref], timeout=0)[0]:  # finished: collect it
+                        continue
+                    ray.cancel(ref, force=True)
+                    del pending[ref]
+                    del submitted[ref]
+                    cause = TaskTimedOut(
+                        f"{names[i] if names else f'task {i}'}: stopped at its "
+                        f"time limit of {limits[i]:g} s"
+                    )
+                    if not collect_failures:
+                        raise cause
+                    results[i] = TaskFailure(i, _one_line(cause))
+                    bar.update()
 
         while queue or pending:
             while queue and len(pending) < in_flight:
                 submit(queue.popleft())
-            ready, _ = ray.wait(list(pending), num_returns=1)
+            if not pending:
+                continue
+            ready, _ = ray.wait(
+                list(pending),
+                num_returns=1,
+                timeout=TIME_LIMIT_POLL_S if limited else None,
+            )
             for ref in ready:
                 i = pending.pop(ref)
+                del submitted[ref]
                 try:
                     value, files = ray.get(ref)
                 except Exception as error:  # the task's, or its worker died
@@ -412,6 +666,8 @@ def _map_on_ray(
                         _write_outputs(Path(getattr(tasks[i], remote.output)), files)
                     results[i] = value
                 bar.update()
+            if limited:
+                stop_overdue()
     finally:
         for ref in pending:
             ray.cancel(ref, force=True)

@@ -156,3 +156,42 @@ def test_test_patient_ids_override_a_zero_test_patients(tmp_path, capsys):
     assert main(argv + ["--cache-dir", str(tmp_path / "cache")]) == 2
     (line,) = capsys.readouterr().err.strip().splitlines()
     assert "cohort directory not found" in line
+
+
+@pytest.mark.parametrize(
+    "arguments",
+    [
+        ["cohort", "--out", "{tmp}/out"],
+        ["dataset", "--cohort", "{tmp}/no_cohort", "--out", "{tmp}/out"],
+        ["eval-navigation", "--dataset", "{tmp}/no_dataset", "--out", "{tmp}/out"],
+        ["trials", "--out", "{tmp}/out"],
+    ],
+)
+@pytest.mark.parametrize("value", ["-1", "inf", "nan"])
+def test_a_time_limit_that_is_no_duration_is_refused_first(
+    arguments, value, tmp_path, capsys
+):
+    from sono_drake.cli import main
+
+    argv = [a.replace("{tmp}", str(tmp_path)) for a in arguments]
+    assert main([*argv, "--time-limit", value]) == 2
+    err = capsys.readouterr().err
+    assert f"--time-limit must be >= 0 seconds, got {float(value):g}" in err
+    assert not (tmp_path / "out").exists()
+
+
+def test_the_default_trial_time_limit_grows_with_the_simulated_duration():
+    from sono_drake.sim.scenario import DIAGRAMS_DIR, load_scenario
+    from sono_drake.sim.trials import trial_time_limit
+
+    def limit(text: str) -> float:
+        return trial_time_limit(
+            load_scenario(DIAGRAMS_DIR / "navigation.yaml", "default", text)
+        )
+
+    # A set duration: half an hour plus 20 s per simulated second.
+    assert limit("{simulation_duration: 100.0}") == 1800.0 + 20 * 100.0
+    assert limit("{simulation_duration: 3600.0}") == 1800.0 + 20 * 3600.0
+    # Unset: the budget's duration, which grows by 2 ticks of 0.5 s per action.
+    more = limit("{navigation: {budget: 160}}") - limit("{navigation: {budget: 150}}")
+    assert more == pytest.approx(20 * 10 * 2 * 0.5)

@@ -5,12 +5,15 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
+import time
+from pathlib import Path
 
 import pytest
 
 from sono_drake.parallel import (
     BackendError,
     TaskFailure,
+    TaskTimedOut,
     WorkerDied,
     map_with_progress,
     threads_per_worker,
@@ -172,3 +175,183 @@ def test_the_default_pool_is_sized_by_the_cpus_this_process_may_use(monkeypatch)
     pids = map_with_progress(_worker_pid, [0, 1, 2, 3], progress=False)
     assert os.getpid() not in pids
     assert threads_per_worker(1) == 2
+
+
+def _stuck_on_two(task: int) -> int:
+    """Task 2 never ends: in native code that holds the GIL (so neither a signal
+    nor a thread of its own process gets a word in); the others end at once."""
+    if task == 2:
+        import ctypes
+
+        ctypes.PyDLL(None).sleep(3600)  # libc sleep(3), the GIL held
+    return task * 10
+
+
+def test_a_pooled_task_past_its_limit_is_stopped_and_the_others_complete():
+    tasks = [0, 1, 2, 3, 4, 5]
+    results = map_with_progress(
+        _stuck_on_two, tasks, 2, progress=False, collect_failures=True, time_limit=3
+    )
+    assert results[:2] + results[3:] == [0, 10, 30, 40, 50]
+    assert results[2] == TaskFailure(2, "task 2: stopped at its time limit of 3 s")
+
+
+def _spin_and_swallow(task: int) -> int:
+    """Task 1 loops in Python and catches every Exception it meets."""
+    if task == 1:
+        while True:
+            try:
+                sum(range(1000))
+            except Exception:
+                pass
+    return task + 100
+
+
+def test_a_task_in_this_process_past_its_limit_is_stopped_even_if_it_catches():
+    import signal
+
+    handler = signal.getsignal(signal.SIGALRM)
+    results = map_with_progress(
+        _spin_and_swallow,
+        [0, 1, 2],
+        1,
+        progress=False,
+        collect_failures=True,
+        names=["a", "b", "c"],
+        time_limit=1.5,
+    )
+    assert results[0] == 100 and results[2] == 102
+    assert results[1] == TaskFailure(1, "b: stopped at its time limit of 1.5 s")
+    # The alarm is gone afterwards: its timer off, the handler the one before.
+    assert signal.getitimer(signal.ITIMER_REAL) == (0.0, 0.0)
+    assert signal.getsignal(signal.SIGALRM) is handler
+
+
+def _swallow_even_the_first_alarm(task: int) -> int:
+    """Catches everything once (a bare except in a library), then spins on."""
+    try:
+        while True:
+            pass
+    except BaseException:
+        pass
+    while True:
+        sum(range(1000))
+
+
+def test_a_task_that_swallows_the_first_alarm_is_stopped_by_the_next():
+    results = map_with_progress(
+        _swallow_even_the_first_alarm,
+        [0],
+        1,
+        progress=False,
+        collect_failures=True,
+        time_limit=0.5,
+    )
+    assert results == [TaskFailure(0, "task 0: stopped at its time limit of 0.5 s")]
+
+
+def _stuck_or_count(task: tuple[str, int]) -> int:
+    """Value 2 never ends; the others leave one file per attempt, then nap 4 s."""
+    folder, value = task
+    if value == 2:
+        _stuck_on_two(2)
+    attempt = len(list(Path(folder).glob(f"{value}_*")))
+    (Path(folder) / f"{value}_{attempt}").touch()
+    time.sleep(4.0)
+    return value
+
+
+def test_a_task_in_flight_beside_a_stopped_one_runs_again_and_completes(tmp_path):
+    # Task 2 is stopped at 1 s while task 3 naps beside it in the same pool: the
+    # pool breaks, and task 3 runs again, whole, in a fresh one.
+    results = map_with_progress(
+        _stuck_or_count,
+        [(str(tmp_path), 2), (str(tmp_path), 3)],
+        2,
+        progress=False,
+        collect_failures=True,
+        time_limit=[1, 60],
+    )
+    assert results == [TaskFailure(0, "task 0: stopped at its time limit of 1 s"), 3]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["3_0", "3_1"]
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_without_collecting_a_task_past_its_limit_raises_a_named_error(workers):
+    task = _stuck_on_two if workers == 2 else _spin_and_swallow
+    with pytest.raises(TaskTimedOut, match="patient_b: stopped at its time limit"):
+        map_with_progress(
+            task,
+            [0, 1 if workers == 1 else 2],
+            workers,
+            progress=False,
+            names=["patient_a", "patient_b"],
+            time_limit=1,
+        )
+
+
+def test_limits_per_task_stop_only_the_task_past_its_own():
+    # Task 2 may run 3 s; task 3 sleeps 1 s under a 30 s limit and completes.
+    results = map_with_progress(
+        _nap_or_stick,
+        [1, 2, 3],
+        2,
+        progress=False,
+        collect_failures=True,
+        time_limit=[None, 3, 30],
+    )
+    assert results[0] == 1 and results[2] == 3
+    assert isinstance(results[1], TaskFailure)
+    assert "time limit of 3 s" in results[1].reason
+
+
+def _nap_or_stick(task: int) -> int:
+    if task == 2:
+        _stuck_on_two(2)
+    time.sleep(1.0 if task == 3 else 0.0)
+    return task
+
+
+def test_time_limits_are_checked():
+    with pytest.raises(ValueError, match="2 limits for 3 tasks"):
+        map_with_progress(abs, [1, 2, 3], 1, progress=False, time_limit=[1, 2])
+    with pytest.raises(ValueError, match="must be >= 0 s and finite, got -1"):
+        map_with_progress(abs, [1], 1, progress=False, time_limit=-1)
+    with pytest.raises(ValueError, match="got nan"):
+        map_with_progress(abs, [1], 1, progress=False, time_limit=float("nan"))
+    # 0 and None are no limit at all; a numpy number is a number.
+    assert map_with_progress(abs, [-1, -2], 2, progress=False, time_limit=0) == [1, 2]
+    import numpy as np
+
+    assert map_with_progress(abs, [-3], 1, progress=False, time_limit=np.int64(5)) == [
+        3
+    ]
+
+
+def test_a_failure_raised_out_of_the_pool_does_not_wait_for_a_stuck_task(tmp_path):
+    # Without collecting, task 3's error ends the run: the pool used to wait on
+    # its way out for task 2, which never ends (no time limit here).
+    script = tmp_path / "raise_beside_stuck.py"
+    script.write_text(
+        "import sys\n"
+        f"sys.path.insert(0, {str(Path(__file__).parent)!r})\n"
+        "from test_parallel import _stuck_or_bad\n"
+        "from sono_drake.parallel import map_with_progress\n"
+        "if __name__ == '__main__':\n"
+        "    try:\n"
+        "        map_with_progress(_stuck_or_bad, [2, 3], 2, progress=False)\n"
+        "    except ValueError as error:\n"
+        "        print('raised:', error)\n"
+    )
+    result = subprocess.run(
+        [sys.executable, str(script)], capture_output=True, text=True, timeout=120
+    )
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.strip() == "raised: three is bad"
+
+
+def _stuck_or_bad(task: int) -> int:
+    if task == 3:
+        time.sleep(1.0)  # task 2 is running by then
+        raise ValueError("three is bad")
+    return _stuck_on_two(task)

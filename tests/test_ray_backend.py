@@ -386,3 +386,37 @@ def test_phantom_trials_on_ray_read_no_checkpoint_from_the_workers_disk(tmp_path
     )
     assert summary["checkpoint"]["path"] == str(copy)
     assert (out / specs[0].folder / "summary.json").exists()
+
+
+def _sleep_long_on_five(task: int) -> int:
+    if task == 5:
+        time.sleep(3600)
+    return task
+
+
+def test_a_task_past_its_limit_is_cancelled_and_the_others_complete():
+    # Limits count from submission on Ray: the others' are roomy (a worker's
+    # start-up counts too), the stuck task's short.
+    results = map_with_progress(
+        _sleep_long_on_five,
+        [4, 5, 6, 7],
+        backend="ray",
+        progress=False,
+        collect_failures=True,
+        names=["a", "b", "c", "d"],
+        time_limit=[120, 4, 120, 120],
+    )
+    assert results[0] == 4 and results[2:] == [6, 7]
+    assert results[1] == TaskFailure(1, "b: stopped at its time limit of 4 s")
+    # Without collecting, the same stop is a named error.
+    from sono_drake.parallel import TaskTimedOut
+
+    with pytest.raises(TaskTimedOut, match="b: stopped at its time limit of 4 s"):
+        map_with_progress(
+            _sleep_long_on_five,
+            [4, 5],
+            backend="ray",
+            progress=False,
+            names=["a", "b"],
+            time_limit=[120, 4],
+        )

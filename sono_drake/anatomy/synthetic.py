@@ -655,11 +655,14 @@ def write_cohort(
     spacing_mm: float = 1.5,
     workers: int | None = None,
     progress: bool = True,
+    time_limit: float | None = None,
 ) -> dict:
     """Write ``patients`` synthetic label maps and DIR/cohort.json (written last).
 
     cohort.json is the completion marker: it is written atomically after every
     patient file exists, so a directory without it is an unfinished cohort.
+    ``time_limit``: seconds one patient may take (None: no limit); a patient
+    past it stops the cohort with ``TaskTimedOut`` naming it.
     """
     if patients < 1:
         raise ValueError(f"patients must be >= 1, got {patients}")
@@ -680,6 +683,7 @@ def write_cohort(
         unit="patient",
         progress=progress,
         names=[f"patient_{i:03d}" for i in range(patients)],
+        time_limit=time_limit,
     )
     cohort = {
         "format": "sono_drake.cohort/1",

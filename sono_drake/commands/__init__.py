@@ -67,6 +67,36 @@ def add_backend_arguments(parser: argparse.ArgumentParser) -> None:
     )
 
 
+def add_time_limit_argument(
+    parser: argparse.ArgumentParser,
+    item: str,
+    default_text: str,
+    then: str = "report it as failed and go on with the others",
+) -> None:
+    """--time-limit SECONDS: how long one ``item`` (a patient, a trial) may run,
+    and what ``then`` happens to one that runs longer."""
+    parser.add_argument(
+        "--time-limit",
+        type=float,
+        default=None,
+        metavar="SECONDS",
+        help=f"stop a {item} still running after SECONDS, {then} (0: no limit; "
+        f"default {default_text})",
+    )
+
+
+def time_limit(args: argparse.Namespace, default: float) -> float | None:
+    """--time-limit checked: ``default`` when unset, None for 0 (no limit)."""
+    import math
+
+    from sono_drake.errors import SonoDrakeError
+
+    value = default if args.time_limit is None else args.time_limit
+    if not (math.isfinite(value) and value >= 0):
+        raise SonoDrakeError(f"--time-limit must be >= 0 seconds, got {value:g}")
+    return value or None
+
+
 def backend_workers(args: argparse.Namespace) -> int | None:
     """--workers as given; unset, 1 on the local pool, None (all of the cluster's
     CPUs) on Ray."""

@@ -14,7 +14,13 @@ import argparse
 import time
 
 from sono_drake.atomic import prepare_output_dir
+from sono_drake.commands import add_time_limit_argument, time_limit
 from sono_drake.errors import SonoDrakeError as UserError
+from sono_drake.parallel import TaskTimedOut
+
+# Seconds one patient may take (--time-limit): a 0.75 mm patient takes about a
+# minute of one core.
+PATIENT_TIME_LIMIT_S = 1800.0
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -42,6 +48,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         action="store_true",
         help="also write DIR/<patient>/preview.png for each patient",
     )
+    add_time_limit_argument(
+        parser,
+        "patient",
+        f"{PATIENT_TIME_LIMIT_S:g}",
+        then="and the cohort with it, naming the patient",
+    )
 
 
 def main(args: argparse.Namespace) -> int:
@@ -64,11 +76,20 @@ def main(args: argparse.Namespace) -> int:
         raise UserError(f"--seed must be >= 0, got {args.seed}")
     if args.workers is not None and args.workers < 1:
         raise UserError(f"--workers must be >= 1, got {args.workers}")
+    limit = time_limit(args, PATIENT_TIME_LIMIT_S)
     prepare_output_dir(args.out, "--out folder")
     start = time.perf_counter()
-    cohort = write_cohort(
-        args.out, args.patients, args.seed, args.spacing_mm, args.workers
-    )
+    try:
+        cohort = write_cohort(
+            args.out,
+            args.patients,
+            args.seed,
+            args.spacing_mm,
+            args.workers,
+            time_limit=limit,
+        )
+    except TaskTimedOut as error:
+        raise UserError(f"{error} (--time-limit)") from None
     seconds = time.perf_counter() - start
     print(f"wrote {len(cohort['patients'])} patients to {args.out} in {seconds:.1f} s")
     if args.preview:

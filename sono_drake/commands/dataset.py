@@ -24,8 +24,17 @@ from __future__ import annotations
 
 import argparse
 
-from sono_drake.commands import add_backend_arguments, check_backend_arguments
+from sono_drake.commands import (
+    add_backend_arguments,
+    add_time_limit_argument,
+    check_backend_arguments,
+    time_limit,
+)
 from sono_drake.commands.outputs import check_cache_dir
+
+# Seconds one patient may take (--time-limit): a synthetic patient takes 5-10 s
+# of one core, a fine whole-body CT label map a few minutes.
+PATIENT_TIME_LIMIT_S = 3600.0
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -87,6 +96,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="cache for skin meshes (default: $SONO_DRAKE_CACHE, else "
         "~/.cache/sono_drake)",
     )
+    add_time_limit_argument(parser, "patient", f"{PATIENT_TIME_LIMIT_S:g}")
     add_backend_arguments(parser)
 
 
@@ -107,6 +117,7 @@ def main(args: argparse.Namespace) -> int:
             raise DatasetError(f"{flag} must be >= 1, got {value}")
     if args.seed < 0:
         raise DatasetError(f"--seed must be >= 0, got {args.seed}")
+    limit = time_limit(args, PATIENT_TIME_LIMIT_S)
     try:
         config = DatasetConfig(
             targets=tuple(args.targets),
@@ -129,6 +140,7 @@ def main(args: argparse.Namespace) -> int:
         ct_pattern=args.ct_pattern,
         backend=args.backend,
         ray_address=args.ray_address,
+        time_limit=limit,
     )
     samples = summary["samples"]
     print(

@@ -53,8 +53,13 @@ from sono_drake.commands import (
     check_backend_arguments,
     field_flags,
     flag_words,
+    time_limit,
 )
 from sono_drake.planning.prior_bank import PRIORS
+
+# Seconds one kinematic trial may take (--time-limit): a trial takes about a
+# second of one core, an oracle trial a few.
+TRIAL_TIME_LIMIT_S = 600.0
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -159,6 +164,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="skin-mesh cache (default: $SONO_DRAKE_CACHE, else ~/.cache/sono_drake)",
     )
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument(
+        "--time-limit",
+        type=float,
+        default=None,
+        metavar="SECONDS",
+        help="wall-clock seconds per trial: a group of N trials (one planner, "
+        "horizon and noise level, or a worker's share of one) still running after "
+        "600 + N x SECONDS is stopped, and the evaluation fails naming it once "
+        f"the other groups are done (0: no limit; default {TRIAL_TIME_LIMIT_S:g})",
+    )
     add_backend_arguments(parser)
     _add_planner_arguments(parser)
 
@@ -298,6 +313,7 @@ def main(args: argparse.Namespace) -> int:
             raise NavigationEvalError(f"--{name} must be >= 1")
     if min(args.execute) < 1:
         raise NavigationEvalError("--execute horizons must be >= 1")
+    limit = time_limit(args, TRIAL_TIME_LIMIT_S)
     if not all(0.0 <= p <= 1.0 for p in args.observation_noise):
         raise NavigationEvalError("--observation-noise levels must lie in [0, 1]")
     try:
@@ -336,6 +352,7 @@ def main(args: argparse.Namespace) -> int:
         progress=not args.no_progress,
         backend=args.backend,
         ray_address=args.ray_address,
+        time_limit=limit,
     )
     for planner, targets in result.items():
         for target, horizons in targets.items():

@@ -37,8 +37,10 @@ from pathlib import Path
 from sono_drake.cli import UserError
 from sono_drake.commands import (
     add_backend_arguments,
+    add_time_limit_argument,
     backend_workers,
     check_backend_arguments,
+    time_limit,
 )
 
 
@@ -84,6 +86,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--replay", action="store_true", help="also write replay.html per trial"
     )
+    add_time_limit_argument(
+        parser,
+        "trial",
+        "1800 + 20 x the trial's simulated duration: 5020 for the default "
+        "navigation scenario's 161 s",
+    )
     add_backend_arguments(parser)
 
 
@@ -99,7 +107,7 @@ def main(args: argparse.Namespace) -> int:
     from sono_drake.commands.outputs import check_cache_dir
     from sono_drake.commands.run import default_scenario_file
     from sono_drake.sim.scenario import load_scenario
-    from sono_drake.sim.trials import run_trials
+    from sono_drake.sim.trials import run_trials, trial_time_limit
 
     try:
         base = load_scenario(
@@ -109,6 +117,7 @@ def main(args: argparse.Namespace) -> int:
         )
     except (FileNotFoundError, ValueError) as error:
         raise UserError(str(error)) from None
+    limit = time_limit(args, trial_time_limit(base))
     check_cache_dir(args.cache_dir, backend=args.backend)
     # After the scenario: a typo in it leaves no empty folder, nor does a run
     # refused before its first trial (an unknown target, a checkpoint without
@@ -125,6 +134,7 @@ def main(args: argparse.Namespace) -> int:
             replay=args.replay,
             backend=args.backend,
             ray_address=args.ray_address,
+            time_limit=limit,
         )
     for name, s in result["summary"].items():
         rate = "n/a" if s["success_rate"] is None else f"{s['success_rate']:.1f} %"

@@ -788,11 +788,14 @@ def build_dataset(
     ct_pattern: str | None = None,
     backend: str = "local",
     ray_address: str | None = None,
+    time_limit: float | None = None,
 ) -> dict:
     """Build the whole dataset (module docstring); returns summary.json's content.
 
     ``backend`` / ``ray_address``: where the patients are built
     (``sono_drake.parallel``); the outputs are the same on every backend.
+    ``time_limit``: seconds one patient may take (None: no limit); a patient past
+    it is a failed patient ("stopped at its time limit") and the build goes on.
 
     Raises DatasetError (one line) for an unusable cohort or output folder, or when
     no patient yields data; per-patient failures are listed in summary.json
@@ -840,6 +843,7 @@ def build_dataset(
         backend=backend,
         ray_address=ray_address,
         remote=PATIENT_REMOTE_RUN,
+        time_limit=time_limit,
     )
     summaries, failed = [], []
     for task, result in zip(tasks, results, strict=True):
@@ -847,6 +851,8 @@ def build_dataset(
             reason = result.reason
             if "worker process died" in reason:
                 reason = "its worker process died (killed for memory?)"
+            elif "stopped at its time limit" in reason:
+                reason = f"stopped at its time limit of {time_limit:g} s (--time-limit)"
             failed.append({"patient": task.patient_id, "reason": reason})
         elif "failed" in result:
             failed.append({"patient": task.patient_id, "reason": result["failed"]})

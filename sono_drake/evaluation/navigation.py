@@ -1082,6 +1082,11 @@ class GroupTask:
     part: int = 0
 
 
+# Seconds a group of trials may take beyond its trials' time limits: a worker's
+# start, loading the model and the test scenes.
+GROUP_SET_UP_S = 600.0
+
+
 def split_groups(tasks: list[GroupTask], workers: int | None) -> list[GroupTask]:
     """With more workers than groups, each group's trials split into
     workers // groups interleaved shares (part k: trials k, k + n, ...), so a run
@@ -1362,8 +1367,13 @@ def evaluate_navigation(
     progress: bool = True,
     backend: str = "local",
     ray_address: str | None = None,
+    time_limit: float | None = None,
 ) -> dict:
     """Run the protocol (module docstring); writes the outputs, returns the JSON.
+
+    ``time_limit``: wall-clock seconds per trial (None: no limit); a group of
+    trials may take ``GROUP_SET_UP_S`` plus that many per trial, and one past it
+    ends the evaluation with NavigationEvalError (as any failed group does).
 
     ``workers`` > 1 runs the (planner, horizon, noise) groups in that many
     processes (each loads the scenes and the model once; with fewer groups than
@@ -1526,6 +1536,12 @@ def evaluate_navigation(
                 install=_install_context,
                 shared=(key, _shipped_context(context) if backend == "ray" else None),
             ),
+            time_limit=[
+                None
+                if time_limit is None
+                else GROUP_SET_UP_S + time_limit * len(t.specs)
+                for t in tasks
+            ],
         )
     failed = [
         (t, o)
@@ -1534,7 +1550,14 @@ def evaluate_navigation(
     ]
     if failed:
         task, failure = failed[0]
-        raise NavigationEvalError(f"{task.planner} h={task.horizon}: {failure.reason}")
+        reason = failure.reason
+        if "stopped at its time limit" in reason:
+            reason = (
+                f"{len(task.specs)} trials stopped at their time limit of "
+                f"{GROUP_SET_UP_S + time_limit * len(task.specs):g} s "
+                f"({GROUP_SET_UP_S:g} s + {time_limit:g} s per trial, --time-limit)"
+            )
+        raise NavigationEvalError(f"{task.planner} h={task.horizon}: {reason}")
     errored = [
         (t, r)
         for t, o in zip(tasks, outputs, strict=True)

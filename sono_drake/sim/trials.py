@@ -163,6 +163,11 @@ def checkpoint_identity(folder) -> str:
 # search's travel budget, the start IK's clipped seed, the approach's retreat
 # limit (the default trials came out the same) and saved NOT RUN reasons.
 TRIAL_RESULTS_VERSION = "2026-12-25b"
+# The default wall-clock limit of one trial (run_trials' time_limit="auto"):
+# TRIAL_TIME_LIMIT_BASE_S plus TRIAL_TIME_LIMIT_PER_SIM_S per simulated second.
+# A trial runs at about real time on one core, plus its set-up (seconds).
+TRIAL_TIME_LIMIT_BASE_S = 1800.0
+TRIAL_TIME_LIMIT_PER_SIM_S = 20.0
 
 
 def trial_key(task) -> str:
@@ -481,6 +486,18 @@ def trial_row(spec: TrialSpec, result) -> dict:
     return row
 
 
+def trial_time_limit(base) -> float:
+    """Seconds of wall clock one trial of ``base`` may take by default: generous
+    (20x its simulated duration, plus half an hour), only there so that a stuck
+    trial cannot hold the run forever (``sono_drake.parallel``: in a worker
+    process whatever it is stuck in; in this process, with one worker, Python
+    code)."""
+    from sono_drake.sim.navigation import default_duration
+
+    duration = base.simulation_duration or default_duration(base)
+    return TRIAL_TIME_LIMIT_BASE_S + TRIAL_TIME_LIMIT_PER_SIM_S * duration
+
+
 def run_trials(
     base,
     out_dir,
@@ -493,8 +510,13 @@ def run_trials(
     progress: bool = True,
     backend: str = "local",
     ray_address: str | None = None,
+    time_limit: float | str | None = "auto",
 ) -> dict:
     """Run and summarise the trials (module docstring); returns trials.json.
+
+    ``time_limit``: wall-clock seconds one trial may take ("auto":
+    ``trial_time_limit``; None: no limit); a trial past it is a failed trial
+    ("stopped at its time limit") and the others go on.
 
     ``backend="ray"`` runs the trials on a Ray cluster (``sono_drake.parallel``;
     ``workers`` None: all its CPUs): each trial folder is written on its worker
@@ -531,10 +553,13 @@ def run_trials(
         TrialTask(base_yaml, s, str(out_dir), cache_dir, replay, identity)
         for s in specs
     ]
+    if time_limit == "auto":
+        time_limit = trial_time_limit(base)
     results = map_with_progress(
         run_trial,
         tasks,
         workers=workers,
+        time_limit=time_limit,
         desc="phantom trials",
         unit="trial",
         progress=progress,

@@ -536,3 +536,42 @@ def test_a_patient_failing_every_terminal_check_fails_alone(
     assert again["patients_with_data"] == summary["patients_with_data"] - 1
     assert again["split"]["test"] == summary["split"]["test"]
     assert again["tau"] == summary["tau"]  # calibrated before the terminal check
+
+
+def test_a_patient_past_its_time_limit_fails_alone(
+    small_cohort, small_dataset, tmp_path, monkeypatch
+):
+    """A patient whose build never ends (stuck in a native call, a label map too
+    big for the machine) used to hold the whole build forever."""
+    import shutil
+    import time
+
+    from sono_drake.data import build
+    from tests.data.conftest import SMALL_CONFIG
+
+    out, summary, cache = small_dataset
+    shutil.copytree(out / "parts", tmp_path / "parts")  # the others are reused
+    victim = summary["split"]["train"][0]
+    original = build.build_patient
+
+    def stuck_on_victim(task):
+        if task.patient_id == victim:
+            time.sleep(3600)
+        return original(task)
+
+    monkeypatch.setattr(build, "build_patient", stuck_on_victim)
+    again = build.build_dataset(
+        small_cohort,
+        tmp_path,
+        SMALL_CONFIG,
+        workers=1,
+        cache_dir=str(cache),
+        progress=False,
+        time_limit=3,
+    )
+    assert again["failed_patients"] == [
+        {"patient": victim, "reason": "stopped at its time limit of 3 s (--time-limit)"}
+    ]
+    assert victim not in again["split"]["train"] + again["split"]["test"]
+    assert again["patients_with_data"] == summary["patients_with_data"] - 1
+    assert again["split"]["test"] == summary["split"]["test"]

@@ -383,7 +383,7 @@ def test_the_prior_bank_script_refuses_a_folder_without_a_checkpoint(tmp_path, c
 
 
 def test_a_patient_without_a_view_of_a_target_leaves_its_trials_to_the_others(
-    tmp_path, capsys
+    tmp_path, capsys, monkeypatch
 ):
     # A real label map may lack an organ: the dataset keeps the patient (with a
     # warning) and the evaluation must spread that target's trials over the test
@@ -431,6 +431,21 @@ def test_a_patient_without_a_view_of_a_target_leaves_its_trials_to_the_others(
     assert patients["pancreas"] == ["patient_001"] * 4
     assert sorted(patients["gallbladder"]) == ["patient_001"] * 2 + ["patient_002"] * 2
     assert settings["trials_per_target"] == {"gallbladder": 4, "pancreas": 4}
+
+    # A group that never ends is stopped at 0.5 s + 0.25 s for each of its 8
+    # trials, and the evaluation ends naming it (on the same dataset).
+    import time
+
+    from sono_drake.evaluation import navigation
+
+    monkeypatch.setattr(navigation, "GROUP_SET_UP_S", 0.5)
+    monkeypatch.setattr(navigation, "run_group", lambda task: time.sleep(3600))
+    args[args.index(str(out))] = str(tmp_path / "nav_stuck")
+    assert main([*args, "--time-limit", "0.25"]) == 2
+    assert (
+        "random h=1: 8 trials stopped at their time limit of 2.5 s (0.5 s + 0.25 s "
+        "per trial, --time-limit)" in capsys.readouterr().err
+    )
 
 
 def test_goals_others_takes_the_training_patients_in_turn(tmp_path, capsys):

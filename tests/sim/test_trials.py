@@ -497,3 +497,32 @@ def test_settings_that_fail_every_trial_stop_the_command_before_any_trial(
     )
     reused = run_trial(task)
     assert reused["not_run"] and reused["reason"] == "only 0 free starts"
+
+
+def test_a_trial_past_its_time_limit_fails_and_the_others_go_on(tmp_path, monkeypatch):
+    import time
+
+    from sono_drake.sim import navigation
+    from sono_drake.sim.navigation import NotPosedError
+    from sono_drake.sim.trials import run_trials
+
+    calls = []
+
+    def first_never_ends(scenario, *args, **kwargs):
+        calls.append(scenario.navigation.target)
+        if len(calls) == 1:
+            time.sleep(3600)  # stuck, as in a native call that never returns
+        raise NotPosedError("only 0 free starts")
+
+    monkeypatch.setattr(navigation, "run_navigation", first_never_ends)
+    result = run_trials(
+        base(), tmp_path, trials=2, seed=0, workers=1, progress=False, time_limit=2
+    )
+    first, second = result["trials"]
+    assert first["failed"] and not first["success"]
+    assert first["reason"] == f"{first['folder']}: stopped at its time limit of 2 s"
+    assert second["not_run"] and second["reason"] == "only 0 free starts"
+    assert len(calls) == 2
+    # A stopped trial left no summary: a rerun runs it again.
+    assert not (tmp_path / first["folder"] / "summary.json").exists()
+    assert json.loads((tmp_path / "trials.json").read_text())["trials"][0] == first
