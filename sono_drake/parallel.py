@@ -18,9 +18,10 @@ Failures are per task, never a traceback of the pool:
 - ``time_limit`` (seconds per task, or one per task) bounds every wait: a task
   still running at its limit is stopped and becomes a ``TaskFailure`` ("stopped
   at its time limit"), never retried; the other tasks go on.  In a pool the
-  driver kills that task's worker process (SIGKILL: even a worker stuck in
-  native code stops) and the tasks that were in flight beside it run again in a
-  fresh pool.  A task run in this process (one worker) is stopped by SIGALRM,
+  driver kills that pool's worker processes (SIGKILL: even a worker stuck in
+  native code stops; the executor itself may not notice a worker it started
+  late dying), and the tasks that were in flight beside it run again in a fresh
+  pool.  A task run in this process (one worker) is stopped by SIGALRM,
   raised in its Python code at the limit (the main thread on POSIX only; a
   native call that never returns to Python is not interrupted there).  On Ray
   the limit counts from a task's submission, and no more tasks than CPUs are in
@@ -443,7 +444,27 @@ def _run_pool(function, tasks, indices, workers, record, fail, limits):
                         _deliver(i, ("error", error), record, fail)
                         finished[i] = None  # delivered
                 if limited and not broken:
-                    stopped += _stop_overdue(starts, running, pending, limits, stopped)
+                    overdue = _stop_overdue(starts, running, pending, limits, stopped)
+                    if overdue:
+                        # The pool is lost with the killed worker: end it here,
+                        # whole, rather than wait for it to notice (it may not
+                        # watch a worker it started late), and run again what it
+                        # had not finished.
+                        stopped += overdue
+                        _kill_workers(pool)
+                        for future, i in list(pending.items()):
+                            if not future.done():
+                                continue
+                            error = future.exception()
+                            if isinstance(error, BrokenProcessPool):
+                                continue  # lost with the pool: run again
+                            if error is None:
+                                finished[i] = ("ok", future.result())
+                            else:
+                                _deliver(i, ("error", error), record, fail)
+                                finished[i] = None  # delivered
+                            del pending[future]
+                        broken += overdue
                 if broken:
                     broken += list(pending.values()) + list(queue)
                     for future in pending:
@@ -471,10 +492,16 @@ def _run_pool(function, tasks, indices, workers, record, fail, limits):
             # A failure raised out of the pool (without collect_failures) or an
             # interrupt: stop the tasks still running instead of waiting for them
             # on the way out (one may never end).
-            for process in list((getattr(pool, "_processes", None) or {}).values()):
-                process.kill()
+            _kill_workers(pool)
             raise
     return sorted(set(broken)), stopped
+
+
+def _kill_workers(pool: ProcessPoolExecutor) -> None:
+    """SIGKILL every worker process of ``pool`` (the executor then counts it as
+    broken and fails its unfinished futures)."""
+    for process in list((getattr(pool, "_processes", None) or {}).values()):
+        process.kill()
 
 
 def _stop_overdue(starts, running, pending, limits, stopped) -> list[int]:

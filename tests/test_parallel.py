@@ -251,28 +251,31 @@ def test_a_task_that_swallows_the_first_alarm_is_stopped_by_the_next():
 
 
 def _stuck_or_count(task: tuple[str, int]) -> int:
-    """Value 2 never ends; the others leave one file per attempt, then nap 4 s."""
+    """Value 3 leaves one file per attempt, then naps 8 s; value 2 waits until
+    value 3 has started (both in flight at once), then never ends."""
     folder, value = task
     if value == 2:
+        while not (Path(folder) / "3_0").exists():
+            time.sleep(0.01)
         _stuck_on_two(2)
     attempt = len(list(Path(folder).glob(f"{value}_*")))
     (Path(folder) / f"{value}_{attempt}").touch()
-    time.sleep(4.0)
+    time.sleep(8.0)
     return value
 
 
 def test_a_task_in_flight_beside_a_stopped_one_runs_again_and_completes(tmp_path):
-    # Task 2 is stopped at 1 s while task 3 naps beside it in the same pool: the
-    # pool breaks, and task 3 runs again, whole, in a fresh one.
+    # Task 2 is stopped 4 s after it started, while task 3 naps beside it in the
+    # same pool: the pool breaks, and task 3 runs again, whole, in a fresh one.
     results = map_with_progress(
         _stuck_or_count,
         [(str(tmp_path), 2), (str(tmp_path), 3)],
         2,
         progress=False,
         collect_failures=True,
-        time_limit=[1, 60],
+        time_limit=[4, 60],
     )
-    assert results == [TaskFailure(0, "task 0: stopped at its time limit of 1 s"), 3]
+    assert results == [TaskFailure(0, "task 0: stopped at its time limit of 4 s"), 3]
     assert sorted(p.name for p in tmp_path.iterdir()) == ["3_0", "3_1"]
 
 
