@@ -40,9 +40,10 @@ down afterwards).  Results, and therefore every output file, are the same as on
 the local pool: tasks are pure functions of their inputs and seeds.  On Ray:
 
 - at most 2 x (the cluster's CPUs) tasks are in flight (submitted, not yet
-  collected), or ``workers`` when that is fewer than the cluster's CPUs, so the
-  driver's memory stays bounded however many tasks there are; the progress bar
-  counts tasks completed anywhere in the cluster;
+  collected), or ``workers`` when that is fewer than the cluster's CPUs (with a
+  time limit: at most one per CPU), so the driver's memory stays bounded however
+  many tasks there are; the progress bar counts tasks completed anywhere in the
+  cluster;
 - a task that raises, or whose worker process dies, is retried by hand
   ``RAY_RETRIES`` times (``RAY_RETRIES + 1`` attempts in all; Ray's own retries are
   off so the count is exact), then becomes a ``TaskFailure`` (or, without
