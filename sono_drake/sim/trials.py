@@ -163,7 +163,7 @@ def checkpoint_identity(folder) -> str:
 # search's travel budget, the start IK's clipped seed, the approach's retreat
 # limit (the default trials came out the same) and saved NOT RUN reasons.
 TRIAL_RESULTS_VERSION = "2026-12-25b"
-# The default wall-clock limit of one trial (run_trials' time_limit="auto"):
+# The default wall-clock limit of one trial (`sono-drake trials`, trial_time_limit):
 # TRIAL_TIME_LIMIT_BASE_S plus TRIAL_TIME_LIMIT_PER_SIM_S per simulated second.
 # A trial runs at about real time on one core, plus its set-up (seconds).
 TRIAL_TIME_LIMIT_BASE_S = 1800.0
@@ -510,12 +510,12 @@ def run_trials(
     progress: bool = True,
     backend: str = "local",
     ray_address: str | None = None,
-    time_limit: float | str | None = "auto",
+    time_limit: float | None = None,
 ) -> dict:
     """Run and summarise the trials (module docstring); returns trials.json.
 
-    ``time_limit``: wall-clock seconds one trial may take ("auto":
-    ``trial_time_limit``; None: no limit); a trial past it is a failed trial
+    ``time_limit``: wall-clock seconds one trial may take (None: no limit; the
+    command's default is ``trial_time_limit``); a trial past it is a failed trial
     ("stopped at its time limit") and the others go on.
 
     ``backend="ray"`` runs the trials on a Ray cluster (``sono_drake.parallel``;
@@ -553,8 +553,6 @@ def run_trials(
         TrialTask(base_yaml, s, str(out_dir), cache_dir, replay, identity)
         for s in specs
     ]
-    if time_limit == "auto":
-        time_limit = trial_time_limit(base)
     results = map_with_progress(
         run_trial,
         tasks,
