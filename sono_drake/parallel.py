@@ -154,7 +154,7 @@ def map_with_progress(
     """[function(task) for task in tasks] over up to ``workers`` processes.
 
     With ``collect_failures`` a failed task's slot holds a ``TaskFailure`` (module
-    docstring); without it the first exception propagates (a dead worker then
+    docstring); without it the first exception to happen propagates (a dead worker then
     raises ``WorkerDied``, a task stopped at its limit ``TaskTimedOut``: one-line
     user errors naming the task, ``names[i]`` when given, else its position).
     ``backend`` is "local" (a process pool here) or "ray" (module docstring;
@@ -253,6 +253,8 @@ def map_with_progress(
                     timed_out(i) if alarm.expired else fail(i, error)
                 else:
                     record(i, value)
+                finally:  # also when the alarm rang on its way into the task
+                    alarm.close()
             return results
         remaining = list(range(len(tasks)))
         while remaining:  # each round stops at least one task, or isolates
@@ -312,6 +314,7 @@ class _alarm:
         self.seconds = seconds
         self.expired = False
         self.armed = False
+        self.closing = False
         self.previous = None
 
     def __enter__(self) -> _alarm:
@@ -324,6 +327,8 @@ class _alarm:
         if usable:
 
             def ring(signum, frame):
+                if self.closing:  # the task is over: nothing left to stop
+                    return
                 self.expired = True
                 raise _Alarm()
 
@@ -339,18 +344,22 @@ class _alarm:
         return self
 
     def __exit__(self, *exc) -> None:
+        self.close()
+
+    def close(self) -> None:
+        """Disarm and restore the earlier handler (idempotent)."""
         if not self.armed:
             return
-        # Blocked while disarming: a ring now would skip the restoring below.
+        self.closing = True  # a ring from here on raises nothing
         blocked = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGALRM})
         try:
             signal.setitimer(signal.ITIMER_REAL, 0)
             # A handler set outside Python reads as None: the default then.
             signal.signal(signal.SIGALRM, self.previous or signal.SIG_DFL)
             self.armed = False
-            # A ring already pending is dropped with the handler it was for.
-            if signal.SIGALRM in signal.sigpending():
-                signal.sigwait({signal.SIGALRM})
+            # A ring pending for this thread is dropped with the handler it was
+            # for (not waited for: another thread may have taken it).
+            signal.sigtimedwait({signal.SIGALRM}, 0)
         finally:
             signal.pthread_sigmask(signal.SIG_SETMASK, blocked)
 
@@ -445,14 +454,19 @@ def _run_pool(function, tasks, indices, workers, record, fail, limits):
                         _deliver(i, ("error", error), record, fail)
                         finished[i] = None  # delivered
                 if limited and not broken:
-                    overdue = _stop_overdue(starts, running, pending, limits, stopped)
+                    overdue = _overdue(starts, running, pending, limits, stopped)
                     if overdue:
-                        # The pool is lost with the killed worker: end it here,
+                        # Killing the overdue worker loses the pool: end it here,
                         # whole, rather than wait for it to notice (it may not
                         # watch a worker it started late), and run again what it
                         # had not finished.
-                        stopped += overdue
-                        _kill_workers(pool)
+                        stopped += list(overdue)
+                        if not _kill_workers(pool):  # no process table to use
+                            for pid in overdue.values():
+                                try:
+                                    os.kill(pid, signal.SIGKILL)
+                                except ProcessLookupError:  # ended meanwhile
+                                    pass
                         for future, i in list(pending.items()):
                             if not future.done():
                                 continue
@@ -465,7 +479,7 @@ def _run_pool(function, tasks, indices, workers, record, fail, limits):
                                 _deliver(i, ("error", error), record, fail)
                                 finished[i] = None  # delivered
                             del pending[future]
-                        broken += overdue
+                        broken += list(overdue)
                 if broken:
                     broken += list(pending.values()) + list(queue)
                     for future in pending:
@@ -498,31 +512,29 @@ def _run_pool(function, tasks, indices, workers, record, fail, limits):
     return sorted(set(broken)), stopped
 
 
-def _kill_workers(pool: ProcessPoolExecutor) -> None:
+def _kill_workers(pool: ProcessPoolExecutor) -> bool:
     """SIGKILL every worker process of ``pool`` (the executor then counts it as
-    broken and fails its unfinished futures)."""
-    for process in list((getattr(pool, "_processes", None) or {}).values()):
+    broken and fails its unfinished futures); False without its process table."""
+    processes = getattr(pool, "_processes", None)
+    for process in list((processes or {}).values()):
         process.kill()
+    return processes is not None
 
 
-def _stop_overdue(starts, running, pending, limits, stopped) -> list[int]:
-    """Kill the worker of every pending task past its limit; the indices killed."""
+def _overdue(starts, running, pending, limits, stopped) -> dict[int, int]:
+    """{index: worker pid} of the pending tasks past their limits."""
     while not starts.empty():
         i, pid, start = starts.get()
         running[i] = (pid, start)
     now = time.monotonic()
-    overdue = []
+    overdue = {}
     for future, i in pending.items():
         if future.done():  # finished after all: collected at the next wait
             continue
         if i in running and i not in stopped and limits[i] is not None:
             pid, start = running[i]
             if now - start > limits[i]:
-                overdue.append(i)
-                try:
-                    os.kill(pid, signal.SIGKILL)
-                except ProcessLookupError:  # it ended on its own meanwhile
-                    pass
+                overdue[i] = pid
     return overdue
 
 

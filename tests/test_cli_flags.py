@@ -195,3 +195,12 @@ def test_the_default_trial_time_limit_grows_with_the_simulated_duration():
     # Unset: the budget's duration, which grows by 2 ticks of 0.5 s per action.
     more = limit("{navigation: {budget: 160}}") - limit("{navigation: {budget: 150}}")
     assert more == pytest.approx(20 * 10 * 2 * 0.5)
+
+
+def test_eval_navigations_time_limit_help_names_the_group_set_up_time():
+    from sono_drake.evaluation.navigation import GROUP_SET_UP_S
+
+    action = next(
+        a for a in _subparser("eval-navigation")._actions if a.dest == "time_limit"
+    )
+    assert f"{GROUP_SET_UP_S:g} + N x SECONDS" in action.help

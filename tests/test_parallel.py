@@ -251,7 +251,7 @@ def test_a_task_that_swallows_the_first_alarm_is_stopped_by_the_next():
 
 
 def _stuck_or_count(task: tuple[str, int]) -> int:
-    """Value 3 leaves one file per attempt, then naps 8 s; value 2 waits until
+    """Value 3 leaves one file per attempt, then naps 12 s; value 2 waits until
     value 3 has started (both in flight at once), then never ends."""
     folder, value = task
     if value == 2:
@@ -260,22 +260,23 @@ def _stuck_or_count(task: tuple[str, int]) -> int:
         _stuck_on_two(2)
     attempt = len(list(Path(folder).glob(f"{value}_*")))
     (Path(folder) / f"{value}_{attempt}").touch()
-    time.sleep(8.0)
+    time.sleep(12.0)
     return value
 
 
 def test_a_task_in_flight_beside_a_stopped_one_runs_again_and_completes(tmp_path):
-    # Task 2 is stopped 4 s after it started, while task 3 naps beside it in the
-    # same pool: the pool breaks, and task 3 runs again, whole, in a fresh one.
+    # Task 2 is stopped 8 s after it started (room for the second worker to
+    # start on a loaded machine), while task 3 naps beside it in the same pool:
+    # the pool breaks, and task 3 runs again, whole, in a fresh one.
     results = map_with_progress(
         _stuck_or_count,
         [(str(tmp_path), 2), (str(tmp_path), 3)],
         2,
         progress=False,
         collect_failures=True,
-        time_limit=[4, 60],
+        time_limit=[8, 60],
     )
-    assert results == [TaskFailure(0, "task 0: stopped at its time limit of 4 s"), 3]
+    assert results == [TaskFailure(0, "task 0: stopped at its time limit of 8 s"), 3]
     assert sorted(p.name for p in tmp_path.iterdir()) == ["3_0", "3_1"]
 
 

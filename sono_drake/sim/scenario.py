@@ -640,14 +640,17 @@ class Scenario:
                 f"below controller.safety.approach_retreat ({retreat} m): the "
                 "approach would fail where it starts"
             )
-        shortest = self.scan_path.hover_height / self.controller.approach_speed
+        # The approach's terminal speed: its push less the lift, over the damping.
+        speed = (push - lift) / self.controller.normal_damping
+        shortest = self.scan_path.hover_height / speed
         limit = self.controller.safety.approach_time_limit
         if shortest >= limit:
             raise ValueError(
                 f"controller.safety.approach_time_limit ({limit} s) must exceed the "
                 f"{shortest:.2f} s the approach takes from scan_path.hover_height "
-                f"({self.scan_path.hover_height} m) at controller.approach_speed "
-                f"({self.controller.approach_speed} m/s)"
+                f"({self.scan_path.hover_height} m) at {speed:.4g} m/s "
+                "(controller.approach_speed less the lift of "
+                "robot.payload_mass_error)"
             )
         if self.scan_path.speed > self.controller.max_reference_speed:
             raise ValueError(

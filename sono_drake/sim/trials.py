@@ -162,6 +162,8 @@ def checkpoint_identity(folder) -> str:
 # pending plan with steps is no longer idleness.  2026-12-25b: the late local
 # search's travel budget, the start IK's clipped seed, the approach's retreat
 # limit (the default trials came out the same) and saved NOT RUN reasons.
+# (A new scenario field, such as controller.safety.approach_time_limit, changes
+# the dumped base scenario and so every trial's key by itself: no bump needed.)
 TRIAL_RESULTS_VERSION = "2026-12-25b"
 # The default wall-clock limit of one trial (`sono-drake trials`, trial_time_limit):
 # TRIAL_TIME_LIMIT_BASE_S plus TRIAL_TIME_LIMIT_PER_SIM_S per simulated second.

@@ -567,10 +567,13 @@ def test_a_patient_past_its_time_limit_fails_alone(
         workers=1,
         cache_dir=str(cache),
         progress=False,
-        time_limit=3,
+        time_limit=10,  # the others are reused parts: a second or two each
     )
     assert again["failed_patients"] == [
-        {"patient": victim, "reason": "stopped at its time limit of 3 s (--time-limit)"}
+        {
+            "patient": victim,
+            "reason": "stopped at its time limit of 10 s (--time-limit)",
+        }
     ]
     assert victim not in again["split"]["train"] + again["split"]["test"]
     assert again["patients_with_data"] == summary["patients_with_data"] - 1

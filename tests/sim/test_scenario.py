@@ -200,6 +200,12 @@ def test_start_posture_fields_are_read_and_checked(tmp_path):
         ),
         ("{controller: {safety: {approach_time_limit: 0}}}", "must be > 0"),
         (
+            # 0.16 kg lifts 1.57 N of the 1.8 N push: (1.8 - 1.5696) / 60 N s/m =
+            # 3.84 mm/s, so 10 cm take 26.04 s, beyond the default 20 s.
+            "{robot: {payload_mass_error: 0.16}, scan_path: {hover_height: 0.1}}",
+            r"must exceed the 26.04 s .* at 0.00384 m/s",
+        ),
+        (
             "{controller: {safety: {contact_loss_force: 3.0}, force_target: 2.0}}",
             "contact_loss_force < contact_force_threshold <= force_target",
         ),
