@@ -59,6 +59,7 @@ the local pool: tasks are pure functions of their inputs and seeds.  On Ray:
 
 from __future__ import annotations
 
+import dataclasses
 import multiprocessing
 import numbers
 import os
@@ -128,6 +129,29 @@ class TaskFailure:
 
     index: int
     reason: str
+    # "error" (it raised), "died" (its worker process), "timed_out" (stopped at
+    # its limit): for callers that word a kind their own way.
+    kind: str = dataclasses.field(default="error", compare=False)
+
+
+def _failure(i: int, error: BaseException) -> TaskFailure:
+    kind = (
+        "timed_out"
+        if isinstance(error, TaskTimedOut)
+        else "died"
+        if isinstance(error, WorkerDied)
+        else "error"
+    )
+    return TaskFailure(i, _one_line(error), kind)
+
+
+def _task_name(names: Sequence[str] | None, i: int) -> str:
+    """``names[i]`` when given, else the task's position."""
+    return names[i] if names is not None else f"task {i}"
+
+
+def _timed_out(name: str, limit: float) -> TaskTimedOut:
+    return TaskTimedOut(f"{name}: stopped at its time limit of {limit:g} s")
 
 
 def _one_line(error: BaseException) -> str:
@@ -227,15 +251,10 @@ def map_with_progress(
     def fail(i: int, error: BaseException) -> None:
         if not collect_failures:
             raise error
-        record(i, TaskFailure(i, _one_line(error)))
-
-    def name(i: int) -> str:
-        return names[i] if names is not None else f"task {i}"
+        record(i, _failure(i, error))
 
     def timed_out(i: int) -> None:
-        fail(
-            i, TaskTimedOut(f"{name(i)}: stopped at its time limit of {limits[i]:g} s")
-        )
+        fail(i, _timed_out(_task_name(names, i), limits[i]))
 
     with tqdm(total=len(tasks), desc=desc, unit=unit, disable=not progress) as bar:
         if workers == 1:
@@ -275,7 +294,8 @@ def map_with_progress(
                     fail(
                         i,
                         WorkerDied(
-                            f"{name(i)}: worker process died (killed for memory?)"
+                            f"{_task_name(names, i)}: worker process died "
+                            "(killed for memory?)"
                         ),
                     )
             break
@@ -648,12 +668,12 @@ def _map_on_ray(
                 packed = _pack_task(tasks[i], remote)
             except OSError as error:  # an input file unreadable or gone
                 cause = BackendError(
-                    f"{names[i] if names else f'task {i}'}: cannot read its input "
+                    f"{_task_name(names, i)}: cannot read its input "
                     f"({_one_line(error)})"
                 )
                 if not collect_failures:
                     raise cause from None
-                results[i] = TaskFailure(i, _one_line(cause))
+                results[i] = _failure(i, cause)
                 bar.update()
                 return
             ref = call.remote(setup, packed, shared)
@@ -669,13 +689,10 @@ def _map_on_ray(
                     ray.cancel(ref, force=True)
                     del pending[ref]
                     del submitted[ref]
-                    cause = TaskTimedOut(
-                        f"{names[i] if names else f'task {i}'}: stopped at its "
-                        f"time limit of {limits[i]:g} s"
-                    )
+                    cause = _timed_out(_task_name(names, i), limits[i])
                     if not collect_failures:
                         raise cause
-                    results[i] = TaskFailure(i, _one_line(cause))
+                    results[i] = _failure(i, cause)
                     bar.update()
 
         while queue or pending:
@@ -697,10 +714,10 @@ def _map_on_ray(
                     if attempts[i] <= RAY_RETRIES:
                         submit(i)
                         continue
-                    cause = _ray_cause(ray, error, names[i] if names else f"task {i}")
+                    cause = _ray_cause(ray, error, _task_name(names, i))
                     if not collect_failures:
                         raise cause from None
-                    results[i] = TaskFailure(i, _one_line(cause))
+                    results[i] = _failure(i, cause)
                 else:
                     if remote.output is not None:
                         _write_outputs(Path(getattr(tasks[i], remote.output)), files)

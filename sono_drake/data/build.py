@@ -849,9 +849,9 @@ def build_dataset(
     for task, result in zip(tasks, results, strict=True):
         if isinstance(result, TaskFailure):
             reason = result.reason
-            if "worker process died" in reason:
+            if result.kind == "died":
                 reason = "its worker process died (killed for memory?)"
-            elif "stopped at its time limit" in reason:
+            elif result.kind == "timed_out":
                 reason = f"stopped at its time limit of {time_limit:g} s (--time-limit)"
             failed.append({"patient": task.patient_id, "reason": reason})
         elif "failed" in result:

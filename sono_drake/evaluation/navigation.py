@@ -1551,7 +1551,7 @@ def evaluate_navigation(
     if failed:
         task, failure = failed[0]
         reason = failure.reason
-        if "stopped at its time limit" in reason:
+        if failure.kind == "timed_out":
             reason = (
                 f"{len(task.specs)} trials stopped at their time limit of "
                 f"{GROUP_SET_UP_S + time_limit * len(task.specs):g} s "
