@@ -65,6 +65,15 @@ def micro_f1(
         predicted, reference: (n, ...) bool decisions.
         valid: (n, ...) bool, entries that count (default all).
     """
+    return f1_from_terms(*f1_terms(predicted, reference, valid))
+
+
+def f1_terms(
+    predicted: np.ndarray, reference: np.ndarray, valid: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Each sample's share of ``micro_f1``: (2 TP, 2 TP + FP + FN, entries counted),
+    each (n,). Terms of several batches, concatenated, give the F1 of all of them
+    (``f1_from_terms``), so an evaluation need not keep the graphs themselves."""
     predicted = np.asarray(predicted, dtype=bool)
     reference = np.asarray(reference, dtype=bool)
     if predicted.shape != reference.shape:
@@ -72,19 +81,27 @@ def micro_f1(
     if valid is None:
         valid = np.ones(predicted.shape, dtype=bool)
     valid = np.broadcast_to(np.asarray(valid, dtype=bool), predicted.shape)
-    n = predicted.shape[0]
-    if n == 0 or not valid.any():
-        # No entry counts (e.g. no pair co-visible anywhere): undefined.
-        return Metric(float("nan"), float("nan"), 0)
-    p = (predicted & valid).reshape(n, -1)
-    r = (reference & valid).reshape(n, -1)
+    shape = (predicted.shape[0], int(np.prod(predicted.shape[1:])))  # n may be 0
+    p = (predicted & valid).reshape(shape)
+    r = (reference & valid).reshape(shape)
     tp = (p & r).sum(1)
     fp = (p & ~r).sum(1)
     fn = (~p & r).sum(1)
-    if tp.sum() + fp.sum() + fn.sum() == 0:
+    return 2 * tp, 2 * tp + fp + fn, valid.reshape(shape).sum(1)
+
+
+def f1_from_terms(
+    numerators: np.ndarray, denominators: np.ndarray, counted: np.ndarray
+) -> Metric:
+    """The micro F1 of per-sample terms (``f1_terms``), with its degenerate cases."""
+    n = len(numerators)
+    if n == 0 or not np.any(counted):
+        # No entry counts (e.g. no pair co-visible anywhere): undefined.
+        return Metric(float("nan"), float("nan"), 0)
+    if np.sum(denominators) == 0:
         # Entries count, but nothing predicted and nothing present: agreement.
         return Metric(1.0, 0.0, n)
-    return ratio_metric(2 * tp, 2 * tp + fp + fn)
+    return ratio_metric(numerators, denominators)
 
 
 def node_visibility_f1(
@@ -116,10 +133,20 @@ def relation_f1_covisible(
         slot_nodes: (R, 2) subject / object node of each slot
             (``relation_slot_nodes``).
     """
+    return micro_f1(
+        predicted_relations,
+        reference_relations,
+        covisible_slots(predicted_presence, reference_presence, slot_nodes),
+    )
+
+
+def covisible_slots(
+    predicted_presence: np.ndarray, reference_presence: np.ndarray, slot_nodes
+) -> np.ndarray:
+    """(n, R) bool: the slots whose two nodes are present in both graphs."""
     slot_nodes = np.asarray(slot_nodes, dtype=np.int64).reshape(-1, 2)
     both = np.asarray(predicted_presence, bool) & np.asarray(reference_presence, bool)
-    valid = both[:, slot_nodes[:, 0]] & both[:, slot_nodes[:, 1]]  # (n, R)
-    return micro_f1(predicted_relations, reference_relations, valid)
+    return both[:, slot_nodes[:, 0]] & both[:, slot_nodes[:, 1]]
 
 
 def relation_slot_nodes(schema, slots) -> np.ndarray:
@@ -157,12 +184,24 @@ def bbox_miou(
             (the attributes bbox_u, bbox_v, bbox_w, bbox_h).
         predicted_presence, reference_presence: (n, N) bool.
     """
+    return ratio_metric(
+        *miou_terms(
+            predicted_boxes, reference_boxes, predicted_presence, reference_presence
+        )
+    )
+
+
+def miou_terms(
+    predicted_boxes: np.ndarray,
+    reference_boxes: np.ndarray,
+    predicted_presence: np.ndarray,
+    reference_presence: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Each sample's share of ``bbox_miou``: (summed IoU, reference nodes), each (n,);
+    ``ratio_metric`` of the concatenated terms is the mIoU of all samples."""
     reference_presence = np.asarray(reference_presence, dtype=bool)
     iou = box_iou(predicted_boxes, reference_boxes)  # (n, N)
     iou = np.where(np.asarray(predicted_presence, dtype=bool), iou, 0.0)
-    n = reference_presence.shape[0]
-    if n == 0:
-        return Metric(float("nan"), float("nan"), 0)
-    numerators = np.where(reference_presence, iou, 0.0).reshape(n, -1).sum(1)
-    denominators = reference_presence.reshape(n, -1).sum(1)
-    return ratio_metric(numerators, denominators)
+    shape = (reference_presence.shape[0], int(np.prod(reference_presence.shape[1:])))
+    numerators = np.where(reference_presence, iou, 0.0).reshape(shape).sum(1)
+    return numerators, reference_presence.reshape(shape).sum(1)

@@ -30,11 +30,18 @@ Protocol (the definitions the paper leaves open are pinned here):
 
 Outputs: prediction.json (predictor -> target -> initial|recursive -> n -> reference
 -> metrics), prediction_per_patient.json, prediction.md (beside the paper's Table I)
-and prediction.png (each metric vs n, model and copy-last, both references).
+and prediction.png (each metric vs n, model and copy-last, both references).  A
+target without an eligible sample is left out of them (with a note); none at all
+is refused.
+
+Memory: the batches run patient by patient, with at most ``SCENES_KEPT`` patients'
+anatomy loaded, and of each batch only every sample's metric terms are kept
+(``evaluation.metrics``: ``f1_terms``, ``miou_terms``), not its graphs.
 """
 
 from __future__ import annotations
 
+import sys
 import time
 from pathlib import Path
 
@@ -55,6 +62,9 @@ PREDICTION_OUTPUTS = (
     "prediction.png",
 )
 METRIC_KEYS = ("node_f1", "relation_f1_strict", "relation_f1_covisible", "bbox_miou")
+# Test patients' scenes held at once (each loaded once: the work runs patient by
+# patient).
+SCENES_KEPT = 2
 
 # Paper Table I (held-out CADS cases): n -> (node F1, relation F1, bbox mIoU), %.
 PAPER_TABLE_I = {
@@ -177,8 +187,13 @@ def evaluate_prediction(
     # Every test patient's files are read later, at the predicted poses: a moved
     # cohort is refused now, not after the model's predictions.
     for p in patients:
-        for kind in ("labels", "ct", "body"):
+        for kind in ("labels", "ct", "body", "label_map"):
             path = sources[p].get(kind)
+            if kind == "label_map" and Path(str(path)).suffix.lower() not in (
+                ".yaml",
+                ".yml",
+            ):
+                continue  # a shipped map's name
             if path and not Path(path).exists():
                 raise PredictionEvalError(
                     f"test patient {p}'s {kind} file {path} (recorded in the "
@@ -189,85 +204,104 @@ def evaluate_prediction(
     targets = [t for t in TARGETS if t in manifest["targets"]]
     if not targets:
         raise PredictionEvalError("the dataset has neither gallbladder nor pancreas")
-    # After every refusal: a refused run leaves the earlier run's files whole.
-    out_dir = prepare_output_dir(out_dir, "output folder")
-    remove_earlier_outputs(out_dir, PREDICTION_OUTPUTS)
     bbox = [
         schema.attribute_names.index(k)
         for k in ("bbox_u", "bbox_v", "bbox_w", "bbox_h")
     ]
     rng = np.random.default_rng(seed)
-    scenes: dict = {}  # patient index -> planning.kinematic_env.PatientScene
+    # Loaded on demand, at most SCENES_KEPT at a time: the work runs patient by
+    # patient (below), so each is loaded once and memory does not grow with the
+    # number of test patients.
+    scenes = _SceneCache(SCENES_KEPT)
+    from sono_drake.evaluation.metrics import relation_slot_nodes
 
-    # Collected per predictor, target and reference: arrays over (sample, n).
-    collected: dict = {}
-    for target in targets:
+    slot_nodes = relation_slot_nodes(schema, slots)
+    sample_patients = np.asarray(test.trajectories)[np.asarray(test.samples)[:, 0], 2]
+    # (first sample's patient, target index, batch number, target, sample indices)
+    jobs = []
+    left_out: dict = {}  # target -> why it has no samples
+    for t, target in enumerate(targets):
         organ = manifest["targets"].index(target)
         indices = eligible_samples(test, history, future, organ)
         if max_samples is not None and len(indices) > max_samples:
             indices = np.sort(rng.choice(indices, max_samples, replace=False))
         if len(indices) == 0:
-            raise PredictionEvalError(
-                f"no {target} test sample has a full history and {steps} futures"
+            # That target's tables are left out; the others are evaluated.
+            left_out[target] = (
+                f"no {target} test sample has a full history and {steps} futures "
+                f"(a trajectory of {history - 1 + steps + 1} waypoints or more)"
             )
-        store = {
-            (p, r): {"pred": [], "ref": [], "patient": []}
-            for p in PREDICTORS
-            for r in REFERENCES
-        }
-        bar = tqdm(
-            total=len(indices),
-            desc=f"eval {target}",
-            unit="sample",
-            disable=not progress,
-        )
-        for start in range(0, len(indices), batch_size):
+            print(f"note: {left_out[target]}; {target} is left out", file=sys.stderr)
+            continue
+        for b, start in enumerate(range(0, len(indices), batch_size)):
             chunk = indices[start : start + batch_size]
-            raw = torch_dataset.get_batch(chunk)
-            batch = model_batch(raw, slots)
-            predictions = {
-                "model": model_predictions(model, batch, chunks=2),
-                "copy_last": copy_last_predictions(batch, steps),
-            }
-            samples = np.asarray(test.samples)[chunk]
-            rows = np.asarray(test.trajectories)[samples[:, 0]]
-            waypoint = (
-                rows[:, 0][:, None] + samples[:, 1][:, None] + np.arange(1, steps + 1)
+            jobs.append((int(sample_patients[chunk[0]]), t, b, target, chunk))
+    if len(left_out) == len(targets):
+        raise PredictionEvalError("; ".join(left_out.values()))
+    targets = [t for t in targets if t not in left_out]
+    # After every refusal: a refused run leaves the earlier run's files whole.
+    out_dir = prepare_output_dir(out_dir, "output folder")
+    remove_earlier_outputs(out_dir, PREDICTION_OUTPUTS)
+    # Patient by patient; each batch's terms are put back in batch order, so the
+    # sums (and the files) do not depend on this order.
+    jobs.sort(key=lambda job: job[:3])
+    # Per (predictor, target, reference): each batch's metric terms per step and
+    # its samples' patients, by batch number.
+    collected = {
+        (p, target, r): {} for p in PREDICTORS for target in targets for r in REFERENCES
+    }
+    reported = [
+        n
+        for n in range(1, steps + 1)
+        if n > future or n in INITIAL_STEPS  # the initial chunk's reported steps
+    ]
+    bar = tqdm(
+        total=sum(len(job[-1]) for job in jobs),
+        desc="eval",
+        unit="sample",
+        disable=not progress,
+    )
+    for _, _, b, target, chunk in jobs:
+        raw = torch_dataset.get_batch(chunk)
+        batch = model_batch(raw, slots)
+        predictions = {
+            "model": model_predictions(model, batch, chunks=2),
+            "copy_last": copy_last_predictions(batch, steps),
+        }
+        samples = np.asarray(test.samples)[chunk]
+        rows = np.asarray(test.trajectories)[samples[:, 0]]
+        waypoint = (
+            rows[:, 0][:, None] + samples[:, 1][:, None] + np.arange(1, steps + 1)
+        )
+        true_ref = {
+            "presence": np.asarray(test.presence)[waypoint] > 0,
+            "attributes": np.asarray(test.attributes)[waypoint],
+            "relations": np.asarray(test.relations)[waypoint][..., slots] > 0,
+        }
+        patient = rows[:, 2]
+        for name, predicted in predictions.items():
+            sensed = _sense_at(
+                predicted["poses"],
+                patient,
+                X_CB,
+                scenes,
+                patients,
+                sources,
+                sensing,
+                tilt_limit,
+                cache_dir,
             )
-            true_ref = {
-                "presence": np.asarray(test.presence)[waypoint] > 0,
-                "attributes": np.asarray(test.attributes)[waypoint],
-                "relations": np.asarray(test.relations)[waypoint][..., slots] > 0,
-            }
-            patient = rows[:, 2]
-            for name, predicted in predictions.items():
-                sensed = _sense_at(
-                    predicted["poses"],
-                    patient,
-                    X_CB,
-                    scenes,
-                    patients,
-                    sources,
-                    sensing,
-                    tilt_limit,
-                    cache_dir,
-                )
-                sensed["relations"] = sensed["relations"][..., slots]
-                for reference, ref in (
-                    ("predicted_pose", sensed),
-                    ("true_pose", true_ref),
-                ):
-                    entry = store[(name, reference)]
-                    entry["pred"].append(predicted)
-                    entry["ref"].append(ref)
-                    entry["patient"].append(patient)
-            bar.update(len(chunk))
-        bar.close()
-        collected[target] = store
+            sensed["relations"] = sensed["relations"][..., slots]
+            for reference, ref in (("predicted_pose", sensed), ("true_pose", true_ref)):
+                terms = {
+                    n: _metric_terms(predicted, ref, n - 1, slot_nodes, bbox)
+                    for n in reported
+                }
+                collected[(name, target, reference)][b] = (terms, patient)
+        bar.update(len(chunk))
+    bar.close()
+    scenes.clear()
 
-    from sono_drake.evaluation.metrics import relation_slot_nodes
-
-    slot_nodes = relation_slot_nodes(schema, slots)
     result, per_patient = {}, {}
     for predictor in PREDICTORS:
         result[predictor], per_patient[predictor] = {}, {}
@@ -275,31 +309,26 @@ def evaluate_prediction(
             result[predictor][target] = {"initial": {}, "recursive": {}}
             per_patient[predictor][target] = {}
             for reference in REFERENCES:
-                entry = collected[target][(predictor, reference)]
-                pred = {
-                    k: np.concatenate([p[k] for p in entry["pred"]])
-                    for k in ("presence", "attributes", "relations")
-                }
-                ref = {
-                    k: np.concatenate([r[k] for r in entry["ref"]])
-                    for k in ("presence", "attributes", "relations")
-                }
-                patient = np.concatenate(entry["patient"])
-                for n in range(1, steps + 1):
+                batches = collected[(predictor, target, reference)]
+                order = sorted(batches)
+                patient = np.concatenate([batches[b][1] for b in order])
+                for n in reported:
                     phase = "initial" if n <= future else "recursive"
-                    if phase == "initial" and n not in INITIAL_STEPS:
-                        continue
-                    values = _metrics_at(pred, ref, n - 1, slot_nodes, bbox)
+                    terms = {
+                        key: tuple(
+                            np.concatenate([batches[b][0][n][key][i] for b in order])
+                            for i in range(len(batches[order[0]][0][n][key]))
+                        )
+                        for key in METRIC_KEYS
+                    }
                     result[predictor][target][phase].setdefault(str(n), {})[
                         reference
-                    ] = values
+                    ] = _metrics_from_terms(terms)
                     spread = {}
                     for p in np.unique(patient):
                         mine = patient == p
-                        sub_pred = {k: v[mine] for k, v in pred.items()}
-                        sub_ref = {k: v[mine] for k, v in ref.items()}
-                        spread[patients[int(p)]] = _metrics_at(
-                            sub_pred, sub_ref, n - 1, slot_nodes, bbox
+                        spread[patients[int(p)]] = _metrics_from_terms(
+                            {k: tuple(a[mine] for a in v) for k, v in terms.items()}
                         )
                     per_patient[predictor][target].setdefault(str(n), {})[reference] = (
                         spread
@@ -314,6 +343,7 @@ def evaluate_prediction(
         future,
         info,
         time.perf_counter() - started,
+        left_out,
     )
     _write_plot(out_dir / "prediction.png", result, targets, future)
     atomic_write_json(out_dir / "prediction.json", result)
@@ -349,26 +379,62 @@ def _sense_at(
     return out
 
 
-def _metrics_at(pred, ref, j, slot_nodes, bbox) -> dict:
-    from sono_drake.evaluation.metrics import (
-        bbox_miou,
-        node_visibility_f1,
-        relation_f1_covisible,
-        relation_f1_strict,
-    )
+class _SceneCache:
+    """Patient index -> PatientScene, the latest ``capacity`` used (least recently
+    used dropped first)."""
+
+    def __init__(self, capacity: int):
+        self.capacity = max(int(capacity), 1)
+        self._scenes: dict = {}
+
+    def __contains__(self, patient) -> bool:
+        return patient in self._scenes
+
+    def __getitem__(self, patient):
+        scene = self._scenes.pop(patient)
+        self._scenes[patient] = scene  # now the most recently used
+        return scene
+
+    def __setitem__(self, patient, scene) -> None:
+        self._scenes.pop(patient, None)
+        while len(self._scenes) >= self.capacity:
+            self._scenes.pop(next(iter(self._scenes)))
+        self._scenes[patient] = scene
+
+    def __len__(self) -> int:
+        return len(self._scenes)
+
+    def clear(self) -> None:
+        self._scenes.clear()
+
+
+def _metric_terms(pred, ref, j, slot_nodes, bbox) -> dict:
+    """Each sample's terms of the four metrics at step index j (``metrics``'s
+    ``f1_terms`` / ``miou_terms``): all the evaluation keeps of a batch."""
+    from sono_drake.evaluation.metrics import covisible_slots, f1_terms, miou_terms
 
     pp, rp = pred["presence"][:, j], ref["presence"][:, j]
     pr, rr = pred["relations"][:, j], ref["relations"][:, j]
-    metrics = {
-        "node_f1": node_visibility_f1(pp, rp),
-        "relation_f1_strict": relation_f1_strict(pr, rr),
-        "relation_f1_covisible": relation_f1_covisible(pr, rr, pp, rp, slot_nodes),
-        "bbox_miou": bbox_miou(
+    return {
+        "node_f1": f1_terms(pp, rp),
+        "relation_f1_strict": f1_terms(pr, rr),
+        "relation_f1_covisible": f1_terms(pr, rr, covisible_slots(pp, rp, slot_nodes)),
+        "bbox_miou": miou_terms(
             pred["attributes"][:, j][..., bbox],
             ref["attributes"][:, j][..., bbox],
             pp,
             rp,
         ),
+    }
+
+
+def _metrics_from_terms(terms: dict) -> dict:
+    """The report's entry {metric, metric_se, n} (in %) from concatenated terms."""
+    from sono_drake.evaluation.metrics import f1_from_terms, ratio_metric
+
+    metrics = {
+        key: (ratio_metric(*value) if key == "bbox_miou" else f1_from_terms(*value))
+        for key, value in terms.items()
     }
     out = {}
     for key, metric in metrics.items():
@@ -379,7 +445,7 @@ def _metrics_at(pred, ref, j, slot_nodes, bbox) -> dict:
             if np.isfinite(metric.standard_error)
             else None
         )
-    out["n"] = int(len(pp))
+    out["n"] = int(len(terms["node_f1"][0]))
     return out
 
 
@@ -411,7 +477,9 @@ def _count(value) -> str:
     return f"{value:,}" if isinstance(value, int) else "?"
 
 
-def _write_markdown(path, result, per_patient, targets, future, info, seconds) -> None:
+def _write_markdown(
+    path, result, per_patient, targets, future, info, seconds, left_out=None
+) -> None:
     from sono_drake.atomic import atomic_write_text
 
     rows_n = [1, 3, 5, 10] + [future + k for k in (1, 3, 5, 10)]
@@ -429,6 +497,8 @@ def _write_markdown(path, result, per_patient, targets, future, info, seconds) -
         "does not define its variant, so both sit beside its single column.",
         "",
     ]
+    for reason in (left_out or {}).values():
+        lines += [f"Left out: {reason}.", ""]
     for reference, title in (
         (
             "predicted_pose",

@@ -10,7 +10,11 @@ import pytest
 from sono_drake.evaluation.metrics import (
     bbox_miou,
     box_iou,
+    covisible_slots,
+    f1_from_terms,
+    f1_terms,
     micro_f1,
+    miou_terms,
     node_visibility_f1,
     ratio_metric,
     relation_f1_covisible,
@@ -174,3 +178,49 @@ def test_standard_error_of_a_ratio_with_unequal_denominators_by_hand():
 def test_f1_rejects_mismatched_shapes():
     with pytest.raises(ValueError, match="shapes"):
         micro_f1(np.zeros((2, 3), bool), np.zeros((2, 4), bool))
+
+
+def test_terms_of_batches_concatenated_give_the_metrics_of_the_whole():
+    # The evaluation keeps only each batch's per-sample terms; the metrics of the
+    # concatenated terms must be those computed on all samples at once.
+    rng = np.random.default_rng(3)
+    n, nodes = 23, 6
+    pp, rp = rng.random((n, nodes)) < 0.5, rng.random((n, nodes)) < 0.5
+    boxes_p, boxes_r = rng.random((n, nodes, 4)), rng.random((n, nodes, 4))
+    slot_nodes = np.array([[0, 1], [2, 3], [4, 5]])
+    pr, rr = rng.random((n, 3)) < 0.5, rng.random((n, 3)) < 0.5
+    cuts = [0, 7, 8, 23]  # batches of 7, 1 and 15
+    parts = [slice(a, b) for a, b in zip(cuts[:-1], cuts[1:], strict=True)]
+
+    def joined(terms_of):
+        pieces = [terms_of(part) for part in parts]
+        return [np.concatenate([p[i] for p in pieces]) for i in range(len(pieces[0]))]
+
+    assert f1_from_terms(*joined(lambda s: f1_terms(pp[s], rp[s]))) == micro_f1(pp, rp)
+    covisible = joined(
+        lambda s: f1_terms(pr[s], rr[s], covisible_slots(pp[s], rp[s], slot_nodes))
+    )
+    assert f1_from_terms(*covisible) == relation_f1_covisible(
+        pr, rr, pp, rp, slot_nodes
+    )
+    miou = joined(lambda s: miou_terms(boxes_p[s], boxes_r[s], pp[s], rp[s]))
+    assert ratio_metric(*miou) == bbox_miou(boxes_p, boxes_r, pp, rp)
+
+
+def test_terms_of_no_samples_are_empty_and_keep_the_degenerate_cases():
+    a, b, counted = f1_terms(np.zeros((0, 4), bool), np.zeros((0, 4), bool))
+    assert a.shape == b.shape == counted.shape == (0,)
+    assert math.isnan(f1_from_terms(a, b, counted).value)
+    # Entries counted but nothing positive anywhere: perfect agreement.
+    empty = f1_terms(np.zeros((2, 3), bool), np.zeros((2, 3), bool))
+    assert f1_from_terms(*empty) == (1.0, 0.0, 2)
+    assert math.isnan(
+        ratio_metric(
+            *miou_terms(
+                np.zeros((0, 2, 4)),
+                np.zeros((0, 2, 4)),
+                np.zeros((0, 2), bool),
+                np.zeros((0, 2), bool),
+            )
+        ).value
+    )

@@ -206,3 +206,86 @@ def test_a_parameter_count_not_recorded_reads_as_unknown():
     from sono_drake.evaluation.prediction import _count
 
     assert _count(1234567) == "1,234,567" and _count(None) == "?"
+
+
+def test_batches_run_patient_by_patient_each_scene_loaded_once(
+    evaluated, tiny_dataset, tmp_path, monkeypatch
+):
+    """Every test patient's scene was kept to the end, so memory grew with the
+    test split; now at most SCENES_KEPT are held and each is loaded once, and the
+    batching changes no figure."""
+    from sono_drake.evaluation import prediction
+    from sono_drake.planning.kinematic_env import PatientScene
+
+    model, _, whole = evaluated
+    loads = []
+    load = PatientScene.from_record.__func__
+
+    def counted(cls, record, *args, **kwargs):
+        loads.append(record["labels"])
+        return load(cls, record, *args, **kwargs)
+
+    monkeypatch.setattr(PatientScene, "from_record", classmethod(counted))
+    result = prediction.evaluate_prediction(
+        model,
+        tiny_dataset,
+        tmp_path,
+        threads=1,
+        batch_size=7,
+        max_samples=40,
+        progress=False,
+    )
+    assert loads and len(loads) == len(set(loads))
+    # copy-last is exact whatever the batches (the model's rounding may not be).
+    assert result["copy_last"] == whole["copy_last"]
+    per_patient = json.loads((tmp_path / "prediction_per_patient.json").read_text())
+    assert len(per_patient["copy_last"]["pancreas"]["1"]["true_pose"]) == len(
+        set(loads)
+    )
+
+
+def test_the_scene_cache_holds_the_latest_used_up_to_its_capacity():
+    from sono_drake.evaluation.prediction import _SceneCache
+
+    cache = _SceneCache(2)
+    cache[0], cache[1] = "a", "b"
+    assert cache[0] == "a"  # 0 is now the latest used
+    cache[2] = "c"
+    assert 1 not in cache and 0 in cache and 2 in cache and len(cache) == 2
+    cache[2] = "c2"
+    assert len(cache) == 2 and cache[2] == "c2"
+
+
+def test_a_target_without_eligible_samples_is_left_out_not_the_evaluation(
+    evaluated, tiny_dataset, tmp_path, monkeypatch, capsys
+):
+    """Test patients whose pancreas trajectories are all shorter than H + 2K
+    waypoints failed the whole evaluation, the gallbladder's tables with it."""
+    from sono_drake.evaluation import prediction
+
+    model, _, whole = evaluated
+    pancreas = read_manifest(tiny_dataset)["targets"].index("pancreas")
+    eligible = prediction.eligible_samples
+
+    def no_pancreas(split, history, future, organ):
+        found = eligible(split, history, future, organ)
+        return found[:0] if organ == pancreas else found
+
+    monkeypatch.setattr(prediction, "eligible_samples", no_pancreas)
+    result = prediction.evaluate_prediction(
+        model, tiny_dataset, tmp_path, threads=1, max_samples=40, progress=False
+    )
+    assert set(result["copy_last"]) == {"gallbladder"}
+    assert result["copy_last"]["gallbladder"] == whole["copy_last"]["gallbladder"]
+    assert "no pancreas test sample has a full history" in capsys.readouterr().err
+    assert (
+        "Left out: no pancreas test sample" in (tmp_path / "prediction.md").read_text()
+    )
+    # No target with samples: refused, and the earlier run's files stay whole.
+    monkeypatch.setattr(prediction, "eligible_samples", lambda *a: np.zeros(0, int))
+    before = (tmp_path / "prediction.json").read_bytes()
+    with pytest.raises(prediction.PredictionEvalError, match="no gallbladder test"):
+        prediction.evaluate_prediction(
+            model, tiny_dataset, tmp_path, threads=1, progress=False
+        )
+    assert (tmp_path / "prediction.json").read_bytes() == before
