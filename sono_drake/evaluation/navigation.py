@@ -836,45 +836,51 @@ def _prior_banks(patients, navigated, train, manifest, sensing) -> dict:
 
 
 def _load_scenes(patients, split, manifest, sensing, tilt, cache_dir):
+    return {
+        pid: _load_scene(p, pid, split, manifest, sensing, tilt, cache_dir)
+        for p, pid in enumerate(patients)
+    }
+
+
+def _load_scene(p, pid, split, manifest, sensing, tilt, cache_dir):
+    """Patient pid's (index p of ``split``) PatientScene from the manifest's record."""
     from sono_drake.planning.kinematic_env import PatientScene
 
-    scenes = {}
-    for p, pid in enumerate(patients):
-        record = manifest.get("patients", {}).get(pid)
-        if record is None:
-            raise NavigationEvalError(
-                f"the dataset manifest does not record where patient {pid}'s label "
-                "map is; rebuild it with this version"
-            )
-        try:
-            scenes[pid] = PatientScene.from_record(
-                record, sensing, split.patient_X_CB[p], tilt, cache_dir
-            )
-        except SonoDrakeError as error:
-            raise NavigationEvalError(f"patient {pid}: {error}") from None
-    return scenes
+    record = manifest.get("patients", {}).get(pid)
+    if record is None:
+        raise NavigationEvalError(
+            f"the dataset manifest does not record where patient {pid}'s label "
+            "map is; rebuild it with this version"
+        )
+    try:
+        return PatientScene.from_record(
+            record, sensing, split.patient_X_CB[p], tilt, cache_dir
+        )
+    except SonoDrakeError as error:
+        raise NavigationEvalError(f"patient {pid}: {error}") from None
 
 
 def training_d_split(dataset, manifest, sensing, tilt, cache_dir) -> float:
-    """Median d0 (m) of the training trajectories (module docstring)."""
+    """Median d0 (m) of the training trajectories (module docstring).  One training
+    patient's anatomy is loaded at a time: memory does not grow with their number."""
     from sono_drake.data.store import DatasetSplit
 
     train = DatasetSplit(Path(dataset), "train")
     patients = manifest["splits"]["train"]["patients"]
-    scenes = _load_scenes(patients, train, manifest, None, tilt, cache_dir)
     rows = np.asarray(train.trajectories)
     d0 = []
     for p, pid in enumerate(patients):
         mine = rows[rows[:, 2] == p]
         if not len(mine):
             continue
+        surface = _load_scene(p, pid, train, manifest, None, tilt, cache_dir).surface
         X_BC = np.linalg.inv(np.asarray(train.patient_X_CB[p]))
         starts = X_BC @ np.asarray(train.poses)[mine[:, 0]]
-        surface = scenes[pid].surface
         for goal in np.unique(mine[:, 6]):
             views = X_BC @ np.asarray(train.goal_poses[goal])[train.goal_mask[goal]]
             chosen = mine[:, 6] == goal
             d0.append(start_distances(surface, starts[chosen], views))
+        del surface
     if not d0:
         raise NavigationEvalError("the training split has no trajectories")
     return float(np.median(np.concatenate(d0)))
