@@ -59,6 +59,8 @@ from sono_drake.errors import SonoDrakeError
 NIFTI_SUFFIXES = (".nii", ".nii.gz")
 # Files of a per-class mask folder that are no class's mask (by stem, lower case).
 NOT_MASKS = frozenset({"ct", "image", "img", "volume"})
+# The name (without .nii/.nii.gz) of the CT image a mask folder may hold.
+FOLDER_CT = "ct"
 # A CT's body: voxels above this (HU), rule 2 of the module docstring.
 CT_BODY_THRESHOLD_HU = -500.0
 
@@ -422,10 +424,12 @@ def load_label_volume(
     """Load a label map (file or per-class folder) as a LabelVolume in B (metres).
 
     Args:
-        path: a multi-label .nii/.nii.gz file, or a folder of <class>.nii.gz masks.
+        path: a multi-label .nii/.nii.gz file, or a folder of <class>.nii.gz masks
+            (files whose names start with "." are not read).
         label_map: 'auto', 'totalsegmentator', 'cads' or a path to a YAML file.
         ct: optional CT image (HU) on the same grid (or a larger grid holding it,
-            e.g. more slices), used for the body mask (rule 2).
+            e.g. more slices), used for the body mask (rule 2); for a folder, its
+            own ct.nii.gz when not given.
         body: optional body-mask file (e.g. TotalSegmentator's `body` task) on the
             same grid; it takes precedence over the CT (rule 1).
     Raises:
@@ -487,13 +491,16 @@ def _id_summary(present: np.ndarray) -> str:
 def _load_folder(folder: Path, label_map: str, ct, body_file=None) -> LabelVolume:
     mapping = load_label_map("totalsegmentator" if label_map == "auto" else label_map)
     # Class names in any case (LIVER.NII.GZ is liver's mask).
+    # Hidden files (a copy's ._liver.nii.gz resource forks) are no masks.
     files = {
         f.name.lower().split(".nii")[0]: f
         for f in sorted(folder.iterdir())
-        if _is_nifti(f)
+        if _is_nifti(f) and not f.name.startswith(".")
     }
     if not files:
         raise AnatomyInputError(f"{folder}: folder holds no .nii/.nii.gz masks")
+    if ct is None and FOLDER_CT in files:
+        ct = files[FOLDER_CT]  # the CT kept beside its masks
     labels = None
     any_tissue = None
     reference_affine = None
@@ -525,6 +532,7 @@ def _load_folder(folder: Path, label_map: str, ct, body_file=None) -> LabelVolum
         )
     body = None
     body_source = "hull of labelled tissue"
+    ignored: list[str] = []  # files left out of the hull, with the reason
     if body_file is not None:
         body = _load_body_mask(body_file, labels.shape, reference_affine)
         body_source = "body mask file"
@@ -539,14 +547,19 @@ def _load_folder(folder: Path, label_map: str, ct, body_file=None) -> LabelVolum
     if body is None:
         # Non-node classes in the folder (muscles, ribs, ...) widen the hull; not
         # a CT image kept beside the masks, nor a file on another grid.
+        # A file that is no mask (a probability map, a 4-D series, a corrupt
+        # copy) is left out of the hull and named in the volume's meta.
         for stem, file in files.items():
             if stem in matched or stem in NOT_MASKS:
                 continue
-            data, affine_mm, _ = _read_canonical(file)
-            if data.shape == labels.shape and np.allclose(
-                affine_mm, reference_affine, atol=1e-3
-            ):
-                any_tissue |= _as_integer_labels(data, file) > 0
+            try:
+                data, affine_mm, _ = _read_canonical(file)
+                if data.shape == labels.shape and np.allclose(
+                    affine_mm, reference_affine, atol=1e-3
+                ):
+                    any_tissue |= _as_integer_labels(data, file) > 0
+            except AnatomyInputError as error:
+                ignored.append(f"{file.name}: {error}")
         body = body_from_labels(any_tissue)
     meta = {
         "source": str(folder),
@@ -555,6 +568,8 @@ def _load_folder(folder: Path, label_map: str, ct, body_file=None) -> LabelVolum
         "orientation_on_disk": "/".join(dict.fromkeys(orientations)),
         "body_source": body_source,
     }
+    if ignored:
+        meta["ignored_files"] = ignored
     return _volume(labels, reference_affine, mapping, body | (labels > 0), meta)
 
 

@@ -131,6 +131,10 @@ class DatasetConfig:
             raise ValueError(f"seed must be >= 0, got {self.seed}")
         if not self.targets:
             raise ValueError("at least one target organ is needed")
+        repeated = sorted({t for t in self.targets if list(self.targets).count(t) > 1})
+        if repeated:
+            # Each would double that organ's views, trajectories and samples.
+            raise ValueError(f"target organs repeat: {', '.join(repeated)}")
         unknown = [t for t in self.targets if t not in self.sensing.schema.node_names]
         if unknown:
             raise ValueError(
@@ -204,14 +208,14 @@ def discover_cohort(
 
     A cohort is either a directory with cohort.json (``sono-drake cohort``), or a
     directory of label maps: ``*.nii.gz`` files (any case), sub-folders holding
-    ``labels.nii.gz``, or sub-folders of per-class masks (TotalSegmentator's default
-    output; patient id = file stem / folder name).  Anything else inside is
-    skipped with a note on stderr.  A patient's CT is
-    ``<patient>/ct.nii.gz`` beside the labels, or the file named by ``ct_pattern``
-    (relative to the cohort folder, ``{patient}`` replaced by the patient id, e.g.
-    ``ct/{patient}.nii.gz``); a body mask ``<patient>/body.nii.gz`` beside the labels
-    is used in preference to the CT.  Unreadable files are reported per patient by
-    the build, not here.
+    ``labels.nii.gz`` (or ``labels.nii``), or sub-folders of per-class masks
+    (TotalSegmentator's default output; patient id = file stem / folder name).
+    Anything else inside is skipped with a note on stderr; hidden names (``.*``)
+    silently.  A patient's CT is ``<patient>/ct.nii(.gz)`` beside the labels or
+    among the masks, or the file named by ``ct_pattern`` (relative to the cohort
+    folder, ``{patient}`` replaced by the patient id, e.g. ``ct/{patient}.nii.gz``);
+    a body mask ``<patient>/body.nii(.gz)`` there is used in preference to the CT.
+    Unreadable files are reported per patient by the build, not here.
     """
     cohort_dir = Path(cohort_dir)
     if cohort_dir.exists() and not cohort_dir.is_dir():
@@ -239,14 +243,16 @@ def discover_cohort(
         raw = []
         for path in sorted(cohort_dir.iterdir()):
             name = path.name.lower()
+            if name.startswith("."):
+                continue  # hidden: a copy's resource forks, a tool's state
             if path.is_file() and name.endswith((".nii.gz", ".nii")):
                 raw.append((path.name[: name.index(".nii")], path, label_map))
-            elif path.is_dir() and (path / "labels.nii.gz").is_file():
-                raw.append((path.name, path / "labels.nii.gz", label_map))
+            elif path.is_dir() and _nifti_named(path, "labels"):
+                raw.append((path.name, _nifti_named(path, "labels"), label_map))
             elif path.is_dir() and _class_masks(path):
                 # A folder of per-class masks (TotalSegmentator's default output).
                 raw.append((path.name, path, label_map))
-            elif not name.startswith("."):
+            else:
                 print(
                     f"note: {path} is neither a label map nor a patient folder "
                     "(labels.nii.gz or per-class masks inside); skipped",
@@ -268,12 +274,11 @@ def discover_cohort(
     entries = []
     for patient_id, path, mapping in raw:
         ct = body = None
-        beside = Path(path).parent
-        if Path(path).name == "labels.nii.gz":
-            if (beside / "ct.nii.gz").exists():
-                ct = beside / "ct.nii.gz"
-            if (beside / "body.nii.gz").exists():
-                body = beside / "body.nii.gz"
+        # A patient folder's ct / body images, beside labels.nii(.gz) or among its
+        # per-class masks.
+        folder = Path(path) if Path(path).is_dir() else Path(path).parent
+        if Path(path).is_dir() or Path(path).name.lower() in LABEL_FILE_NAMES:
+            ct, body = _nifti_named(folder, "ct"), _nifti_named(folder, "body")
         if ct_pattern:
             candidate = cohort_dir / ct_pattern.replace("{patient}", patient_id)
             if not candidate.exists():
@@ -296,6 +301,36 @@ def discover_cohort(
     if len(set(ids)) != len(ids):
         raise DatasetError(f"{cohort_dir}: two patients share an id")
     return entries
+
+
+LABEL_FILE_NAMES = ("labels.nii.gz", "labels.nii")
+
+
+def _nifti_named(folder: Path, stem: str) -> Path | None:
+    """folder/<stem>.nii.gz or folder/<stem>.nii, whichever is a file (None)."""
+    for suffix in (".nii.gz", ".nii"):
+        if (folder / f"{stem}{suffix}").is_file():
+            return folder / f"{stem}{suffix}"
+    return None
+
+
+def source_record(entry: CohortEntry) -> dict:
+    """The manifest's record of where a patient's inputs are (absolute paths: the
+    evaluations read them from any folder): labels, label_map (a YAML file's path,
+    or a shipped map's name), ct, body."""
+
+    def absolute(path):
+        return str(Path(path).resolve()) if path else None
+
+    label_map = entry.label_map
+    return {
+        "labels": absolute(entry.labels_path),
+        "label_map": absolute(label_map)
+        if _is_label_map_file(label_map)
+        else label_map,
+        "ct": absolute(entry.ct_path),
+        "body": absolute(entry.body_path),
+    }
 
 
 def _class_masks(folder: Path) -> list[Path]:
@@ -386,9 +421,20 @@ def _peak_rss_mb() -> float:
     return round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, 1)
 
 
+def picture_names(patient_id: str) -> list[str]:
+    """The pictures a build with pictures on writes for a patient."""
+    return [f"{patient_id}_trajectories.png", f"{patient_id}_strip.png"]
+
+
 def _pictures_complete(out_dir: str, patient_id: str, summary: dict) -> bool:
+    """Whether the part's summary lists this patient's pictures and they are on
+    disk (a part built with --no-pictures lists none: it is rebuilt, same bytes,
+    to draw them)."""
     folder = Path(out_dir) / "pictures"
-    return all((folder / name).exists() for name in summary.get("pictures", []))
+    expected = picture_names(patient_id)
+    return set(expected) <= set(summary.get("pictures", [])) and all(
+        (folder / name).exists() for name in expected
+    )
 
 
 def reusable_part(task: PatientTask, key: str | None = None) -> dict | None:
@@ -643,9 +689,7 @@ def _patient_arrays(task: PatientTask, key: str):
             batch_goal_distance(extractor.extract_at_poses(volume, far_X), view.graphs)
         )
 
-    pictures = (
-        [f"{pid}_trajectories.png", f"{pid}_strip.png"] if config.pictures else []
-    )
+    pictures = picture_names(pid) if config.pictures else []
     summary = {
         "patient": pid,
         "target_views": {
@@ -926,16 +970,7 @@ def build_dataset(
         config.relation_min_copresent,
     )
     # Where each patient's inputs are, so evaluation can re-sense at any pose.
-    sources = {
-        e.patient_id: {
-            "labels": str(Path(e.labels_path).resolve()),
-            "label_map": e.label_map,
-            "ct": str(Path(e.ct_path).resolve()) if e.ct_path else None,
-            "body": str(Path(e.body_path).resolve()) if e.body_path else None,
-        }
-        for e in entries
-        if e.patient_id in parts
-    }
+    sources = {e.patient_id: source_record(e) for e in entries if e.patient_id in parts}
     counts = write_dataset(
         out_dir,
         parts,

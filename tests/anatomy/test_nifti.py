@@ -86,9 +86,10 @@ def test_per_class_folder_matches_multilabel_file(tmp_path):
     assert from_folder.node_voxel_counts() == from_file.node_voxel_counts()
 
 
-def test_a_folder_of_masks_in_upper_case_beside_a_ct_loads_as_the_file(tmp_path):
-    """Class files in any case; a float CT kept beside the masks (ct.nii.gz) is
-    no mask: it neither widens the body's hull nor fails the load."""
+def test_a_folder_of_masks_in_upper_case_with_its_ct_loads_as_the_file(tmp_path):
+    """Class files in any case; a float CT kept among the masks (ct.nii.gz) is no
+    mask, and it gives the body as a CT given beside the multi-label file does
+    (it was ignored: the skin came from the organs' hull, far inside the body)."""
     ids = _hand_map()
     folder = tmp_path / "segmentations"
     folder.mkdir()
@@ -96,13 +97,42 @@ def test_a_folder_of_masks_in_upper_case_beside_a_ct_loads_as_the_file(tmp_path)
         save_label_map(
             folder / f"{cls}.NII.GZ", (ids == value).astype(np.uint8), _ras_affine()
         )
-    ct = np.random.default_rng(0).normal(40.0, 30.0, ids.shape).astype(np.float32)
+    # Soft tissue (40 HU) in a box wider than the organs, air (-1000) around it.
+    ct = np.full(ids.shape, -1000.0, np.float32)
+    ct[2:38, 2:28, 1:19] = 40.0
     nib.save(nib.Nifti1Image(ct, _ras_affine()), folder / "ct.nii.gz")
     save_label_map(tmp_path / "multi.nii.gz", ids, _ras_affine())
     from_folder = load_label_volume(folder, "totalsegmentator")
-    from_file = load_label_volume(tmp_path / "multi.nii.gz", "cads")
+    from_file = load_label_volume(
+        tmp_path / "multi.nii.gz", "cads", ct=folder / "ct.nii.gz"
+    )
     assert from_folder.node_voxel_counts() == from_file.node_voxel_counts()
+    assert from_folder.meta["body_source"] == "ct threshold"
     assert np.array_equal(from_folder.body, from_file.body)
+    hull = load_label_volume(tmp_path / "multi.nii.gz", "cads").body
+    assert from_folder.body.sum() > hull.sum()
+
+
+def test_hidden_and_unreadable_files_among_the_masks_do_not_fail_the_load(tmp_path):
+    """A copy's ._liver.nii.gz resource fork, or a probability map beside the
+    masks, failed the patient; the hidden file is not read, the stray one is left
+    out of the hull and named."""
+    ids = _hand_map()
+    folder = tmp_path / "segmentations"
+    folder.mkdir()
+    for cls, value in (("liver", 5), ("stomach", 6), ("aorta", 7)):
+        save_label_map(
+            folder / f"{cls}.nii.gz", (ids == value).astype(np.uint8), _ras_affine()
+        )
+    clean = load_label_volume(folder, "totalsegmentator")
+    (folder / "._liver.nii.gz").write_bytes(b"\x00\x05\x16\x07 resource fork")
+    probability = np.full(ids.shape, 0.25, np.float32)
+    nib.save(nib.Nifti1Image(probability, _ras_affine()), folder / "muscle_p.nii.gz")
+    volume = load_label_volume(folder, "totalsegmentator")
+    assert volume.node_voxel_counts() == clean.node_voxel_counts()
+    assert np.array_equal(volume.body, clean.body)
+    (ignored,) = volume.meta["ignored_files"]
+    assert ignored.startswith("muscle_p.nii.gz: ") and "non-integer" in ignored
 
 
 def test_a_folder_of_masks_in_two_orientations_names_both(tmp_path):

@@ -212,6 +212,9 @@ def test_test_patients_can_be_named(small_cohort, small_dataset, tmp_path):
         split_patients(ids, 1, 0, ("p9",))
     with pytest.raises(ValueError, match="repeat"):
         DatasetConfig(test_patient_ids=("p1", "p1"))
+    # --targets gallbladder gallbladder doubled every gallbladder sample.
+    with pytest.raises(ValueError, match="target organs repeat: gallbladder"):
+        DatasetConfig(targets=("gallbladder", "pancreas", "gallbladder"))
     named = replace(SMALL_CONFIG, test_patient_ids=("p1", "p2"))
     assert named.test_patients == 2
     assert named.settings_hash() == SMALL_CONFIG.settings_hash()  # parts reused
@@ -578,3 +581,54 @@ def test_a_patient_past_its_time_limit_fails_alone(
     assert victim not in again["split"]["train"] + again["split"]["test"]
     assert again["patients_with_data"] == summary["patients_with_data"] - 1
     assert again["split"]["test"] == summary["split"]["test"]
+
+
+def test_the_manifest_records_a_label_map_file_by_its_absolute_path(
+    tmp_path, monkeypatch
+):
+    """--label-map my.yaml was recorded as typed: the evaluations, run from
+    another folder, could not find it."""
+    from sono_drake.data.build import CohortEntry, source_record
+
+    monkeypatch.chdir(tmp_path)
+    record = source_record(CohortEntry("p", "c/p.nii.gz", "maps/my.yaml", "c/ct.nii"))
+    assert record == {
+        "labels": str(tmp_path / "c" / "p.nii.gz"),
+        "label_map": str(tmp_path / "maps" / "my.yaml"),
+        "ct": str(tmp_path / "c" / "ct.nii"),
+        "body": None,
+    }
+    assert source_record(CohortEntry("p", "p.nii.gz", "cads"))["label_map"] == "cads"
+
+
+def test_a_part_built_without_pictures_is_rebuilt_when_pictures_are_asked_for(
+    tmp_path,
+):
+    """A part from a --no-pictures build lists no pictures, so a later build with
+    pictures reused it and drew none."""
+    from dataclasses import replace
+
+    from sono_drake.data.build import picture_names, reusable_part
+
+    labels = tmp_path / "labels.nii.gz"
+    labels.write_bytes(b"a label volume")
+    (tmp_path / "parts").mkdir()
+    with_pictures = PatientTask(
+        "p", 0, str(labels), "cads", str(tmp_path), SMALL_CONFIG
+    )
+    without = replace(with_pictures, config=replace(SMALL_CONFIG, pictures=False))
+    assert part_key(with_pictures) == part_key(without)  # the same part
+
+    def leave_part(pictures: list[str]) -> None:
+        summary = json.dumps({"patient": "p", "pictures": pictures})
+        np.savez(tmp_path / "parts" / "p.npz", key=part_key(without), summary=summary)
+
+    leave_part([])  # as a --no-pictures build leaves it
+    assert reusable_part(without)["pictures"] == []
+    assert reusable_part(with_pictures) is None
+    leave_part(picture_names("p"))
+    assert reusable_part(with_pictures) is None  # listed, but not on disk
+    (tmp_path / "pictures").mkdir()
+    for name in picture_names("p"):
+        (tmp_path / "pictures" / name).write_bytes(b"png")
+    assert reusable_part(with_pictures)["pictures"] == picture_names("p")

@@ -328,3 +328,32 @@ def test_discovery_finds_upper_case_files_and_class_mask_folders(tmp_path, capsy
     before = file_digest(masks)
     save_label_map(masks / "liver.nii.gz", np.roll(ids, 1, 0) > 0, affine)
     assert file_digest(masks) != before
+
+
+def test_discovery_finds_a_mask_folder_s_ct_and_skips_hidden_names(tmp_path, capsys):
+    """A CT among a patient's per-class masks was not used (the skin came from
+    the organs' hull); labels.nii (uncompressed) in a patient folder was taken for
+    a mask folder; a hidden ._x.nii.gz became a patient."""
+    from sono_drake.anatomy.nifti import save_label_map
+    from sono_drake.data.build import discover_cohort
+
+    ids = np.zeros((8, 8, 8), np.uint8)
+    ids[2:6, 2:6, 2:6] = 5
+    affine = np.diag([2.0, 2.0, 2.0, 1.0])
+    masks = tmp_path / "case_a"
+    masks.mkdir()
+    save_label_map(masks / "liver.nii.gz", ids > 0, affine)
+    save_label_map(masks / "ct.nii.gz", ids.astype(np.int16) * 40 - 1000, affine)
+    plain = tmp_path / "case_b"
+    plain.mkdir()
+    save_label_map(plain / "labels.nii", ids, affine)
+    save_label_map(plain / "body.nii", ids > 0, affine)
+    (tmp_path / "._case_a.nii.gz").write_bytes(b"resource fork")
+    entries = {e.patient_id: e for e in discover_cohort(tmp_path)}
+    assert sorted(entries) == ["case_a", "case_b"]
+    assert Path(entries["case_a"].labels_path) == masks
+    assert Path(entries["case_a"].ct_path) == masks / "ct.nii.gz"
+    assert entries["case_a"].body_path is None
+    assert Path(entries["case_b"].labels_path) == plain / "labels.nii"
+    assert Path(entries["case_b"].body_path) == plain / "body.nii"
+    assert capsys.readouterr().err == ""
