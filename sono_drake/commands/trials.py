@@ -148,4 +148,17 @@ def main(args: argparse.Namespace) -> int:
             file=sys.stdout,
         )
     print(f"wrote {Path(out)}/trials.md, trials.png, trials.json", file=sys.stdout)
+    overall = result["summary"]["overall"]
+    if overall["trials"] and overall.get("not_run", 0) == overall["trials"]:
+        # Not one trial could be posed: rather the settings (the phantom's place,
+        # the start posture) than every patient's anatomy.
+        from sono_drake.sim.trials import TrialsError
+
+        reason = next(r["reason"] for r in result["trials"] if r.get("not_run"))
+        raise TrialsError(
+            f"no trial ran: all {overall['trials']} were NOT RUN (the first: "
+            f"{reason}); when every trial stops so, a scenario setting "
+            "(phantom.body_center_xy, robot.posture_seed) is the likely cause "
+            f"(the reasons: {Path(out)}/trials.md)"
+        )
     return 0

@@ -102,8 +102,11 @@ def _check_is_mcap(path: Path) -> None:
         raise LogReadError(f"log {path} does not exist")
     if path.is_dir():
         raise LogReadError(f"log {path} is a folder, not an MCAP file")
-    with open(path, "rb") as stream:
-        magic = stream.read(len(_MAGIC))
+    try:
+        with open(path, "rb") as stream:
+            magic = stream.read(len(_MAGIC))
+    except OSError as error:  # no read permission, a device error
+        raise LogReadError(f"cannot read log {path}: {error.strerror}") from None
     if magic != _MAGIC:
         raise LogReadError(f"{path} is not an MCAP file (no MCAP magic at its start)")
 

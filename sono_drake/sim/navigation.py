@@ -830,7 +830,9 @@ def run_navigation(
                 f"--diagram-svg {diagram_svg}: not a file path in an existing folder"
             )
     out_dir = prepare_output_dir(out_dir)
-    remove_earlier_outputs(out_dir, RUN_OUTPUTS)  # a failed setup, --no-replay
+    # A failed setup's, a run with the replay's, and a scan run's traces.csv (which
+    # this folder's summary would otherwise list as its own).
+    remove_earlier_outputs(out_dir, RUN_OUTPUTS + ("traces.csv",))
 
     def say(message: str) -> None:
         if progress:
@@ -860,7 +862,9 @@ def run_navigation(
     }
     plot_traces(log_path, out_dir / "traces.png")
     if replay:
-        summary["replay"] = _write_replay(scenario, traces, handles, setup, out_dir)
+        summary["replay"] = _write_replay(
+            scenario, traces, handles, setup, out_dir, cache_dir
+        )
     summary["outputs"] = sorted(
         p.name for p in out_dir.iterdir() if p.is_file() and not p.name.startswith(".")
     ) + ["summary.json"]
@@ -929,10 +933,12 @@ def followed_plan_lines(records, X_WB: np.ndarray) -> list[dict]:
     return lines
 
 
-def _write_replay(scenario, traces, handles, setup, out_dir) -> str | None:
+def _write_replay(
+    scenario, traces, handles, setup, out_dir, cache_dir=None
+) -> str | None:
     """replay.html (sim.replay) with the followed plans' chosen branches drawn on
-    the skin (``followed_plan_lines``); None when the replay module is
-    unavailable."""
+    the skin (``followed_plan_lines``), its meshes from the run's cache; None when
+    the replay module is unavailable."""
     try:
         from sono_drake.sim.replay import write_replay_html
     except ImportError:
@@ -946,5 +952,6 @@ def _write_replay(scenario, traces, handles, setup, out_dir) -> str | None:
         out_dir / "replay.html",
         polylines_W=lines[-200:],
         volume=setup.volume,
+        cache_dir=cache_dir,
     )
     return Path(path).name

@@ -581,8 +581,9 @@ def run_scenario(
     if replay is None:
         replay = scenario.write_replay
     # An earlier run's files must neither pass for this run's (a failed run leaves
-    # none of them) nor sit beside them.
-    remove_earlier_outputs(out_dir, SCAN_OUTPUTS)
+    # none of them) nor sit beside them; a navigation run's log.mcap among them,
+    # which `inspect` would take for this run's.
+    remove_earlier_outputs(out_dir, SCAN_OUTPUTS + ("log.mcap",))
 
     def say(message: str) -> None:
         if progress:

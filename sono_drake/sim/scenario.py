@@ -69,6 +69,9 @@ def legacy_tamsi_plant_config() -> MultibodyPlantConfig:
 # Contact approximations accepted without the legacy flag (all supported by
 # Drake's SAP-family solvers; 'lagged' is the default).
 CONTACT_APPROXIMATIONS = ("lagged", "sap", "similar")
+# The longest run, given (simulation_duration, --duration) or implied by a
+# navigation budget: memory grows with a run's length (docs/station.md).
+MAX_SIMULATION_S = 3600.0
 
 
 def check_plant_config(
@@ -603,7 +606,7 @@ class Scenario:
     navigation: NavigationConfig = field(default_factory=NavigationConfig)
 
     def __post_init__(self) -> None:
-        _check_range(self, "simulation_duration", 0.0, 3600.0)
+        _check_range(self, "simulation_duration", 0.0, MAX_SIMULATION_S)
         _check_range(self, "log_period", 1e-4, 1.0)
         if self.random_seed < 0:
             raise ValueError(f"random_seed must be >= 0, got {self.random_seed}")
@@ -652,6 +655,20 @@ class Scenario:
                 "(controller.approach_speed less the lift of "
                 "robot.payload_mass_error)"
             )
+        if self.navigation.enabled and not self.simulation_duration:
+            # The duration the budget implies has the same bound as a given one
+            # (a run's logs grow with it).
+            from sono_drake.sim.navigation import default_duration
+
+            implied = default_duration(self)
+            if implied > MAX_SIMULATION_S:
+                raise ValueError(
+                    f"navigation.budget ({self.navigation.budget} actions) at "
+                    f"planner_period {self.navigation.planner_period} s and latency "
+                    f"{self.navigation.latency_s} s needs {implied:.0f} s of "
+                    f"simulation, above the {MAX_SIMULATION_S:.0f} s maximum: lower "
+                    "them, or set simulation_duration"
+                )
         if self.scan_path.speed > self.controller.max_reference_speed:
             raise ValueError(
                 f"scan_path.speed ({self.scan_path.speed} m/s) exceeds "
@@ -730,10 +747,16 @@ def load_scenario(
     validate(scenario, name)
     # Relative paths: from the scenario file's folder, or from the current folder
     # when --scenario_text gave them (as any path typed on a command line).
-    for section, key in (("patient", "label_file"), ("navigation", "checkpoint")):
+    for section, key in (
+        ("patient", "label_file"),
+        ("patient", "label_map"),  # when a YAML file, not a shipped map's name
+        ("navigation", "checkpoint"),
+    ):
         config = getattr(scenario, section)
         value = getattr(config, key)
         if not value or Path(value).is_absolute():
+            continue
+        if key == "label_map" and Path(value).suffix.lower() not in (".yaml", ".yml"):
             continue
         typed = isinstance(overrides, dict) and isinstance(overrides.get(section), dict)
         base = Path.cwd() if typed and key in overrides[section] else filename.parent

@@ -9,8 +9,11 @@ closed loops.  ``run_trials(base, out_dir, trials, ...)``:
   the model was not trained on: the checkpoint's test patients when the base
   scenario's patient is a synthetic cohort patient (synthetic patient ``k`` of the
   cohort seed is ``patient_00k``), else the scenario's own label map.  Trial i of a
-  target uses test patient ``i mod P`` and that patient's ``i // P``-th start drawn
-  from ``seed``: deterministic, and the same starts for every target.
+  target uses test patient ``i mod P`` and start index ``i // P``: the
+  ``i // P``-th reachable start of a draw from ``seed`` (``navigation.start_index``).
+  Deterministic; the draw's size grows with the index, so two indices' starts
+  come from different draws (and may lie closer than the draw's spacing), and
+  the starts that already match a goal differ per target.
 - Each trial is ``sim.navigation.run_navigation`` in ``out_dir/trial_XXX_<target>/``
   (summary.json, log.mcap, traces.png, scenario.yaml); a trial folder whose
   summary.json records the same trial spec, base scenario, checkpoint and results
@@ -22,7 +25,9 @@ closed loops.  ``run_trials(base, out_dir, trials, ...)``:
   in the arm's reach: ``PatientSetupError``, ``SetupError``, ``NotPosedError``)
   is reported as NOT RUN with its reason and left out of the success rate (the
   summaries count it under ``not_run``); a trial that raises anything else is a
-  failed trial, with its reason, and counts in the rate.  The others go on.
+  failed trial, with its reason, and counts in the rate.  The others go on.  (The
+  ``trials`` command ends with an error when every trial is NOT RUN: that is
+  rather a setting, such as the phantom's place, than every patient's anatomy.)
   Settings that would fail every trial alike (planner settings, a checkpoint
   without navigation settings, a prior bank ``navigation.prior`` needs and
   cannot read: ``check_navigation_inputs``) stop the command before any trial.
@@ -66,16 +71,26 @@ class TrialSpec:
 
 
 def test_patient_indices(info: dict) -> list[tuple[str, int]]:
-    """(id, synthetic index) of the checkpoint's test patients."""
+    """(id, synthetic index) of the checkpoint's test patients, which must be
+    synthetic cohort patients (``patient_NNN``, as ``sono-drake cohort`` names
+    them): the trials rebuild them from the cohort generator.  Any other id (a CT
+    case's) is refused, not mapped to the synthetic patient of its number."""
+    import re
+
     from sono_drake.planning.patient_setup import navigation_settings
 
     settings = navigation_settings(info)
     out = []
     for pid in settings.get("test_patients", []):
-        try:
-            out.append((pid, int(str(pid).rsplit("_", 1)[-1])))
-        except ValueError:
-            continue
+        match = re.fullmatch(r"patient_(\d+)", str(pid))
+        if match is None:
+            raise TrialsError(
+                f"the checkpoint's test patient {pid!r} is not a synthetic cohort "
+                "patient (patient_NNN), which phantom trials rebuild from the "
+                "cohort generator; to run on your own label map, give the "
+                "scenario a patient.label_file"
+            )
+        out.append((pid, int(match.group(1))))
     return out
 
 
@@ -207,8 +222,9 @@ class TrialTask:
 
 def reusable_trial(task: TrialTask) -> dict | None:
     """The summary an earlier run left for this trial, or None (none, damaged,
-    another spec, or another base scenario or checkpoint).  A trial that could not
-    be posed left one too: {"not_run": true, "reason": ...}."""
+    another spec, or another base scenario or checkpoint, or written without the
+    replay.html asked for now).  A trial that could not be posed left one too:
+    {"not_run": true, "reason": ...}."""
     summary_path = Path(task.out_dir) / task.spec.folder / "summary.json"
     if not summary_path.is_file():
         return None
@@ -219,6 +235,10 @@ def reusable_trial(task: TrialTask) -> dict | None:
     same = old.get("trial") == asdict(task.spec) and old.get("trial_key") == trial_key(
         task
     )
+    # Asked for a replay the earlier run did not write (--replay added): run again.
+    if same and task.replay and not old.get("not_run"):
+        if not old.get("replay") or not (summary_path.parent / old["replay"]).is_file():
+            return None
     return old if same else None
 
 

@@ -57,6 +57,21 @@ def test_a_file_that_is_no_log_is_one_error_line(tmp_path, capsys):
     assert "does not exist" in _one_error_line(capsys, ["inspect", str(missing)])
 
 
+def test_a_log_that_cannot_be_read_is_one_error_line(tmp_path, capsys, monkeypatch):
+    """A log without read permission gave a traceback."""
+    from sono_drake.logs import mcap_read
+
+    log = tmp_path / "locked.mcap"
+    log.write_bytes(b"\x89MCAP0\r\n")
+
+    def refused(path, *args, **kwargs):
+        raise PermissionError(13, "Permission denied", str(path))
+
+    monkeypatch.setattr(mcap_read, "open", refused, raising=False)
+    line = _one_error_line(capsys, ["inspect", str(log)])
+    assert f"cannot read log {log}: Permission denied" in line
+
+
 def test_a_plot_name_without_png_is_refused_before_reading(every_method_log, capsys):
     line = _one_error_line(
         capsys, ["inspect", str(every_method_log), "--plot", "x.jpg"]

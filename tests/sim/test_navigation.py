@@ -233,7 +233,8 @@ def test_a_trial_that_ends_without_a_hold_is_summarised_at_its_end(
 def test_a_run_that_fails_leaves_no_earlier_runs_outputs(setup, tmp_path):
     from sono_drake.sim.navigation import RUN_OUTPUTS, NavigationError, run_navigation
 
-    for name in RUN_OUTPUTS:
+    # A scan run's traces.csv too: the summary listed it among this run's outputs.
+    for name in (*RUN_OUTPUTS, "traces.csv"):
         (tmp_path / name).write_text("an earlier run's")
     scenario = fast_scenario(text="{navigation: {target: spleen}}")
     with pytest.raises(NavigationError, match="spleen"):

@@ -289,3 +289,31 @@ def test_chromium_renders_the_arm_and_the_phantom(replay_file, tmp_path):
     # test phantom a few tenths of a percent.
     assert _fraction_like(image, orange) > 0.005
     assert _fraction_like(image, skin) > 0.001
+
+
+def test_a_navigation_run_s_replay_uses_the_run_s_cache(monkeypatch, tmp_path):
+    """The replay rebuilt the station from the default cache, not --cache-dir:
+    a read-only home cache failed a finished trial before its summary."""
+    from types import SimpleNamespace
+
+    from sono_drake.sim import navigation
+
+    seen = {}
+
+    def fake_write(scenario, times, q, out_path, **kwargs):
+        seen.update(kwargs)
+        return out_path
+
+    monkeypatch.setattr(replay, "write_replay_html", fake_write)
+    handles = SimpleNamespace(
+        planner=SimpleNamespace(records={}),
+        station=SimpleNamespace(X_WB=SimpleNamespace(GetAsMatrix4=lambda: np.eye(4))),
+    )
+    traces = SimpleNamespace(times=TIMES, state=np.zeros((len(TIMES), 14)))
+    setup = SimpleNamespace(volume="the run's volume")
+    name = navigation._write_replay(
+        "scenario", traces, handles, setup, tmp_path, tmp_path / "cache"
+    )
+    assert name == "replay.html"
+    assert seen["cache_dir"] == tmp_path / "cache"
+    assert seen["volume"] == "the run's volume"

@@ -61,6 +61,9 @@ def test_no_replay_skips_replay_html_and_removes_a_stale_one(tmp_path, phantom_c
     out = tmp_path / "out"
     out.mkdir()
     (out / "replay.html").write_text("from an earlier run")
+    # A navigation run's log in the same folder: `inspect` would read it as this
+    # scan's.
+    (out / "log.mcap").write_text("from an earlier navigation run")
     code = main(
         [
             "run",
@@ -80,6 +83,7 @@ def test_no_replay_skips_replay_html_and_removes_a_stale_one(tmp_path, phantom_c
     assert code == 0
     assert (out / "summary.json").exists()
     assert not (out / "replay.html").exists()
+    assert not (out / "log.mcap").exists()
 
 
 def _decoded_commands(html: Path) -> str:

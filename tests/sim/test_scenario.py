@@ -257,6 +257,25 @@ def test_relative_paths_come_from_the_scenario_file_or_the_command_line(
     assert other.patient.label_file == from_file.patient.label_file
 
 
+def test_a_label_map_file_is_found_from_the_scenario_file_a_map_name_stays(
+    tmp_path, monkeypatch
+):
+    """patient.label_map: maps/custom.yaml was read from the current folder, so
+    a scenario (and the scenario.yaml a run writes) only loaded from one place."""
+    folder = tmp_path / "scenarios"
+    folder.mkdir()
+    path = folder / "own.yaml"
+    path.write_text(
+        "s:\n  patient: {label_map: maps/custom.yaml}\n"
+        "t:\n  patient: {label_map: cads}\n"
+    )
+    monkeypatch.chdir(tmp_path)
+    assert load_scenario(path, "s").patient.label_map == str(
+        folder / "maps" / "custom.yaml"
+    )
+    assert load_scenario(path, "t").patient.label_map == "cads"
+
+
 @pytest.mark.parametrize("command", ["run", "trials"])
 @pytest.mark.parametrize(
     "flags, message",
@@ -290,3 +309,23 @@ def test_run_refuses_a_duration_that_never_ends(tmp_path, capsys):
 
     assert main(["run", "--duration", "inf", "--out", str(tmp_path / "o")]) == 2
     assert "--duration must lie in (0, 3600] s" in capsys.readouterr().err
+
+
+def test_a_navigation_budget_that_implies_over_an_hour_is_refused():
+    """--duration and simulation_duration stop at an hour, but a budget's implied
+    duration did not: budget 100000 meant a 28-hour run whose logs grow with it."""
+    from sono_drake.commands.run import MAX_DURATION_S
+    from sono_drake.sim.navigation import default_duration
+    from sono_drake.sim.scenario import MAX_SIMULATION_S
+
+    assert MAX_DURATION_S == MAX_SIMULATION_S
+    path = DIAGRAMS_DIR / "navigation.yaml"
+    default = load_scenario(path, "default")
+    assert default_duration(default) < MAX_SIMULATION_S
+    with pytest.raises(ValueError, match=r"needs \d+ s of simulation, above the 3600"):
+        load_scenario(path, "default", "{navigation: {budget: 100000}}")
+    # A duration given explicitly is the run's length: the budget may exceed it.
+    given = load_scenario(
+        path, "default", "{simulation_duration: 60, navigation: {budget: 100000}}"
+    )
+    assert given.simulation_duration == 60

@@ -35,6 +35,24 @@ def test_specs_split_targets_and_spread_test_patients():
         make_specs(base(), info, trials=1, seed=0)
 
 
+def test_a_checkpoint_from_ct_cases_is_refused_not_run_on_synthetic_namesakes():
+    """Test patient case_00012 ran synthetic patient 12 under that name."""
+    import copy
+
+    from sono_drake.learning.checkpoint import read_checkpoint_info
+    from sono_drake.sim.navigation import checkpoint_directory
+    from sono_drake.sim.trials import TrialsError, test_patient_indices
+
+    info = read_checkpoint_info(checkpoint_directory(base()))
+    assert [i for _, i in test_patient_indices(info)] == [
+        int(p.split("_")[1]) for p in info["provenance"]["navigation"]["test_patients"]
+    ]
+    ct = copy.deepcopy(info)
+    ct["provenance"]["navigation"]["test_patients"] = ["case_00012", "patient_004"]
+    with pytest.raises(TrialsError, match="'case_00012' is not a synthetic cohort"):
+        test_patient_indices(ct)
+
+
 def test_a_scenario_label_map_names_its_patient_as_the_dataset_builder_does():
     from sono_drake.learning.checkpoint import read_checkpoint_info
     from sono_drake.sim.navigation import checkpoint_directory
@@ -158,6 +176,18 @@ def test_a_trial_folder_is_reused_only_for_the_same_scenario_and_checkpoint(
     )
     assert reusable_trial(replace(task, checkpoint_id="b")) is None
     assert reusable_trial(replace(task, spec=replace(spec, start_index=1))) is None
+    # --replay added on a resume: a trial run without its replay runs again (it
+    # was reused, and no replay.html written); one with its replay is reused.
+    wants_replay = replace(task, replay=True)
+    assert reusable_trial(wants_replay) is None
+    (folder / "replay.html").write_text("<html></html>")
+    (folder / "summary.json").write_text(
+        json.dumps({**summary, "replay": "replay.html"})
+    )
+    assert reusable_trial(wants_replay)["replay"] == "replay.html"
+    (folder / "replay.html").unlink()  # listed, but gone
+    assert reusable_trial(wants_replay) is None
+    (folder / "summary.json").write_text(json.dumps(summary))
     # A folder from before a change to what outcomes depend on (the results
     # version: the handle's collision, the idle rule) is run again.
     import sono_drake.sim.trials as trials
@@ -526,3 +556,28 @@ def test_a_trial_past_its_time_limit_fails_and_the_others_go_on(tmp_path, monkey
     # A stopped trial left no summary: a rerun runs it again.
     assert not (tmp_path / first["folder"] / "summary.json").exists()
     assert json.loads((tmp_path / "trials.json").read_text())["trials"][0] == first
+
+
+def test_every_trial_not_run_ends_the_command_with_an_error(
+    tmp_path, monkeypatch, capsys
+):
+    """A phantom placed out of reach made every trial NOT RUN, and the command
+    said "0/0 successes (n/a)" with exit code 0."""
+    from sono_drake.cli import main
+    from sono_drake.errors import SetupError
+    from sono_drake.sim import navigation
+
+    def out_of_reach(*args, **kwargs):
+        raise SetupError("no start pose in the arm's reach")
+
+    monkeypatch.setattr(navigation, "run_navigation", out_of_reach)
+    out = tmp_path / "trials"
+    code = main(["trials", "--trials", "2", "--out", str(out), "--time-limit", "0"])
+    captured = capsys.readouterr()
+    assert code == 2
+    line = captured.err.strip().splitlines()[-1]  # after the progress bar
+    assert line.startswith("sono-drake trials: error: no trial ran: all 2 were NOT RUN")
+    assert "no start pose in the arm's reach" in line
+    # The record is written all the same, with each trial's reason.
+    rows = json.loads((out / "trials.json").read_text())["trials"]
+    assert [r["not_run"] for r in rows] == [True, True]
