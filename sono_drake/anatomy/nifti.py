@@ -499,8 +499,9 @@ def _load_folder(folder: Path, label_map: str, ct, body_file=None) -> LabelVolum
     }
     if not files:
         raise AnatomyInputError(f"{folder}: folder holds no .nii/.nii.gz masks")
+    folder_ct = None  # the CT kept among the masks, when no other was given
     if ct is None and FOLDER_CT in files:
-        ct = files[FOLDER_CT]  # the CT kept beside its masks
+        folder_ct = files[FOLDER_CT]
     labels = None
     any_tissue = None
     reference_affine = None
@@ -544,6 +545,14 @@ def _load_folder(folder: Path, label_map: str, ct, body_file=None) -> LabelVolum
     if body is None and ct is not None:
         body = _load_ct_body(ct, labels.shape, reference_affine)
         body_source = "ct threshold"
+    elif body is None and folder_ct is not None:
+        # Not asked for by name: a CT that does not fit the masks' grid leaves
+        # the hull, with the reason, rather than failing the patient.
+        try:
+            body = _load_ct_body(folder_ct, labels.shape, reference_affine)
+            body_source = "ct threshold"
+        except AnatomyInputError as error:
+            ignored.append(f"{folder_ct.name}: {error}")
     if body is None:
         # Non-node classes in the folder (muscles, ribs, ...) widen the hull; not
         # a CT image kept beside the masks, nor a file on another grid.

@@ -211,10 +211,12 @@ def discover_cohort(
     ``labels.nii.gz`` (or ``labels.nii``), or sub-folders of per-class masks
     (TotalSegmentator's default output; patient id = file stem / folder name).
     Anything else inside is skipped with a note on stderr; hidden names (``.*``)
-    silently.  A patient's CT is ``<patient>/ct.nii(.gz)`` beside the labels or
-    among the masks, or the file named by ``ct_pattern`` (relative to the cohort
-    folder, ``{patient}`` replaced by the patient id, e.g. ``ct/{patient}.nii.gz``);
-    a body mask ``<patient>/body.nii(.gz)`` there is used in preference to the CT.
+    silently.  A patient's CT is ``<patient>/ct.nii(.gz)`` beside the labels, or
+    the file named by ``ct_pattern`` (relative to the cohort folder, ``{patient}``
+    replaced by the patient id, e.g. ``ct/{patient}.nii.gz``); a body mask
+    ``<patient>/body.nii(.gz)`` beside the labels is used in preference to the CT.
+    A mask folder's own ct.nii.gz and body masks are the loader's to find
+    (``anatomy.nifti.load_label_volume``).
     Unreadable files are reported per patient by the build, not here.
     """
     cohort_dir = Path(cohort_dir)
@@ -274,10 +276,11 @@ def discover_cohort(
     entries = []
     for patient_id, path, mapping in raw:
         ct = body = None
-        # A patient folder's ct / body images, beside labels.nii(.gz) or among its
-        # per-class masks.
-        folder = Path(path) if Path(path).is_dir() else Path(path).parent
-        if Path(path).is_dir() or Path(path).name.lower() in LABEL_FILE_NAMES:
+        # A patient folder's ct / body images beside labels.nii(.gz).  Among
+        # per-class masks the loader finds them itself (ct.nii.gz; body classes),
+        # and the folder's digest covers them.
+        if Path(path).name.lower() in LABEL_FILE_NAMES:
+            folder = Path(path).parent
             ct, body = _nifti_named(folder, "ct"), _nifti_named(folder, "body")
         if ct_pattern:
             candidate = cohort_dir / ct_pattern.replace("{patient}", patient_id)
@@ -338,7 +341,9 @@ def _class_masks(folder: Path) -> list[Path]:
     return sorted(
         p
         for p in folder.iterdir()
-        if p.is_file() and p.name.lower().endswith((".nii.gz", ".nii"))
+        if p.is_file()
+        and p.name.lower().endswith((".nii.gz", ".nii"))
+        and not p.name.startswith(".")  # as the loader: hidden files are no masks
     )
 
 

@@ -34,8 +34,12 @@ and prediction.png (each metric vs n, model and copy-last, both references).  A
 target without an eligible sample is left out of them (with a note); none at all
 is refused.
 
-Memory: the batches run patient by patient, with at most ``SCENES_KEPT`` patients'
-anatomy loaded, and of each batch only every sample's metric terms are kept
+Memory: the batches run patient by patient (ordered by their first sample's
+patient; within a batch, patient by patient), with at most ``SCENES_KEPT``
+patients' anatomy loaded, or as many as one batch spans when a batch spans more
+(``--max-samples`` spread thin over many patients).  A patient is loaded once as
+a rule; only batches that each span several patients and interleave (two targets)
+can make one load again.  Of each batch only every sample's metric terms are kept
 (``evaluation.metrics``: ``f1_terms``, ``miou_terms``), not its graphs.
 """
 
@@ -62,8 +66,7 @@ PREDICTION_OUTPUTS = (
     "prediction.png",
 )
 METRIC_KEYS = ("node_f1", "relation_f1_strict", "relation_f1_covisible", "bbox_miou")
-# Test patients' scenes held at once (each loaded once: the work runs patient by
-# patient).
+# Test patients' scenes held at once, at least (module docstring, "Memory").
 SCENES_KEPT = 2
 
 # Paper Table I (held-out CADS cases): n -> (node F1, relation F1, bbox mIoU), %.
@@ -209,9 +212,8 @@ def evaluate_prediction(
         for k in ("bbox_u", "bbox_v", "bbox_w", "bbox_h")
     ]
     rng = np.random.default_rng(seed)
-    # Loaded on demand, at most SCENES_KEPT at a time: the work runs patient by
-    # patient (below), so each is loaded once and memory does not grow with the
-    # number of test patients.
+    # Loaded on demand, a few at a time (module docstring): memory does not grow
+    # with the number of test patients.
     scenes = _SceneCache(SCENES_KEPT)
     from sono_drake.evaluation.metrics import relation_slot_nodes
 
@@ -238,6 +240,10 @@ def evaluate_prediction(
             jobs.append((int(sample_patients[chunk[0]]), t, b, target, chunk))
     if len(left_out) == len(targets):
         raise PredictionEvalError("; ".join(left_out.values()))
+    # A batch spanning more patients (--max-samples spread thin) holds them all.
+    scenes.capacity = max(
+        [SCENES_KEPT] + [len(np.unique(sample_patients[job[-1]])) for job in jobs]
+    )
     targets = [t for t in targets if t not in left_out]
     # After every refusal: a refused run leaves the earlier run's files whole.
     out_dir = prepare_output_dir(out_dir, "output folder")
@@ -279,18 +285,21 @@ def evaluate_prediction(
             "relations": np.asarray(test.relations)[waypoint][..., slots] > 0,
         }
         patient = rows[:, 2]
-        for name, predicted in predictions.items():
-            sensed = _sense_at(
-                predicted["poses"],
-                patient,
-                X_CB,
-                scenes,
-                patients,
-                sources,
-                sensing,
-                tilt_limit,
-                cache_dir,
-            )
+        # Every predictor's poses sensed patient by patient: one scene at a time.
+        all_sensed = _sense_at(
+            [predicted["poses"] for predicted in predictions.values()],
+            patient,
+            X_CB,
+            scenes,
+            patients,
+            sources,
+            sensing,
+            tilt_limit,
+            cache_dir,
+        )
+        for (name, predicted), sensed in zip(
+            predictions.items(), all_sensed, strict=True
+        ):
             sensed["relations"] = sensed["relations"][..., slots]
             for reference, ref in (("predicted_pose", sensed), ("true_pose", true_ref)):
                 terms = {
@@ -353,14 +362,22 @@ def evaluate_prediction(
 def _sense_at(
     poses_C, patient, X_CB, scenes, patients, sources, sensing, tilt_limit, cache_dir
 ):
-    """Graphs sensed at predicted poses (B, S, 4, 4) in C, per sample's patient."""
-    B, S = poses_C.shape[:2]
+    """Graphs sensed at predicted poses, per sample's patient: one dict of
+    (B, S, ...) arrays for each (B, S, 4, 4) array of poses in C in ``poses_C``.
+    The patients are the outer loop, so a batch loads each patient's scene once."""
     N = sensing.schema.num_nodes
-    out = {
-        "presence": np.zeros((B, S, N), bool),
-        "attributes": np.zeros((B, S, N, sensing.schema.num_attributes), np.float32),
-        "relations": np.zeros((B, S, sensing.schema.num_relations), bool),
-    }
+    outs = []
+    for poses in poses_C:
+        B, S = poses.shape[:2]
+        outs.append(
+            {
+                "presence": np.zeros((B, S, N), bool),
+                "attributes": np.zeros(
+                    (B, S, N, sensing.schema.num_attributes), np.float32
+                ),
+                "relations": np.zeros((B, S, sensing.schema.num_relations), bool),
+            }
+        )
     for p in np.unique(patient):
         p = int(p)
         if p not in scenes:
@@ -369,14 +386,17 @@ def _sense_at(
             scenes[p] = PatientScene.from_record(
                 sources[patients[p]], sensing, X_CB[p], tilt_limit, cache_dir
             )
+        scene = scenes[p]
         mine = np.flatnonzero(patient == p)
-        X_BP = np.linalg.inv(X_CB[p]) @ poses_C[mine].reshape(-1, 4, 4)
-        # The reference graph at the predicted pose, projected onto the skin.
-        graphs = scenes[p].sense(scenes[p].project(X_BP))
-        out["presence"][mine] = (graphs.presence > 0).reshape(len(mine), S, N)
-        out["attributes"][mine] = graphs.attributes.reshape(len(mine), S, N, -1)
-        out["relations"][mine] = (graphs.relations > 0).reshape(len(mine), S, -1)
-    return out
+        for poses, out in zip(poses_C, outs, strict=True):
+            S = poses.shape[1]
+            X_BP = np.linalg.inv(X_CB[p]) @ poses[mine].reshape(-1, 4, 4)
+            # The reference graph at the predicted pose, projected onto the skin.
+            graphs = scene.sense(scene.project(X_BP))
+            out["presence"][mine] = (graphs.presence > 0).reshape(len(mine), S, N)
+            out["attributes"][mine] = graphs.attributes.reshape(len(mine), S, N, -1)
+            out["relations"][mine] = (graphs.relations > 0).reshape(len(mine), S, -1)
+    return outs
 
 
 class _SceneCache:

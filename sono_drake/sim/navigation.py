@@ -233,6 +233,7 @@ def check_navigation_inputs(scenario) -> None:
     )
 
     checked_planner_config(scenario)
+    navigation_duration(scenario)
     folder = checkpoint_directory(scenario)
     try:
         info = read_checkpoint_info(folder)
@@ -330,6 +331,31 @@ def default_duration(scenario) -> float:
     )
 
 
+def navigation_duration(scenario, duration: float | None = None) -> float:
+    """The simulated seconds of a trial: ``duration``, else the scenario's
+    simulation_duration, else the budget's ``default_duration``, which has the
+    same bound as a given one (a run's logs grow with its length).
+
+    Raises:
+        NavigationError: a budget that implies more than MAX_SIMULATION_S.
+    """
+    from sono_drake.sim.scenario import MAX_SIMULATION_S
+
+    if duration or scenario.simulation_duration:
+        return float(duration or scenario.simulation_duration)
+    implied = default_duration(scenario)
+    if implied > MAX_SIMULATION_S:
+        nav = scenario.navigation
+        raise NavigationError(
+            f"navigation.budget ({nav.budget} actions) at planner_period "
+            f"{nav.planner_period} s and latency {nav.latency_s} s needs "
+            f"{implied:.0f} s of simulation, above the {MAX_SIMULATION_S:.0f} s "
+            "maximum: lower them, or give the run a duration (simulation_duration, "
+            "--duration)"
+        )
+    return implied
+
+
 # ---- simulation -------------------------------------------------------------------
 @dataclass
 class NavigationTraces:
@@ -360,7 +386,7 @@ def simulate_navigation(
     from pydrake.systems.framework import EventStatus
 
     nav = scenario.navigation
-    duration = duration or scenario.simulation_duration or default_duration(scenario)
+    duration = navigation_duration(scenario, duration)
     simulator = Simulator(handles.diagram)
     ApplySimulatorConfig(scenario.simulator_config, simulator)
     context = simulator.get_mutable_context()
@@ -823,6 +849,7 @@ def run_navigation(
 
     # Checked before the setup, not after the trial's minutes, and before the
     # earlier run's outputs are removed.
+    navigation_duration(scenario, duration)
     if diagram_svg:
         target = Path(diagram_svg).resolve()
         if target.is_dir() or not target.parent.is_dir():

@@ -655,20 +655,6 @@ class Scenario:
                 "(controller.approach_speed less the lift of "
                 "robot.payload_mass_error)"
             )
-        if self.navigation.enabled and not self.simulation_duration:
-            # The duration the budget implies has the same bound as a given one
-            # (a run's logs grow with it).
-            from sono_drake.sim.navigation import default_duration
-
-            implied = default_duration(self)
-            if implied > MAX_SIMULATION_S:
-                raise ValueError(
-                    f"navigation.budget ({self.navigation.budget} actions) at "
-                    f"planner_period {self.navigation.planner_period} s and latency "
-                    f"{self.navigation.latency_s} s needs {implied:.0f} s of "
-                    f"simulation, above the {MAX_SIMULATION_S:.0f} s maximum: lower "
-                    "them, or set simulation_duration"
-                )
         if self.scan_path.speed > self.controller.max_reference_speed:
             raise ValueError(
                 f"scan_path.speed ({self.scan_path.speed} m/s) exceeds "

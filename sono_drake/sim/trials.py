@@ -96,9 +96,11 @@ def test_patient_indices(info: dict) -> list[tuple[str, int]]:
 
 def label_file_patient(label_file: str) -> str:
     """A label map's patient id, as the dataset builder names it: the file name
-    without .nii / .nii.gz, or the folder's name for a ``labels.nii.gz``."""
+    without .nii / .nii.gz, or the folder's name for a ``labels.nii(.gz)``."""
+    from sono_drake.data.build import LABEL_FILE_NAMES
+
     path = Path(label_file)
-    if path.name == "labels.nii.gz" and path.parent.name:
+    if path.name.lower() in LABEL_FILE_NAMES and path.parent.name:
         return path.parent.name
     return path.name.split(".nii")[0]
 

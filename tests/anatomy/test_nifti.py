@@ -133,6 +133,21 @@ def test_hidden_and_unreadable_files_among_the_masks_do_not_fail_the_load(tmp_pa
     assert np.array_equal(volume.body, clean.body)
     (ignored,) = volume.meta["ignored_files"]
     assert ignored.startswith("muscle_p.nii.gz: ") and "non-integer" in ignored
+    # A CT among the masks on another grid leaves the hull too, with its reason.
+    coarse = np.diag([2 * SPACING_MM] * 3 + [1.0])
+    nib.save(
+        nib.Nifti1Image(np.zeros((20, 15, 10), np.int16), coarse), folder / "ct.nii.gz"
+    )
+    volume = load_label_volume(folder, "totalsegmentator")
+    assert np.array_equal(volume.body, clean.body)
+    assert volume.meta["body_source"] == "hull of labelled tissue"
+    assert any(
+        line.startswith("ct.nii.gz: ") and "grid" in line
+        for line in volume.meta["ignored_files"]
+    )
+    # Given by name, the same CT is an error (the user asked for it).
+    with pytest.raises(AnatomyInputError, match="grid"):
+        load_label_volume(folder, "totalsegmentator", ct=folder / "ct.nii.gz")
 
 
 def test_a_folder_of_masks_in_two_orientations_names_both(tmp_path):

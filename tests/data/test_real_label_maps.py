@@ -335,7 +335,7 @@ def test_discovery_finds_a_mask_folder_s_ct_and_skips_hidden_names(tmp_path, cap
     the organs' hull); labels.nii (uncompressed) in a patient folder was taken for
     a mask folder; a hidden ._x.nii.gz became a patient."""
     from sono_drake.anatomy.nifti import save_label_map
-    from sono_drake.data.build import discover_cohort
+    from sono_drake.data.build import discover_cohort, file_digest
 
     ids = np.zeros((8, 8, 8), np.uint8)
     ids[2:6, 2:6, 2:6] = 5
@@ -343,17 +343,29 @@ def test_discovery_finds_a_mask_folder_s_ct_and_skips_hidden_names(tmp_path, cap
     masks = tmp_path / "case_a"
     masks.mkdir()
     save_label_map(masks / "liver.nii.gz", ids > 0, affine)
-    save_label_map(masks / "ct.nii.gz", ids.astype(np.int16) * 40 - 1000, affine)
+    import nibabel as nib
+
+    ct = np.full(ids.shape, -1000, np.int16)
+    ct[1:7, 1:7, 1:7] = 40  # soft tissue around the liver, air outside
+    nib.save(nib.Nifti1Image(ct, affine), masks / "ct.nii.gz")
     plain = tmp_path / "case_b"
     plain.mkdir()
     save_label_map(plain / "labels.nii", ids, affine)
     save_label_map(plain / "body.nii", ids > 0, affine)
     (tmp_path / "._case_a.nii.gz").write_bytes(b"resource fork")
+    (masks / "._spleen.nii.gz").write_bytes(b"resource fork")
+    hidden_only = tmp_path / "case_c"
+    hidden_only.mkdir()
+    (hidden_only / "._liver.nii.gz").write_bytes(b"resource fork")
+    before = file_digest(masks)
+    (masks / "._spleen.nii.gz").write_bytes(b"another resource fork")
+    assert file_digest(masks) == before  # hidden files are not the patient's
     entries = {e.patient_id: e for e in discover_cohort(tmp_path)}
     assert sorted(entries) == ["case_a", "case_b"]
     assert Path(entries["case_a"].labels_path) == masks
-    assert Path(entries["case_a"].ct_path) == masks / "ct.nii.gz"
-    assert entries["case_a"].body_path is None
+    # The mask folder's CT is the loader's to find: the body is the CT's.
+    volume = load_label_volume(masks, "totalsegmentator")
+    assert volume.meta["body_source"] == "ct threshold"
     assert Path(entries["case_b"].labels_path) == plain / "labels.nii"
     assert Path(entries["case_b"].body_path) == plain / "body.nii"
-    assert capsys.readouterr().err == ""
+    assert "case_c is neither a label map" in capsys.readouterr().err

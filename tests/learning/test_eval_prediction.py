@@ -244,6 +244,56 @@ def test_batches_run_patient_by_patient_each_scene_loaded_once(
     )
 
 
+def test_a_batch_over_more_patients_than_the_cache_loads_each_once(monkeypatch):
+    """Sensing went predictor by predictor, each over the batch's patients: a
+    batch over three patients with room for two loaded every one twice."""
+    from types import SimpleNamespace
+
+    from sono_drake.evaluation.prediction import _SceneCache, _sense_at
+    from sono_drake.graph.schema import DEFAULT_SCHEMA
+    from sono_drake.planning.kinematic_env import PatientScene
+
+    N, A = DEFAULT_SCHEMA.num_nodes, DEFAULT_SCHEMA.num_attributes
+    R = DEFAULT_SCHEMA.num_relations
+    loads = []
+
+    def fake_scene(cls, record, *args, **kwargs):
+        loads.append(record)
+        mark = float(record)
+
+        def sense(X):
+            n = len(X)
+            return SimpleNamespace(
+                presence=np.full((n, N), mark),
+                attributes=np.full((n, N, A), mark) + X[:, :1, 3:4],
+                relations=np.full((n, R), mark),
+            )
+
+        return SimpleNamespace(project=lambda X: X, sense=sense)
+
+    monkeypatch.setattr(PatientScene, "from_record", classmethod(fake_scene))
+    patient = np.array([0, 0, 1, 2, 2])
+    S = 3
+    poses = [np.tile(np.eye(4), (5, S, 1, 1)) for _ in range(2)]
+    poses[1][..., 0, 3] = 7.0  # the second predictor's poses differ
+    outs = _sense_at(
+        poses,
+        patient,
+        np.tile(np.eye(4), (3, 1, 1)),
+        _SceneCache(2),
+        ["a", "b", "c"],
+        {"a": 0, "b": 1, "c": 2},
+        SimpleNamespace(schema=DEFAULT_SCHEMA),
+        0.5,
+        None,
+    )
+    assert loads == [0, 1, 2]
+    for out, offset in zip(outs, (0.0, 7.0), strict=True):
+        assert out["presence"].shape == (5, S, N)
+        assert (out["presence"][:, 0, 0] == (patient > 0)).all()
+        assert np.allclose(out["attributes"][:, 0, 0, 0], patient + offset)
+
+
 def test_the_scene_cache_holds_the_latest_used_up_to_its_capacity():
     from sono_drake.evaluation.prediction import _SceneCache
 

@@ -315,17 +315,26 @@ def test_a_navigation_budget_that_implies_over_an_hour_is_refused():
     """--duration and simulation_duration stop at an hour, but a budget's implied
     duration did not: budget 100000 meant a 28-hour run whose logs grow with it."""
     from sono_drake.commands.run import MAX_DURATION_S
-    from sono_drake.sim.navigation import default_duration
+    from sono_drake.sim.navigation import (
+        NavigationError,
+        check_navigation_inputs,
+        default_duration,
+        navigation_duration,
+    )
     from sono_drake.sim.scenario import MAX_SIMULATION_S
 
     assert MAX_DURATION_S == MAX_SIMULATION_S
     path = DIAGRAMS_DIR / "navigation.yaml"
     default = load_scenario(path, "default")
-    assert default_duration(default) < MAX_SIMULATION_S
-    with pytest.raises(ValueError, match=r"needs \d+ s of simulation, above the 3600"):
-        load_scenario(path, "default", "{navigation: {budget: 100000}}")
-    # A duration given explicitly is the run's length: the budget may exceed it.
+    assert navigation_duration(default) == default_duration(default) < 3600
+    huge = load_scenario(path, "default", "{navigation: {budget: 100000}}")
+    with pytest.raises(NavigationError, match=r"needs \d+ s of simulation, above"):
+        navigation_duration(huge)
+    with pytest.raises(NavigationError, match="budget"):
+        check_navigation_inputs(huge)  # the trials command: before any trial
+    # A duration given (the scenario's, or `run --duration`) is the run's length.
+    assert navigation_duration(huge, 60.0) == 60.0
     given = load_scenario(
         path, "default", "{simulation_duration: 60, navigation: {budget: 100000}}"
     )
-    assert given.simulation_duration == 60
+    assert navigation_duration(given) == 60.0

@@ -61,6 +61,7 @@ def test_a_scenario_label_map_names_its_patient_as_the_dataset_builder_does():
     info = read_checkpoint_info(checkpoint_directory(base()))
     for label_file, patient in (
         ("/data/case_17/labels.nii.gz", "case_17"),  # a patient folder
+        ("/data/case_18/labels.nii", "case_18"),  # uncompressed, as the builder
         ("/data/s0042.nii.gz", "s0042"),  # a file of a folder of label maps
         ("s0043.nii", "s0043"),
     ):
