@@ -204,3 +204,43 @@ def test_eval_navigations_time_limit_help_names_the_group_set_up_time():
         a for a in _subparser("eval-navigation")._actions if a.dest == "time_limit"
     )
     assert f"{GROUP_SET_UP_S:g} + N x SECONDS" in action.help
+
+
+def test_no_progress_silences_the_cohort_bar(tmp_path, capsys):
+    from sono_drake.cli import main
+
+    argv = ["cohort", "--patients", "1", "--spacing-mm", "5", "--workers", "1"]
+    assert main([*argv, "--out", str(tmp_path / "a")]) == 0
+    assert "cohort:" in capsys.readouterr().err  # the bar, by default
+    assert main([*argv, "--out", str(tmp_path / "b"), "--no-progress"]) == 0
+    assert capsys.readouterr().err == ""
+
+
+@pytest.mark.parametrize(
+    "command, module, function",
+    [
+        ("dataset", "sono_drake.data.build", "build_dataset"),
+        ("trials", "sono_drake.sim.trials", "run_trials"),
+    ],
+)
+def test_no_progress_reaches_the_long_commands(
+    command, module, function, tmp_path, monkeypatch, capsys
+):
+    import importlib
+
+    from sono_drake.cli import UserError, main
+
+    def record(*args, progress=True, **kwargs):
+        raise UserError(f"progress={progress}")
+
+    monkeypatch.setattr(importlib.import_module(module), function, record)
+    cohort = tmp_path / "cohort"
+    cohort.mkdir()
+    argv = {
+        "dataset": ["dataset", "--cohort", str(cohort), "--out", str(tmp_path / "o")],
+        "trials": ["trials", "--trials", "1", "--out", str(tmp_path / "o")],
+    }[command]
+    assert main(argv) == 2
+    assert "progress=True" in capsys.readouterr().err
+    assert main([*argv, "--no-progress"]) == 2
+    assert "progress=False" in capsys.readouterr().err

@@ -48,6 +48,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         action="store_true",
         help="also write DIR/<patient>/preview.png for each patient",
     )
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_time_limit_argument(
         parser,
         "patient",
@@ -87,6 +88,7 @@ def main(args: argparse.Namespace) -> int:
             args.spacing_mm,
             args.workers,
             time_limit=limit,
+            progress=not args.no_progress,
         )
     except TaskTimedOut as error:
         raise UserError(f"{error} (--time-limit)") from None

@@ -96,6 +96,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="cache for skin meshes (default: $SONO_DRAKE_CACHE, else "
         "~/.cache/sono_drake)",
     )
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_time_limit_argument(parser, "patient", f"{PATIENT_TIME_LIMIT_S:g}")
     add_backend_arguments(parser)
 
@@ -141,6 +142,7 @@ def main(args: argparse.Namespace) -> int:
         backend=args.backend,
         ray_address=args.ray_address,
         time_limit=limit,
+        progress=not args.no_progress,
     )
     samples = summary["samples"]
     print(

@@ -92,6 +92,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "1800 + 20 x the trial's simulated duration: 5020 for the default "
         "navigation scenario's 161 s",
     )
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_backend_arguments(parser)
 
 
@@ -135,6 +136,7 @@ def main(args: argparse.Namespace) -> int:
             backend=args.backend,
             ray_address=args.ray_address,
             time_limit=limit,
+            progress=not args.no_progress,
         )
     for name, s in result["summary"].items():
         rate = "n/a" if s["success_rate"] is None else f"{s['success_rate']:.1f} %"
