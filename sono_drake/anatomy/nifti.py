@@ -567,6 +567,8 @@ def _load_folder(folder: Path, label_map: str, ct, body_file=None) -> LabelVolum
                     affine_mm, reference_affine, atol=1e-3
                 ):
                     any_tissue |= _as_integer_labels(data, file) > 0
+                else:
+                    ignored.append(f"{file.name}: grid differs from the masks'")
             except AnatomyInputError as error:
                 ignored.append(f"{file.name}: {error}")
         body = body_from_labels(any_tissue)

@@ -65,6 +65,8 @@ from sono_drake.trajectories.paths import QC_CHECKS, PathConfig
 from sono_drake.trajectories.views import ViewCriteria
 
 PART_FORMAT = "sono_drake.dataset_part/2"
+# How a per-class mask folder is read (part_key): its CT, hidden files, strays.
+MASK_FOLDER_RULES = "mask folder rules 2"
 
 
 class DatasetError(SonoDrakeError, ValueError):
@@ -216,8 +218,10 @@ def discover_cohort(
     replaced by the patient id, e.g. ``ct/{patient}.nii.gz``); a body mask
     ``<patient>/body.nii(.gz)`` beside the labels is used in preference to the CT.
     A mask folder's own ct.nii.gz and body masks are the loader's to find
-    (``anatomy.nifti.load_label_volume``).
-    Unreadable files are reported per patient by the build, not here.
+    (``anatomy.nifti.load_label_volume``).  The folder ``ct_pattern`` points into
+    (``ct`` above) holds CTs, not a patient, and is not listed.  File names are
+    matched in any case.  Unreadable files are reported per patient by the build,
+    not here.
     """
     cohort_dir = Path(cohort_dir)
     if cohort_dir.exists() and not cohort_dir.is_dir():
@@ -243,10 +247,13 @@ def discover_cohort(
             ) from None
     else:
         raw = []
+        ct_folder = _ct_pattern_folder(ct_pattern)
         for path in sorted(cohort_dir.iterdir()):
             name = path.name.lower()
             if name.startswith("."):
                 continue  # hidden: a copy's resource forks, a tool's state
+            if ct_folder is not None and path.name == ct_folder and path.is_dir():
+                continue  # the CTs --ct-pattern names
             if path.is_file() and name.endswith((".nii.gz", ".nii")):
                 raw.append((path.name[: name.index(".nii")], path, label_map))
             elif path.is_dir() and _nifti_named(path, "labels"):
@@ -310,11 +317,25 @@ LABEL_FILE_NAMES = ("labels.nii.gz", "labels.nii")
 
 
 def _nifti_named(folder: Path, stem: str) -> Path | None:
-    """folder/<stem>.nii.gz or folder/<stem>.nii, whichever is a file (None)."""
+    """folder/<stem>.nii.gz or folder/<stem>.nii in any case (Labels.nii.gz),
+    whichever is a file; .nii.gz first (None)."""
+    files = {p.name.lower(): p for p in sorted(folder.iterdir()) if p.is_file()}
     for suffix in (".nii.gz", ".nii"):
-        if (folder / f"{stem}{suffix}").is_file():
-            return folder / f"{stem}{suffix}"
+        if f"{stem}{suffix}" in files:
+            return files[f"{stem}{suffix}"]
     return None
+
+
+def _ct_pattern_folder(ct_pattern: str | None) -> str | None:
+    """The cohort-level folder a --ct-pattern's CTs lie in ('ct' for
+    'ct/{patient}.nii.gz'), or None (no pattern, or one inside each patient's
+    folder such as '{patient}/scan.nii.gz')."""
+    if not ct_pattern:
+        return None
+    parts = Path(ct_pattern).parts
+    if len(parts) < 2 or "{patient}" in parts[0] or parts[0] in (".", ".."):
+        return None
+    return parts[0]
 
 
 def source_record(entry: CohortEntry) -> dict:
@@ -396,6 +417,9 @@ def part_key(task: PatientTask) -> str:
             file_digest(task.ct_path),
             file_digest(task.body_path),
         ]
+        # A mask folder's body rules changed (its own ct.nii.gz gives the body,
+        # not the organs' hull): parts built by the earlier rules are rebuilt.
+        + ([MASK_FOLDER_RULES] if Path(task.labels_path).is_dir() else [])
     )
     return hashlib.sha256(text.encode()).hexdigest()[:24]
 

@@ -36,10 +36,10 @@ is refused.
 
 Memory: the batches run patient by patient (ordered by their first sample's
 patient; within a batch, patient by patient), with at most ``SCENES_KEPT``
-patients' anatomy loaded, or as many as one batch spans when a batch spans more
-(``--max-samples`` spread thin over many patients).  A patient is loaded once as
-a rule; only batches that each span several patients and interleave (two targets)
-can make one load again.  Of each batch only every sample's metric terms are kept
+patients' anatomy loaded, however many patients a batch spans (``--max-samples``
+spread thin).  A patient is loaded once as a rule; only batches that each span
+several patients and interleave (two targets) can make one load again.  Of each
+batch only every sample's metric terms are kept
 (``evaluation.metrics``: ``f1_terms``, ``miou_terms``), not its graphs.
 """
 
@@ -66,7 +66,7 @@ PREDICTION_OUTPUTS = (
     "prediction.png",
 )
 METRIC_KEYS = ("node_f1", "relation_f1_strict", "relation_f1_covisible", "bbox_miou")
-# Test patients' scenes held at once, at least (module docstring, "Memory").
+# Test patients' scenes held at once (module docstring, "Memory").
 SCENES_KEPT = 2
 
 # Paper Table I (held-out CADS cases): n -> (node F1, relation F1, bbox mIoU), %.
@@ -240,10 +240,6 @@ def evaluate_prediction(
             jobs.append((int(sample_patients[chunk[0]]), t, b, target, chunk))
     if len(left_out) == len(targets):
         raise PredictionEvalError("; ".join(left_out.values()))
-    # A batch spanning more patients (--max-samples spread thin) holds them all.
-    scenes.capacity = max(
-        [SCENES_KEPT] + [len(np.unique(sample_patients[job[-1]])) for job in jobs]
-    )
     targets = [t for t in targets if t not in left_out]
     # After every refusal: a refused run leaves the earlier run's files whole.
     out_dir = prepare_output_dir(out_dir, "output folder")
@@ -383,9 +379,15 @@ def _sense_at(
         if p not in scenes:
             from sono_drake.planning.kinematic_env import PatientScene
 
-            scenes[p] = PatientScene.from_record(
-                sources[patients[p]], sensing, X_CB[p], tilt_limit, cache_dir
-            )
+            try:
+                scenes[p] = PatientScene.from_record(
+                    sources[patients[p]], sensing, X_CB[p], tilt_limit, cache_dir
+                )
+            except (SonoDrakeError, ValueError, OSError) as error:
+                # A file that became unreadable since the pre-check: its patient.
+                raise PredictionEvalError(
+                    f"test patient {patients[p]}: {error}"
+                ) from error
         scene = scenes[p]
         mine = np.flatnonzero(patient == p)
         for poses, out in zip(poses_C, outs, strict=True):

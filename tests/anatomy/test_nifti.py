@@ -148,6 +148,17 @@ def test_hidden_and_unreadable_files_among_the_masks_do_not_fail_the_load(tmp_pa
     # Given by name, the same CT is an error (the user asked for it).
     with pytest.raises(AnatomyInputError, match="grid"):
         load_label_volume(folder, "totalsegmentator", ct=folder / "ct.nii.gz")
+    # A non-node mask on another grid (a rib resampled apart) stays out of the
+    # hull, named; it was left out silently.
+    save_label_map(
+        folder / "rib_left_1.nii.gz", np.ones((20, 15, 10), np.uint8), coarse
+    )
+    volume = load_label_volume(folder, "totalsegmentator")
+    assert np.array_equal(volume.body, clean.body)
+    assert (
+        "rib_left_1.nii.gz: grid differs from the masks'"
+        in (volume.meta["ignored_files"])
+    )
 
 
 def test_a_folder_of_masks_in_two_orientations_names_both(tmp_path):

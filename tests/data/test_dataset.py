@@ -308,6 +308,27 @@ def test_a_label_map_files_location_does_not_change_the_part_key(tmp_path):
     assert part_key(task) != keys[0]
 
 
+def test_a_mask_folder_s_part_follows_the_folder_rules(tmp_path, monkeypatch):
+    """A mask folder's ct.nii.gz came to give its body (the hull did before), with
+    the folder's bytes unchanged: its part built by the earlier rules was reused.
+    The rules are in a mask folder's key, and only there."""
+    from sono_drake.data import build
+
+    folder = tmp_path / "case_a"
+    folder.mkdir()
+    (folder / "liver.nii.gz").write_bytes(b"a mask")
+    labels = tmp_path / "labels.nii.gz"
+    labels.write_bytes(b"a label volume")
+    tasks = [
+        PatientTask("p", 0, str(path), "cads", str(tmp_path / "out"), SMALL_CONFIG)
+        for path in (folder, labels)
+    ]
+    before = [part_key(task) for task in tasks]
+    monkeypatch.setattr(build, "MASK_FOLDER_RULES", "later rules")
+    after = [part_key(task) for task in tasks]
+    assert after[0] != before[0] and after[1] == before[1]
+
+
 def test_missing_cohort_gives_a_clear_error(tmp_path, capsys):
     code = main(
         ["dataset", "--cohort", str(tmp_path / "nope"), "--out", str(tmp_path / "out")]

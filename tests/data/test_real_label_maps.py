@@ -369,3 +369,32 @@ def test_discovery_finds_a_mask_folder_s_ct_and_skips_hidden_names(tmp_path, cap
     assert Path(entries["case_b"].labels_path) == plain / "labels.nii"
     assert Path(entries["case_b"].body_path) == plain / "body.nii"
     assert "case_c is neither a label map" in capsys.readouterr().err
+
+
+def test_discovery_leaves_the_ct_pattern_folder_out_and_ignores_case(tmp_path, capsys):
+    """The documented --ct-pattern 'ct/{patient}.nii.gz' made its ct/ folder a
+    patient (a folder of .nii.gz files), listed as failed, shifting the random
+    stream of every patient after it; Labels.nii.gz was taken for a mask."""
+    from sono_drake.anatomy.nifti import save_label_map
+    from sono_drake.data.build import discover_cohort
+
+    ids = np.zeros((8, 8, 8), np.uint8)
+    ids[2:6, 2:6, 2:6] = 5
+    affine = np.diag([2.0, 2.0, 2.0, 1.0])
+    save_label_map(tmp_path / "p1.nii.gz", ids, affine)
+    folder = tmp_path / "p2"
+    folder.mkdir()
+    save_label_map(folder / "Labels.NII.GZ", ids, affine)
+    (tmp_path / "ct").mkdir()
+    for patient in ("p1", "p2"):
+        save_label_map(tmp_path / "ct" / f"{patient}.nii.gz", ids, affine)
+    entries = discover_cohort(tmp_path, ct_pattern="ct/{patient}.nii.gz")
+    assert [e.patient_id for e in entries] == ["p1", "p2"]
+    assert [Path(e.ct_path) for e in entries] == [
+        tmp_path / "ct" / "p1.nii.gz",
+        tmp_path / "ct" / "p2.nii.gz",
+    ]
+    assert Path(entries[1].labels_path) == folder / "Labels.NII.GZ"
+    assert "note:" not in capsys.readouterr().err
+    # Without the pattern the folder is what it looks like: a mask folder.
+    assert "ct" in [e.patient_id for e in discover_cohort(tmp_path)]

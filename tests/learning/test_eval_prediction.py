@@ -339,3 +339,35 @@ def test_a_target_without_eligible_samples_is_left_out_not_the_evaluation(
             model, tiny_dataset, tmp_path, threads=1, progress=False
         )
     assert (tmp_path / "prediction.json").read_bytes() == before
+
+
+def test_a_scene_that_fails_to_load_names_its_patient(monkeypatch):
+    """A label map that became unreadable after the pre-check ended the evaluation
+    with the loader's bare error, no patient named."""
+    from types import SimpleNamespace
+
+    from sono_drake.anatomy.nifti import AnatomyInputError
+    from sono_drake.evaluation.prediction import (
+        PredictionEvalError,
+        _SceneCache,
+        _sense_at,
+    )
+    from sono_drake.graph.schema import DEFAULT_SCHEMA
+    from sono_drake.planning.kinematic_env import PatientScene
+
+    def unreadable(cls, record, *args, **kwargs):
+        raise AnatomyInputError("labels.nii.gz: not a gzip file")
+
+    monkeypatch.setattr(PatientScene, "from_record", classmethod(unreadable))
+    with pytest.raises(PredictionEvalError, match="test patient b: labels.nii.gz"):
+        _sense_at(
+            [np.tile(np.eye(4), (1, 2, 1, 1))],
+            np.array([1]),
+            np.tile(np.eye(4), (2, 1, 1)),
+            _SceneCache(2),
+            ["a", "b"],
+            {"a": {}, "b": {}},
+            SimpleNamespace(schema=DEFAULT_SCHEMA),
+            0.5,
+            None,
+        )
