@@ -318,8 +318,12 @@ LABEL_FILE_NAMES = ("labels.nii.gz", "labels.nii")
 
 def _nifti_named(folder: Path, stem: str) -> Path | None:
     """folder/<stem>.nii.gz or folder/<stem>.nii in any case (Labels.nii.gz),
-    whichever is a file; .nii.gz first (None)."""
-    files = {p.name.lower(): p for p in sorted(folder.iterdir()) if p.is_file()}
+    whichever is a file; .nii.gz first (None, also for a folder that is gone or
+    unreadable: its patient's build reports that)."""
+    try:
+        files = {p.name.lower(): p for p in sorted(folder.iterdir()) if p.is_file()}
+    except OSError:
+        return None
     for suffix in (".nii.gz", ".nii"):
         if f"{stem}{suffix}" in files:
             return files[f"{stem}{suffix}"]
