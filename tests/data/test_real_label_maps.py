@@ -398,3 +398,24 @@ def test_discovery_leaves_the_ct_pattern_folder_out_and_ignores_case(tmp_path, c
     assert "note:" not in capsys.readouterr().err
     # Without the pattern the folder is what it looks like: a mask folder.
     assert "ct" in [e.patient_id for e in discover_cohort(tmp_path)]
+
+
+def test_a_listed_patient_whose_folder_is_gone_is_left_to_its_build(tmp_path, capsys):
+    """cohort.json naming patient_gone/labels.nii.gz, whose folder was deleted,
+    failed the discovery of the whole cohort (looking for a CT beside it)."""
+    from sono_drake.anatomy.nifti import save_label_map
+    from sono_drake.data.build import discover_cohort
+
+    ids = np.zeros((8, 8, 8), np.uint8)
+    ids[2:6, 2:6, 2:6] = 5
+    (tmp_path / "p1").mkdir()
+    save_label_map(tmp_path / "p1" / "labels.nii.gz", ids, np.eye(4))
+    records = [
+        {"id": "p1", "labels": "p1/labels.nii.gz"},
+        {"id": "patient_gone", "labels": "patient_gone/labels.nii.gz"},
+    ]
+    (tmp_path / "cohort.json").write_text(json.dumps({"patients": records}))
+    entries = discover_cohort(tmp_path)
+    assert [e.patient_id for e in entries] == ["p1", "patient_gone"]
+    assert entries[1].ct_path is None and entries[1].body_path is None
+    assert "patient_gone/labels.nii.gz does not exist" in capsys.readouterr().err
