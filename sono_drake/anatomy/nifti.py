@@ -73,6 +73,16 @@ def _is_nifti(path: Path) -> bool:
     return path.name.lower().endswith(NIFTI_SUFFIXES)
 
 
+def mask_files(folder: Path) -> list[Path]:
+    """A per-class mask folder's NIfTI files, sorted, in any case (LIVER.NII.GZ);
+    hidden files (a copy's ._liver.nii.gz resource forks) are no masks."""
+    return sorted(
+        f
+        for f in Path(folder).iterdir()
+        if f.is_file() and _is_nifti(f) and not f.name.startswith(".")
+    )
+
+
 def _read_canonical(path: Path, unscaled: bool = False):
     """(array, affine_mm, orientation_on_disk) of a NIfTI file, reoriented to RAS+.
 
@@ -491,12 +501,7 @@ def _id_summary(present: np.ndarray) -> str:
 def _load_folder(folder: Path, label_map: str, ct, body_file=None) -> LabelVolume:
     mapping = load_label_map("totalsegmentator" if label_map == "auto" else label_map)
     # Class names in any case (LIVER.NII.GZ is liver's mask).
-    # Hidden files (a copy's ._liver.nii.gz resource forks) are no masks.
-    files = {
-        f.name.lower().split(".nii")[0]: f
-        for f in sorted(folder.iterdir())
-        if _is_nifti(f) and not f.name.startswith(".")
-    }
+    files = {f.name.lower().split(".nii")[0]: f for f in mask_files(folder)}
     if not files:
         raise AnatomyInputError(f"{folder}: folder holds no .nii/.nii.gz masks")
     folder_ct = None  # the CT kept among the masks, when no other was given

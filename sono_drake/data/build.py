@@ -56,6 +56,7 @@ from pathlib import Path
 
 import numpy as np
 
+from sono_drake.anatomy.nifti import mask_files
 from sono_drake.errors import SonoDrakeError
 from sono_drake.graph.anatomy_graph import TENSOR_KEYS as GRAPH_KEYS
 from sono_drake.graph.anatomy_graph import GraphBatch
@@ -256,9 +257,9 @@ def discover_cohort(
                 continue  # the CTs --ct-pattern names
             if path.is_file() and name.endswith((".nii.gz", ".nii")):
                 raw.append((path.name[: name.index(".nii")], path, label_map))
-            elif path.is_dir() and _nifti_named(path, "labels"):
-                raw.append((path.name, _nifti_named(path, "labels"), label_map))
-            elif path.is_dir() and _class_masks(path):
+            elif path.is_dir() and (labels := _nifti_named(path, "labels")):
+                raw.append((path.name, labels, label_map))
+            elif path.is_dir() and mask_files(path):
                 # A folder of per-class masks (TotalSegmentator's default output).
                 raw.append((path.name, path, label_map))
             else:
@@ -361,17 +362,6 @@ def source_record(entry: CohortEntry) -> dict:
     }
 
 
-def _class_masks(folder: Path) -> list[Path]:
-    """The NIfTI files of a folder (a per-class mask folder when not empty)."""
-    return sorted(
-        p
-        for p in folder.iterdir()
-        if p.is_file()
-        and p.name.lower().endswith((".nii.gz", ".nii"))
-        and not p.name.startswith(".")  # as the loader: hidden files are no masks
-    )
-
-
 def file_digest(path: str | Path | None) -> str:
     """sha256 of a file's bytes, or of a mask folder's file names and bytes (hex,
     16 chars); "-" for no file."""
@@ -382,7 +372,7 @@ def file_digest(path: str | Path | None) -> str:
     path = Path(path)
     if path.is_dir():
         digest = hashlib.sha256()
-        for mask in _class_masks(path):
+        for mask in mask_files(path):
             digest.update(f"{mask.name}\0{sha256_file(mask)}\0".encode())
         return digest.hexdigest()[:16]
     return sha256_file(path)[:16]

@@ -72,14 +72,20 @@ def test_las_and_ras_copies_give_identical_centroids(tmp_path):
     assert np.allclose(a.node_centroid_B("liver") * 1e3, [19.0, -1.0, -1.0])
 
 
-def test_per_class_folder_matches_multilabel_file(tmp_path):
-    ids = _hand_map()
+def _mask_folder(tmp_path, ids, names, suffix):
+    """tmp_path/segmentations holding one mask per class of _hand_map (liver 5,
+    stomach 6, aorta 7), each named names[k] + "." + suffix."""
     folder = tmp_path / "segmentations"
     folder.mkdir()
-    for cls, value in (("liver", 5), ("stomach", 6), ("aorta", 7)):
-        save_label_map(
-            folder / f"{cls}.nii.gz", (ids == value).astype(np.uint8), _ras_affine()
-        )
+    for name, value in zip(names, (5, 6, 7), strict=True):
+        mask = (ids == value).astype(np.uint8)
+        save_label_map(folder / f"{name}.{suffix}", mask, _ras_affine())
+    return folder
+
+
+def test_per_class_folder_matches_multilabel_file(tmp_path):
+    ids = _hand_map()
+    folder = _mask_folder(tmp_path, ids, ("liver", "stomach", "aorta"), "nii.gz")
     save_label_map(tmp_path / "multi.nii.gz", ids, _ras_affine())
     from_folder = load_label_volume(folder, "totalsegmentator")
     from_file = load_label_volume(tmp_path / "multi.nii.gz", "cads")
@@ -91,12 +97,7 @@ def test_a_folder_of_masks_in_upper_case_with_its_ct_loads_as_the_file(tmp_path)
     mask, and it gives the body as a CT given beside the multi-label file does
     (it was ignored: the skin came from the organs' hull, far inside the body)."""
     ids = _hand_map()
-    folder = tmp_path / "segmentations"
-    folder.mkdir()
-    for cls, value in (("LIVER", 5), ("Stomach", 6), ("aorta", 7)):
-        save_label_map(
-            folder / f"{cls}.NII.GZ", (ids == value).astype(np.uint8), _ras_affine()
-        )
+    folder = _mask_folder(tmp_path, ids, ("LIVER", "Stomach", "aorta"), "NII.GZ")
     # Soft tissue (40 HU) in a box wider than the organs, air (-1000) around it.
     ct = np.full(ids.shape, -1000.0, np.float32)
     ct[2:38, 2:28, 1:19] = 40.0
@@ -118,12 +119,7 @@ def test_hidden_and_unreadable_files_among_the_masks_do_not_fail_the_load(tmp_pa
     masks, failed the patient; the hidden file is not read, the stray one is left
     out of the hull and named."""
     ids = _hand_map()
-    folder = tmp_path / "segmentations"
-    folder.mkdir()
-    for cls, value in (("liver", 5), ("stomach", 6), ("aorta", 7)):
-        save_label_map(
-            folder / f"{cls}.nii.gz", (ids == value).astype(np.uint8), _ras_affine()
-        )
+    folder = _mask_folder(tmp_path, ids, ("liver", "stomach", "aorta"), "nii.gz")
     clean = load_label_volume(folder, "totalsegmentator")
     (folder / "._liver.nii.gz").write_bytes(b"\x00\x05\x16\x07 resource fork")
     probability = np.full(ids.shape, 0.25, np.float32)
