@@ -430,6 +430,8 @@ def load_label_volume(
     label_map: str = "auto",
     ct: str | Path | None = None,
     body: str | Path | None = None,
+    *,
+    ct_required: bool = True,
 ) -> LabelVolume:
     """Load a label map (file or per-class folder) as a LabelVolume in B (metres).
 
@@ -442,6 +444,10 @@ def load_label_volume(
             own ct.nii.gz when not given.
         body: optional body-mask file (e.g. TotalSegmentator's `body` task) on the
             same grid; it takes precedence over the CT (rule 1).
+        ct_required: False for a CT that was found beside the labels rather than
+            asked for: one that does not fit the label grid (or cannot be read)
+            leaves the body to the hull of the labels, and the volume's
+            ``meta["ignored_files"]`` says why, instead of failing the load.
     Raises:
         AnatomyInputError / LabelMapError with a one-line message on bad input.
     """
@@ -449,7 +455,7 @@ def load_label_volume(
     if not path.exists():
         raise AnatomyInputError(f"file not found: {path}")
     if path.is_dir():
-        return _load_folder(path, label_map, ct, body)
+        return _load_folder(path, label_map, ct, body, ct_required)
     data, affine_mm, orientation = _read_canonical(path)
     ids = _as_integer_labels(data, path)
     if ids.size == 0 or not ids.any():
@@ -470,6 +476,7 @@ def load_label_volume(
         )
     index, table, body_table = _id_tables(ids, present, mapping)
     labels = _take_slabs(table, index)
+    ignored: list[str] = []  # a found CT left out, with the reason
     if set(mapping.body_ids) & set(present.tolist()):
         body = _take_slabs(body_table, index)
         body |= labels > 0
@@ -477,8 +484,12 @@ def load_label_volume(
     elif body is not None:
         body = _load_body_mask(body, ids.shape, affine_mm) | (labels > 0)
         body_source = "body mask file"
-    elif ct is not None:
-        body = _load_ct_body(ct, ids.shape, affine_mm) | (labels > 0)
+    elif (
+        ct is not None
+        and (ct_body := _ct_body(ct, ids.shape, affine_mm, ct_required, ignored))
+        is not None
+    ):
+        body = ct_body | (labels > 0)
         body_source = "ct threshold"
     else:
         body = body_from_labels(ids > 0)
@@ -489,7 +500,21 @@ def load_label_volume(
         "orientation_on_disk": orientation,
         "body_source": body_source,
     }
+    if ignored:
+        meta["ignored_files"] = ignored
     return _volume(labels, affine_mm, mapping, body, meta)
+
+
+def _ct_body(ct, shape, affine_mm, required: bool, ignored: list) -> np.ndarray | None:
+    """The CT's body mask; for a CT not asked for (``required`` False) None when it
+    does not fit or cannot be read, the reason appended to ``ignored``."""
+    if required:
+        return _load_ct_body(ct, shape, affine_mm)
+    try:
+        return _load_ct_body(ct, shape, affine_mm)
+    except AnatomyInputError as error:
+        ignored.append(f"{Path(ct).name}: {error}")
+        return None
 
 
 def _id_summary(present: np.ndarray) -> str:
@@ -498,15 +523,17 @@ def _id_summary(present: np.ndarray) -> str:
     return text + (", ..." if len(ids) > 8 else "")
 
 
-def _load_folder(folder: Path, label_map: str, ct, body_file=None) -> LabelVolume:
+def _load_folder(
+    folder: Path, label_map: str, ct, body_file=None, ct_required: bool = True
+) -> LabelVolume:
     mapping = load_label_map("totalsegmentator" if label_map == "auto" else label_map)
     # Class names in any case (LIVER.NII.GZ is liver's mask).
     files = {f.name.lower().split(".nii")[0]: f for f in mask_files(folder)}
     if not files:
         raise AnatomyInputError(f"{folder}: folder holds no .nii/.nii.gz masks")
-    folder_ct = None  # the CT kept among the masks, when no other was given
     if ct is None and FOLDER_CT in files:
-        folder_ct = files[FOLDER_CT]
+        # The CT kept among the masks: found, not asked for.
+        ct, ct_required = files[FOLDER_CT], False
     labels = None
     any_tissue = None
     reference_affine = None
@@ -548,16 +575,11 @@ def _load_folder(folder: Path, label_map: str, ct, body_file=None) -> LabelVolum
             body_source = f"{cls} mask"
             break
     if body is None and ct is not None:
-        body = _load_ct_body(ct, labels.shape, reference_affine)
-        body_source = "ct threshold"
-    elif body is None and folder_ct is not None:
-        # Not asked for by name: a CT that does not fit the masks' grid leaves
+        # A CT not asked for by name that does not fit the masks' grid leaves
         # the hull, with the reason, rather than failing the patient.
-        try:
-            body = _load_ct_body(folder_ct, labels.shape, reference_affine)
+        body = _ct_body(ct, labels.shape, reference_affine, ct_required, ignored)
+        if body is not None:
             body_source = "ct threshold"
-        except AnatomyInputError as error:
-            ignored.append(f"{folder_ct.name}: {error}")
     if body is None:
         # Non-node classes in the folder (muscles, ribs, ...) widen the hull; not
         # a CT image kept beside the masks, nor a file on another grid.

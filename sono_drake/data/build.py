@@ -190,6 +190,8 @@ class PatientTask:
     # Optional CT (HU) or body mask beside the labels (see discover_cohort).
     ct_path: str | None = None
     body_path: str | None = None
+    # False for a CT found beside the labels, True for one --ct-pattern names.
+    ct_required: bool = True
 
 
 @dataclass(frozen=True)
@@ -201,6 +203,9 @@ class CohortEntry:
     label_map: str
     ct_path: str | None = None
     body_path: str | None = None
+    # A CT --ct-pattern names must fit the label grid; one found beside the
+    # labels that does not is left out (load_label_volume's ct_required).
+    ct_required: bool = True
 
 
 # ---- cohort discovery ------------------------------------------------------------
@@ -218,6 +223,9 @@ def discover_cohort(
     the file named by ``ct_pattern`` (relative to the cohort folder, ``{patient}``
     replaced by the patient id, e.g. ``ct/{patient}.nii.gz``); a body mask
     ``<patient>/body.nii(.gz)`` beside the labels is used in preference to the CT.
+    A CT the pattern names must fit the label grid (else the patient fails); one
+    merely found beside the labels that does not is left out with a note in the
+    volume's meta and the body is the labels' hull.
     A mask folder's own ct.nii.gz and body masks are the loader's to find
     (``anatomy.nifti.load_label_volume``).  The folder ``ct_pattern`` points into
     (``ct`` above) holds CTs, not a patient, and is not listed.  File names are
@@ -284,6 +292,7 @@ def discover_cohort(
     entries = []
     for patient_id, path, mapping in raw:
         ct = body = None
+        ct_required = False
         # A patient folder's ct / body images beside labels.nii(.gz).  Among
         # per-class masks the loader finds them itself (ct.nii.gz; body classes),
         # and the folder's digest covers them.
@@ -298,7 +307,7 @@ def discover_cohort(
                     "which does not exist; it will be listed as failed",
                     file=sys.stderr,
                 )
-            ct = candidate
+            ct, ct_required = candidate, True
         entries.append(
             CohortEntry(
                 patient_id,
@@ -306,6 +315,7 @@ def discover_cohort(
                 mapping,
                 str(ct) if ct else None,
                 str(body) if body else None,
+                ct_required,
             )
         )
     ids = [e.patient_id for e in entries]
@@ -346,7 +356,8 @@ def _ct_pattern_folder(ct_pattern: str | None) -> str | None:
 def source_record(entry: CohortEntry) -> dict:
     """The manifest's record of where a patient's inputs are (absolute paths: the
     evaluations read them from any folder): labels, label_map (a YAML file's path,
-    or a shipped map's name), ct, body."""
+    or a shipped map's name), ct, ct_required (whether a CT that does not fit
+    fails the patient or is left out; see discover_cohort), body."""
 
     def absolute(path):
         return str(Path(path).resolve()) if path else None
@@ -358,6 +369,7 @@ def source_record(entry: CohortEntry) -> dict:
         if _is_label_map_file(label_map)
         else label_map,
         "ct": absolute(entry.ct_path),
+        "ct_required": entry.ct_required,
         "body": absolute(entry.body_path),
     }
 
@@ -515,7 +527,11 @@ def _load_patient_volume(task: PatientTask):
 
     try:
         return load_label_volume(
-            task.labels_path, task.label_map, ct=task.ct_path, body=task.body_path
+            task.labels_path,
+            task.label_map,
+            ct=task.ct_path,
+            body=task.body_path,
+            ct_required=task.ct_required,
         )
     except SonoDrakeError as error:
         raise DatasetError(f"patient {task.patient_id}: {error}") from None
@@ -731,6 +747,13 @@ def _patient_arrays(task: PatientTask, key: str):
         "real_skin_band_mm": round(band_mm, 1),
         "canonical_origin": canonical_source,
         "body_source": volume.meta.get("body_source", ""),
+        # Files the loader left out with the reason (a CT found beside the labels
+        # on another grid, a stray file among masks); only when there are some.
+        **(
+            {"ignored_files": volume.meta["ignored_files"]}
+            if volume.meta.get("ignored_files")
+            else {}
+        ),
         "pictures": pictures,
     }
 
@@ -895,6 +918,7 @@ def build_dataset(
             cache_dir,
             e.ct_path,
             e.body_path,
+            e.ct_required,
         )
         for i, e in enumerate(entries)
     ]
@@ -925,6 +949,10 @@ def build_dataset(
             failed.append({"patient": task.patient_id, "reason": result["failed"]})
         else:
             summaries.append(result)
+            for line in result.get("ignored_files", ()):
+                print(
+                    f"note: patient {task.patient_id}: left out {line}", file=sys.stderr
+                )
     ids = [s["patient"] for s in summaries]
     if not ids:
         first = failed[0]["reason"] if failed else "no patient"

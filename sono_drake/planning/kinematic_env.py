@@ -63,8 +63,9 @@ class PatientScene:
 
     @classmethod
     def from_record(cls, record: dict, sensing, X_CB, max_tilt_rad, cache_dir=None):
-        """From a dataset manifest's patient record {labels, label_map, ct, body}
-        (``sensing`` None: geometry only, no extractor)."""
+        """From a dataset manifest's patient record {labels, label_map, ct,
+        ct_required, body} (``sensing`` None: geometry only, no extractor; a record
+        written before ct_required holds a CT that had to fit)."""
         from sono_drake.anatomy.nifti import load_label_volume
         from sono_drake.anatomy.surface import BodySurface
 
@@ -73,6 +74,7 @@ class PatientScene:
             record.get("label_map", "auto"),
             ct=record.get("ct"),
             body=record.get("body"),
+            ct_required=record.get("ct_required", True),
         )
         surface = BodySurface.from_volume(volume, cache_dir=cache_dir)
         extractor = None if sensing is None else sensing.extractor()

@@ -617,6 +617,7 @@ def test_the_manifest_records_a_label_map_file_by_its_absolute_path(
         "labels": str(tmp_path / "c" / "p.nii.gz"),
         "label_map": str(tmp_path / "maps" / "my.yaml"),
         "ct": str(tmp_path / "c" / "ct.nii"),
+        "ct_required": True,
         "body": None,
     }
     assert source_record(CohortEntry("p", "p.nii.gz", "cads"))["label_map"] == "cads"

@@ -419,3 +419,67 @@ def test_a_listed_patient_whose_folder_is_gone_is_left_to_its_build(tmp_path, ca
     assert [e.patient_id for e in entries] == ["p1", "patient_gone"]
     assert entries[1].ct_path is None and entries[1].body_path is None
     assert "patient_gone/labels.nii.gz does not exist" in capsys.readouterr().err
+
+
+def test_a_found_ct_on_another_grid_leaves_the_hull_and_a_named_one_fails(
+    tmp_path, capsys
+):
+    """labels.nii.gz beside a ct.nii.gz resampled to another grid failed the
+    patient, where the same CT among per-class masks left the hull with a note.
+    A CT found beside the labels is now left out the same way, here and in the
+    evaluations that reload the patient from the manifest's record; one named by
+    --ct-pattern still has to fit."""
+    from sono_drake.anatomy.nifti import AnatomyInputError
+    from sono_drake.data.build import (
+        DatasetError,
+        _load_patient_volume,
+        discover_cohort,
+        source_record,
+    )
+    from sono_drake.planning.kinematic_env import PatientScene
+
+    case = ct_like_patient(3, 0, slab_mm=90, orientation="RAS")
+    folder = tmp_path / "cohort" / "case_a"
+    write_ct_like_patient(folder, case, with_ct=False)
+    coarse = case.affine_mm.copy()
+    coarse[:3, :3] *= 2.0  # every other voxel: another grid
+    save_label_map(
+        folder / "ct.nii.gz", case.ct_hu[::2, ::2, ::2], coarse, dtype=np.int16
+    )
+    with pytest.raises(AnatomyInputError, match="grid"):
+        load_label_volume(folder / "labels.nii.gz", ct=folder / "ct.nii.gz")
+    hull = load_label_volume(folder / "labels.nii.gz")
+    assert hull.meta["body_source"] == "hull of labelled tissue"
+
+    (entry,) = discover_cohort(tmp_path / "cohort")
+    assert Path(entry.ct_path) == folder / "ct.nii.gz" and not entry.ct_required
+    record = source_record(entry)
+    assert record["ct_required"] is False
+    task = PatientTask(
+        entry.patient_id, 0, entry.labels_path, entry.label_map, str(tmp_path),
+        DatasetConfig(pictures=False), None, entry.ct_path, entry.body_path,
+        entry.ct_required,
+    )  # fmt: skip
+    for volume in (
+        _load_patient_volume(task),
+        PatientScene.from_record(record, None, np.eye(4), 0.5).volume,
+    ):
+        assert volume.meta["body_source"] == "hull of labelled tissue"
+        assert np.array_equal(volume.body, hull.body)
+        (line,) = volume.meta["ignored_files"]
+        assert line.startswith("ct.nii.gz: ") and "grid" in line
+    # A manifest written before ct_required held a CT that had to fit.
+    del record["ct_required"]
+    with pytest.raises(AnatomyInputError, match="grid"):
+        PatientScene.from_record(record, None, np.eye(4), 0.5)
+
+    (named,) = discover_cohort(tmp_path / "cohort", ct_pattern="{patient}/ct.nii.gz")
+    assert named.ct_required and source_record(named)["ct_required"] is True
+    task = PatientTask(
+        named.patient_id, 0, named.labels_path, named.label_map, str(tmp_path),
+        DatasetConfig(pictures=False), None, named.ct_path, named.body_path,
+        named.ct_required,
+    )  # fmt: skip
+    with pytest.raises(DatasetError, match="case_a: .*grid"):
+        _load_patient_volume(task)
+    assert "note:" not in capsys.readouterr().err
