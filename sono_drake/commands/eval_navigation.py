@@ -375,4 +375,11 @@ def main(args: argparse.Namespace) -> int:
             "to the other patients"
         )
     print(f"-> {args.out}/navigation.md")
+    if failed := settings.get("failed_groups"):
+        first = failed[0]
+        raise NavigationEvalError(
+            f"{len(failed)} group(s) did not finish and are missing from the "
+            f"results (the others' are written); the first, {first['planner']} "
+            f"h={first['execute']} P={first['noise']:g}: {first['reason']}"
+        )
     return 0

@@ -122,6 +122,9 @@ from sono_drake.planning.prior_bank import PRIORS
 
 TARGETS = ("gallbladder", "pancreas")
 PLANNERS = ("world_model", "oracle", "greedy", "random")
+# The planners that plan (run once per --execute horizon); greedy and random walk
+# run once for every horizon.
+PLANNERS_THAT_PLAN = ("world_model", "oracle")
 GROUPS = ("near", "far", "overall")
 
 # Paper Table II (held-out CT cases): target -> h -> group ->
@@ -1112,12 +1115,28 @@ def split_groups(tasks: list[GroupTask], workers: int | None) -> list[GroupTask]
     return split
 
 
+def _group_key(task: GroupTask) -> tuple:
+    """The group a task (or a part of one, split_groups) belongs to."""
+    return (task.planner, task.horizon, task.noise)
+
+
+def _failure_reason(task: GroupTask, failure, time_limit: float | None) -> str:
+    """A failed group's reason, a time limit's in the --time-limit's words."""
+    if failure.kind != "timed_out":
+        return failure.reason
+    return (
+        f"{len(task.specs)} trials stopped at their time limit of "
+        f"{GROUP_SET_UP_S + time_limit * len(task.specs):g} s "
+        f"({GROUP_SET_UP_S:g} s + {time_limit:g} s per trial, --time-limit)"
+    )
+
+
 def merge_parts(tasks: list[GroupTask], outputs: list[dict]) -> list[tuple]:
     """[(task, output)] with one entry per group: the parts' records in trial
     order, their paths and branches together."""
     merged: dict = {}
     for task, output in zip(tasks, outputs, strict=True):
-        key = (task.planner, task.horizon, task.noise)
+        key = _group_key(task)
         if key not in merged:
             merged[key] = (task, {"records": [], "paths": {}, "branches": {}})
         whole = merged[key][1]
@@ -1328,7 +1347,7 @@ def run_group(task: GroupTask) -> dict:
 
     kept: dict = {}
     followers = [None] * len(envs)
-    if task.planner in ("world_model", "oracle"):
+    if task.planner in PLANNERS_THAT_PLAN:
         imaginer = (
             WorldModelImaginer(context["model"])
             if task.planner == "world_model"
@@ -1378,8 +1397,11 @@ def evaluate_navigation(
     """Run the protocol (module docstring); writes the outputs, returns the JSON.
 
     ``time_limit``: wall-clock seconds per trial (None: no limit); a group of
-    trials may take ``GROUP_SET_UP_S`` plus that many per trial, and one past it
-    ends the evaluation with NavigationEvalError (as any failed group does).
+    trials may take ``GROUP_SET_UP_S`` plus that many per trial.  A group past
+    it, or one that raised or whose worker died, is left out of the outputs and
+    listed with its reason (``failed_groups`` in navigation_config.json, a note
+    in navigation.md); the others' results are written.  When every group
+    failed, NavigationEvalError names the first and nothing is written.
 
     ``workers`` > 1 runs the (planner, horizon, noise) groups in that many
     processes (each loads the scenes and the model once; with fewer groups than
@@ -1504,7 +1526,7 @@ def evaluate_navigation(
     for noise in config.observation_noise:
         for name in config.planners:
             # Greedy and random walk do not plan: one run serves every h.
-            planned = name in ("world_model", "oracle")
+            planned = name in PLANNERS_THAT_PLAN
             for horizon in config.execute if planned else (1,):
                 tasks.append(
                     replace(
@@ -1549,21 +1571,24 @@ def evaluate_navigation(
                 for t in tasks
             ],
         )
-    failed = [
+    # A group that raised, whose worker died or that ran past its time limit is
+    # reported as such; the other groups' results are kept and written.  A group
+    # split into parts (split_groups) counts only whole.
+    failed_groups: dict = {}  # (planner, horizon, noise) -> reason
+    for task, output in zip(tasks, outputs, strict=True):
+        if isinstance(output, TaskFailure):
+            failed_groups.setdefault(
+                _group_key(task), _failure_reason(task, output, time_limit)
+            )
+    if len(failed_groups) == len({_group_key(t) for t in tasks}):
+        (planner, horizon, _), reason = next(iter(failed_groups.items()))
+        raise NavigationEvalError(f"{planner} h={horizon}: {reason}")
+    kept_parts = [
         (t, o)
         for t, o in zip(tasks, outputs, strict=True)
-        if isinstance(o, TaskFailure)
+        if _group_key(t) not in failed_groups
     ]
-    if failed:
-        task, failure = failed[0]
-        reason = failure.reason
-        if failure.kind == "timed_out":
-            reason = (
-                f"{len(task.specs)} trials stopped at their time limit of "
-                f"{GROUP_SET_UP_S + time_limit * len(task.specs):g} s "
-                f"({GROUP_SET_UP_S:g} s + {time_limit:g} s per trial, --time-limit)"
-            )
-        raise NavigationEvalError(f"{task.planner} h={task.horizon}: {reason}")
+    tasks, outputs = [t for t, _ in kept_parts], [o for _, o in kept_parts]
     errored = [
         (t, r)
         for t, o in zip(tasks, outputs, strict=True)
@@ -1586,7 +1611,7 @@ def evaluate_navigation(
     paths_out: dict = {}
     branches_out: dict = {}
     for task, output in merge_parts(tasks, outputs):
-        planned = task.planner in ("world_model", "oracle")
+        planned = task.planner in PLANNERS_THAT_PLAN
         table = sweep.setdefault(f"{task.noise:g}", {}).setdefault(
             task.planner, {t: {} for t in targets}
         )
@@ -1603,8 +1628,9 @@ def evaluate_navigation(
         if task.pictured:
             paths_out[task.planner] = output["paths"]
             branches_out[task.planner] = output["branches"]
-    result = sweep[f"{config.observation_noise[0]:g}"]
-    trials_out = noise_trials[f"{config.observation_noise[0]:g}"]
+    # (empty where every group of the first noise level failed)
+    result = sweep.get(f"{config.observation_noise[0]:g}", {})
+    trials_out = noise_trials.get(f"{config.observation_noise[0]:g}", {})
     reference = reference_rows(
         navigated, targets, list(manifest["targets"]), scenes, patients, tau
     )
@@ -1629,6 +1655,11 @@ def evaluate_navigation(
         "threads": threads,
         "backend": backend,
         "seconds": round(seconds, 1),
+        # Groups whose results are missing from every output, with the reason.
+        "failed_groups": [
+            {"planner": planner, "execute": horizon, "noise": noise, "reason": why}
+            for (planner, horizon, noise), why in failed_groups.items()
+        ],
     }
     # navigation.json marks a complete result: it is written last.
     atomic_write_json(out_dir / "navigation_trials.json", trials_out)
@@ -1758,6 +1789,18 @@ def _write_markdown(
             "whose target lies that far from the training patients'.",
             "",
         ]
+    if settings.get("failed_groups"):
+        lines += [
+            "**Not finished**: these groups' rows are missing below (the other "
+            "groups ran to the end):",
+            "",
+            *(
+                f"- {g['planner']} h = {g['execute']}, P = {g['noise']:g}: "
+                f"{g['reason']}"
+                for g in settings["failed_groups"]
+            ),
+            "",
+        ]
     if settings["patients_split"] == "train":
         lines += [
             "**Training patients**: the model has seen these anatomies, so these "
@@ -1844,7 +1887,9 @@ def _write_markdown(
                 for h in config.execute:
                     cells = []
                     for p in sweep:
-                        entry = sweep[p][planner_name][target].get(f"execute_{h}")
+                        entry = (sweep[p].get(planner_name, {}).get(target, {})).get(
+                            f"execute_{h}"
+                        )
                         rate = entry["overall"]["success_rate"] if entry else None
                         cells.append("-" if rate is None else f"{rate:.2f}")
                     lines.append(
@@ -1867,10 +1912,14 @@ def _write_markdown(
             for planner_name in result:
                 for h in config.execute:
                     for p in noise_trials:
-                        records = noise_trials[p].get(planner_name, {})
-                        records = records.get(f"execute_{h}")
+                        horizons = noise_trials[p].get(planner_name)
+                        if not horizons:
+                            continue  # the group did not finish
+                        records = horizons.get(f"execute_{h}")
+                        if records is None and planner_name in PLANNERS_THAT_PLAN:
+                            continue  # the group did not finish
                         if records is None:  # a baseline: one run for every h
-                            records = next(iter(noise_trials[p][planner_name].values()))
+                            records = horizons["execute_1"]
                         ends = failure_ends(
                             [r for r in records if r["target"] == target],
                             settings["tau"],

@@ -438,6 +438,7 @@ def test_a_patient_without_a_view_of_a_target_leaves_its_trials_to_the_others(
 
     from sono_drake.evaluation import navigation
 
+    real_run_group = navigation.run_group
     monkeypatch.setattr(navigation, "GROUP_SET_UP_S", 0.5)
     monkeypatch.setattr(navigation, "run_group", lambda task: time.sleep(3600))
     args[args.index(str(out))] = str(tmp_path / "nav_stuck")
@@ -445,6 +446,38 @@ def test_a_patient_without_a_view_of_a_target_leaves_its_trials_to_the_others(
     assert (
         "random h=1: 8 trials stopped at their time limit of 2.5 s (0.5 s + 0.25 s "
         "per trial, --time-limit)" in capsys.readouterr().err
+    )
+    assert not (tmp_path / "nav_stuck" / "navigation.json").exists()
+
+    # One group failing (here greedy's worker raising) cost every other group's
+    # results: they are written, the failed group listed with its reason, and the
+    # command still ends with an error naming it.
+    def greedy_fails(task):
+        if task.planner == "greedy":
+            raise MemoryError("no memory left for the greedy group")
+        return real_run_group(task)
+
+    monkeypatch.setattr(navigation, "run_group", greedy_fails)
+    partial = tmp_path / "nav_partial"
+    args[args.index(str(tmp_path / "nav_stuck"))] = str(partial)
+    at = args.index("random")
+    args = [*args[:at], "greedy", "random", *args[at + 1 :]]  # --planner greedy random
+    assert main(args) == 2
+    err = capsys.readouterr().err
+    assert "1 group(s) did not finish" in err and "greedy h=1 P=0: " in err
+    assert "no memory left for the greedy group" in err
+    result = json.loads((partial / "navigation.json").read_text())
+    assert list(result) == ["random"]
+    settings = json.loads((partial / "navigation_config.json").read_text())
+    (failed,) = settings["failed_groups"]
+    assert (failed["planner"], failed["execute"], failed["noise"]) == ("greedy", 1, 0)
+    assert "no memory left for the greedy group" in failed["reason"]
+    assert "- greedy h = 1, P = 0: " in (partial / "navigation.md").read_text()
+    # The random walk's trials are those of the run without greedy beside it.
+    again = json.loads((partial / "navigation_trials.json").read_text())
+    assert (
+        again["random"]
+        == json.loads((out / "navigation_trials.json").read_text())["random"]
     )
 
 
