@@ -31,11 +31,18 @@ Coordinates: B (RAS+, metres), z = 0 at the L1/L2 disc, x = 0 on the midline, y 
 on the torso's widest coronal line.  Randomness: ``numpy.random.default_rng((seed,
 index))`` per patient, so a patient does not depend on how many others are made or
 in which process.
+
+Resuming: each patient folder gets ``record.json`` last, keyed by the seed, the
+index, the spacing and the generator's own source; a later ``write_cohort`` into
+the same folder reuses a patient whose key matches and whose files are there, and
+writes the rest (an interrupted cohort goes on where it stopped, with the same
+bytes a fresh one would have).
 """
 
 from __future__ import annotations
 
 import json
+import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -592,7 +599,7 @@ def generate_patient(
         if (c := volume.node_centroid_B(name)) is not None
     }
     return SyntheticPatient(
-        patient_id=f"patient_{index:03d}",
+        patient_id=patient_id(index),
         ids=grid.ids,
         affine_mm=affine_mm,
         volume=volume,
@@ -625,20 +632,66 @@ def node_volumes_ml(volume: LabelVolume) -> dict[str, float]:
 
 
 # ---- the cohort on disk ----------------------------------------------------------
-def _write_one(task: tuple[str, int, int, float]) -> dict:
-    """Generate and write one patient (a plain function: runs in any worker)."""
+def patient_id(index: int) -> str:
+    """Patient ``index``'s id (and folder name): patient_000, patient_001, ..."""
+    return f"patient_{index:03d}"
+
+
+# What a patient folder holds, record.json (its key and cohort.json's entry) last.
+PATIENT_FILES = ("labels.nii.gz", "ground_truth.json")
+RECORD_FILE = "record.json"
+
+
+def patient_key(seed: int, index: int, spacing_mm: float) -> str:
+    """What a written patient is reused by: the draw (seed, index, spacing) and
+    the generator (this module's source and the CADS map its volumes are counted
+    with), so a changed generator writes its patients again."""
+    import hashlib
+    from importlib import resources
+
+    digest = hashlib.sha256(Path(__file__).read_bytes())
+    digest.update(
+        resources.files("sono_drake.anatomy")
+        .joinpath("label_maps", "cads.yaml")
+        .read_bytes()
+    )
+    digest.update(json.dumps([seed, index, float(spacing_mm)]).encode())
+    return digest.hexdigest()[:24]
+
+
+def _written_record(folder: Path, key: str) -> dict | None:
+    """cohort.json's entry of a patient already written with ``key``, or None
+    (not written, another key, a file missing or a record unreadable)."""
+    try:
+        stored = json.loads((folder / RECORD_FILE).read_text())
+    except (OSError, ValueError):
+        return None
+    if not isinstance(stored, dict) or stored.get("key") != key:
+        return None
+    if not all((folder / name).is_file() for name in PATIENT_FILES):
+        return None
+    return stored.get("record")
+
+
+def _write_one(task: tuple[str, int, int, float]) -> tuple[dict, bool]:
+    """Generate and write one patient, or reuse it when it is written already
+    (a plain function: runs in any worker); (cohort.json's entry, reused)."""
     from sono_drake.anatomy.nifti import save_label_map
 
     out_dir, seed, index, spacing_mm = task
+    key = patient_key(seed, index, spacing_mm)
+    folder = Path(out_dir) / patient_id(index)
+    if (record := _written_record(folder, key)) is not None:
+        return record, True
     patient = generate_patient(seed, index, spacing_mm)
-    folder = Path(out_dir) / patient.patient_id
     folder.mkdir(parents=True, exist_ok=True)
+    (folder / RECORD_FILE).unlink(missing_ok=True)  # stale until rewritten
     save_label_map(folder / "labels.nii.gz", patient.ids, patient.affine_mm)
     atomic_write_text(
         folder / "ground_truth.json",
         json.dumps(patient.ground_truth, indent=1, sort_keys=True),
     )
-    return {
+    record = {
         "id": patient.patient_id,
         "labels": f"{patient.patient_id}/labels.nii.gz",
         "shape": list(patient.ids.shape),
@@ -646,6 +699,10 @@ def _write_one(task: tuple[str, int, int, float]) -> dict:
             k: round(v, 3) for k, v in node_volumes_ml(patient.volume).items()
         },
     }
+    atomic_write_text(
+        folder / RECORD_FILE, json.dumps({"key": key, "record": record}, indent=1)
+    )
+    return record, False
 
 
 def write_cohort(
@@ -661,6 +718,8 @@ def write_cohort(
 
     cohort.json is the completion marker: it is written atomically after every
     patient file exists, so a directory without it is an unfinished cohort.
+    Patients already written into ``out_dir`` with the same seed, spacing and
+    generator are reused (module docstring, Resuming), with a note on stderr.
     ``time_limit``: seconds one patient may take (None: no limit); a patient
     past it stops the cohort with ``TaskTimedOut`` naming it.
     """
@@ -675,16 +734,23 @@ def write_cohort(
     out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / "cohort.json").unlink(missing_ok=True)
     tasks = [(str(out_dir), seed, i, spacing_mm) for i in range(patients)]
-    records = map_with_progress(
+    written = map_with_progress(
         _write_one,
         tasks,
         workers,
         desc="cohort",
         unit="patient",
         progress=progress,
-        names=[f"patient_{i:03d}" for i in range(patients)],
+        names=[patient_id(i) for i in range(patients)],
         time_limit=time_limit,
     )
+    records = [record for record, _ in written]
+    if reused := sum(again for _, again in written):
+        print(
+            f"note: {reused} of {patients} patients were written already (same "
+            f"seed, spacing and generator) and were reused",
+            file=sys.stderr,
+        )
     cohort = {
         "format": "sono_drake.cohort/1",
         "label_map": "cads",

@@ -1,9 +1,11 @@
 """Write the synthetic cohort: one CADS-style NIfTI label map per patient.
 
 Writes DIR/<patient>/labels.nii.gz (CADS global ids, RAS+, isotropic spacing),
-DIR/<patient>/ground_truth.json (the generator's organ centres and parameters) and,
-last, DIR/cohort.json (ids, seed, spacing, shape, per-organ volumes).  Same seed ->
-identical files.  Example:
+DIR/<patient>/ground_truth.json (the generator's organ centres and parameters),
+DIR/<patient>/record.json and, last, DIR/cohort.json (ids, seed, spacing, shape,
+per-organ volumes).  Same seed -> identical files.  Run again into the same folder
+(after an interruption, or with more --patients), it reuses the patients written
+with the same seed, spacing and generator and writes the rest.  Example:
 
   sono-drake cohort --out out/cohort --patients 24 --seed 0
 """

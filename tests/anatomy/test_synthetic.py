@@ -158,3 +158,50 @@ def test_cohort_files_load_as_real_label_maps(tmp_path):
     per_voxel_ml = volume.voxel_volume * 1e6
     for name, ml in record["volumes_ml"].items():
         assert np.isclose(counts[name] * per_voxel_ml, ml, atol=1e-3)
+
+
+def test_a_cohort_written_again_reuses_its_patients_and_writes_the_rest(
+    tmp_path, monkeypatch, capsys
+):
+    """An interrupted cohort (no cohort.json; one patient's labels missing) went
+    back to its first patient.  Now the patients written with the same seed,
+    spacing and generator are reused, the rest written, and the files are those
+    of a cohort written in one go; another seed or a changed generator writes
+    anew."""
+    fresh = write_cohort(
+        tmp_path / "fresh", 3, seed=7, spacing_mm=3.0, workers=1, progress=False
+    )
+    out = tmp_path / "resumed"
+    write_cohort(out, 3, seed=7, spacing_mm=3.0, workers=1, progress=False)
+    (out / "cohort.json").unlink()
+    (out / "patient_001" / "labels.nii.gz").unlink()
+    (out / "patient_002" / "record.json").write_text("{not json")
+    made = []
+    real = synthetic.generate_patient
+    monkeypatch.setattr(
+        synthetic,
+        "generate_patient",
+        lambda seed, index, spacing: made.append(index) or real(seed, index, spacing),
+    )
+    capsys.readouterr()
+    again = write_cohort(out, 3, seed=7, spacing_mm=3.0, workers=1, progress=False)
+    assert made == [1, 2]
+    assert "note: 1 of 3 patients were written already" in capsys.readouterr().err
+    assert again == fresh
+    assert (out / "cohort.json").read_text() == (
+        tmp_path / "fresh" / "cohort.json"
+    ).read_text()
+    for name in ("patient_000", "patient_001", "patient_002"):
+        for file in ("labels.nii.gz", "ground_truth.json", "record.json"):
+            assert _digest(out / name / file) == _digest(
+                tmp_path / "fresh" / name / file
+            ), (name, file)
+    # Another seed in the same folder: every patient is drawn again.
+    made.clear()
+    other = write_cohort(out, 3, seed=8, spacing_mm=3.0, workers=1, progress=False)
+    assert made == [0, 1, 2] and other != fresh
+    # And a changed generator (its key) too.
+    made.clear()
+    monkeypatch.setattr(synthetic, "patient_key", lambda *draw: "another generator")
+    write_cohort(out, 3, seed=8, spacing_mm=3.0, workers=1, progress=False)
+    assert made == [0, 1, 2]
