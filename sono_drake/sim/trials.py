@@ -237,9 +237,14 @@ def reusable_trial(task: TrialTask) -> dict | None:
     same = old.get("trial") == asdict(task.spec) and old.get("trial_key") == trial_key(
         task
     )
-    # Asked for a replay the earlier run did not write (--replay added): run again.
+    # Asked for a replay the earlier run did not write (--replay added), or one it
+    # listed that is gone: run again.  "replay": null says the run was asked for
+    # one and could not write it (no replay module): it would not now either.
     if same and task.replay and not old.get("not_run"):
-        if not old.get("replay") or not (summary_path.parent / old["replay"]).is_file():
+        written = old.get("replay")
+        if "replay" not in old or (
+            written and not (summary_path.parent / written).is_file()
+        ):
             return None
     return old if same else None
 

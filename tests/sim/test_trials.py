@@ -188,6 +188,10 @@ def test_a_trial_folder_is_reused_only_for_the_same_scenario_and_checkpoint(
     assert reusable_trial(wants_replay)["replay"] == "replay.html"
     (folder / "replay.html").unlink()  # listed, but gone
     assert reusable_trial(wants_replay) is None
+    # Asked for and not possible where it ran (no replay module: null): running
+    # again would not write it either, so every resume ran the trial again.
+    (folder / "summary.json").write_text(json.dumps({**summary, "replay": None}))
+    assert reusable_trial(wants_replay)["replay"] is None
     (folder / "summary.json").write_text(json.dumps(summary))
     # A folder from before a change to what outcomes depend on (the results
     # version: the handle's collision, the idle rule) is run again.
