@@ -281,6 +281,12 @@ def parse_label_map_text(text: str, source: str) -> LabelMap:
     return _parse(data, source)
 
 
+def is_label_map_file(label_map: str) -> bool:
+    """Whether a label-map value is a YAML file's path (``load_label_map``'s
+    rule), not a shipped map's name or "auto"."""
+    return Path(str(label_map)).suffix.lower() in (".yaml", ".yml")
+
+
 def load_label_map(name_or_path: str) -> LabelMap:
     """A shipped label map by name (totalsegmentator, cads) or a YAML file path.
 
@@ -296,7 +302,7 @@ def load_label_map(name_or_path: str) -> LabelMap:
         )
         return parse_label_map_text(text, name_or_path)
     path = Path(name_or_path)
-    if path.suffix.lower() in (".yaml", ".yml"):
+    if is_label_map_file(name_or_path):
         if not path.is_file():
             raise LabelMapError(f"label map file not found: {path}")
         try:

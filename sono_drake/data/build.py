@@ -56,6 +56,7 @@ from pathlib import Path
 
 import numpy as np
 
+from sono_drake.anatomy.label_maps import is_label_map_file
 from sono_drake.anatomy.nifti import mask_files
 from sono_drake.errors import SonoDrakeError
 from sono_drake.graph.anatomy_graph import TENSOR_KEYS as GRAPH_KEYS
@@ -365,9 +366,7 @@ def source_record(entry: CohortEntry) -> dict:
     label_map = entry.label_map
     return {
         "labels": absolute(entry.labels_path),
-        "label_map": absolute(label_map)
-        if _is_label_map_file(label_map)
-        else label_map,
+        "label_map": absolute(label_map) if is_label_map_file(label_map) else label_map,
         "ct": absolute(entry.ct_path),
         "ct_required": entry.ct_required,
         "body": absolute(entry.body_path),
@@ -390,12 +389,6 @@ def file_digest(path: str | Path | None) -> str:
     return sha256_file(path)[:16]
 
 
-def _is_label_map_file(label_map: str) -> bool:
-    """Whether a --label-map value is a YAML file's path (load_label_map's rule),
-    not a shipped map's name or "auto"."""
-    return Path(str(label_map)).suffix.lower() in (".yaml", ".yml")
-
-
 def part_key(task: PatientTask) -> str:
     """What a part depends on: settings, label-map name and the input files' bytes."""
     from sono_drake.anatomy.label_maps import load_label_map
@@ -407,7 +400,7 @@ def part_key(task: PatientTask) -> str:
         except SonoDrakeError:
             pass  # reported when the patient is built
         else:
-            if _is_label_map_file(mapping) and resolved.name == str(Path(mapping)):
+            if is_label_map_file(mapping) and resolved.name == str(Path(mapping)):
                 # A YAML without a name of its own is named by its path, which
                 # differs between a Ray worker's copy and the driver's file.
                 resolved = replace(resolved, name="")
@@ -853,7 +846,7 @@ def _ships_patient_input(field: str, value) -> bool:
     """Whether a PatientTask input is a file to ship: the label map only when it is
     a YAML path, not a name such as "cads" that a folder in the current directory
     may share."""
-    return field != "label_map" or _is_label_map_file(value)
+    return field != "label_map" or is_label_map_file(value)
 
 
 # On Ray: a patient's label map, CT and body mask travel with its task; the part

@@ -60,7 +60,7 @@ from sono_drake.control.hybrid_force_position import RobotLimits
 from sono_drake.errors import SetupError
 from sono_drake.sim.probe_ik import solve_probe_ik
 from sono_drake.sim.scan_path import ScanPath, make_scan_path
-from sono_drake.sim.scenario import Scenario
+from sono_drake.sim.scenario import MAX_SIMULATION_S, Scenario
 from sono_drake.sim.station import (
     PROBE_FRAME,
     Station,
@@ -375,8 +375,12 @@ def build_scan_diagram(
         builder, scenario, cache_dir=cache_dir, volume=volume
     )
     station, controller = controlled.station, controlled.controller
+    # Without a duration the run takes the path's own: bounded like any run's.
     path = make_scan_path(
-        scenario.scan_path, station.surface, station.X_WB.GetAsMatrix4()
+        scenario.scan_path,
+        station.surface,
+        station.X_WB.GetAsMatrix4(),
+        max_duration=None if scenario.simulation_duration else MAX_SIMULATION_S,
     )
     scan_path = builder.AddNamedSystem(
         "scan_path", ProbePoseSource(path, scenario.controller.force_target)

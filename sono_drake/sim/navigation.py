@@ -219,7 +219,8 @@ def prior_bank(mode: str, folder: Path, schema):
 def check_navigation_inputs(scenario) -> None:
     """Fail now, once, on what would fail every trial of the scenario alike: its
     planner settings, a checkpoint without navigation settings, a prior bank that
-    ``navigation.prior`` asks for and cannot be read.  (What a patient cannot pose
+    ``navigation.prior`` asks for and cannot be read, a patient label file that is
+    not there or a label map that does not load.  (What a patient cannot pose
     only its own trial finds out: ``NotPosedError``.)
 
     Raises:
@@ -243,6 +244,19 @@ def check_navigation_inputs(scenario) -> None:
     if scenario.navigation.prior != "atlas":
         schema = SensingConfig.from_dict(info["sensing"]).schema
         prior_bank(scenario.navigation.prior, folder, schema)
+    patient = scenario.patient
+    if patient.label_file:
+        from sono_drake.anatomy.label_maps import LabelMapError, load_label_map
+
+        if not Path(patient.label_file).exists():
+            raise NavigationError(
+                f"patient.label_file {patient.label_file}: no such file or folder"
+            )
+        if patient.label_map != "auto":
+            try:
+                load_label_map(patient.label_map)
+            except LabelMapError as error:
+                raise NavigationError(f"patient.label_map: {error}") from None
 
 
 # What run_navigation writes into its folder (summary.json last).
@@ -857,16 +871,20 @@ def run_navigation(
                 f"--diagram-svg {diagram_svg}: not a file path in an existing folder"
             )
     out_dir = prepare_output_dir(out_dir)
-    # A failed setup's, a run with the replay's, and a scan run's traces.csv (which
-    # this folder's summary would otherwise list as its own).
-    remove_earlier_outputs(out_dir, RUN_OUTPUTS + ("traces.csv",))
+    if duration:  # recorded with the run: its scenario.yaml runs as long again
+        scenario = replace(scenario, simulation_duration=float(duration))
 
     def say(message: str) -> None:
         if progress:
             print(message, file=sys.stderr)
 
     say("setting up the patient, its goal views and the world model...")
+    # The setup checks the settings (target, checkpoint, label file, planner)
+    # and writes only into the cache: a refusal leaves the earlier run whole.
     setup = prepare_navigation(scenario, cache_dir=cache_dir, volume=volume)
+    # A failed setup's, a run with the replay's, and a scan run's traces.csv (which
+    # this folder's summary would otherwise list as its own).
+    remove_earlier_outputs(out_dir, RUN_OUTPUTS + ("traces.csv",))
     atomic_write_text(out_dir / "scenario.yaml", dump_scenario(scenario, name))
     log_path = out_dir / "log.mcap"
     with McapLog(log_path, metadata=log_metadata(scenario, name, setup)) as log:

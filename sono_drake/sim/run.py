@@ -31,7 +31,7 @@ from __future__ import annotations
 
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -580,17 +580,21 @@ def run_scenario(
     out_dir = prepare_output_dir(out_dir)
     if replay is None:
         replay = scenario.write_replay
-    # An earlier run's files must neither pass for this run's (a failed run leaves
-    # none of them) nor sit beside them; a navigation run's log.mcap among them,
-    # which `inspect` would take for this run's.
-    remove_earlier_outputs(out_dir, SCAN_OUTPUTS + ("log.mcap",))
+    if duration:  # recorded with the run: its scenario.yaml runs as long again
+        scenario = replace(scenario, simulation_duration=float(duration))
 
     def say(message: str) -> None:
         if progress:
             print(message, file=sys.stderr)
 
     say("building the station (the phantom mesh is cached after the first run)...")
+    # Building checks the settings (waypoints, reach) and writes only into the
+    # cache: a refusal leaves the earlier run whole.
     scan = build_scan_diagram(scenario, cache_dir=cache_dir)
+    # An earlier run's files must neither pass for this run's (a failed run leaves
+    # none of them) nor sit beside them; a navigation run's log.mcap among them,
+    # which `inspect` would take for this run's.
+    remove_earlier_outputs(out_dir, SCAN_OUTPUTS + ("log.mcap",))
     say(
         f"phantom: {scan.station.phantom_mesh.meta['num_tetrahedra']} tets; "
         f"simulating..."

@@ -20,6 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from sono_drake.errors import SetupError
 from sono_drake.sim.phantom_surface import PhantomSurface, probe_rotation
 from sono_drake.sim.scenario import ScanPathConfig
 
@@ -85,6 +86,15 @@ class ScanPath:
         return p - self.hover_height * R[:, 2], R
 
 
+def _move_time(length: float, speed: float, accel_time: float) -> float:
+    """Seconds ``_timing`` takes over ``length``: two ramps and the cruise."""
+    if length <= 0:
+        return 0.0
+    ramp = float(accel_time)
+    peak = min(float(speed), length / ramp)
+    return 2 * ramp + (length - peak * ramp) / peak
+
+
 def _timing(
     length: float, speed: float, accel_time: float
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -99,12 +109,15 @@ def _timing(
     ramp = float(accel_time)
     peak = min(float(speed), length / ramp)
     cruise = (length - peak * ramp) / peak
-    total = 2 * ramp + cruise
+    total = 2 * ramp + cruise  # _move_time's
 
     def ramp_up(t: np.ndarray) -> np.ndarray:
         return 0.5 * peak * (t - ramp / np.pi * np.sin(np.pi * t / ramp))
 
-    t = np.append(np.arange(0.0, total, _TIME_STEP), total)
+    # _TIME_STEP steps, then total itself: arange's last step may round onto
+    # total, and a repeated break aborts the Drake trajectory.
+    t = np.arange(0.0, total, _TIME_STEP)
+    t = np.append(t[t < total - 1e-9], total)
     s = np.where(
         t <= ramp,
         ramp_up(np.minimum(t, ramp)),
@@ -118,7 +131,10 @@ def _timing(
 
 
 def make_scan_path(
-    config: ScanPathConfig, surface: PhantomSurface, X_WB: np.ndarray
+    config: ScanPathConfig,
+    surface: PhantomSurface,
+    X_WB: np.ndarray,
+    max_duration: float | None = None,
 ) -> ScanPath:
     """Desired probe poses for ``config`` on ``surface`` (module docstring).
 
@@ -126,8 +142,11 @@ def make_scan_path(
         config: the scenario's scan path.
         surface: the phantom skin in B.
         X_WB: 4x4 pose of B in W.
+        max_duration: the longest the path (dwells included) may take, in s
+            (None: no bound); checked before its samples are made.
     Raises:
         ValueError: a waypoint is not above the body.
+        SetupError: the path takes longer than ``max_duration``.
     """
     X_WB = np.asarray(X_WB, dtype=np.float64)
     R_WB, p_WB = X_WB[:3, :3], X_WB[:3, 3]
@@ -149,6 +168,19 @@ def make_scan_path(
         [[0.0], np.cumsum(np.linalg.norm(np.diff(points_B, axis=0), axis=1))]
     )
     length = float(arc[-1])
+    duration = (
+        config.start_dwell
+        + _move_time(length, config.speed, config.accel_time)
+        + config.end_dwell
+    )
+    if max_duration is not None and duration > max_duration:
+        raise SetupError(
+            f"the scan path ({1e3 * length:.0f} mm at scan_path.speed "
+            f"{config.speed:g} m/s) takes {duration:.0f} s, above the "
+            f"{max_duration:.0f} s maximum (a run's logs grow with its length): "
+            "raise the speed, shorten the path, or give the run a duration "
+            "(simulation_duration, --duration)"
+        )
 
     t_move, s_move = _timing(length, config.speed, config.accel_time)
     t0 = config.start_dwell

@@ -172,6 +172,33 @@ def checkpoint_identity(folder) -> str:
     return digest.hexdigest()
 
 
+def inputs_identity(base) -> str:
+    """What a trial's outcome depends on among the files the base scenario
+    names: the checkpoint (``checkpoint_identity``), its prior bank when
+    ``navigation.prior`` reads it, and the patient's label map and label-map
+    YAML when it has one.  A bank regenerated or a segmentation fixed in place
+    runs the trials again instead of reusing their results.  For the synthetic
+    patient with the atlas prior it is the checkpoint's identity itself."""
+    from sono_drake.anatomy.label_maps import is_label_map_file
+    from sono_drake.data.build import file_digest
+    from sono_drake.planning.prior_bank import BANK_FILE
+    from sono_drake.sim.navigation import checkpoint_directory
+
+    folder = checkpoint_directory(base)
+    identity = checkpoint_identity(folder)
+    extra = []
+    if base.navigation.prior != "atlas" and (folder / BANK_FILE).is_file():
+        extra.append(f"bank {file_digest(folder / BANK_FILE)}")
+    patient = base.patient
+    if patient.label_file:
+        extra.append(f"labels {file_digest(patient.label_file)}")
+        if is_label_map_file(patient.label_map):
+            extra.append(f"label map {file_digest(patient.label_map)}")
+    if not extra:
+        return identity
+    return hashlib.sha256("\n".join([identity, *extra]).encode()).hexdigest()
+
+
 # The version of what a trial's outcome depends on in the code (the station, the
 # controller, the loop): part of ``trial_key``, so that a folder from before a
 # change that alters outcomes is run again rather than reused.  Bump it with
@@ -191,7 +218,8 @@ TRIAL_TIME_LIMIT_PER_SIM_S = 20.0
 
 def trial_key(task) -> str:
     """What a trial's result depends on besides its spec: the base scenario (as
-    YAML), the checkpoint's identity and ``TRIAL_RESULTS_VERSION``."""
+    YAML), its input files' identity (``inputs_identity``) and
+    ``TRIAL_RESULTS_VERSION``."""
     text = f"{task.base_yaml}\n{task.checkpoint_id}\n{TRIAL_RESULTS_VERSION}"
     return hashlib.sha256(text.encode()).hexdigest()
 
@@ -219,7 +247,8 @@ class TrialTask:
     out_dir: str
     cache_dir: str | None
     replay: bool
-    checkpoint_id: str = ""  # checkpoint_identity of the base's checkpoint
+    # inputs_identity of the base: its checkpoint, prior bank and label map.
+    checkpoint_id: str = ""
 
 
 def reusable_trial(task: TrialTask) -> dict | None:
@@ -572,12 +601,15 @@ def run_trials(
     out_dir = prepare_output_dir(out_dir)
     info = read_checkpoint_info(checkpoint_directory(base))
     specs = make_specs(base, info, trials, seed, targets)
-    # Only once the trials are drawn: a refusal leaves the earlier run whole.
-    (out_dir / "trials.json").unlink(missing_ok=True)
+    # Only once the trials are drawn: a refusal leaves the earlier run whole.  The
+    # tables and the picture go too, so that an interrupted run leaves no summary
+    # of trials whose folders are partly new.
+    for name in ("trials.json", "trials.md", "trials.png"):
+        (out_dir / name).unlink(missing_ok=True)
     from sono_drake.sim.scenario import dump_scenario
 
     base_yaml = dump_scenario(base, "base")
-    identity = checkpoint_identity(checkpoint_directory(base))
+    identity = inputs_identity(base)
     tasks = [
         TrialTask(base_yaml, s, str(out_dir), cache_dir, replay, identity)
         for s in specs

@@ -114,6 +114,13 @@ def test_run_writes_its_outputs_and_summary(default_run):
     assert "replay.html" not in summary["outputs"]
     assert summary["target"] == "gallbladder"
     assert summary["timing"]["simulated_s"] == pytest.approx(4.0)
+    # scenario.yaml reproduces the run: --duration is in it (it kept 0, so the
+    # same file ran the whole budget's 161 s).
+    from sono_drake.sim.scenario import load_scenario, scenario_names
+
+    (name,) = scenario_names(default_run / "scenario.yaml")
+    again = load_scenario(default_run / "scenario.yaml", name)
+    assert again.simulation_duration == 4.0
     assert summary["force"]["band_n"] == [4.0, 8.0]
     # The probe pressed the phantom at the target force while scanning (the
     # station holds 6.00 N on average while sliding, docs/closed_loop.md; this
@@ -230,16 +237,41 @@ def test_a_trial_that_ends_without_a_hold_is_summarised_at_its_end(
     assert status["/planner/status"][-1][1]["mode"] == "no_goal"
 
 
-def test_a_run_that_fails_leaves_no_earlier_runs_outputs(setup, tmp_path):
+def test_a_refused_run_leaves_the_earlier_run_and_a_failed_one_removes_it(
+    setup, tmp_path, monkeypatch
+):
+    """A misspelt target deleted the earlier run's results before it was refused
+    (`sono-drake run` twice into out/default).  Settings refused in the setup
+    leave the earlier run whole; a run that fails after it leaves none of the
+    earlier run's files, which would pass for its own."""
     from sono_drake.sim.navigation import RUN_OUTPUTS, NavigationError, run_navigation
 
     # A scan run's traces.csv too: the summary listed it among this run's outputs.
-    for name in (*RUN_OUTPUTS, "traces.csv"):
+    earlier = (*RUN_OUTPUTS, "traces.csv")
+    for name in earlier:
         (tmp_path / name).write_text("an earlier run's")
     scenario = fast_scenario(text="{navigation: {target: spleen}}")
     with pytest.raises(NavigationError, match="spleen"):
         run_navigation(scenario, tmp_path, replay=False, volume=setup.volume)
-    assert sorted(p.name for p in tmp_path.iterdir()) == []
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(earlier)
+    assert {(tmp_path / name).read_text() for name in earlier} == {"an earlier run's"}
+
+    def fails(*args, **kwargs):
+        raise RuntimeError("the diagram failed")
+
+    import sono_drake.sim.diagram as diagram
+
+    monkeypatch.setattr(diagram, "build_navigation_diagram", fails)
+    with pytest.raises(RuntimeError, match="the diagram failed"):
+        run_navigation(fast_scenario(), tmp_path, replay=False, volume=setup.volume)
+    # What is left is this run's own start (its scenario and aborted log) only.
+    assert not {p.name for p in tmp_path.iterdir()} & {
+        "summary.json",
+        "replay.html",
+        "traces.png",
+        "traces.csv",
+    }
+    assert (tmp_path / "scenario.yaml").read_text() != "an earlier run's"
 
 
 def test_too_few_candidates_for_the_default_spread_all_spread():

@@ -54,6 +54,7 @@ def test_run_writes_summary_traces_and_the_resolved_scenario(tmp_path, phantom_c
     assert "set_animation" in _decoded_commands(out / "replay.html")
     again = load_scenario(out / "scenario.yaml", "approach")
     assert again.scan_path.waypoints == [[0.05, 0.0]]
+    assert again.simulation_duration == 0.3  # --duration: the file runs as long
     assert not list(out.glob(".*"))  # no temporary files left behind
 
 
@@ -84,6 +85,29 @@ def test_no_replay_skips_replay_html_and_removes_a_stale_one(tmp_path, phantom_c
     assert (out / "summary.json").exists()
     assert not (out / "replay.html").exists()
     assert not (out / "log.mcap").exists()
+
+
+def test_a_scan_path_too_long_is_refused_and_leaves_the_earlier_run(
+    tmp_path, phantom_cache, capsys
+):
+    """A slow scan path had no bound on its length (logs grow with it); and like
+    every refused setting, the refusal must leave the earlier run's files."""
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "summary.json").write_text("an earlier run's")
+    # Back and forth over the scan's 5 cm nine times at the slowest speed: 4,500 s.
+    there_and_back = ", ".join(["[0.05, -0.025], [0.05, 0.025]"] * 5)
+    slow = (
+        "{simulation_duration: 0, "  # the path's own length
+        f"scan_path: {{speed: 0.0001, waypoints: [{there_and_back}]}}}}"
+    )
+    args = ["run", "--scenario_file", SCENARIOS, "--scenario_name", "scan"]
+    args += ["--scenario_text", slow, "--out", str(out), "--no-replay"]
+    code = main([*args, "--cache-dir", str(phantom_cache)])
+    assert code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert re.search(r"takes 45\d\d s, above the 3600 s maximum", err[-1])
+    assert (out / "summary.json").read_text() == "an earlier run's"
 
 
 def _decoded_commands(html: Path) -> str:

@@ -36,6 +36,20 @@ def test_straight_scan_has_the_commanded_length_and_timing(surface):
     np.testing.assert_allclose(path.positions_W[:, 1], ELLIPSE_B, atol=0.0021)
 
 
+def test_a_short_path_s_times_never_repeat():
+    """A path shorter than speed x accel_time takes 2 accel_time; where that
+    is a whole number of 10 ms steps plus rounding, arange's last step fell on
+    the end time, which came twice, and Drake's trajectory aborted."""
+    from sono_drake.sim.scan_path import _timing
+
+    for accel_time in (0.5, 0.56, 1.11, 1.12, 2.22, 2.24):  # 5 mm < 10 mm/s x T
+        t, s = _timing(0.005, 0.01, accel_time)
+        assert t[-1] == pytest.approx(2 * accel_time)
+        assert np.diff(t).min() > 1e-9, accel_time
+        assert np.diff(t).max() <= 0.01 + 1e-12
+        assert s[-1] == pytest.approx(0.005) and (np.diff(s) >= 0).all()
+
+
 def test_probe_starts_hovering_above_the_first_skin_point(surface):
     config = ScanPathConfig(waypoints=[[0.0, 0.0]], hover_height=0.01)
     path = make_scan_path(config, surface, np.eye(4))

@@ -499,6 +499,26 @@ def test_settings_that_fail_every_trial_stop_the_command_before_any_trial(
             scenario(f"checkpoint: '{old}'"), tmp_path / "trials", 2, progress=False
         )
     assert calls == [] and not (tmp_path / "trials" / "trials.json").exists()
+
+    # A label file that is not there, or a label-map YAML that is not: every
+    # trial failed "file not found", and the command ended 0/N with exit code 0.
+    def with_patient(patient_text: str):
+        return load_scenario(
+            DIAGRAMS_DIR / "navigation.yaml", "default", f"{{patient: {patient_text}}}"
+        )
+
+    typo = tmp_path / "typo.nii.gz"
+    with pytest.raises(NavigationError, match="typo.nii.gz: no such file"):
+        run_trials(
+            with_patient(f"{{label_file: '{typo}'}}"), tmp_path / "trials", 2,
+            progress=False,
+        )  # fmt: skip
+    typo.write_bytes(b"a label map")
+    with pytest.raises(NavigationError, match="patient.label_map: .*mine.yaml"):
+        navigation.check_navigation_inputs(
+            with_patient(f"{{label_file: '{typo}', label_map: '{tmp_path}/mine.yaml'}}")
+        )
+    assert calls == []
     # "auto" without a bank keeps the atlas prior: no error.
     navigation.check_navigation_inputs(scenario(f"checkpoint: '{folder}', prior: auto"))
 
@@ -586,3 +606,70 @@ def test_every_trial_not_run_ends_the_command_with_an_error(
     # The record is written all the same, with each trial's reason.
     rows = json.loads((out / "trials.json").read_text())["trials"]
     assert [r["not_run"] for r in rows] == [True, True]
+
+
+def test_a_fixed_segmentation_or_a_new_prior_bank_runs_the_trials_again(tmp_path):
+    """The reuse key held the base scenario and the checkpoint only: a label map
+    fixed in place, or a prior bank regenerated for `prior: retrieval`, reused
+    every earlier result as if it were new."""
+    from sono_drake.planning.prior_bank import BANK_FILE
+    from sono_drake.sim.navigation import checkpoint_directory
+    from sono_drake.sim.trials import checkpoint_identity, inputs_identity
+
+    shipped = checkpoint_directory(base())
+    # The synthetic patient with the atlas prior: the checkpoint's identity, so
+    # the folders of earlier runs keep their keys.
+    assert inputs_identity(base()) == checkpoint_identity(shipped)
+    folder = tmp_path / "checkpoint"
+    folder.mkdir()
+    for item in shipped.iterdir():
+        if item.name != BANK_FILE:
+            (folder / item.name).symlink_to(item)
+    (folder / BANK_FILE).write_bytes(b"bank one")
+
+    def scenario(text: str):
+        return load_scenario(DIAGRAMS_DIR / "navigation.yaml", "default", text)
+
+    atlas = scenario(f"{{navigation: {{checkpoint: '{folder}'}}}}")
+    retrieval = scenario(
+        f"{{navigation: {{checkpoint: '{folder}', prior: retrieval}}}}"
+    )
+    first = inputs_identity(retrieval)
+    assert inputs_identity(atlas) == checkpoint_identity(folder) != first
+    (folder / BANK_FILE).write_bytes(b"bank two")
+    assert inputs_identity(retrieval) != first
+    assert inputs_identity(atlas) == checkpoint_identity(folder)  # it reads no bank
+
+    labels = tmp_path / "seg.nii.gz"
+    labels.write_bytes(b"a segmentation")
+    label_map = tmp_path / "mine.yaml"
+    label_map.write_text("a label map")
+    patient = scenario(
+        f"{{patient: {{label_file: '{labels}', label_map: '{label_map}'}}}}"
+    )
+    before = inputs_identity(patient)
+    labels.write_bytes(b"the segmentation, fixed")
+    fixed = inputs_identity(patient)
+    label_map.write_text("the label map, edited")
+    assert len({before, fixed, inputs_identity(patient)}) == 3
+
+
+def test_a_rerun_that_stops_midway_leaves_no_earlier_tables(tmp_path, monkeypatch):
+    """Only trials.json went when a rerun started: stopped midway, it left the
+    earlier trials.md and trials.png describing trials whose folders were now
+    partly new."""
+    import sono_drake.parallel as parallel
+    from sono_drake.sim.trials import run_trials
+
+    out = tmp_path / "trials"
+    out.mkdir()
+    for name in ("trials.json", "trials.md", "trials.png", "notes.txt"):
+        (out / name).write_text("an earlier run's")
+
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(parallel, "map_with_progress", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        run_trials(base(), out, trials=2, progress=False)
+    assert sorted(p.name for p in out.iterdir()) == ["notes.txt"]
