@@ -69,7 +69,9 @@ METRIC_KEYS = ("node_f1", "relation_f1_strict", "relation_f1_covisible", "bbox_m
 # Test patients' scenes held at once (module docstring, "Memory").
 SCENES_KEPT = 2
 
-# Paper Table I (held-out CADS cases): n -> (node F1, relation F1, bbox mIoU), %.
+# Paper Table I (held-out CADS cases): n -> (node F1, relation F1, bbox mIoU), %,
+# for its chunks of PAPER_FUTURE steps (n 1-10 the first chunk, 11-20 the next).
+PAPER_FUTURE = 10
 PAPER_TABLE_I = {
     "gallbladder": {
         1: (88.74, 94.45, 39.92),
@@ -499,12 +501,26 @@ def _count(value) -> str:
     return f"{value:,}" if isinstance(value, int) else "?"
 
 
+def table_steps(future: int) -> list[int]:
+    """prediction.md's steps n: 1, 3, 5 and 10 of each chunk of K = ``future``
+    steps, those that lie in it (K = 5: 1, 3, 5, then 6, 8, 10)."""
+    steps = [k for k in (1, 3, 5, 10) if k <= future]
+    return steps + [future + k for k in steps]
+
+
+def paper_rows(target: str, future: int) -> dict:
+    """The paper's Table I rows for ``target``, by step n, where our chunks are
+    the paper's (K = PAPER_FUTURE); none beside a model with other chunks, whose
+    step n is another point of its rollout."""
+    return PAPER_TABLE_I.get(target, {}) if future == PAPER_FUTURE else {}
+
+
 def _write_markdown(
     path, result, per_patient, targets, future, info, seconds, left_out=None
 ) -> None:
     from sono_drake.atomic import atomic_write_text
 
-    rows_n = [1, 3, 5, 10] + [future + k for k in (1, 3, 5, 10)]
+    rows_n = table_steps(future)
     provenance = info.get("provenance", {})
     tuned = finetune_summary(provenance)
     lines = [
@@ -548,7 +564,7 @@ def _write_markdown(
                         continue
                     cells = " | ".join(_fmt(entry, key) for key in METRIC_KEYS)
                     lines.append(f"| {phase} | {k} | {n} | {predictor} | {cells} |")
-                paper = PAPER_TABLE_I.get(target, {}).get(n)
+                paper = paper_rows(target, future).get(n)
                 if paper and reference == "predicted_pose":
                     lines.append(
                         f"| {phase} | {k} | {n} | paper (CADS) | {paper[0]:.1f} | "
@@ -611,7 +627,7 @@ def _write_plot(path, result, targets, future) -> None:
                             ns.append(int(n))
                             values.append(value)
                 ax.plot(ns, values, label=f"{predictor} ({reference})", **style)
-            paper = PAPER_TABLE_I.get(target, {})
+            paper = paper_rows(target, future)
             column = {
                 "node_f1": 0,
                 "relation_f1_strict": 1,

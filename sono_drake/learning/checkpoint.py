@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import json
 import subprocess
+import sys
 from pathlib import Path
 
 import torch
@@ -150,12 +151,40 @@ def read_checkpoint_info(path: str | Path) -> dict:
     return info
 
 
+# The folders load_checkpoint has warned of in this process (once each).
+_WARNED: set = set()
+
+
+def unfinished_training(info: dict) -> tuple[int, int] | None:
+    """(epochs done, epochs planned) of a model.json that `train` wrote before
+    its last epoch (it rewrites the checkpoint after every epoch, so an
+    interrupted run leaves one that loads); None for a finished run or a
+    record without the counts."""
+    provenance = info.get("provenance")
+    if not isinstance(provenance, dict):
+        return None
+    done, planned = provenance.get("epochs"), provenance.get("epochs_planned")
+    if isinstance(done, int) and isinstance(planned, int) and done < planned:
+        return done, planned
+    return None
+
+
 def load_checkpoint(
     path: str | Path, device: torch.device | str = "cpu"
 ) -> tuple[WorldModel, dict]:
-    """(WorldModel in eval mode, model.json) from a checkpoint folder."""
+    """(WorldModel in eval mode, model.json) from a checkpoint folder; a note on
+    stderr when it is an unfinished training run's (``unfinished_training``)."""
     folder = Path(path)
     info = read_checkpoint_info(folder)
+    if (progress := unfinished_training(info)) and folder.resolve() not in _WARNED:
+        _WARNED.add(folder.resolve())
+        done, planned = progress
+        print(
+            f"warning: {folder} holds an unfinished training run (epoch {done} of "
+            f"{planned}): resume it with the same `sono-drake train` command, or "
+            "know that the model is partly trained",
+            file=sys.stderr,
+        )
     try:
         config = WorldModelConfig.from_dict(info["model_config"])
         schema = GraphSchema.from_dict(info["sensing"]["schema"])
@@ -182,12 +211,14 @@ def load_checkpoint(
     return model.to(device).eval(), info
 
 
-def _first_difference(a, b, prefix: str = "") -> str | None:
+def first_difference(a, b, prefix: str = "") -> str | None:
+    """The dotted path of the first key where nested dicts ``a`` and ``b``
+    differ (sorted order), or None when they are equal."""
     if isinstance(a, dict) and isinstance(b, dict):
         for key in sorted(set(a) | set(b)):
             if key not in a or key not in b:
                 return f"{prefix}{key}"
-            found = _first_difference(a[key], b[key], f"{prefix}{key}.")
+            found = first_difference(a[key], b[key], f"{prefix}{key}.")
             if found:
                 return found
         return None
@@ -209,7 +240,7 @@ def check_compatible(
     for key in SENSING_KEYS:
         if key not in sensing:
             raise CheckpointMismatchError(f"{source} records no {key} settings")
-        where = _first_difference(trained[key], sensing[key])
+        where = first_difference(trained[key], sensing[key])
         if where is not None:
             ours = _lookup(trained[key], where)
             theirs = _lookup(sensing[key], where)

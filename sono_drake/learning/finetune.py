@@ -45,6 +45,7 @@ from sono_drake.learning.checkpoint import (
     git_revision,
     load_checkpoint,
     save_checkpoint,
+    shipped_checkpoint_dir,
 )
 from sono_drake.learning.config import LossConfig
 from sono_drake.learning.dataset import (
@@ -269,6 +270,12 @@ def finetune_rollout(
         raise FinetuneError(
             f"--out {out} is the input checkpoint; write the fine-tune elsewhere"
         )
+    if out.resolve() == shipped_checkpoint_dir().resolve():
+        # A fine-tune itself, so _check_out_is_free would let it be replaced:
+        # the default model of run, trials and both evaluations.
+        raise FinetuneError(
+            f"--out {out} is the shipped checkpoint; write the fine-tune elsewhere"
+        )
     _check_out_is_free(out)
     if threads is not None:
         if threads < 1:
@@ -295,6 +302,20 @@ def finetune_rollout(
         raise FinetuneError(
             f"{dataset_dir} has history {dataset.history}, the checkpoint "
             f"{model.config.history}"
+        )
+    # Another build of the cohort (another split) passes the checks above; its
+    # training patients must not include those the checkpoint is tested on, or
+    # every evaluation and trial of the fine-tune would report seen anatomy.
+    navigation = (info.get("provenance") or {}).get("navigation") or {}
+    seen = sorted(
+        set(navigation.get("test_patients") or ())
+        & set(manifest["splits"]["train"]["patients"])
+    )
+    if seen:
+        raise FinetuneError(
+            f"{dataset_dir}'s training split holds {len(seen)} of the checkpoint's "
+            f"test patients ({', '.join(seen[:4])}{', ...' if len(seen) > 4 else ''}):"
+            " fine-tune on the dataset the checkpoint was trained on"
         )
     pruned = relation_slots_from_manifest(manifest)["pruned"]
     if list(pruned) != list(model.relation_slots):

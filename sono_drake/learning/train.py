@@ -151,6 +151,33 @@ def _run_key(entries: dict) -> str:
     return hashlib.sha256(json.dumps(entries, sort_keys=True).encode()).hexdigest()
 
 
+def _other_run_message(out: Path, state: dict, run: dict) -> str:
+    """Why the training run in ``out`` is not this one: the first setting that
+    differs when its state records them (a precision that --precision auto
+    chose on another machine says how to resume it), else the general words."""
+    from sono_drake.learning.checkpoint import first_difference
+
+    saved = state.get("run")
+    run = json.loads(json.dumps(run))  # as saved: tuples are lists
+    where = first_difference(saved, run) if isinstance(saved, dict) else None
+    if where == "precision":
+        return (
+            f"{out} holds a training run in {saved['precision']} precision, this "
+            f"one would train in {run['precision']} (--precision auto chooses per "
+            f"machine): resume it with --precision {saved['precision']}, or use "
+            "another --out"
+        )
+    if where is not None:
+        return (
+            f"{out} holds a training run with another {where}; use the same "
+            "settings to resume it, or another --out (or delete it)"
+        )
+    return (
+        f"{out} holds a training run with other settings or data; use another "
+        "--out (or delete it)"
+    )
+
+
 # ---- logs ------------------------------------------------------------------------
 
 
@@ -364,8 +391,7 @@ def train(
         state, tensors = _read_train_state(out)
         if state.get("format") != STATE_FORMAT or state.get("run_key") != key:
             raise TrainingError(
-                f"{out} holds a training run with other settings or data; use "
-                "another --out (or delete it)"
+                _other_run_message(out, state, {"preset": preset, **run})
             )
         saved_sha256 = state.get("data_sha256")
         if saved_sha256 is not None and saved_sha256 != data_sha256:
@@ -576,6 +602,9 @@ def train(
             state = {
                 "format": STATE_FORMAT,
                 "run_key": key,
+                # What the key is of, so that a refused resume can name the
+                # setting that differs.
+                "run": {"preset": preset, **run},
                 "data_sha256": data_sha256,
                 "epoch": epoch,
                 "seconds": seconds,

@@ -371,3 +371,17 @@ def test_a_scene_that_fails_to_load_names_its_patient(monkeypatch):
             0.5,
             None,
         )
+
+
+def test_the_report_s_steps_and_paper_rows_follow_the_dataset_s_chunk():
+    """With K = 5 the report listed n = 10 twice (once as a second-chunk step)
+    beside the paper's n = 10, a step of its first chunk of ten, and the paper's
+    n = 15 with no row of ours."""
+    from sono_drake.evaluation.prediction import PAPER_TABLE_I, paper_rows, table_steps
+
+    assert table_steps(10) == [1, 3, 5, 10, 11, 13, 15, 20]
+    assert table_steps(5) == [1, 3, 5, 6, 8, 10]
+    assert table_steps(2) == [1, 3]
+    assert paper_rows("gallbladder", 10) == PAPER_TABLE_I["gallbladder"]
+    assert set(paper_rows("gallbladder", 10)) == set(table_steps(10))
+    assert paper_rows("gallbladder", 5) == {} and paper_rows("liver", 10) == {}

@@ -399,3 +399,57 @@ def test_training_resumes_only_under_its_own_model_json(
         shutil.copy(tuned / name, run / name)
     with pytest.raises(TrainingError, match="not this training run's"):
         _train_tiny(tiny_dataset, run)
+
+
+def test_a_fine_tune_is_refused_where_it_would_leak_or_replace_the_shipped_model(
+    tiny_dataset, tiny_checkpoint, tmp_path, monkeypatch
+):
+    """A dataset built again with another split passed every check, so the
+    fine-tune trained on the checkpoint's own test patients (and trials then ran
+    on seen anatomy); and the shipped folder, a fine-tune itself, could be
+    written over."""
+    import shutil
+
+    config = FinetuneConfig(steps=1, chunks=2, batch_size=8, seed=5)
+    other = tmp_path / "other_split"
+    shutil.copytree(tiny_checkpoint, other)
+    info = json.loads((other / "model.json").read_text())
+    train = json.loads((tiny_dataset / "manifest.json").read_text())["splits"]
+    train = train["train"]["patients"]
+    info["provenance"]["navigation"]["test_patients"] = [train[0], "patient_999"]
+    (other / "model.json").write_text(json.dumps(info))
+    with pytest.raises(FinetuneError, match=f"holds 1 of the .* \\({train[0]}\\)"):
+        finetune_rollout(other, tiny_dataset, tmp_path / "leak", config, threads=1)
+    assert not (tmp_path / "leak").exists()
+
+    shipped = tmp_path / "models" / "checkpoints" / "small"
+    shipped.parent.mkdir(parents=True)
+    finetune_rollout(tiny_checkpoint, tiny_dataset, shipped, config, progress=False)
+    monkeypatch.setenv("SONO_DRAKE_MODELS", str(tmp_path / "models"))
+    before = (shipped / "model.safetensors").read_bytes()
+    with pytest.raises(FinetuneError, match="is the shipped checkpoint"):
+        finetune_rollout(tiny_checkpoint, tiny_dataset, shipped, config, threads=1)
+    assert (shipped / "model.safetensors").read_bytes() == before
+
+
+def test_an_unfinished_training_run_s_checkpoint_says_so_when_loaded(
+    tiny_checkpoint, tmp_path, capsys
+):
+    """train rewrites model.json after every epoch: a run stopped after epoch 2
+    of 12 left a checkpoint that every command used without a word."""
+    import shutil
+
+    from sono_drake.learning.checkpoint import unfinished_training
+
+    info = json.loads((tiny_checkpoint / "model.json").read_text())
+    assert unfinished_training(info) is None  # the fixture's run finished
+    load_checkpoint(tiny_checkpoint)
+    assert "unfinished" not in capsys.readouterr().err
+    partial = tmp_path / "partial"
+    shutil.copytree(tiny_checkpoint, partial)
+    info["provenance"].update(epochs=2, epochs_planned=12)
+    (partial / "model.json").write_text(json.dumps(info))
+    load_checkpoint(partial)
+    load_checkpoint(partial)
+    err = capsys.readouterr().err
+    assert err.count("unfinished training run (epoch 2 of 12)") == 1

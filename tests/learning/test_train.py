@@ -191,7 +191,7 @@ def test_a_checkpoint_without_its_state_restarts_only_for_its_own_run(
 
 def test_a_folder_with_another_run_is_refused(tiny_dataset, tmp_path):
     run(tiny_dataset, tmp_path, tiny_config(epochs=1))
-    with pytest.raises(train_module.TrainingError, match="other settings"):
+    with pytest.raises(train_module.TrainingError, match="another train.seed"):
         run(tiny_dataset, tmp_path, tiny_config(epochs=1, seed=4))
 
 
@@ -353,3 +353,24 @@ def test_the_json_log_is_strict_json(tiny_dataset, tmp_path):
     text = (tmp_path / "log.json").read_text()
     rows = json.loads(text, parse_constant=lambda name: pytest.fail(name))["epochs"]
     assert rows[0]["val_total"] is None and rows[0]["train_total"] > 0
+
+
+def test_a_refused_resume_names_the_setting_that_differs(tiny_dataset, tmp_path):
+    """--precision auto picks bf16 or fp32 per machine; a run moved to another
+    machine was refused with "other settings or data" and advice to delete it."""
+    config = tiny_config(epochs=1, max_train_samples=32)
+    run(tiny_dataset, tmp_path / "out", config)
+    with pytest.raises(
+        train_module.TrainingError,
+        match=r"in fp32 precision, this one would train in bf16 .* --precision fp32",
+    ):
+        train(
+            tiny_dataset, tmp_path / "out", preset="tiny", config=config,
+            device="cpu", precision="bf16", threads=1, progress=False,
+        )  # fmt: skip
+    other = tiny_config(epochs=1, max_train_samples=32, learning_rate=1e-3)
+    assert other.learning_rate != config.learning_rate
+    with pytest.raises(
+        train_module.TrainingError, match="with another train.learning_rate; use"
+    ):
+        run(tiny_dataset, tmp_path / "out", other)
