@@ -41,6 +41,7 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+import sys
 import warnings
 from collections import Counter
 from dataclasses import asdict, dataclass
@@ -634,6 +635,21 @@ def run_trials(
         ),
     )
     rows = [trial_row(s, r) for s, r in zip(specs, results, strict=True)]
+    # Folders of an earlier run with other --trials or --targets (folders are
+    # numbered over all targets): not this run's, though a glob over trial_*
+    # (mcap_read.log_files, the scripts) would take them for its own.
+    mine = {s.folder for s in specs}
+    others = sorted(
+        p.name for p in out_dir.glob("trial_*") if p.is_dir() and p.name not in mine
+    )
+    if others:
+        print(
+            f"note: {len(others)} trial folder(s) in {out_dir} are not this run's "
+            f"({', '.join(others[:3])}{', ...' if len(others) > 3 else ''}): an "
+            "earlier run's with other --trials or --targets; trials.json lists "
+            "this run's",
+            file=sys.stderr,
+        )
     by_target = {
         t: summarize_trials([r for r in rows if r["target"] == t])
         for t in dict.fromkeys(s.target for s in specs)

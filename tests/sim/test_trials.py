@@ -673,3 +673,29 @@ def test_a_rerun_that_stops_midway_leaves_no_earlier_tables(tmp_path, monkeypatc
     with pytest.raises(KeyboardInterrupt):
         run_trials(base(), out, trials=2, progress=False)
     assert sorted(p.name for p in out.iterdir()) == ["notes.txt"]
+
+
+def test_trial_folders_of_an_earlier_run_are_named_not_taken_for_this_one(
+    tmp_path, monkeypatch, capsys
+):
+    """Folders are numbered over all targets, so another --trials or --targets
+    leaves an earlier run's trial folders beside this run's, complete-looking,
+    that a glob over trial_* takes for this run's: the run names them."""
+    from sono_drake.learning.checkpoint import read_checkpoint_info
+    from sono_drake.sim import navigation
+    from sono_drake.sim.navigation import NotPosedError
+    from sono_drake.sim.trials import make_specs, run_trials
+
+    def not_posed(*args, **kwargs):
+        raise NotPosedError("only 0 free starts")
+
+    monkeypatch.setattr(navigation, "run_navigation", not_posed)
+
+    info = read_checkpoint_info(navigation.checkpoint_directory(base()))
+    mine = [s.folder for s in make_specs(base(), info, 2, 0)]
+    for name in (mine[0], "trial_019_pancreas"):
+        (tmp_path / name).mkdir()
+    (tmp_path / "trial_notes.txt").write_text("a file, not a trial folder")
+    run_trials(base(), tmp_path, trials=2, seed=0, progress=False)
+    err = capsys.readouterr().err
+    assert "note: 1 trial folder(s)" in err and "(trial_019_pancreas)" in err
