@@ -198,7 +198,13 @@ def load_checkpoint(
         raise CheckpointError(f"{folder}: no {weights.name}")
     expected = info.get("weights_sha256")
     if expected and sha256_file(weights) != expected:
-        raise CheckpointError(f"{weights}: SHA-256 differs from model.json (corrupt)")
+        # train and finetune replace the weights, then model.json: a folder
+        # read between the two, or left so by an interruption, looks like this.
+        raise CheckpointError(
+            f"{weights}: SHA-256 differs from model.json (corrupt, or caught "
+            "between the weights and model.json of a run still writing it or "
+            "stopped there: let it finish, or rerun the command that wrote it)"
+        )
     try:
         state = load_file(weights, device=str(device))
     except (SafetensorError, OSError) as error:
