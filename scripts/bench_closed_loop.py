@@ -29,11 +29,19 @@ import time
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument(
-        "--scenario-file", default=None, help="default: diagrams/navigation.yaml"
+        "--scenario-file",
+        "--scenario_file",
+        default=None,
+        help="default: diagrams/navigation.yaml",
     )
-    parser.add_argument("--scenario-name", default="default", help="default: default")
     parser.add_argument(
-        "--scenario-text", default=None, help="YAML merged over the scenario"
+        "--scenario-name", "--scenario_name", default="default", help="default: default"
+    )
+    parser.add_argument(
+        "--scenario-text",
+        "--scenario_text",
+        default=None,
+        help="YAML merged over the scenario",
     )
     parser.add_argument(
         "--duration", type=float, default=20.0, help="simulated s (default 20)"
@@ -42,13 +50,23 @@ def main(argv: list[str] | None = None) -> int:
         "--repeats", type=int, default=3, help="runs; the median is printed (default 3)"
     )
     parser.add_argument(
-        "--cpu", action="store_true", help="pin to this process's first allowed core"
+        "--cpu",
+        nargs="?",
+        type=int,
+        const=-1,
+        default=None,
+        metavar="CORE",
+        help="pin to core CORE (without CORE: this process's first allowed core)",
     )
     args = parser.parse_args(argv)
     if not args.duration > 0 or args.repeats < 1:
         parser.error("--duration must be > 0 and --repeats >= 1")
-    if args.cpu and hasattr(os, "sched_setaffinity"):
-        os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})
+    if args.cpu is not None:
+        core = sorted(os.sched_getaffinity(0))[0] if args.cpu < 0 else args.cpu
+        try:
+            os.sched_setaffinity(0, {core})
+        except (OSError, ValueError) as error:
+            parser.error(f"--cpu {core}: {error}")
 
     import numpy as np
 

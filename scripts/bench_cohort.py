@@ -10,7 +10,7 @@ import argparse
 import tempfile
 import time
 
-from sono_drake.anatomy.synthetic import write_cohort
+from sono_drake.anatomy.synthetic import MAX_SPACING_MM, MIN_SPACING_MM, write_cohort
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -25,8 +25,11 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
     if args.patients < 1 or (args.workers is not None and args.workers < 1):
         parser.error("--patients and --workers must be >= 1")
-    if not args.spacing_mm > 0:
-        parser.error("--spacing-mm must be > 0")
+    if not MIN_SPACING_MM <= args.spacing_mm <= MAX_SPACING_MM:
+        parser.error(
+            f"--spacing-mm must lie in {MIN_SPACING_MM:g}..{MAX_SPACING_MM:g}, "
+            f"got {args.spacing_mm:g}"
+        )
     with tempfile.TemporaryDirectory() as out:
         start = time.perf_counter()
         write_cohort(

@@ -3,7 +3,8 @@
 Writes a 24-patient cohort (1.5 mm; not timed as part of the figure), then times
 `build_dataset` end to end (target views + trajectories + SGs + samples) with a cold
 skin-mesh cache.  Prints e.g.
-  `dataset: 24 patients, 1872 trajectories, 170000 waypoints, 168000 samples in 95.0 s`
+  `dataset: 24 patients, 1919 trajectories, 77209 waypoints, 75290 samples in 70.0 s,
+  one run (goal: >= 1800 / >= 50000 in <= 600 s)`
 Goal: >= 1,800 trajectories and >= 50,000 waypoints in <= 600 s on 2 cores; also
 prints the waypoint and step statistics (goal: 25-45 waypoints per trajectory on
 average, a K = 10 future spanning >= 35 mm) and the peak memory per patient.

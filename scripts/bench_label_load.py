@@ -78,8 +78,13 @@ def main(argv: list[str] | None = None) -> None:
     )
     parser.add_argument("--repeats", type=int, default=3, help="default 3")
     args = parser.parse_args(argv)
-    if not args.spacing_mm > 0 or args.repeats < 1:
-        parser.error("--spacing-mm must be > 0 and --repeats >= 1")
+    from sono_drake.anatomy.synthetic import MAX_SPACING_MM, MIN_SPACING_MM
+
+    if not MIN_SPACING_MM <= args.spacing_mm <= MAX_SPACING_MM or args.repeats < 1:
+        parser.error(
+            f"--spacing-mm must lie in {MIN_SPACING_MM:g}..{MAX_SPACING_MM:g} and "
+            "--repeats >= 1"
+        )
 
     from sono_drake.anatomy.nifti import save_label_map
     from sono_drake.anatomy.synthetic import generate_patient

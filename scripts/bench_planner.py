@@ -57,7 +57,22 @@ H = K = 10
 M = 3
 C = 8
 CHUNKS = 30
-RELATIONS = 71  # pruned slots of the project's datasets
+
+
+def shipped_relations() -> int:
+    """The pruned relation slots of the shipped checkpoint (its dataset's): the
+    model timed has the shipped model's output shape."""
+    from sono_drake.learning.checkpoint import (
+        read_checkpoint_info,
+        shipped_checkpoint_dir,
+    )
+
+    return len(
+        read_checkpoint_info(shipped_checkpoint_dir())["relation_slots"]["pruned"]
+    )
+
+
+RELATIONS = shipped_relations()
 
 
 class AnySkin:

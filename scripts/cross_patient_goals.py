@@ -118,19 +118,27 @@ def main(argv=None) -> int:
     from sono_drake.graph.anatomy_graph import GraphBatch
     from sono_drake.graph.distance import batch_goal_distance
 
-    try:
-        manifest = read_manifest(args.dataset)
-        splits = {s: DatasetSplit(args.dataset, s) for s in ("train", "test")}
-    except SonoDrakeError as error:
-        parser.error(f"{args.dataset}: not a built dataset ({error})")
     trials = None
     if args.trials is not None:
         try:
             trials = json.loads(args.trials.read_text())[args.planner]
         except (OSError, ValueError, KeyError, TypeError) as error:
             parser.error(f"{args.trials}: no {args.planner} trials ({error})")
-        if not isinstance(trials, dict):
-            parser.error(f"{args.trials}: {args.planner} is not a {{horizon: trials}}")
+        needed = {"target", "patient", "success"}
+        if not isinstance(trials, dict) or not all(
+            isinstance(records, list)
+            and all(isinstance(r, dict) and needed <= set(r) for r in records)
+            for records in trials.values()
+        ):
+            parser.error(
+                f"{args.trials}: {args.planner} is not a {{horizon: [trial records]}} "
+                "(give navigation_trials.json, not navigation.json)"
+            )
+    try:
+        manifest = read_manifest(args.dataset)
+        splits = {s: DatasetSplit(args.dataset, s) for s in ("train", "test")}
+    except SonoDrakeError as error:
+        parser.error(f"{args.dataset}: not a built dataset ({error})")
     schema = dataset_sensing(manifest).schema
     names = schema.node_names
     tau = float(manifest["tau"]["tau"])

@@ -2,8 +2,9 @@
 
 For every trial folder of ``sono-drake trials --out DIR`` this runs the kinematic
 navigation environment (planning/kinematic_env.py: exact execution, no arm) from
-the trial's own start pose on the same patient, target, checkpoint and planner
-settings, all trials planned in one batch at the trial's execution horizon, and
+the trial's own start pose on the same patient, target, checkpoint, planner
+settings and observation-noise level (its own noise draws), all trials planned
+in one batch at the trial's execution horizon, and
 prints the Drake outcome beside the kinematic one.  From the MCAP log it also
 reads how far the desired probe pose turned about its axis from the start pose
 (min..max, degrees) and the share of the scanning time it spent within 1 degree
@@ -75,6 +76,7 @@ def main(argv: list[str] | None = None) -> int:
     from sono_drake.errors import SonoDrakeError
     from sono_drake.evaluation.navigation import run_planner_trials
     from sono_drake.planning.kinematic_env import KinematicEnv
+    from sono_drake.planning.observation_noise import observation_model
     from sono_drake.sim.navigation import prepare_navigation
     from sono_drake.sim.scenario import scenario_from_yaml
 
@@ -113,6 +115,10 @@ def main(argv: list[str] | None = None) -> int:
                 patient.history,
                 budget=scenario.navigation.budget,
                 prior_C=patient.prior_C,
+                # The trial's perception noise (its own draws, from the trial's
+                # seed: not the Drake run's), so noise is not put on the robot.
+                observe=observation_model(scenario.navigation.observation_noise),
+                rng=np.random.default_rng(scenario.random_seed),
             )
             env.reset(X_start)
             row = {

@@ -8,10 +8,12 @@ trained on (its training patients and tau must match the checkpoint's record) an
 prints where each target's atlas and retrieval priors lie for the dataset's test
 patients (mm, frame C), with the distance of each to the nearest target view.
 
-  python scripts/prior_bank.py out/dataset models/checkpoints/small --force
+  python scripts/prior_bank.py out/dataset out/model
 
-An existing prior_bank.npz (the shipped checkpoint has one) is replaced only with
---force.
+An existing prior_bank.npz is replaced only with --force.  The shipped
+checkpoint's bank is part of the repository: with --force into
+models/checkpoints/small it is rewritten: give it the dataset that checkpoint
+was trained on.
 """
 
 from __future__ import annotations

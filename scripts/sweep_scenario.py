@@ -26,7 +26,9 @@ instead of one run, as `sono-drake trials` does (random free starts on the
 checkpoint's held-out patients, split over the targets; the same starts for every
 value, drawn from --seed), and the table compares their success rate, actions,
 final error, SPL, force band and safety stops; sweep_trials.png plots the success
-rate, the actions and the final error per value.
+rate, the actions and the final error per value.  The fields each trial sets from
+its own draw (random_seed, navigation.target, the start fields, patient.index)
+cannot be swept with --trials: use --targets and --seed for those.
 
 Every value is checked against the scenario's own validation before the first
 run starts (an unknown field or a value out of range is one line and exit 2).
@@ -147,7 +149,15 @@ def check_trials(args, scenario) -> None:
         raise SonoDrakeError("--trials needs a navigation scenario")
     from sono_drake.learning.checkpoint import read_checkpoint_info
     from sono_drake.sim.navigation import checkpoint_directory
-    from sono_drake.sim.trials import make_specs
+    from sono_drake.sim.trials import TRIAL_SET_FIELDS, make_specs
+
+    if args.key in TRIAL_SET_FIELDS:
+        # Every trial sets it from its own spec: each value would run the same
+        # trials, in a table that looks like a comparison.
+        raise SonoDrakeError(
+            f"--trials sets {args.key} trial by trial (the targets from --targets, "
+            "the seeds from --seed): sweep it without --trials, one run per value"
+        )
 
     info = read_checkpoint_info(checkpoint_directory(scenario))
     make_specs(scenario, info, args.trials, args.seed, args.targets)
@@ -503,7 +513,9 @@ def main(argv: list[str] | None = None) -> int:
         default=None,
         help="simulated seconds per run (default: the scenario's own)",
     )
-    parser.add_argument("--cache-dir", type=Path, default=None, help="phantom cache")
+    parser.add_argument(
+        "--cache-dir", "--cache_dir", type=Path, default=None, help="phantom cache"
+    )
     parser.add_argument(
         "--replay", action="store_true", help="also write each run's replay.html"
     )

@@ -22,8 +22,13 @@ from tests.scripts import load_script, refused_line
         ("bench_label_load", ["--repeats", "0"], "--repeats >= 1"),
         ("bench_world_model", ["--repeats", "0"], "--repeats, --threads"),
         ("bench_cohort", ["--patients", "0"], "--patients and --workers"),
+        ("bench_cohort", ["--spacing-mm", "0.5"], "--spacing-mm must lie in 0.75..5"),
+        ("bench_label_load", ["--spacing-mm", "0.5"], "must lie in 0.75..5"),
         ("bench_planner", ["--repeats", "0"], "--repeats must be >= 1"),
         ("bench_station", ["--duration", "-1"], "--duration must be > 0"),
+        # --cpu takes an optional core in both station benchmarks.
+        ("bench_station", ["--cpu", "99999"], "--cpu 99999: "),
+        ("bench_closed_loop", ["--cpu", "99999"], "--cpu 99999: "),
         ("calibrate_phantom", ["--moduli", "1e5", "0"], "--moduli must be > 0"),
         ("calibrate_phantom", ["--duration", "0"], "--duration must be > 0"),
         ("bench_scaling", ["--cohort", "c", "--runs", "gpu:1"], "'gpu:1'"),
@@ -179,3 +184,23 @@ def test_bench_dataset_refuses_a_keep_folder_holding_an_earlier_build(capsys, tm
     main = load_script("bench_dataset").main
     line = refused_line(capsys, main, ["--keep", str(tmp_path)])
     assert "already holds a cohort or a dataset" in line
+
+
+def test_cross_patient_goals_refuses_the_summary_file_for_the_trials_file(
+    capsys, tmp_path
+):
+    """navigation.json (the summary) sits beside navigation_trials.json; given
+    for --trials it passed the check and ended in a TypeError traceback."""
+    import json
+
+    summary = tmp_path / "navigation.json"
+    entry = {"near": {}, "far": {}, "overall": {"successes": 1, "trials": 2}}
+    summary.write_text(
+        json.dumps({"world_model": {"gallbladder": {"execute_1": entry}}})
+    )
+    line = refused_line(
+        capsys,
+        load_script("cross_patient_goals").main,
+        [str(tmp_path / "no_dataset"), "--trials", str(summary)],
+    )
+    assert "give navigation_trials.json, not navigation.json" in line

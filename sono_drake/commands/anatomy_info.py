@@ -1,7 +1,9 @@
 """Report the schema nodes of a label map.
 
-Per node: voxel count, volume (ml), centroid in B (mm) and bounding box (mm), plus the
-volume's shape, spacing and orientation on disk.  PATH is a multi-label NIfTI file or
+Per node: voxel count, volume (ml), centroid in B (mm) and bounding box (mm: its
+extent in the table, its corners with --json), plus the volume's shape, spacing,
+orientation on disk, where its body mask came from and any file the loader left
+out (with the reason).  PATH is a multi-label NIfTI file or
 a folder of per-class masks (TotalSegmentator output).  Absent nodes are listed with
 0 voxels.  Example:
 
@@ -53,11 +55,14 @@ def anatomy_report(volume) -> dict:
         "orientation": volume.meta.get("orientation_on_disk"),
         "body_source": volume.meta.get("body_source"),
         "body_voxels": int(volume.body.sum()),
+        "ignored_files": list(volume.meta.get("ignored_files", [])),
         "nodes": nodes,
     }
 
 
 def main(args: argparse.Namespace) -> int:
+    import numpy as np
+
     from sono_drake.anatomy.nifti import load_label_volume
 
     volume = load_label_volume(args.path, args.label_map, args.ct, args.body)
@@ -70,13 +75,26 @@ def main(args: argparse.Namespace) -> int:
         f"shape {report['shape']}  spacing {report['spacing_mm']} mm  "
         f"orientation on disk {report['orientation']}  body: {report['body_source']}"
     )
-    print(f"{'node':12s} {'voxels':>9s} {'ml':>9s}   centroid_mm (x, y, z)")
+    for line in report["ignored_files"]:
+        print(f"left out: {line}")
+    print(
+        f"{'node':12s} {'voxels':>9s} {'ml':>9s}   centroid_mm (x, y, z)"
+        f"{'':10s}bbox extent_mm (x, y, z)"
+    )
     for name, entry in report["nodes"].items():
         centroid = entry["centroid_mm"]
-        text = (
-            "absent"
-            if centroid is None
-            else "(" + ", ".join(f"{v:7.1f}" for v in centroid) + ")"
-        )
+        if centroid is None:
+            text = "absent"
+        else:
+            # The corners are voxel centres: the box spans a voxel more.
+            lo, hi = (np.asarray(corner) for corner in entry["bbox_mm"])
+            extent = hi - lo + np.asarray(report["spacing_mm"])
+            text = (
+                "("
+                + ", ".join(f"{v:7.1f}" for v in centroid)
+                + ")   ("
+                + ", ".join(f"{v:6.1f}" for v in extent)
+                + ")"
+            )
         print(f"{name:12s} {entry['voxels']:9d} {entry['volume_ml']:9.1f}   {text}")
     return 0

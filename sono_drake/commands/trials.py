@@ -73,7 +73,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--targets",
         nargs="+",
         default=None,
-        help="target organs (default: the checkpoint's dataset targets)",
+        help="target organs (default: the checkpoint's dataset targets; the "
+        "scenario's own navigation.target is not used: trials are split over these)",
     )
     parser.add_argument(
         "--cache-dir",

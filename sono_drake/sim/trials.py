@@ -225,6 +225,19 @@ def trial_key(task) -> str:
     return hashlib.sha256(text.encode()).hexdigest()
 
 
+# The scenario fields every trial sets from its spec (``trial_scenario``): what
+# the base scenario says of them is not used (the targets come from --targets
+# or the checkpoint, the seeds from --seed).
+TRIAL_SET_FIELDS = (
+    "random_seed",
+    "navigation.target",
+    "navigation.start_seed",
+    "navigation.start_index",
+    "navigation.start_q",
+    "patient.index",
+)
+
+
 def trial_scenario(base, spec: TrialSpec):
     from copy import deepcopy
 

@@ -56,6 +56,9 @@ def test_table_output_lists_every_node(tmp_path, capsys):
         "stomach",
     ):
         assert name in out
+    # The table gives the bounding box too (its extent: 5 voxels of 1 mm).
+    (liver,) = [line for line in out.splitlines() if line.startswith("liver")]
+    assert liver.split("(")[-1] == "   5.0,    5.0,    5.0)"
 
 
 def test_a_body_mask_file_gives_the_body_the_dataset_would_use(tmp_path, capsys):

@@ -88,3 +88,50 @@ def test_not_run_and_broken_trial_folders_are_one_line_each(twin, tmp_path, caps
     assert lines[1].split(maxsplit=1)[1] == "not run: start out of reach"
     assert "FAILED: FileNotFoundError:" in lines[2] and "scenario.yaml" in lines[2]
     assert lines[-1] == "successes: Drake 0/0, kinematic twin 0/0"
+
+
+def test_the_twin_observes_with_the_trial_s_noise_level(twin, tmp_path, monkeypatch):
+    """The twin observed exact graphs whatever the trial's observation_noise,
+    so what perception noise cost was put down to the robot."""
+    from types import SimpleNamespace
+
+    import sono_drake.evaluation.navigation as evaluation
+    import sono_drake.planning.kinematic_env as kinematic_env
+    import sono_drake.sim.navigation as navigation
+    from sono_drake.sim.scenario import DIAGRAMS_DIR, dump_scenario, load_scenario
+
+    made = []
+
+    class Env:
+        tau, success, actions = 0.3, False, 0
+
+        def __init__(self, *args, **kwargs):
+            made.append(kwargs)
+
+        def reset(self, X):
+            pass
+
+    patient = SimpleNamespace(scene=None, goals=None, tau=0.3, history=10, prior_C=None)
+    setup = SimpleNamespace(
+        patient=patient, checkpoint_dir="c", planner_config="p", imaginer=None
+    )
+    monkeypatch.setattr(navigation, "prepare_navigation", lambda *a, **k: setup)
+    monkeypatch.setattr(kinematic_env, "KinematicEnv", Env)
+    monkeypatch.setattr(evaluation, "run_planner_trials", lambda *a, **k: None)
+    for name, noise, seed in (
+        ("trial_000_gallbladder", 0.2, 7),
+        ("trial_001_pancreas", 0.0, 8),
+    ):
+        folder = tmp_path / name
+        folder.mkdir()
+        text = f"{{random_seed: {seed}, navigation: {{observation_noise: {noise}}}}}"
+        scenario = load_scenario(DIAGRAMS_DIR / "navigation.yaml", "default", text)
+        (folder / "scenario.yaml").write_text(dump_scenario(scenario, name))
+        summary = {"outcome": "no_goal", "actions": 1, "X_BP_start": np.eye(4).tolist()}
+        (folder / "summary.json").write_text(json.dumps(summary))
+    assert twin.main([str(tmp_path)]) == 0
+    noisy, exact = made
+    assert exact["observe"] is None
+    assert noisy["observe"] is not None
+    # Its draws come from the trial's own seed.
+    assert np.array_equal(noisy["rng"].random(3), np.random.default_rng(7).random(3))

@@ -212,12 +212,22 @@ def test_with_trials_each_value_runs_phantom_trials_from_the_same_starts(
         ),
         (["--targets", "spleen"], "unknown target organ(s) 'spleen'"),
         (["--trials", "1"], "--trials must be >= 2 (one per target)"),
+        # Each trial sets these from its own draw: every value would run the
+        # same trials (the table looked like a comparison).
+        (["--key", "random_seed", "1"], "--trials sets random_seed trial by trial"),
+        (
+            ["--key", "navigation.target", "pancreas"],
+            "--trials sets navigation.target trial",
+        ),
     ],
 )
 def test_trial_settings_that_fail_every_value_are_refused_first(
     tmp_path, capsys, extra, message
 ):
-    code = run_sweep(tmp_path / "sweep", "random_seed", ["1"], "--trials", "2", *extra)
+    key, value = "navigation.observation_noise", "0.1"
+    if extra[:1] == ["--key"]:
+        (key, value), extra = extra[1:], []
+    code = run_sweep(tmp_path / "sweep", key, [value], "--trials", "2", *extra)
     assert code == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and message in err[0]
