@@ -21,9 +21,10 @@ planner's compute.
 from __future__ import annotations
 
 import argparse
-import os
 import statistics
 import time
+
+from sono_drake.parallel import add_cpu_argument, pin_to_cpu
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -49,24 +50,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--repeats", type=int, default=3, help="runs; the median is printed (default 3)"
     )
-    parser.add_argument(
-        "--cpu",
-        nargs="?",
-        type=int,
-        const=-1,
-        default=None,
-        metavar="CORE",
-        help="pin to core CORE (without CORE: this process's first allowed core)",
-    )
+    add_cpu_argument(parser)
     args = parser.parse_args(argv)
     if not args.duration > 0 or args.repeats < 1:
         parser.error("--duration must be > 0 and --repeats >= 1")
-    if args.cpu is not None:
-        core = sorted(os.sched_getaffinity(0))[0] if args.cpu < 0 else args.cpu
-        try:
-            os.sched_setaffinity(0, {core})
-        except (OSError, ValueError) as error:
-            parser.error(f"--cpu {core}: {error}")
+    pin_to_cpu(parser, args.cpu)
 
     import numpy as np
 

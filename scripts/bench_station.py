@@ -30,11 +30,12 @@ from __future__ import annotations
 
 import argparse
 import copy
-import os
 import statistics
 import sys
 import time
 from pathlib import Path
+
+from sono_drake.parallel import add_cpu_argument, pin_to_cpu
 
 REPO = Path(__file__).resolve().parents[1]
 # docs/benchmarks.md's goal for the scan scenario on one core.
@@ -179,26 +180,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--cache-dir", "--cache_dir", dest="cache_dir", help="phantom mesh cache"
     )
-    parser.add_argument(
-        "--cpu",
-        nargs="?",
-        type=int,
-        const=-1,
-        default=None,
-        metavar="CORE",
-        help="pin to core CORE (without CORE: this process's first allowed core)",
-    )
+    add_cpu_argument(parser)
     args = parser.parse_args(argv)
     if args.repeats < 1:
         parser.error("--repeats must be >= 1")
     if args.duration is not None and not args.duration > 0:
         parser.error("--duration must be > 0")
-    if args.cpu is not None:
-        core = sorted(os.sched_getaffinity(0))[0] if args.cpu < 0 else args.cpu
-        try:
-            os.sched_setaffinity(0, {core})
-        except (OSError, ValueError) as error:
-            parser.error(f"--cpu {core}: {error}")
+    pin_to_cpu(parser, args.cpu)
 
     from sono_drake.errors import SonoDrakeError
     from sono_drake.sim.diagram import build_scan_diagram

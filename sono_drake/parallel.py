@@ -393,6 +393,34 @@ def available_cpus() -> int:
         return os.cpu_count() or 1
 
 
+def add_cpu_argument(parser) -> None:
+    """A benchmark's ``--cpu [CORE]``: pin to core CORE, or without CORE to this
+    process's first allowed core (``pin_to_cpu``)."""
+    parser.add_argument(
+        "--cpu",
+        nargs="?",
+        type=int,
+        const=-1,
+        default=None,
+        metavar="CORE",
+        help="pin to core CORE (without CORE: this process's first allowed core)",
+    )
+
+
+def pin_to_cpu(parser, core: int | None) -> None:
+    """Pin this process to ``core`` as ``add_cpu_argument`` parsed it (None: leave
+    it; -1: the first allowed core); a core it may not use is the parser's
+    one-line error."""
+    if core is None:
+        return
+    if core < 0:
+        core = sorted(os.sched_getaffinity(0))[0]
+    try:
+        os.sched_setaffinity(0, {core})
+    except (OSError, ValueError) as error:
+        parser.error(f"--cpu {core}: {error}")
+
+
 def threads_per_worker(workers: int) -> int:
     """Torch threads for each of ``workers`` local processes: the available CPUs
     shared among them (at least 1).  More threads than that only make the
