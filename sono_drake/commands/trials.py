@@ -164,4 +164,17 @@ def main(args: argparse.Namespace) -> int:
             "(phantom.body_center_xy, robot.posture_seed) is the likely cause "
             f"(the reasons: {Path(out)}/trials.md)"
         )
+    rows = result["trials"]
+    failed = [r for r in rows if r["failed"]]
+    if failed and all(r["failed"] or r.get("not_run") for r in rows):
+        # Every trial posed raised, died or ran past its limit: most likely one
+        # cause for all, and no result to read.
+        from sono_drake.sim.trials import TrialsError
+
+        raise TrialsError(
+            f"no trial finished: {len(failed)} failed and "
+            f"{len(rows) - len(failed)} were NOT RUN (the first failure, "
+            f"{failed[0]['folder']}: {failed[0]['reason']}; the reasons: "
+            f"{Path(out)}/trials.md)"
+        )
     return 0

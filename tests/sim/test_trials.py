@@ -699,3 +699,27 @@ def test_trial_folders_of_an_earlier_run_are_named_not_taken_for_this_one(
     run_trials(base(), tmp_path, trials=2, seed=0, progress=False)
     err = capsys.readouterr().err
     assert "note: 1 trial folder(s)" in err and "(trial_019_pancreas)" in err
+
+
+def test_every_trial_failing_ends_the_command_with_an_error(
+    tmp_path, monkeypatch, capsys
+):
+    """Every trial raising (here the diagram) printed "0/2 successes" and ended
+    with exit code 0, as if the planner had failed twice."""
+    from sono_drake.cli import main
+    from sono_drake.sim import navigation
+
+    def broken(*args, **kwargs):
+        raise RuntimeError("the diagram could not be built")
+
+    monkeypatch.setattr(navigation, "run_navigation", broken)
+    out = tmp_path / "trials"
+    code = main(["trials", "--trials", "2", "--out", str(out), "--time-limit", "0"])
+    assert code == 2
+    line = capsys.readouterr().err.strip().splitlines()[-1]
+    assert line.startswith(
+        "sono-drake trials: error: no trial finished: 2 failed and 0 were NOT RUN"
+    )
+    assert "the diagram could not be built" in line
+    rows = json.loads((out / "trials.json").read_text())["trials"]
+    assert [r["failed"] for r in rows] == [True, True]
