@@ -303,20 +303,25 @@ def finetune_rollout(
             f"{dataset_dir} has history {dataset.history}, the checkpoint "
             f"{model.config.history}"
         )
-    # Another build of the cohort (another split) passes the checks above; its
-    # training patients must not include those the checkpoint is tested on, or
-    # every evaluation and trial of the fine-tune would report seen anatomy.
+    # Another build of the cohort (another split) passes the checks above.  Its
+    # training patients must not include those the checkpoint is tested on, nor
+    # its test patients (which the fine-tune's record names for every later
+    # evaluation and trial) those the checkpoint was trained on: either way the
+    # fine-tune would be evaluated on seen anatomy.
     navigation = (info.get("provenance") or {}).get("navigation") or {}
-    seen = sorted(
-        set(navigation.get("test_patients") or ())
-        & set(manifest["splits"]["train"]["patients"])
-    )
-    if seen:
-        raise FinetuneError(
-            f"{dataset_dir}'s training split holds {len(seen)} of the checkpoint's "
-            f"test patients ({', '.join(seen[:4])}{', ...' if len(seen) > 4 else ''}):"
-            " fine-tune on the dataset the checkpoint was trained on"
+    words = {"train": "training", "test": "test"}
+    for split, recorded in (("train", "test"), ("test", "train")):
+        seen = sorted(
+            set(navigation.get(f"{recorded}_patients") or ())
+            & set(manifest["splits"][split]["patients"])
         )
+        if seen:
+            named = ", ".join(seen[:4]) + (", ..." if len(seen) > 4 else "")
+            raise FinetuneError(
+                f"{dataset_dir}'s {words[split]} split holds {len(seen)} of the "
+                f"checkpoint's {words[recorded]} patients ({named}): fine-tune on "
+                "the dataset the checkpoint was trained on"
+            )
     pruned = relation_slots_from_manifest(manifest)["pruned"]
     if list(pruned) != list(model.relation_slots):
         raise FinetuneError(

@@ -418,7 +418,22 @@ def test_a_fine_tune_is_refused_where_it_would_leak_or_replace_the_shipped_model
     train = train["train"]["patients"]
     info["provenance"]["navigation"]["test_patients"] = [train[0], "patient_999"]
     (other / "model.json").write_text(json.dumps(info))
-    with pytest.raises(FinetuneError, match=f"holds 1 of the .* \\({train[0]}\\)"):
+    with pytest.raises(
+        FinetuneError,
+        match=f"training split holds 1 of the checkpoint's test patients \\({train[0]}",
+    ):
+        finetune_rollout(other, tiny_dataset, tmp_path / "leak", config, threads=1)
+    # Nor may its test patients, which the fine-tune's record would name for
+    # every later evaluation, be ones the checkpoint was trained on.
+    splits = json.loads((tiny_dataset / "manifest.json").read_text())["splits"]
+    test = splits["test"]["patients"]
+    info["provenance"]["navigation"]["test_patients"] = ["patient_999"]
+    info["provenance"]["navigation"]["train_patients"] = [*train, test[0]]
+    (other / "model.json").write_text(json.dumps(info))
+    with pytest.raises(
+        FinetuneError,
+        match=f"test split holds 1 of the checkpoint's training patients \\({test[0]}",
+    ):
         finetune_rollout(other, tiny_dataset, tmp_path / "leak", config, threads=1)
     assert not (tmp_path / "leak").exists()
 
