@@ -508,11 +508,11 @@ def load_label_volume(
 def _ct_body(ct, shape, affine_mm, required: bool, ignored: list) -> np.ndarray | None:
     """The CT's body mask; for a CT not asked for (``required`` False) None when it
     does not fit or cannot be read, the reason appended to ``ignored``."""
-    if required:
-        return _load_ct_body(ct, shape, affine_mm)
     try:
         return _load_ct_body(ct, shape, affine_mm)
     except AnatomyInputError as error:
+        if required:
+            raise
         ignored.append(f"{Path(ct).name}: {error}")
         return None
 

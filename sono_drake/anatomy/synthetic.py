@@ -41,6 +41,8 @@ bytes a fresh one would have).
 
 from __future__ import annotations
 
+import functools
+import hashlib
 import json
 import sys
 from dataclasses import dataclass, field
@@ -642,11 +644,10 @@ PATIENT_FILES = ("labels.nii.gz", "ground_truth.json")
 RECORD_FILE = "record.json"
 
 
-def patient_key(seed: int, index: int, spacing_mm: float) -> str:
-    """What a written patient is reused by: the draw (seed, index, spacing) and
-    the generator (this module's source and the CADS map its volumes are counted
-    with), so a changed generator writes its patients again."""
-    import hashlib
+@functools.cache
+def _generator_digest() -> str:
+    """sha256 of the generator: this module's source and the CADS map its
+    volumes are counted with (read once per process)."""
     from importlib import resources
 
     digest = hashlib.sha256(Path(__file__).read_bytes())
@@ -655,8 +656,15 @@ def patient_key(seed: int, index: int, spacing_mm: float) -> str:
         .joinpath("label_maps", "cads.yaml")
         .read_bytes()
     )
-    digest.update(json.dumps([seed, index, float(spacing_mm)]).encode())
-    return digest.hexdigest()[:24]
+    return digest.hexdigest()
+
+
+def patient_key(seed: int, index: int, spacing_mm: float) -> str:
+    """What a written patient is reused by: the draw (seed, index, spacing) and
+    the generator (``_generator_digest``), so a changed generator writes its
+    patients again."""
+    text = json.dumps([_generator_digest(), seed, index, float(spacing_mm)])
+    return hashlib.sha256(text.encode()).hexdigest()[:24]
 
 
 def _written_record(folder: Path, key: str) -> dict | None:

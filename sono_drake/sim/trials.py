@@ -221,7 +221,7 @@ def trial_key(task) -> str:
     """What a trial's result depends on besides its spec: the base scenario (as
     YAML), its input files' identity (``inputs_identity``) and
     ``TRIAL_RESULTS_VERSION``."""
-    text = f"{task.base_yaml}\n{task.checkpoint_id}\n{TRIAL_RESULTS_VERSION}"
+    text = f"{task.base_yaml}\n{task.inputs_id}\n{TRIAL_RESULTS_VERSION}"
     return hashlib.sha256(text.encode()).hexdigest()
 
 
@@ -261,8 +261,7 @@ class TrialTask:
     out_dir: str
     cache_dir: str | None
     replay: bool
-    # inputs_identity of the base: its checkpoint, prior bank and label map.
-    checkpoint_id: str = ""
+    inputs_id: str = ""  # inputs_identity of the base: checkpoint, bank, label map
 
 
 def reusable_trial(task: TrialTask) -> dict | None:

@@ -160,7 +160,7 @@ def test_a_trial_folder_is_reused_only_for_the_same_scenario_and_checkpoint(
 
     spec = TrialSpec(0, "gallbladder", "patient_004", 4, 0, 0, 0)
     task = TrialTask(dump_scenario(base(), "base"), spec, str(tmp_path), None, False)
-    task = replace(task, checkpoint_id="a")
+    task = replace(task, inputs_id="a")
     folder = tmp_path / spec.folder
     folder.mkdir()
     summary = {
@@ -175,7 +175,7 @@ def test_a_trial_folder_is_reused_only_for_the_same_scenario_and_checkpoint(
     assert (
         reusable_trial(replace(task, base_yaml=dump_scenario(changed, "base"))) is None
     )
-    assert reusable_trial(replace(task, checkpoint_id="b")) is None
+    assert reusable_trial(replace(task, inputs_id="b")) is None
     assert reusable_trial(replace(task, spec=replace(spec, start_index=1))) is None
     # --replay added on a resume: a trial run without its replay runs again (it
     # was reused, and no replay.html written); one with its replay is reused.
